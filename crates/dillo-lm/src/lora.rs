@@ -1,0 +1,287 @@
+//! Linear layers with an optional LoRA adapter, and the PEFT-compatible adapter file layout.
+//!
+//! `y = x W^T + (dropout(x) A^T B^T) * alpha / r`, with `W` (out, in) frozen, `A` (r, in) initialised
+//! uniformly in ±1/sqrt(in) (PEFT's kaiming-uniform with a = sqrt(5)), `B` (out, r) zero-initialised.
+
+use candle_core::{Tensor, Var};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{LmError, Result};
+use crate::ops::frozen_linear;
+
+/// Names of the projections LoRA can target (PEFT `target_modules`).
+pub const ALL_TARGETS: [&str; 7] = [
+    "q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj",
+];
+
+/// LoRA hyper-parameters (defaults: the DILLO code's r = 16, alpha = 32, dropout 0.05, all seven
+/// projections, seed 0).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoraConfig {
+    /// Rank r (default 16).
+    pub r: usize,
+    /// Scaling numerator alpha; the update is scaled by alpha / r (default 32).
+    pub alpha: f64,
+    /// Dropout on the adapter input during training (default 0.05).
+    pub dropout: f64,
+    /// Targeted projections, PEFT names (default all of [`ALL_TARGETS`]).
+    pub target_modules: Vec<String>,
+    /// Seed of the A initialisation (default 0).
+    pub seed: u64,
+}
+
+impl Default for LoraConfig {
+    fn default() -> Self {
+        LoraConfig {
+            r: 16,
+            alpha: 32.0,
+            dropout: 0.05,
+            target_modules: ALL_TARGETS.iter().map(|s| s.to_string()).collect(),
+            seed: 0,
+        }
+    }
+}
+
+impl LoraConfig {
+    /// Checks the target names.
+    pub fn validate(&self) -> Result<()> {
+        if self.r == 0 {
+            return Err(LmError::Invalid("LoRA rank must be > 0".into()));
+        }
+        for t in &self.target_modules {
+            if !ALL_TARGETS.contains(&t.as_str()) {
+                return Err(LmError::Invalid(format!("unknown LoRA target module {t}")));
+            }
+        }
+        Ok(())
+    }
+    /// alpha / r.
+    pub fn scale(&self) -> f64 {
+        self.alpha / self.r as f64
+    }
+}
+
+/// A LoRA adapter on one linear layer.
+#[derive(Debug, Clone)]
+pub struct LoraAdapter {
+    /// Down projection A, (r, in), trainable.
+    pub a: Var,
+    /// Up projection B, (out, r), trainable.
+    pub b: Var,
+    /// alpha / r.
+    pub scale: f64,
+    /// Dropout probability applied to the input in training mode.
+    pub dropout: f64,
+}
+
+/// A bias-free linear layer with a frozen base weight and an optional LoRA adapter.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// Frozen base weight, (out, in).
+    pub weight: Tensor,
+    /// Optional adapter.
+    pub lora: Option<LoraAdapter>,
+}
+
+impl Linear {
+    /// A linear layer without adapter.
+    pub fn new(weight: Tensor) -> Self {
+        Linear { weight, lora: None }
+    }
+
+    /// `x`: (..., in) -> (..., out). Dropout of the adapter input only when `train` is true.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = frozen_linear(x, &self.weight)?;
+        let Some(l) = &self.lora else {
+            return Ok(y);
+        };
+        let xd = if train && l.dropout > 0.0 {
+            candle_nn::ops::dropout(x, l.dropout as f32)?
+        } else {
+            x.clone()
+        };
+        let h = xd.broadcast_matmul(&l.a.as_tensor().t()?)?;
+        let h = h.broadcast_matmul(&l.b.as_tensor().t()?)?;
+        Ok((y + (h * l.scale)?)?)
+    }
+
+    /// Attaches a fresh adapter (A random, B zero).
+    pub fn attach(&mut self, cfg: &LoraConfig, rng: &mut rand::rngs::StdRng) -> Result<()> {
+        let (out, inp) = self.weight.dims2()?;
+        let dev = self.weight.device();
+        let dt = self.weight.dtype();
+        let bound = 1.0 / (inp as f64).sqrt();
+        let a: Vec<f64> = (0..cfg.r * inp)
+            .map(|_| rng.gen_range(-bound..bound))
+            .collect();
+        let a = Tensor::from_vec(a, (cfg.r, inp), dev)?.to_dtype(dt)?;
+        let b = Tensor::zeros((out, cfg.r), dt, dev)?;
+        self.lora = Some(LoraAdapter {
+            a: Var::from_tensor(&a)?,
+            b: Var::from_tensor(&b)?,
+            scale: cfg.scale(),
+            dropout: cfg.dropout,
+        });
+        Ok(())
+    }
+
+    /// Folds the adapter into the base weight (`W += scale * B A`) and removes it.
+    pub fn merge(&mut self) -> Result<()> {
+        if let Some(l) = self.lora.take() {
+            let delta = (l.b.as_tensor().matmul(l.a.as_tensor())? * l.scale)?;
+            self.weight = (&self.weight + delta)?.detach();
+        }
+        Ok(())
+    }
+}
+
+/// Builds a seeded RNG for adapter initialisation.
+pub fn rng(seed: u64) -> rand::rngs::StdRng {
+    rand::rngs::StdRng::seed_from_u64(seed)
+}
+
+/// The PEFT `adapter_config.json` written next to `adapter_model.safetensors`.
+pub fn peft_adapter_config(cfg: &LoraConfig, base_model: &str) -> serde_json::Value {
+    serde_json::json!({
+        "peft_type": "LORA",
+        "task_type": "CAUSAL_LM",
+        "base_model_name_or_path": base_model,
+        "r": cfg.r,
+        "lora_alpha": cfg.alpha,
+        "lora_dropout": cfg.dropout,
+        "target_modules": cfg.target_modules,
+        "bias": "none",
+        "fan_in_fan_out": false,
+        "inference_mode": true,
+        "init_lora_weights": true,
+        "use_rslora": false,
+        "use_dora": false,
+        "modules_to_save": null,
+        "revision": null
+    })
+}
+
+/// Parses a PEFT `adapter_config.json`.
+pub fn parse_peft_adapter_config(s: &str) -> Result<LoraConfig> {
+    let v: serde_json::Value =
+        serde_json::from_str(s).map_err(|e| LmError::Format(format!("adapter_config.json: {e}")))?;
+    let bad = |m: &str| LmError::Format(format!("adapter_config.json: {m}"));
+    if v.get("peft_type").and_then(|x| x.as_str()).unwrap_or("LORA") != "LORA" {
+        return Err(bad("peft_type is not LORA"));
+    }
+    let r = v.get("r").and_then(|x| x.as_u64()).ok_or_else(|| bad("r"))? as usize;
+    let alpha = v
+        .get("lora_alpha")
+        .and_then(|x| x.as_f64())
+        .unwrap_or(r as f64);
+    let dropout = v
+        .get("lora_dropout")
+        .and_then(|x| x.as_f64())
+        .unwrap_or(0.0);
+    let target_modules = match v.get("target_modules") {
+        Some(serde_json::Value::Array(a)) => a
+            .iter()
+            .filter_map(|x| x.as_str().map(|s| s.to_string()))
+            .collect(),
+        Some(serde_json::Value::String(s)) if s == "all-linear" => {
+            ALL_TARGETS.iter().map(|s| s.to_string()).collect()
+        }
+        _ => return Err(bad("target_modules")),
+    };
+    let cfg = LoraConfig {
+        r,
+        alpha,
+        dropout,
+        target_modules,
+        seed: 0,
+    };
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::tests::grad_check;
+    use candle_core::Device;
+
+    #[test]
+    fn lora_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f64, 1.0, (4, 6), &dev).unwrap();
+        let mut lin = Linear::new(w);
+        let cfg = LoraConfig {
+            r: 2,
+            dropout: 0.0,
+            ..Default::default()
+        };
+        lin.attach(&cfg, &mut rng(1)).unwrap();
+        // make B non-zero so the gradient wrt A is not trivially zero
+        let l = lin.lora.as_ref().unwrap();
+        l.b.set(&Tensor::randn(0f64, 1.0, (4, 2), &dev).unwrap())
+            .unwrap();
+        let x = Tensor::randn(0f64, 1.0, (3, 6), &dev).unwrap();
+        let wsum = Tensor::randn(0f64, 1.0, (3, 4), &dev).unwrap();
+        // gradient wrt the input
+        let lin2 = lin.clone();
+        grad_check(
+            &x,
+            &|x| Ok((lin2.forward(x, false)? * &wsum)?.sum_all()?),
+            18,
+        );
+        // gradient wrt A
+        let a0 = l.a.as_tensor().copy().unwrap();
+        let b = l.b.as_tensor().copy().unwrap();
+        let base = lin.weight.clone();
+        let f = |a: &Tensor| -> Result<Tensor> {
+            let y = frozen_linear(&x, &base)?;
+            let h = x.matmul(&a.t()?)?.matmul(&b.t()?)?;
+            Ok(((y + (h * cfg.scale())?)? * &wsum)?.sum_all()?)
+        };
+        grad_check(&a0, &f, 12);
+    }
+
+    #[test]
+    fn merge_keeps_outputs() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f64, 1.0, (5, 3), &dev).unwrap();
+        let mut lin = Linear::new(w);
+        lin.attach(
+            &LoraConfig {
+                r: 2,
+                ..Default::default()
+            },
+            &mut rng(2),
+        )
+        .unwrap();
+        lin.lora
+            .as_ref()
+            .unwrap()
+            .b
+            .set(&Tensor::randn(0f64, 1.0, (5, 2), &dev).unwrap())
+            .unwrap();
+        let x = Tensor::randn(0f64, 1.0, (4, 3), &dev).unwrap();
+        let y0 = lin.forward(&x, false).unwrap();
+        lin.merge().unwrap();
+        assert!(lin.lora.is_none());
+        let y1 = lin.forward(&x, false).unwrap();
+        let d = (y0 - y1).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f64>().unwrap() < 1e-10);
+    }
+
+    #[test]
+    fn peft_config_roundtrip() {
+        let c = LoraConfig {
+            r: 8,
+            alpha: 16.0,
+            dropout: 0.1,
+            target_modules: vec!["q_proj".into(), "v_proj".into()],
+            seed: 0,
+        };
+        let j = peft_adapter_config(&c, "gemma-3-270m").to_string();
+        assert_eq!(parse_peft_adapter_config(&j).unwrap(), c);
+        assert!(parse_peft_adapter_config(r#"{"r":4,"target_modules":["bogus"]}"#).is_err());
+    }
+}

@@ -1,0 +1,571 @@
+//! The Gemma-3 decoder: embeddings, sliding-window and global attention layers, final norm, tied head.
+//!
+//! Shapes: `b` batch, `t` new positions, `s` cached + new positions, `H` hidden size, `V` vocabulary.
+//! Text embeddings are multiplied by sqrt(H) inside [`Backbone::embed_tokens`]; raw (soft-prompt) embeddings
+//! given to [`Backbone::forward_embeds`] are used as they are.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor, Var, D};
+
+use crate::cache::{KvCache, PromptCache};
+use crate::config::GemmaConfig;
+use crate::error::{LmError, Result};
+use crate::lora::{Linear, LoraConfig};
+use crate::ops::{frozen_linear, gelu_tanh, masked_cross_entropy, rms_norm, rope, rope_tables, softcap, softmax};
+use crate::tokenizer::Tokenizer;
+
+/// Additive mask value for disallowed attention positions.
+const MASKED: f64 = -1e9;
+
+#[derive(Debug, Clone)]
+pub(crate) struct Attention {
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
+    pub o: Linear,
+    pub q_norm: Tensor,
+    pub k_norm: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct Mlp {
+    pub gate: Linear,
+    pub up: Linear,
+    pub down: Linear,
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct Layer {
+    pub input_norm: Tensor,
+    pub post_attn_norm: Tensor,
+    pub pre_ffn_norm: Tensor,
+    pub post_ffn_norm: Tensor,
+    pub attn: Attention,
+    pub mlp: Mlp,
+    pub sliding: bool,
+}
+
+impl Layer {
+    /// Mutable access to the projection called `name` (PEFT name, e.g. `q_proj`).
+    pub(crate) fn linear_mut(&mut self, name: &str) -> Option<&mut Linear> {
+        Some(match name {
+            "q_proj" => &mut self.attn.q,
+            "k_proj" => &mut self.attn.k,
+            "v_proj" => &mut self.attn.v,
+            "o_proj" => &mut self.attn.o,
+            "gate_proj" => &mut self.mlp.gate,
+            "up_proj" => &mut self.mlp.up,
+            "down_proj" => &mut self.mlp.down,
+            _ => return None,
+        })
+    }
+    pub(crate) fn linear(&self, name: &str) -> Option<&Linear> {
+        Some(match name {
+            "q_proj" => &self.attn.q,
+            "k_proj" => &self.attn.k,
+            "v_proj" => &self.attn.v,
+            "o_proj" => &self.attn.o,
+            "gate_proj" => &self.mlp.gate,
+            "up_proj" => &self.mlp.up,
+            "down_proj" => &self.mlp.down,
+            _ => return None,
+        })
+    }
+}
+
+/// An output vocabulary restricted to a subset of token ids (rows of the tied embedding). Logits computed
+/// with it are (…, k) in the order of `ids`.
+#[derive(Debug, Clone)]
+pub struct VocabSubset {
+    /// The allowed token ids, in output order.
+    pub ids: Vec<u32>,
+    ids_t: Tensor,
+    /// Cached head rows (k, H) when all ids are base-vocabulary ids.
+    rows: Option<Tensor>,
+}
+
+impl VocabSubset {
+    /// Position of a token id in the subset.
+    pub fn position(&self, id: u32) -> Option<usize> {
+        self.ids.iter().position(|&x| x == id)
+    }
+    /// Number of ids.
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+    /// Whether the subset is empty.
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+}
+
+/// Where the weights came from (for logs and `/v1/models`).
+#[derive(Debug, Clone, Default)]
+pub struct ModelInfo {
+    /// A short model name (e.g. `gemma-3-270m`).
+    pub name: String,
+    /// The file or directory the weights were read from.
+    pub source: String,
+}
+
+/// A loaded Gemma-3 backbone (f32 or f64 weights on `device`).
+#[derive(Debug, Clone)]
+pub struct Backbone {
+    pub(crate) cfg: GemmaConfig,
+    pub(crate) tokenizer: Arc<Tokenizer>,
+    /// Base embedding (V, H), frozen; also the tied output head.
+    pub(crate) embed: Tensor,
+    /// Rows appended for added special tokens, (n_added, H), trainable.
+    pub(crate) extra: Option<Var>,
+    pub(crate) final_norm: Tensor,
+    pub(crate) layers: Vec<Layer>,
+    pub(crate) device: Device,
+    pub(crate) dtype: DType,
+    pub(crate) training: bool,
+    pub(crate) lora_cfg: Option<LoraConfig>,
+    pub(crate) info: ModelInfo,
+}
+
+impl Backbone {
+    /// Builds a backbone from Hugging Face-named tensors (`model.embed_tokens.weight`,
+    /// `model.layers.N.self_attn.q_proj.weight`, ...; norm weights `w` as stored by HF, the `1 + w`
+    /// offset is applied here). Tensors are converted to `dtype` on `device`.
+    pub fn from_tensors(
+        cfg: GemmaConfig,
+        tokenizer: Tokenizer,
+        tensors: &HashMap<String, Tensor>,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        let get = |name: &str, shape: &[usize]| -> Result<Tensor> {
+            let t = tensors
+                .get(name)
+                .ok_or_else(|| LmError::Format(format!("missing tensor {name}")))?;
+            if t.dims() != shape {
+                return Err(LmError::Format(format!(
+                    "tensor {name}: shape {:?}, expected {:?}",
+                    t.dims(),
+                    shape
+                )));
+            }
+            Ok(t.to_device(device)?.to_dtype(dtype)?)
+        };
+        let norm = |name: &str, n: usize| -> Result<Tensor> { Ok((get(name, &[n])? + 1.0)?) };
+        let (h, hd, nh, nkv, f) = (
+            cfg.hidden_size,
+            cfg.head_dim,
+            cfg.num_attention_heads,
+            cfg.num_key_value_heads,
+            cfg.intermediate_size,
+        );
+        let embed = get("model.embed_tokens.weight", &[cfg.vocab_size, h])?;
+        let final_norm = norm("model.norm.weight", h)?;
+        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
+        for i in 0..cfg.num_hidden_layers {
+            let p = format!("model.layers.{i}.");
+            let lin = |n: &str, s: &[usize]| -> Result<Linear> { Ok(Linear::new(get(&format!("{p}{n}.weight"), s)?)) };
+            layers.push(Layer {
+                input_norm: norm(&format!("{p}input_layernorm.weight"), h)?,
+                post_attn_norm: norm(&format!("{p}post_attention_layernorm.weight"), h)?,
+                pre_ffn_norm: norm(&format!("{p}pre_feedforward_layernorm.weight"), h)?,
+                post_ffn_norm: norm(&format!("{p}post_feedforward_layernorm.weight"), h)?,
+                attn: Attention {
+                    q: lin("self_attn.q_proj", &[nh * hd, h])?,
+                    k: lin("self_attn.k_proj", &[nkv * hd, h])?,
+                    v: lin("self_attn.v_proj", &[nkv * hd, h])?,
+                    o: lin("self_attn.o_proj", &[h, nh * hd])?,
+                    q_norm: norm(&format!("{p}self_attn.q_norm.weight"), hd)?,
+                    k_norm: norm(&format!("{p}self_attn.k_norm.weight"), hd)?,
+                },
+                mlp: Mlp {
+                    gate: lin("mlp.gate_proj", &[f, h])?,
+                    up: lin("mlp.up_proj", &[f, h])?,
+                    down: lin("mlp.down_proj", &[h, f])?,
+                },
+                sliding: cfg.is_sliding(i),
+            });
+        }
+        if tokenizer.vocab_size() < cfg.vocab_size {
+            // the tokenizer may be shorter than the (padded) embedding; extra rows are never produced
+        }
+        let mut bb = Backbone {
+            cfg,
+            tokenizer: Arc::new(tokenizer),
+            embed,
+            extra: None,
+            final_norm,
+            layers,
+            device: device.clone(),
+            dtype,
+            training: false,
+            lora_cfg: None,
+            info: ModelInfo::default(),
+        };
+        // a tokenizer larger than the embedding (added tokens saved with it): append zero-mean rows
+        let n_tok = bb.tokenizer.vocab_size();
+        if n_tok > bb.cfg.vocab_size {
+            bb.grow_embedding(n_tok - bb.cfg.vocab_size)?;
+        }
+        Ok(bb)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &GemmaConfig {
+        &self.cfg
+    }
+    /// The tokenizer.
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.tokenizer
+    }
+    /// The device of the weights.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+    /// The dtype of the weights and activations.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+    /// Model width H.
+    pub fn hidden_size(&self) -> usize {
+        self.cfg.hidden_size
+    }
+    /// Total number of output rows (base vocabulary + added tokens).
+    pub fn vocab_size(&self) -> usize {
+        self.cfg.vocab_size + self.extra.as_ref().map(|e| e.dim(0).unwrap_or(0)).unwrap_or(0)
+    }
+    /// Name and source of the weights.
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+    /// Sets name and source.
+    pub fn set_info(&mut self, info: ModelInfo) {
+        self.info = info;
+    }
+    /// Training mode switches LoRA dropout on.
+    pub fn set_training(&mut self, training: bool) {
+        self.training = training;
+    }
+
+    /// Adds control tokens (e.g. `<success>`, `<failure>`) to the tokenizer and appends one trainable
+    /// embedding row per new token, initialised to the mean of the base embedding rows. Returns the ids.
+    pub fn add_special_tokens(&mut self, tokens: &[&str]) -> Result<Vec<u32>> {
+        let mut tok = (*self.tokenizer).clone();
+        let before = tok.vocab_size().max(self.vocab_size());
+        let ids = tok.add_special_tokens(tokens);
+        let after = tok.vocab_size();
+        self.tokenizer = Arc::new(tok);
+        if after > before {
+            self.grow_embedding(after - before)?;
+        }
+        Ok(ids)
+    }
+
+    fn grow_embedding(&mut self, n: usize) -> Result<()> {
+        let mean = self.embed.mean_keepdim(0)?;
+        let rows = mean.broadcast_as((n, self.cfg.hidden_size))?.contiguous()?;
+        let all = match &self.extra {
+            Some(e) => Tensor::cat(&[e.as_tensor(), &rows], 0)?,
+            None => rows,
+        };
+        self.extra = Some(Var::from_tensor(&all)?);
+        Ok(())
+    }
+
+    /// The trainable rows of added tokens, if any: (n_added, H).
+    pub fn added_embeddings(&self) -> Option<&Var> {
+        self.extra.as_ref()
+    }
+
+    /// Scaled text-token embeddings: `ids` (b, t) u32 -> (b, t, H), multiplied by sqrt(H).
+    pub fn embed_tokens(&self, ids: &Tensor) -> Result<Tensor> {
+        let (b, t) = ids.dims2()?;
+        let flat = ids.flatten_all()?;
+        let rows = self.embedding_rows(&flat)?;
+        let scale = (self.cfg.hidden_size as f64).sqrt();
+        Ok((rows * scale)?.reshape((b, t, self.cfg.hidden_size))?)
+    }
+
+    /// Scaled embeddings of a token-id slice: (1, n, H).
+    pub fn embed_ids(&self, ids: &[u32]) -> Result<Tensor> {
+        let t = Tensor::new(ids, &self.device)?.unsqueeze(0)?;
+        self.embed_tokens(&t)
+    }
+
+    /// Unscaled embedding rows for flat ids (n) -> (n, H), added-token rows included.
+    fn embedding_rows(&self, flat: &Tensor) -> Result<Tensor> {
+        let v = self.cfg.vocab_size as u32;
+        match &self.extra {
+            None => Ok(self.embed.index_select(flat, 0)?),
+            Some(extra) => {
+                let ids = flat.to_vec1::<u32>()?;
+                if ids.iter().all(|&i| i < v) {
+                    return Ok(self.embed.index_select(flat, 0)?);
+                }
+                let base_ids: Vec<u32> = ids.iter().map(|&i| if i < v { i } else { 0 }).collect();
+                let ex_ids: Vec<u32> = ids.iter().map(|&i| i.saturating_sub(v)).collect();
+                let is_ex: Vec<u8> = ids.iter().map(|&i| (i >= v) as u8).collect();
+                let n = ids.len();
+                let base = self.embed.index_select(&Tensor::new(base_ids, &self.device)?, 0)?;
+                let ex = extra.as_tensor().index_select(&Tensor::new(ex_ids, &self.device)?, 0)?;
+                let m = Tensor::from_vec(is_ex, (n, 1), &self.device)?
+                    .broadcast_as((n, self.cfg.hidden_size))?;
+                Ok(m.where_cond(&ex, &base)?)
+            }
+        }
+    }
+
+    /// Runs the decoder over input embeddings. `embeds`: (b, t, H), already scaled for text tokens (use
+    /// [`Backbone::embed_tokens`]) and unscaled for soft-prompt rows. With a cache, positions start at
+    /// `cache.len()` and the new keys/values are appended to it (its batch must be b). Returns the final
+    /// hidden states after the last norm: (b, t, H).
+    pub fn forward_embeds(&self, embeds: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        let (b, t, h) = embeds.dims3()?;
+        if h != self.cfg.hidden_size {
+            return Err(LmError::Invalid(format!(
+                "embeddings have width {h}, the model {}",
+                self.cfg.hidden_size
+            )));
+        }
+        let mut cache = cache;
+        let offset = match &cache {
+            Some(c) => {
+                if c.batch() != 0 && c.batch() != b {
+                    return Err(LmError::Invalid(format!(
+                        "cache batch {} but input batch {b}",
+                        c.batch()
+                    )));
+                }
+                c.len()
+            }
+            None => 0,
+        };
+        if let Some(c) = cache.as_deref_mut() {
+            c.ensure_layers(self.layers.len());
+        }
+        let s = offset + t;
+        let dt = embeds.dtype();
+        let hd = self.cfg.head_dim;
+        let global_scale = match &self.cfg.rope_scaling {
+            Some(r) if r.rope_type == "linear" => r.factor,
+            _ => 1.0,
+        };
+        let (cos_g, sin_g) = rope_tables(hd, self.cfg.rope_theta, global_scale, offset, t, dt, &self.device)?;
+        let (cos_l, sin_l) = rope_tables(hd, self.cfg.rope_local_base_freq, 1.0, offset, t, dt, &self.device)?;
+        let mask_g = self.mask(t, offset, None, dt)?;
+        let mask_l = self.mask(t, offset, Some(self.cfg.sliding_window), dt)?;
+        let mut x = embeds.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (cos, sin, mask) = if layer.sliding {
+                (&cos_l, &sin_l, mask_l.as_ref())
+            } else {
+                (&cos_g, &sin_g, mask_g.as_ref())
+            };
+            let kv = cache.as_deref_mut().map(|c| &mut c.layers[i]);
+            x = self.layer_forward(layer, &x, cos, sin, mask, kv, b, t)?;
+        }
+        if let Some(c) = cache {
+            c.set_len(s, b);
+        }
+        rms_norm(&x, &self.final_norm, self.cfg.rms_norm_eps)
+    }
+
+    /// Additive mask (t, offset + t) or None when nothing is masked.
+    fn mask(&self, t: usize, offset: usize, window: Option<usize>, dt: DType) -> Result<Option<Tensor>> {
+        let s = offset + t;
+        let mut any = false;
+        let mut m = vec![0f64; t * s];
+        for i in 0..t {
+            let qp = offset + i;
+            for j in 0..s {
+                let blocked = j > qp || window.is_some_and(|w| qp - j.min(qp) >= w);
+                if blocked {
+                    m[i * s + j] = MASKED;
+                    any = true;
+                }
+            }
+        }
+        if !any {
+            return Ok(None);
+        }
+        Ok(Some(Tensor::from_vec(m, (t, s), &self.device)?.to_dtype(dt)?))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn layer_forward(
+        &self,
+        layer: &Layer,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: Option<&Tensor>,
+        kv: Option<&mut Option<(Tensor, Tensor)>>,
+        b: usize,
+        t: usize,
+    ) -> Result<Tensor> {
+        let eps = self.cfg.rms_norm_eps;
+        let train = self.training;
+        let (nh, nkv, hd) = (
+            self.cfg.num_attention_heads,
+            self.cfg.num_key_value_heads,
+            self.cfg.head_dim,
+        );
+        let n_rep = nh / nkv;
+        // attention
+        let hn = rms_norm(x, &layer.input_norm, eps)?;
+        let a = &layer.attn;
+        let q = a.q.forward(&hn, train)?.reshape((b, t, nh, hd))?.transpose(1, 2)?;
+        let k = a.k.forward(&hn, train)?.reshape((b, t, nkv, hd))?.transpose(1, 2)?;
+        let v = a.v.forward(&hn, train)?.reshape((b, t, nkv, hd))?.transpose(1, 2)?;
+        let q = rope(&rms_norm(&q, &a.q_norm, eps)?, cos, sin)?;
+        let k = rope(&rms_norm(&k, &a.k_norm, eps)?, cos, sin)?;
+        let v = v.contiguous()?;
+        let (k, v) = match kv {
+            Some(slot) => {
+                let (k, v) = match slot.take() {
+                    Some((pk, pv)) => (Tensor::cat(&[&pk, &k], 2)?, Tensor::cat(&[&pv, &v], 2)?),
+                    None => (k, v),
+                };
+                *slot = Some((k.clone(), v.clone()));
+                (k, v)
+            }
+            None => (k, v),
+        };
+        let s = k.dim(2)?;
+        let q = (q * (1.0 / self.cfg.query_pre_attn_scalar.sqrt()))?;
+        let q = q.contiguous()?.reshape((b, nkv, n_rep * t, hd))?;
+        let mut scores = q.matmul(&k.t()?)?;
+        if let Some(cap) = self.cfg.attn_logit_softcapping {
+            scores = softcap(&scores, cap)?;
+        }
+        if let Some(m) = mask {
+            scores = scores
+                .reshape((b, nkv, n_rep, t, s))?
+                .broadcast_add(m)?
+                .reshape((b, nkv, n_rep * t, s))?;
+        }
+        let p = softmax(&scores)?;
+        let o = p.matmul(&v)?.reshape((b, nh, t, hd))?.transpose(1, 2)?.reshape((b, t, nh * hd))?;
+        let o = a.o.forward(&o, train)?;
+        let x = (x + rms_norm(&o, &layer.post_attn_norm, eps)?)?;
+        // mlp
+        let hn = rms_norm(&x, &layer.pre_ffn_norm, eps)?;
+        let m = &layer.mlp;
+        let g = gelu_tanh(&m.gate.forward(&hn, train)?)?;
+        let u = m.up.forward(&hn, train)?;
+        let d = m.down.forward(&(g * u)?, train)?;
+        Ok((x + rms_norm(&d, &layer.post_ffn_norm, eps)?)?)
+    }
+
+    /// A restricted output vocabulary over `ids` (any mix of base and added token ids).
+    pub fn vocab_subset(&self, ids: &[u32]) -> Result<VocabSubset> {
+        let n = self.vocab_size() as u32;
+        if let Some(bad) = ids.iter().find(|&&i| i >= n) {
+            return Err(LmError::Invalid(format!("token id {bad} outside the vocabulary ({n})")));
+        }
+        let ids_t = Tensor::new(ids, &self.device)?;
+        let base = self.cfg.vocab_size as u32;
+        let rows = if ids.iter().all(|&i| i < base) {
+            Some(self.embed.index_select(&ids_t, 0)?)
+        } else {
+            None
+        };
+        Ok(VocabSubset {
+            ids: ids.to_vec(),
+            ids_t,
+            rows,
+        })
+    }
+
+    /// Output logits of hidden states `hidden` (…, H): over the full vocabulary (…, V + n_added), or over a
+    /// subset (…, k) in the subset's order. Gradients flow into `hidden` and into the added-token rows, never
+    /// into the frozen base embedding.
+    pub fn logits(&self, hidden: &Tensor, subset: Option<&VocabSubset>) -> Result<Tensor> {
+        let out = match subset {
+            Some(sub) => match &sub.rows {
+                Some(r) => frozen_linear(hidden, r)?,
+                None => {
+                    let rows = self.embedding_rows(&sub.ids_t)?;
+                    hidden.broadcast_matmul(&rows.t()?)?
+                }
+            },
+            None => {
+                let base = frozen_linear(hidden, &self.embed)?;
+                match &self.extra {
+                    Some(e) => {
+                        let ex = hidden.broadcast_matmul(&e.as_tensor().t()?)?;
+                        Tensor::cat(&[&base, &ex], D::Minus1)?
+                    }
+                    None => base,
+                }
+            }
+        };
+        match self.cfg.final_logit_softcapping {
+            Some(cap) => softcap(&out, cap),
+            None => Ok(out),
+        }
+    }
+
+    /// Runs a shared prompt (batch 1), `embeds` (1, t, H), and keeps its keys and values for reuse across
+    /// calls and batches (see [`PromptCache::expand`]). Returns the cache and the prompt's last hidden state
+    /// (1, H).
+    pub fn prompt_cache(&self, embeds: &Tensor) -> Result<(PromptCache, Tensor)> {
+        let mut c = KvCache::new();
+        let h = self.forward_embeds(embeds, Some(&mut c))?;
+        let t = h.dim(1)?;
+        let last = h.narrow(1, t - 1, 1)?.squeeze(1)?;
+        Ok((PromptCache::new(c), last))
+    }
+
+    /// Runs `embeds` (n, t, H) for n sequences after a shared prompt. Returns the hidden states (n, t, H) and
+    /// the per-batch cache (prompt + these t positions) for further decoding.
+    pub fn forward_after_prompt(&self, prompt: &PromptCache, embeds: &Tensor) -> Result<(Tensor, KvCache)> {
+        let n = embeds.dim(0)?;
+        let mut c = prompt.expand(n)?;
+        let h = self.forward_embeds(embeds, Some(&mut c))?;
+        Ok((h, c))
+    }
+
+    /// Mean next-token cross-entropy of a batch. `embeds` (b, t, H), `targets` (b, t) u32 (target of each
+    /// position = the next token), `mask` (b, t) in the model dtype (1 = position carries loss). With a
+    /// subset, targets must be positions in the subset (see [`VocabSubset::position`]).
+    pub fn loss(
+        &self,
+        embeds: &Tensor,
+        targets: &Tensor,
+        mask: &Tensor,
+        subset: Option<&VocabSubset>,
+    ) -> Result<Tensor> {
+        let h = self.forward_embeds(embeds, None)?;
+        let logits = self.logits(&h, subset)?;
+        let v = logits.dim(D::Minus1)?;
+        let logits = logits.reshape(((), v))?;
+        masked_cross_entropy(&logits, &targets.flatten_all()?, &mask.flatten_all()?)
+    }
+
+    /// Perplexity of a token sequence (BOS included by the caller): exp(mean NLL of ids[1..] given the
+    /// prefix), computed in chunks of `chunk` positions with the KV cache. Returns (predicted tokens, ppl).
+    pub fn perplexity(&self, ids: &[u32], chunk: usize) -> Result<(usize, f64)> {
+        if ids.len() < 2 {
+            return Err(LmError::Invalid("perplexity needs at least two tokens".into()));
+        }
+        let mut cache = KvCache::new();
+        let mut nll = 0f64;
+        let n = ids.len() - 1;
+        let mut pos = 0;
+        while pos < n {
+            let len = chunk.max(1).min(n - pos);
+            let x = self.embed_ids(&ids[pos..pos + len])?;
+            let h = self.forward_embeds(&x, Some(&mut cache))?;
+            let logits = self.logits(&h, None)?.squeeze(0)?.to_dtype(DType::F32)?;
+            let lsm = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+            let tg = Tensor::new(&ids[pos + 1..pos + len + 1], &self.device)?;
+            let picked = lsm.gather(&tg.unsqueeze(1)?, 1)?.sum_all()?.to_scalar::<f32>()?;
+            nll -= picked as f64;
+            pos += len;
+        }
+        Ok((n, (nll / n as f64).exp()))
+    }
+}

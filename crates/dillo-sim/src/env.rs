@@ -1,0 +1,155 @@
+//! The environment interface: Gymnasium's `reset`/`step`, plus privileged state and snapshots.
+use serde::{Deserialize, Serialize};
+
+use crate::{SimError, TaskVariant};
+
+/// Static facts about an environment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    /// Task name, e.g. `drawer-open-v3`.
+    pub name: String,
+    /// Length of an observation vector.
+    pub obs_dim: usize,
+    /// Length of an action vector.
+    pub action_dim: usize,
+    /// Steps after which an episode is truncated.
+    pub max_episode_steps: usize,
+    /// Simulated seconds per `step`.
+    pub control_dt: f64,
+}
+
+/// Diagnostics returned with every step (MetaWorld's `info` dict).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepInfo {
+    /// Tool-centre point within 3 cm of the object.
+    pub near_object: bool,
+    /// The task's grasp criterion.
+    pub grasp_success: bool,
+    /// The caging/grasp term of the reward.
+    pub grasp_reward: f64,
+    /// The in-place term of the reward.
+    pub in_place_reward: f64,
+    /// Distance from the object (or handle) to its target, in metres.
+    pub obj_to_target: f64,
+    /// Reward before any scaling.
+    pub unscaled_reward: f64,
+}
+
+/// What one `step` returns.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    /// The next observation.
+    pub obs: Vec<f64>,
+    /// Dense reward.
+    pub reward: f64,
+    /// Whether the task's success criterion holds after this step.
+    pub success: bool,
+    /// Always false for MetaWorld (success does not end an episode).
+    pub terminated: bool,
+    /// True on the step that reaches the episode's step limit.
+    pub truncated: bool,
+    /// Diagnostics.
+    pub info: StepInfo,
+}
+
+/// Privileged simulator state: what the teacher may see and the student never does.
+///
+/// Positions are metres in the world frame (x right, y forward, z up, seen from the robot).
+/// Quaternions are scalar-first `(w, x, y, z)` whatever the observation vector uses.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PrivilegedState {
+    /// Steps taken in this episode.
+    pub step: usize,
+    /// Position of the `hand` body (observation `[0:3]`).
+    pub hand: [f64; 3],
+    /// Tool-centre point: mean of the two end-effector sites.
+    pub tcp: [f64; 3],
+    /// Gripper opening in `[0, 1]` (0 closed, 1 open; observation `[3]`).
+    pub gripper_opening: f64,
+    /// Position of the task object (drawer handle, ball, puck).
+    pub object_pos: [f64; 3],
+    /// Orientation of the task object, scalar-first.
+    pub object_quat: [f64; 4],
+    /// Goal position.
+    pub goal: [f64; 3],
+    /// Left finger pad position.
+    pub left_pad: [f64; 3],
+    /// Right finger pad position.
+    pub right_pad: [f64; 3],
+    /// Both pads press on the object (positive normal force on each).
+    pub touching: bool,
+    /// Tool-centre point within 3 cm of the object.
+    pub near_object: bool,
+    /// Object-to-target distance used by the success test.
+    pub obj_to_target: f64,
+    /// Whether the task's success criterion holds.
+    pub success: bool,
+}
+
+/// A full, restorable copy of an environment's state: physics (MuJoCo's integration state) and the
+/// task's own per-episode variables. Restoring it and replaying the same actions gives bit-identical
+/// observations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    /// Name of the environment that made it.
+    pub env_name: String,
+    /// The task variant in force.
+    pub variant: TaskVariant,
+    /// MuJoCo `mjSTATE_INTEGRATION` state vector.
+    pub physics: Vec<f64>,
+    /// Task-side state, opaque to callers.
+    pub task_state: Vec<f64>,
+    /// Steps taken in the episode.
+    pub step: usize,
+}
+
+/// A simulated environment in the Gymnasium spirit.
+///
+/// Implemented natively for MetaWorld ([`crate::MetaWorldEnv`]) and, later, by an out-of-process bridge.
+pub trait Env {
+    /// Static facts: dimensions, step limit.
+    fn spec(&self) -> &EnvSpec;
+    /// Start an episode in the given task variant; returns the first observation.
+    fn reset(&mut self, variant: &TaskVariant) -> Result<Vec<f64>, SimError>;
+    /// Apply one action (length `action_dim`, finite values; MetaWorld clips to `[-1, 1]`).
+    fn step(&mut self, action: &[f32]) -> Result<Step, SimError>;
+    /// Privileged state at the current step.
+    fn privileged_state(&self) -> Result<PrivilegedState, SimError>;
+    /// A copy of the full state.
+    fn snapshot(&self) -> Result<Snapshot, SimError>;
+    /// Go back to a state taken with [`Env::snapshot`] on an environment of the same task.
+    fn restore(&mut self, snapshot: &Snapshot) -> Result<(), SimError>;
+}
+
+/// Check an action's length and values; shared by every implementation.
+pub fn validate_action(action: &[f32], action_dim: usize) -> Result<(), SimError> {
+    if action.len() != action_dim {
+        return Err(SimError::InvalidAction(format!(
+            "expected {action_dim} values, got {}",
+            action.len()
+        )));
+    }
+    if let Some(i) = action.iter().position(|a| !a.is_finite()) {
+        return Err(SimError::InvalidAction(format!(
+            "value {i} is {} (actions must be finite)",
+            action[i]
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validate_action_rejects_wrong_length_and_non_finite() {
+        assert!(validate_action(&[0.0; 4], 4).is_ok());
+        let e = validate_action(&[0.0; 3], 4).unwrap_err().to_string();
+        assert!(e.contains("expected 4 values, got 3"), "{e}");
+        let e = validate_action(&[0.0, f32::NAN, 0.0, 0.0], 4).unwrap_err().to_string();
+        assert!(e.contains("value 1 is NaN"), "{e}");
+        let e = validate_action(&[0.0, 0.0, f32::INFINITY, 0.0], 4).unwrap_err().to_string();
+        assert!(e.contains("value 2 is inf"), "{e}");
+    }
+}
