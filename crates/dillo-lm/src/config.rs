@@ -187,10 +187,10 @@ impl GemmaConfig {
         self.sliding_window_pattern == 0 || (i + 1) % self.sliding_window_pattern != 0
     }
 
-    /// A tiny random-test configuration (vocab 64, H 16, 3 layers with pattern 3, window 4).
+    /// A tiny random-test configuration (vocab 300, H 16, 3 layers with pattern 3, window 4).
     pub fn tiny() -> Self {
         GemmaConfig {
-            vocab_size: 64,
+            vocab_size: 300,
             hidden_size: 16,
             intermediate_size: 24,
             num_hidden_layers: 3,

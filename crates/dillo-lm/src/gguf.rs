@@ -163,6 +163,10 @@ fn config_from_metadata(m: &HashMap<String, Value>) -> Result<GemmaConfig> {
     if let Ok(w) = u("attention.sliding_window") {
         c.sliding_window = w;
     }
+    // not written by llama.cpp for Gemma-3 (pattern 6 is implied there); written by `hf::write_gguf`
+    if let Ok(p) = u("attention.sliding_window_pattern") {
+        c.sliding_window_pattern = p;
+    }
     if let Some(f) = fl("rope.scaling.factor") {
         if f != 1.0 {
             c.rope_scaling = Some(crate::config::RopeScaling {

@@ -273,6 +273,10 @@ pub fn write_gguf(
         ("gemma3.attention.layer_norm_rms_epsilon", V::F32(cfg.rms_norm_eps as f32)),
         ("gemma3.rope.freq_base", V::F32(cfg.rope_theta as f32)),
         ("gemma3.attention.sliding_window", V::U32(cfg.sliding_window as u32)),
+        (
+            "gemma3.attention.sliding_window_pattern",
+            V::U32(cfg.sliding_window_pattern as u32),
+        ),
         ("tokenizer.ggml.model", V::String("llama".into())),
         ("tokenizer.ggml.tokens", V::Array(pieces)),
         ("tokenizer.ggml.scores", V::Array(scores)),
@@ -323,4 +327,17 @@ mod tests {
         assert!(normalize_hf_name("vision_tower.encoder.x.weight").is_none());
         assert!(normalize_hf_name("model.vision_tower.x.weight").is_some());
     }
+}
+
+/// A random backbone for tests: [`random_weights`] with [`test_tokenizer`] (the config's vocabulary must be
+/// at least 263).
+pub fn random_backbone(
+    cfg: &GemmaConfig,
+    seed: u64,
+    dtype: DType,
+    device: &Device,
+) -> Result<crate::model::Backbone> {
+    let w = random_weights(cfg, seed, dtype, device)?;
+    let tok = test_tokenizer(cfg.vocab_size)?;
+    crate::model::Backbone::from_tensors(cfg.clone(), tok, &w, device, dtype)
 }

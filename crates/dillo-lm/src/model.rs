@@ -188,9 +188,6 @@ impl Backbone {
                 sliding: cfg.is_sliding(i),
             });
         }
-        if tokenizer.vocab_size() < cfg.vocab_size {
-            // the tokenizer may be shorter than the (padded) embedding; extra rows are never produced
-        }
         let mut bb = Backbone {
             cfg,
             tokenizer: Arc::new(tokenizer),
@@ -272,6 +269,16 @@ impl Backbone {
         };
         self.extra = Some(Var::from_tensor(&all)?);
         Ok(())
+    }
+
+    /// The frozen base embedding (V, H), also the tied output head.
+    pub fn embedding(&self) -> &Tensor {
+        &self.embed
+    }
+
+    /// The frozen base weight (out, in) of projection `proj` (`q_proj`, ..., `down_proj`) of layer `layer`.
+    pub fn base_weight(&self, layer: usize, proj: &str) -> Option<&Tensor> {
+        self.layers.get(layer)?.linear(proj).map(|l| &l.weight)
     }
 
     /// The trainable rows of added tokens, if any: (n_added, H).

@@ -32,7 +32,22 @@ fn gemma3_270m_perplexity_and_tokenizer() {
     assert_eq!(tok.decode(&ids, true), PARAGRAPH.trim_end());
     let (n, ppl) = bb.perplexity(&ids, 128).unwrap();
     eprintln!("tokens={n} ppl={ppl:.3}");
-    println!("ids {:?}", ids);
-    assert!(n > 60 && n < 120, "paragraph has {n} tokens");
-    assert!(ppl > 5.0 && ppl < 30.0, "perplexity {ppl}");
+    assert!(n > 80 && n < 120, "paragraph has {n} tokens");
+    // Reference: 12.07 for this 91-token paragraph with the dequantized f32 model (this code, 2026-12).
+    // The known-broken variant (SiLU instead of GELU-tanh, as in candle's quantized_gemma3) gives 25.2 on
+    // the same text; a wrong norm offset or RoPE gives far more. ±15 % separates them.
+    const REFERENCE_PPL: f64 = 12.07;
+    assert!(
+        (ppl - REFERENCE_PPL).abs() < 0.15 * REFERENCE_PPL,
+        "perplexity {ppl}, expected {REFERENCE_PPL} ± 15 %"
+    );
+    // the same vocabulary through tokenizer.json (merges derived from the scores) gives the same ids
+    let t0 = std::time::Instant::now();
+    let json = tok.to_tokenizer_json().to_string();
+    let tj = dillo_lm::Tokenizer::from_tokenizer_json_str(&json).unwrap();
+    eprintln!("tokenizer.json: {} bytes, {:?}", json.len(), t0.elapsed());
+    for text in [PARAGRAPH, "<start_of_turn>user\nHello,  world!\t\tÜber naïve café 東京 🤖<end_of_turn>\n"] {
+        assert_eq!(tj.encode(text, true), tok.encode(text, true), "{text}");
+        assert_eq!(tok.decode(&tok.encode(text, false), false), text);
+    }
 }

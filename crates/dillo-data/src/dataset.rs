@@ -1,0 +1,361 @@
+//! Dataset folders: writing shards atomically, the metadata, and reading back with validation.
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde::{Deserialize, Serialize};
+
+use crate::record::DecisionStep;
+use crate::stats::Stats;
+use crate::{table, DataError};
+
+/// Version tag of the on-disk layout.
+pub const FORMAT_VERSION: &str = "dillo-data/1";
+
+/// Dimensions shared by every row of a dataset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dims {
+    /// Latent size D_z.
+    pub latent: usize,
+    /// Chunk length k (environment steps per decision).
+    pub chunk_len: usize,
+    /// Action size per step.
+    pub action_dim: usize,
+    /// Observation size.
+    pub obs: usize,
+}
+
+/// One Parquet shard as the metadata records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// Position in the collection plan (shards are written in any order and resumed by this).
+    pub unit: usize,
+    /// File name under `data/`.
+    pub file: String,
+    /// Episodes whose rows are in the shard.
+    pub episodes: usize,
+    /// Rows (decision steps).
+    pub tuples: usize,
+    /// Rows from successful episodes.
+    pub success_tuples: usize,
+}
+
+/// `meta/info.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetInfo {
+    /// Layout version, [`FORMAT_VERSION`].
+    pub format: String,
+    /// Dimensions of every row.
+    pub dims: Dims,
+    /// Column name -> `{dtype, shape}` (LeRobot's `features`).
+    pub features: BTreeMap<String, serde_json::Value>,
+    /// Complete shards, by unit.
+    pub shards: Vec<ShardInfo>,
+    /// Total episodes over the shards.
+    pub total_episodes: usize,
+    /// Total rows over the shards.
+    pub total_tuples: usize,
+    /// The configuration that produced the data (free-form, written by the collector).
+    pub config: serde_json::Value,
+    /// Versions of the software and assets involved.
+    pub versions: BTreeMap<String, String>,
+}
+
+impl DatasetInfo {
+    fn new(dims: Dims, config: serde_json::Value) -> Self {
+        let n = dims.chunk_len + 1;
+        let feature = |dtype: &str, shape: &[usize]| serde_json::json!({"dtype": dtype, "shape": shape});
+        let mut features = BTreeMap::new();
+        for (name, dtype, shape) in [
+            ("episode_id", "uint64", vec![1]),
+            ("decision_index", "uint32", vec![1]),
+            ("env_step", "uint32", vec![1]),
+            ("task", "string", vec![1]),
+            ("variant_index", "uint32", vec![1]),
+            ("variant_seed", "uint32", vec![1]),
+            ("policy_id", "string", vec![1]),
+            ("obs_noise", "float32", vec![1]),
+            ("latent", "float32", vec![dims.latent]),
+            ("chunk", "float32", vec![dims.chunk_len, dims.action_dim]),
+            ("obs_t", "float64", vec![dims.obs]),
+            ("obs_tk", "float64", vec![dims.obs]),
+            ("goal", "float64", vec![3]),
+            ("state_hand", "float64", vec![n, 3]),
+            ("state_tcp", "float64", vec![n, 3]),
+            ("state_gripper", "float64", vec![n]),
+            ("state_object_pos", "float64", vec![n, 3]),
+            ("state_object_quat", "float64", vec![n, 4]),
+            ("state_touching", "bool", vec![n]),
+            ("state_obj_to_target", "float64", vec![n]),
+            ("steps_executed", "uint32", vec![1]),
+            ("chunk_reward", "float32", vec![1]),
+            ("chunk_success", "bool", vec![1]),
+            ("episode_success", "bool", vec![1]),
+            ("episode_success_step", "int32", vec![1]),
+            ("episode_length", "uint32", vec![1]),
+        ] {
+            features.insert(name.to_string(), feature(dtype, &shape));
+        }
+        let mut versions = BTreeMap::new();
+        versions.insert("dillo".into(), env!("CARGO_PKG_VERSION").into());
+        versions.insert("format".into(), FORMAT_VERSION.into());
+        Self {
+            format: FORMAT_VERSION.into(),
+            dims,
+            features,
+            shards: Vec::new(),
+            total_episodes: 0,
+            total_tuples: 0,
+            config,
+            versions,
+        }
+    }
+}
+
+/// Write `bytes` to `path` through a temporary file in the same folder and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(|e| DataError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".tmp.{}", std::process::id()));
+    path.with_file_name(name)
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, DataError> {
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| DataError::Meta {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), DataError> {
+    let text = serde_json::to_string_pretty(value).expect("serialisable metadata");
+    write_atomic(path, text.as_bytes())
+}
+
+/// Writes a dataset shard by shard; resumes a folder that a killed run left.
+pub struct DatasetWriter {
+    root: PathBuf,
+    info: DatasetInfo,
+}
+
+impl DatasetWriter {
+    /// Create `root` (or reopen it to resume). Reopening checks that the dimensions match; temporary
+    /// files of a killed run are removed.
+    pub fn create_or_resume(
+        root: &Path,
+        dims: Dims,
+        config: serde_json::Value,
+    ) -> Result<Self, DataError> {
+        for sub in ["meta", "data"] {
+            std::fs::create_dir_all(root.join(sub)).map_err(|e| DataError::io(root.join(sub), e))?;
+        }
+        let info_path = root.join("meta/info.json");
+        let info = if info_path.exists() {
+            let info: DatasetInfo = read_json(&info_path)?;
+            if info.dims != dims {
+                return Err(DataError::Meta {
+                    path: info_path,
+                    message: format!(
+                        "existing dataset has dimensions {:?}, this collection has {dims:?}: use another --out",
+                        info.dims
+                    ),
+                });
+            }
+            info
+        } else {
+            let info = DatasetInfo::new(dims, config);
+            write_json(&info_path, &info)?;
+            info
+        };
+        let data_dir = root.join("data");
+        for entry in std::fs::read_dir(&data_dir).map_err(|e| DataError::io(&data_dir, e))? {
+            let path = entry.map_err(|e| DataError::io(&data_dir, e))?.path();
+            if path.to_string_lossy().contains(".tmp.") {
+                let _ = std::fs::remove_file(&path);
+            }
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            info,
+        })
+    }
+
+    /// Units of the collection plan already written (skip them when resuming).
+    pub fn done_units(&self) -> Vec<usize> {
+        self.info.shards.iter().map(|s| s.unit).collect()
+    }
+
+    /// The metadata so far.
+    pub fn info(&self) -> &DatasetInfo {
+        &self.info
+    }
+
+    /// Validate and write the rows of plan unit `unit` as one shard, then update `meta/info.json`.
+    pub fn write_shard(&mut self, unit: usize, rows: &[DecisionStep]) -> Result<(), DataError> {
+        if self.info.shards.iter().any(|s| s.unit == unit) {
+            return Err(DataError::Invalid(format!("unit {unit} was already written")));
+        }
+        for r in rows {
+            r.validate(&self.info.dims)?;
+        }
+        let file = format!("shard-{unit:05}.parquet");
+        let path = self.root.join("data").join(&file);
+        write_parquet(&path, rows, &self.info.dims)?;
+        let mut episodes: Vec<u64> = rows.iter().map(|r| r.episode_id).collect();
+        episodes.sort_unstable();
+        episodes.dedup();
+        self.info.shards.push(ShardInfo {
+            unit,
+            file,
+            episodes: episodes.len(),
+            tuples: rows.len(),
+            success_tuples: rows.iter().filter(|r| r.episode_success).count(),
+        });
+        self.info.shards.sort_by_key(|s| s.unit);
+        self.info.total_episodes = self.info.shards.iter().map(|s| s.episodes).sum();
+        self.info.total_tuples = self.info.shards.iter().map(|s| s.tuples).sum();
+        write_json(&self.root.join("meta/info.json"), &self.info)
+    }
+
+    /// Compute `meta/stats.json` over all shards and return the opened dataset.
+    pub fn finish(self) -> Result<Dataset, DataError> {
+        let ds = Dataset::open(&self.root)?;
+        let rows = ds.read_all()?;
+        let stats = Stats::compute(&rows);
+        write_json(&self.root.join("meta/stats.json"), &stats)?;
+        Ok(ds)
+    }
+}
+
+fn write_parquet(path: &Path, rows: &[DecisionStep], dims: &Dims) -> Result<(), DataError> {
+    let batch = table::to_batch(rows, dims).map_err(|message| DataError::Shard {
+        path: path.to_path_buf(),
+        message,
+    })?;
+    let tmp = tmp_path(path);
+    let shard_err = |e: parquet::errors::ParquetError| DataError::Shard {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let file = File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .build();
+    let mut writer = ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(shard_err)?;
+    writer.write(&batch).map_err(shard_err)?;
+    writer.close().map_err(shard_err)?;
+    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
+}
+
+/// A dataset opened for reading.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    root: PathBuf,
+    info: DatasetInfo,
+}
+
+impl Dataset {
+    /// Open and check the metadata: format, every listed shard present, counts consistent.
+    pub fn open(root: &Path) -> Result<Self, DataError> {
+        let info_path = root.join("meta/info.json");
+        if !info_path.is_file() {
+            return Err(DataError::NotADataset(root.to_path_buf()));
+        }
+        let info: DatasetInfo = read_json(&info_path)?;
+        let meta_err = |message: String| DataError::Meta {
+            path: info_path.clone(),
+            message,
+        };
+        if info.format != FORMAT_VERSION {
+            return Err(meta_err(format!(
+                "format '{}' is not '{FORMAT_VERSION}'",
+                info.format
+            )));
+        }
+        let tuples: usize = info.shards.iter().map(|s| s.tuples).sum();
+        if tuples != info.total_tuples {
+            return Err(meta_err(format!(
+                "total_tuples = {} but the shards hold {tuples}",
+                info.total_tuples
+            )));
+        }
+        for s in &info.shards {
+            let p = root.join("data").join(&s.file);
+            if !p.is_file() {
+                return Err(meta_err(format!("shard {} is listed but missing", p.display())));
+            }
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            info,
+        })
+    }
+
+    /// The folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `meta/info.json`.
+    pub fn info(&self) -> &DatasetInfo {
+        &self.info
+    }
+
+    /// Rows of one shard, validated (schema, list sizes, row count, dimensions, finiteness).
+    pub fn read_shard(&self, shard: &ShardInfo) -> Result<Vec<DecisionStep>, DataError> {
+        let path = self.root.join("data").join(&shard.file);
+        let err = |message: String| DataError::Shard {
+            path: path.clone(),
+            message,
+        };
+        let file = File::open(&path).map_err(|e| DataError::io(&path, e))?;
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+            .and_then(|b| b.build())
+            .map_err(|e| err(format!("not a readable Parquet file: {e}")))?;
+        let mut rows = Vec::with_capacity(shard.tuples);
+        for batch in reader {
+            let batch = batch.map_err(|e| err(e.to_string()))?;
+            rows.extend(table::from_batch(&batch, &self.info.dims).map_err(&err)?);
+        }
+        if rows.len() != shard.tuples {
+            return Err(err(format!(
+                "holds {} rows, meta/info.json says {}",
+                rows.len(),
+                shard.tuples
+            )));
+        }
+        for r in &rows {
+            r.validate(&self.info.dims)?;
+        }
+        Ok(rows)
+    }
+
+    /// All rows, shard by shard in unit order.
+    pub fn read_all(&self) -> Result<Vec<DecisionStep>, DataError> {
+        let mut rows = Vec::with_capacity(self.info.total_tuples);
+        for s in &self.info.shards {
+            rows.extend(self.read_shard(s)?);
+        }
+        Ok(rows)
+    }
+
+    /// `meta/stats.json`, if the collection finished.
+    pub fn stats(&self) -> Result<Option<Stats>, DataError> {
+        let p = self.root.join("meta/stats.json");
+        if p.is_file() {
+            read_json(&p).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+}

@@ -1,0 +1,135 @@
+//! Train/test splits by episode or by task variant (held-out variants), seeded.
+use std::collections::BTreeSet;
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::record::DecisionStep;
+use crate::DataError;
+
+/// What a split keeps apart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SplitBy {
+    /// Whole episodes go to one side.
+    Episode,
+    /// Whole task variants go to one side: the test side has placements never seen in training.
+    Variant,
+}
+
+/// Split settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SplitConfig {
+    /// Episode or variant split. Default: variant.
+    pub by: SplitBy,
+    /// Fraction of episodes (or variants) on the test side. Default 0.1 (the authors' 90/10).
+    pub test_fraction: f64,
+    /// Shuffle seed. Default 42.
+    pub seed: u64,
+}
+
+impl Default for SplitConfig {
+    fn default() -> Self {
+        Self {
+            by: SplitBy::Variant,
+            test_fraction: 0.1,
+            seed: 42,
+        }
+    }
+}
+
+/// Shuffle `keys` and take `fraction` of them (rounded, at least one).
+fn pick_fraction<T: Ord>(mut keys: Vec<T>, fraction: f64, rng: &mut ChaCha8Rng) -> BTreeSet<T> {
+    keys.shuffle(rng);
+    let n = ((keys.len() as f64 * fraction).round() as usize).max(1);
+    keys.into_iter().take(n).collect()
+}
+
+/// Which side a row is on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Test,
+}
+
+impl std::str::FromStr for Split {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self, DataError> {
+        match s {
+            "train" => Ok(Split::Train),
+            "test" => Ok(Split::Test),
+            other => Err(DataError::Invalid(format!(
+                "unknown split '{other}' (train | test)"
+            ))),
+        }
+    }
+}
+
+/// `meta/splits.json`: the test episodes (all others are train).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Splits {
+    pub config: SplitConfig,
+    /// Episode ids on the test side.
+    pub test_episodes: BTreeSet<u64>,
+    /// Variant keys `(variant_seed, variant_index)` on the test side (variant splits only).
+    pub test_variants: BTreeSet<(u32, u32)>,
+}
+
+impl Splits {
+    /// Assign episodes (or variants) to the test side, `test_fraction` of them rounded, at least one.
+    pub fn make(rows: &[DecisionStep], config: SplitConfig) -> Result<Self, DataError> {
+        if !(config.test_fraction > 0.0 && config.test_fraction < 1.0) {
+            return Err(DataError::Invalid(format!(
+                "test fraction must be in (0, 1), got {}",
+                config.test_fraction
+            )));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        let fraction = config.test_fraction;
+        
+        let episodes: BTreeSet<u64> = rows.iter().map(|r| r.episode_id).collect();
+        if episodes.len() < 2 {
+            return Err(DataError::Invalid(
+                "a split needs at least two episodes".into(),
+            ));
+        }
+        let (test_episodes, test_variants) = match config.by {
+            SplitBy::Episode => (pick_fraction(episodes.into_iter().collect(), fraction, &mut rng), BTreeSet::new()),
+            SplitBy::Variant => {
+                let variants: BTreeSet<(u32, u32)> = rows
+                    .iter()
+                    .map(|r| (r.variant_seed, r.variant_index))
+                    .collect();
+                if variants.len() < 2 {
+                    return Err(DataError::Invalid(
+                        "a variant split needs at least two task variants".into(),
+                    ));
+                }
+                let test_variants = pick_fraction(variants.into_iter().collect(), fraction, &mut rng);
+                let test_episodes = rows
+                    .iter()
+                    .filter(|r| test_variants.contains(&(r.variant_seed, r.variant_index)))
+                    .map(|r| r.episode_id)
+                    .collect();
+                (test_episodes, test_variants)
+            }
+        };
+        Ok(Self {
+            config,
+            test_episodes,
+            test_variants,
+        })
+    }
+
+    /// The side of a row.
+    pub fn side(&self, row: &DecisionStep) -> Split {
+        if self.test_episodes.contains(&row.episode_id) {
+            Split::Test
+        } else {
+            Split::Train
+        }
+    }
+}

@@ -1,0 +1,204 @@
+//! Writing, resuming, reading back and validating datasets.
+use dillo_data::annotations::{
+    annotation_shard_path, load_annotations, read_annotations, write_annotations,
+};
+use dillo_data::{
+    Annotation, AnnotationStatus, ChunkStates, DataError, Dataset, DatasetWriter, DecisionStep,
+    Dims, SamplingMode, SplitBy, SplitConfig, Splits, Verdict,
+};
+
+const DIMS: Dims = Dims {
+    latent: 8,
+    chunk_len: 5,
+    action_dim: 4,
+    obs: 39,
+};
+
+fn row(episode: u64, decision: u32, success: bool) -> DecisionStep {
+    let n = DIMS.chunk_len + 1;
+    let f = |len: usize, base: f64| (0..len).map(|i| base + i as f64 * 0.01).collect::<Vec<_>>();
+    DecisionStep {
+        episode_id: episode,
+        decision_index: decision,
+        env_step: decision * DIMS.chunk_len as u32,
+        task: "drawer-open-v3".into(),
+        variant_index: (episode % 7) as u32,
+        variant_seed: 42,
+        policy_id: "sac-drawer@0.5".into(),
+        obs_noise: 0.01,
+        latent: (0..DIMS.latent).map(|i| i as f32 * 0.5 - decision as f32).collect(),
+        chunk: (0..DIMS.chunk_len * DIMS.action_dim).map(|i| (i as f32).sin()).collect(),
+        obs_t: f(39, episode as f64),
+        obs_tk: f(39, episode as f64 + 0.5),
+        goal: [0.1, 0.54, 0.09],
+        states: ChunkStates {
+            hand: f(3 * n, 0.0),
+            tcp: f(3 * n, 0.1),
+            gripper: f(n, 0.5),
+            object_pos: f(3 * n, 0.2),
+            object_quat: f(4 * n, 0.0),
+            touching: (0..n).map(|i| i % 2 == 0).collect(),
+            obj_to_target: f(n, 0.3),
+        },
+        steps_executed: DIMS.chunk_len as u32,
+        chunk_reward: 1.25,
+        chunk_success: success && decision >= 3,
+        episode_success: success,
+        episode_success_step: if success { 17 } else { -1 },
+        episode_length: 500,
+    }
+}
+
+fn episode(id: u64, decisions: u32, success: bool) -> Vec<DecisionStep> {
+    (0..decisions).map(|d| row(id, d, success)).collect()
+}
+
+#[test]
+fn shards_round_trip_exactly_and_resume_skips_done_units() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = serde_json::json!({"task": "drawer-open-v3"});
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, config.clone()).unwrap();
+    let shard0: Vec<_> = [episode(0, 6, true), episode(1, 4, false)].concat();
+    w.write_shard(0, &shard0).unwrap();
+    drop(w); // as if the run were killed here
+
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, config).unwrap();
+    assert_eq!(w.done_units(), vec![0]);
+    assert!(w.write_shard(0, &shard0).is_err(), "a unit is written once");
+    let shard1 = episode(2, 3, true);
+    w.write_shard(1, &shard1).unwrap();
+    let ds = w.finish().unwrap();
+
+    assert_eq!(ds.info().total_tuples, 13);
+    assert_eq!(ds.info().total_episodes, 3);
+    let back = ds.read_all().unwrap();
+    assert_eq!(back, [shard0, shard1].concat());
+    let stats = ds.stats().unwrap().expect("stats written by finish");
+    assert_eq!(stats.tuples, 13);
+    assert_eq!(stats.latent.mean.len(), DIMS.latent);
+    // Nothing temporary is left behind.
+    for entry in std::fs::read_dir(dir.path().join("data")).unwrap() {
+        let name = entry.unwrap().file_name().into_string().unwrap();
+        assert!(name.ends_with(".parquet"), "{name}");
+    }
+}
+
+#[test]
+fn bad_rows_are_rejected_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    let mut bad = row(0, 0, true);
+    bad.latent.pop();
+    let e = w.write_shard(0, &[bad]).unwrap_err().to_string();
+    assert!(e.contains("latent has 7 values") && e.contains("need 8"), "{e}");
+    let mut nan = row(0, 0, true);
+    nan.chunk[3] = f32::NAN;
+    let e = w.write_shard(0, &[nan]).unwrap_err().to_string();
+    assert!(e.contains("chunk[3] is NaN"), "{e}");
+    let mut inf = row(0, 0, true);
+    inf.states.object_pos[2] = f64::INFINITY;
+    let e = w.write_shard(0, &[inf]).unwrap_err().to_string();
+    assert!(e.contains("states.object_pos[2] is inf"), "{e}");
+    assert!(w.done_units().is_empty());
+    assert!(!dir.path().join("data/shard-00000.parquet").exists());
+}
+
+#[test]
+fn resuming_with_other_dimensions_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    let other = Dims { latent: 16, ..DIMS };
+    let e = DatasetWriter::create_or_resume(dir.path(), other, serde_json::json!({}))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("existing dataset has dimensions"), "{e}");
+}
+
+#[test]
+fn corrupt_missing_or_foreign_files_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = Dataset::open(dir.path()).unwrap_err();
+    assert!(matches!(e, DataError::NotADataset(_)), "{e}");
+
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    w.write_shard(0, &episode(0, 3, true)).unwrap();
+    let shard = dir.path().join("data/shard-00000.parquet");
+    let bytes = std::fs::read(&shard).unwrap();
+    std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+    let ds = Dataset::open(dir.path()).unwrap();
+    let e = ds.read_all().unwrap_err().to_string();
+    assert!(e.contains("shard-00000.parquet") && e.contains("not a readable Parquet"), "{e}");
+
+    std::fs::remove_file(&shard).unwrap();
+    let e = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("listed but missing"), "{e}");
+
+    std::fs::write(dir.path().join("meta/info.json"), "{ not json").unwrap();
+    let e = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("info.json") && e.contains("invalid metadata"), "{e}");
+}
+
+#[test]
+fn authors_sampling_keeps_two_chunks_past_success_and_windows_failures() {
+    let mode = SamplingMode::default();
+    let kept = mode.select(episode(0, 20, true), 1);
+    // first chunk_success at decision 3 -> keep 0..=5
+    assert_eq!(kept.iter().map(|r| r.decision_index).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5]);
+    let kept = mode.select(episode(1, 40, false), 7);
+    assert_eq!(kept.len(), 10);
+    let idx: Vec<u32> = kept.iter().map(|r| r.decision_index).collect();
+    assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "{idx:?}");
+    assert_eq!(mode.select(episode(1, 40, false), 7), kept, "seeded");
+    assert_eq!(SamplingMode::KeepAll.select(episode(2, 40, false), 7).len(), 40);
+}
+
+#[test]
+fn variant_splits_hold_out_whole_variants() {
+    let rows: Vec<_> = (0..30).flat_map(|e| episode(e, 2, e % 3 == 0)).collect();
+    let cfg = SplitConfig {
+        by: SplitBy::Variant,
+        test_fraction: 0.3,
+        seed: 5,
+    };
+    let s = Splits::make(&rows, cfg).unwrap();
+    assert_eq!(s.test_variants.len(), 2); // round(7 * 0.3)
+    for r in &rows {
+        let held = s.test_variants.contains(&(r.variant_seed, r.variant_index));
+        assert_eq!(s.test_episodes.contains(&r.episode_id), held);
+    }
+    assert_eq!(Splits::make(&rows, cfg).unwrap(), s, "seeded");
+    let by_episode = Splits::make(&rows, SplitConfig { by: SplitBy::Episode, ..cfg }).unwrap();
+    assert_eq!(by_episode.test_episodes.len(), 9);
+    assert!(Splits::make(&rows, SplitConfig { test_fraction: 1.0, ..cfg }).is_err());
+}
+
+#[test]
+fn annotations_round_trip_and_incomplete_sets_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    w.write_shard(0, &episode(0, 2, true)).unwrap();
+    w.write_shard(1, &episode(1, 2, false)).unwrap();
+    let ds = w.finish().unwrap();
+    let e = load_annotations(&ds, "geometric").unwrap_err().to_string();
+    assert!(e.contains("incomplete"), "{e}");
+    let ann = |ep, d, v| Annotation {
+        episode_id: ep,
+        decision_index: d,
+        description: format!("The gripper moves forward ({ep},{d})."),
+        verdict: v,
+        teacher: "geometric".into(),
+        status: AnnotationStatus::Ok,
+        attempts: 1,
+        error: String::new(),
+    };
+    for (i, shard) in ds.info().shards.iter().enumerate() {
+        let rows = vec![ann(i as u64, 0, Verdict::Positive), ann(i as u64, 1, Verdict::Negative)];
+        let p = annotation_shard_path(&ds, "geometric", shard);
+        write_annotations(&p, &rows).unwrap();
+        assert_eq!(read_annotations(&p).unwrap(), rows);
+    }
+    let all = load_annotations(&ds, "geometric").unwrap();
+    assert_eq!(all.len(), 4);
+    assert_eq!(all[&(1, 1)].verdict, Verdict::Negative);
+}

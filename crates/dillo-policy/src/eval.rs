@@ -1,0 +1,189 @@
+//! Evaluation: success rate over held-out task variants with a 95 % Wilson interval, optionally
+//! under Gaussian observation noise (added to the observation before the policy sees it; the
+//! environment itself is untouched).
+use dillo_sim::metaworld::MAX_PATH_LENGTH;
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::nn::randn;
+use crate::types::SuccessStats;
+use crate::Policy;
+
+/// Default MT1 seed of the held-out evaluation variants (training uses seed 42).
+pub const HELD_OUT_VARIANT_SEED: u32 = 1042;
+
+/// The 95 % Wilson score interval of `successes` out of `n` (z = 1.959964); `(0, 1)` for `n = 0`.
+pub fn wilson_interval(successes: usize, n: usize) -> (f64, f64) {
+    wilson_interval_z(successes, n, 1.959_963_984_540_054)
+}
+
+/// The Wilson score interval for a given normal quantile `z`.
+pub fn wilson_interval_z(successes: usize, n: usize, z: f64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let n_f = n as f64;
+    let p = successes as f64 / n_f;
+    let z2 = z * z;
+    let denom = 1.0 + z2 / n_f;
+    let centre = (p + z2 / (2.0 * n_f)) / denom;
+    let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// Build [`SuccessStats`] from counts.
+pub fn success_stats(successes: usize, episodes: usize, obs_noise: f64, variant_seed: u32) -> SuccessStats {
+    let (lo, hi) = wilson_interval(successes, episodes);
+    SuccessStats {
+        successes,
+        episodes,
+        rate: if episodes == 0 { 0.0 } else { successes as f64 / episodes as f64 },
+        wilson_lo: lo,
+        wilson_hi: hi,
+        obs_noise,
+        variant_seed,
+    }
+}
+
+/// How to evaluate a policy.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalConfig {
+    /// Episodes to run; they cycle through the 50 variants. Default 50.
+    pub episodes: usize,
+    /// Std of the Gaussian observation noise (0 = none). Default 0.
+    pub obs_noise: f64,
+    /// MT1 seed of the variants. Default [`HELD_OUT_VARIANT_SEED`] (1042).
+    pub variant_seed: u32,
+    /// Seed of the noise and sampling generator. Default 0.
+    pub seed: u64,
+    /// Sample chunks with `propose` instead of the deterministic `act`. Default false.
+    pub stochastic: bool,
+    /// Step limit per episode. Default 500 (MetaWorld's).
+    pub max_steps: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 50,
+            obs_noise: 0.0,
+            variant_seed: HELD_OUT_VARIANT_SEED,
+            seed: 0,
+            stochastic: false,
+            max_steps: MAX_PATH_LENGTH,
+        }
+    }
+}
+
+/// What one episode did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeOutcome {
+    /// Success at any step.
+    pub success: bool,
+    /// Env steps taken (the episode stops at the first success).
+    pub steps: usize,
+    /// Sum of rewards.
+    pub ret: f64,
+}
+
+/// Add `N(0, sigma^2)` noise to every observation value (no-op for `sigma = 0`).
+pub fn add_obs_noise(obs: &[f64], sigma: f64, rng: &mut dyn RngCore) -> Vec<f64> {
+    if sigma == 0.0 {
+        return obs.to_vec();
+    }
+    obs.iter().map(|&o| o + sigma * randn(rng) as f64).collect()
+}
+
+/// Run one episode of `policy` on `task` in `variant`: one decision per chunk, each chunk executed
+/// open-loop; stops at the first success or the step limit.
+pub fn run_episode(
+    policy: &dyn Policy,
+    env: &mut MetaWorldEnv,
+    variant: &TaskVariant,
+    cfg: &EvalConfig,
+    rng: &mut dyn RngCore,
+) -> Result<EpisodeOutcome> {
+    let task = env.task();
+    let mut obs = env.reset(variant)?;
+    let mut out = EpisodeOutcome {
+        success: false,
+        steps: 0,
+        ret: 0.0,
+    };
+    while out.steps < cfg.max_steps {
+        let seen = add_obs_noise(&obs, cfg.obs_noise, rng);
+        let z = policy.encode(task, &seen)?;
+        let chunk = if cfg.stochastic {
+            policy.propose(&z, task, &seen, 1, rng)?.swap_remove(0)
+        } else {
+            policy.act(&z, task, &seen)?
+        };
+        for a in chunk.actions() {
+            let s = env.step(a)?;
+            out.steps += 1;
+            out.ret += s.reward;
+            obs = s.obs;
+            if s.success {
+                out.success = true;
+                return Ok(out);
+            }
+            if s.truncated || out.steps >= cfg.max_steps {
+                return Ok(out);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Success rate of `policy` on `task` over `cfg.episodes` episodes of held-out variants.
+pub fn evaluate(policy: &dyn Policy, env: &mut MetaWorldEnv, cfg: &EvalConfig) -> Result<SuccessStats> {
+    let variants = TaskVariant::mt1_all(env.task(), cfg.variant_seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut successes = 0;
+    for e in 0..cfg.episodes {
+        if run_episode(policy, env, &variants[e % variants.len()], cfg, &mut rng)?.success {
+            successes += 1;
+        }
+    }
+    Ok(success_stats(successes, cfg.episodes, cfg.obs_noise, cfg.variant_seed))
+}
+
+/// [`evaluate`] with a fresh environment for `task`.
+pub fn evaluate_task(policy: &dyn Policy, task: Task, cfg: &EvalConfig) -> Result<SuccessStats> {
+    let mut env = MetaWorldEnv::new(task)?;
+    evaluate(policy, &mut env, cfg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // Reference values from statsmodels' proportion_confint(method="wilson").
+        let (lo, hi) = wilson_interval(8, 10);
+        assert!((lo - 0.490_162).abs() < 1e-5 && (hi - 0.943_318).abs() < 1e-5, "{lo} {hi}");
+        let (lo, hi) = wilson_interval(0, 20);
+        assert!(lo == 0.0 && (hi - 0.161_125).abs() < 1e-5, "{lo} {hi}");
+        let (lo, hi) = wilson_interval(50, 50);
+        assert!((lo - 0.928_652).abs() < 1e-5 && hi == 1.0, "{lo} {hi}");
+        let (lo, hi) = wilson_interval(1, 2);
+        assert!((lo - 0.094_531).abs() < 1e-5 && (hi - 0.905_469).abs() < 1e-5, "{lo} {hi}");
+        assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
+    }
+
+    #[test]
+    fn obs_noise_is_zero_mean_with_the_requested_spread() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let obs = vec![0.5; 20_000];
+        let noisy = add_obs_noise(&obs, 0.05, &mut rng);
+        let d: Vec<f64> = noisy.iter().map(|x| x - 0.5).collect();
+        let mean = d.iter().sum::<f64>() / d.len() as f64;
+        let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
+        assert!(mean.abs() < 0.002 && (sd - 0.05).abs() < 0.002, "{mean} {sd}");
+        assert_eq!(add_obs_noise(&obs[..3], 0.0, &mut rng), obs[..3].to_vec());
+    }
+}

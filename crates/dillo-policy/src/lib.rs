@@ -1,0 +1,115 @@
+//! # dillo-policy
+//!
+//! Robot policies whose latents DILLO reads: the [`Policy`] trait, the shared [`Latent`] and
+//! [`ActionChunk`] types, chunked soft actor-critic ([`sac`]) for single MetaWorld tasks, an ACT-style
+//! imitation policy ([`act`]) over all three tasks, atomic safetensors checkpoints ([`checkpoint`]) and
+//! evaluation with Wilson intervals and observation-noise injection ([`eval`]).
+//!
+//! The loop a caller runs (data collection, steering):
+//!
+//! ```no_run
+//! use dillo_policy::{checkpoint, Policy};
+//! use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+//! use rand::SeedableRng;
+//! let dev = candle_core::Device::Cpu;
+//! let policy = checkpoint::load_any("runs/sac-drawer/threshold-0.50".as_ref(), &dev)?;
+//! let mut env = MetaWorldEnv::new(Task::DrawerOpen)?;
+//! let obs = env.reset(&TaskVariant::mt1(Task::DrawerOpen, 1042, 0)?)?;
+//! let z = policy.encode(Task::DrawerOpen, &obs)?;           // D_z = policy.meta().latent_dim
+//! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+//! let chunks = policy.propose(&z, Task::DrawerOpen, &obs, 5, &mut rng)?; // 5 x [k, 4]
+//! for a in chunks[0].actions() { env.step(a)?; }
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! Threads: candle's CPU matmuls use rayon; call [`set_threads`] once at start-up.
+pub mod act;
+pub mod checkpoint;
+pub mod error;
+pub mod eval;
+pub mod nn;
+pub mod replay;
+pub mod sac;
+pub mod types;
+
+use std::path::Path;
+
+use dillo_sim::Task;
+use rand::RngCore;
+
+pub use candle_core::Device;
+pub use error::{PolicyError, Result};
+pub use types::{validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats};
+
+/// A policy with a readable latent.
+///
+/// `encode` computes z_t = E(o_t) once per decision; `propose` draws chunks from the policy's action
+/// distribution given that latent (and the observation, which ACT's decoder attends to); `act` is the
+/// deterministic chunk (the distribution's mode or mean).
+pub trait Policy: Send {
+    /// What the policy is: D_z, k, action_dim, tasks, training step, measured success, ...
+    fn meta(&self) -> &PolicyMeta;
+
+    /// Mutable metadata (e.g. to record a fresh success measurement before saving).
+    fn meta_mut(&mut self) -> &mut PolicyMeta;
+
+    /// The latent z_t of observation `obs` (39 values) for `task`; deterministic.
+    fn encode(&self, task: Task, obs: &[f64]) -> Result<Latent>;
+
+    /// `n` independent samples of a `k x action_dim` chunk.
+    fn propose(
+        &self,
+        latent: &Latent,
+        task: Task,
+        obs: &[f64],
+        n: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>>;
+
+    /// The deterministic chunk.
+    fn act(&self, latent: &Latent, task: Task, obs: &[f64]) -> Result<ActionChunk>;
+
+    /// Write the policy as a checkpoint folder (atomically).
+    fn save(&self, dir: &Path) -> Result<()>;
+
+    /// D_z.
+    fn latent_dim(&self) -> usize {
+        self.meta().latent_dim
+    }
+
+    /// Chunk length k.
+    fn k(&self) -> usize {
+        self.meta().k
+    }
+
+    /// Values per action.
+    fn action_dim(&self) -> usize {
+        self.meta().action_dim
+    }
+}
+
+/// Set the number of CPU threads candle and rayon use (call once, before any tensor work).
+///
+/// `None` reads `DILLO_THREADS`, defaulting to 2. Sets `RAYON_NUM_THREADS` (which candle's matmul
+/// reads) and builds rayon's global pool; returns the number in force.
+pub fn set_threads(n: Option<usize>) -> usize {
+    let n = n
+        .or_else(|| std::env::var("DILLO_THREADS").ok().and_then(|s| s.parse().ok()))
+        .filter(|&n| n > 0)
+        .unwrap_or(2);
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+    n
+}
+
+/// Check that `task` is one the policy was trained on.
+pub(crate) fn check_task(meta: &PolicyMeta, task: Task) -> Result<()> {
+    if !meta.tasks.contains(&task) {
+        return Err(PolicyError::InvalidInput(format!(
+            "this {} policy was trained on {:?}, not {task}",
+            meta.algo,
+            meta.tasks.iter().map(|t| t.name()).collect::<Vec<_>>()
+        )));
+    }
+    Ok(())
+}

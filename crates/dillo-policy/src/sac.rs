@@ -1,0 +1,874 @@
+//! Soft actor-critic over action chunks.
+//!
+//! One decision executes a whole chunk of k actions open-loop, so SAC's "action" is the flattened
+//! `k x 4` chunk: the critics read `(o_t, a_{t:t+k})`, the reward of a transition is the (scaled) sum
+//! of the k env rewards, and the bootstrap discount is `gamma^k` (`gamma^len` for a chunk cut short by
+//! the episode end; truncation is bootstrapped, MetaWorld never terminates). Entropy is tuned
+//! automatically towards `-(k * 4)`. The actor is a tanh-squashed Gaussian whose trunk
+//! (`obs -> hidden -> hidden`, ReLU) ends in the latent z_t (D_z = `hidden`); the mean and log-std
+//! heads read only z_t, so [`Policy::propose`] needs nothing but the latent.
+//!
+//! ## Default k = 5
+//! 500 env steps become 100 decisions. Longer chunks shorten the horizon (gamma^k = 0.951 per decision
+//! with gamma = 0.99) and make each critic update cover more env time, which matters on a 2-core CPU
+//! where gradient updates, not physics, dominate the cost (one update per decision); but the action
+//! space grows as 4k and open-loop execution loses reactivity (the drawer handle and the soccer ball
+//! need corrections within ~10 steps, the scripted experts re-plan every step). k = 5 keeps a 20-value
+//! chunk that SAC handles, moves the hand at most 5 cm open-loop, and runs 5x fewer updates per env
+//! step than k = 1.
+//!
+//! ## Expert seeding
+//! With `expert_episodes > 0`, scripted-expert episodes (with Gaussian action noise, chunked the same
+//! way) fill a separate buffer and a fraction `expert_fraction` of every batch comes from it (as in
+//! RLPD); `bc_warm_start_updates > 0` also pre-trains the actor mean by behaviour cloning. Both are
+//! recorded in the checkpoint metadata ([`crate::ExpertSeeding`]). `expert_episodes = 0` is pure SAC.
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor, Var};
+use dillo_sim::experts::ScriptedExpert;
+use dillo_sim::metaworld::{ACTION_DIM, MAX_PATH_LENGTH, OBS_DIM};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint;
+use crate::error::{PolicyError, Result};
+use crate::eval::{self, EvalConfig};
+use crate::nn::{randn, randn_vec, Adam, Dense, ParamSet};
+use crate::replay::ReplayBuffer;
+use crate::types::{validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT};
+use crate::Policy;
+
+const LOG_STD_MIN: f64 = -5.0;
+const LOG_STD_MAX: f64 = 2.0;
+
+/// Network shape of a SAC actor (stored in the checkpoint's `net`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SacNet {
+    /// Observation length (39).
+    pub obs_dim: usize,
+    /// Values per action (4).
+    pub action_dim: usize,
+    /// Chunk length k.
+    pub k: usize,
+    /// Width of both hidden layers; D_z.
+    pub hidden: usize,
+}
+
+impl SacNet {
+    /// Flattened chunk length `k * action_dim`.
+    pub fn chunk_dim(&self) -> usize {
+        self.k * self.action_dim
+    }
+}
+
+/// The tanh-Gaussian actor.
+struct Actor {
+    l1: Dense,
+    l2: Dense,
+    mu: Dense,
+    log_std: Dense,
+}
+
+impl Actor {
+    fn new(ps: &mut ParamSet, net: &SacNet, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+        Ok(Self {
+            l1: Dense::new(ps, "actor.l1", net.obs_dim, net.hidden, 1.0, rng, dev)?,
+            l2: Dense::new(ps, "actor.l2", net.hidden, net.hidden, 1.0, rng, dev)?,
+            mu: Dense::new(ps, "actor.mu", net.hidden, net.chunk_dim(), 0.1, rng, dev)?,
+            log_std: Dense::new(ps, "actor.log_std", net.hidden, net.chunk_dim(), 0.1, rng, dev)?,
+        })
+    }
+
+    /// Latent `[B, hidden]`.
+    fn trunk(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(self.l2.forward(&self.l1.forward(obs)?.relu()?)?.relu()?)
+    }
+
+    /// Mean and log-std `[B, A]` from the latent.
+    fn heads(&self, z: &Tensor) -> Result<(Tensor, Tensor)> {
+        let mu = self.mu.forward(z)?;
+        let ls = self.log_std.forward(z)?.tanh()?;
+        let ls = ((ls + 1.0)? * (0.5 * (LOG_STD_MAX - LOG_STD_MIN)))? + LOG_STD_MIN;
+        Ok((mu, ls?))
+    }
+
+    /// A reparameterised sample and its log-probability `[B, 1]`.
+    fn sample(&self, obs: &Tensor, rng: &mut dyn RngCore) -> Result<(Tensor, Tensor)> {
+        let (mu, ls) = self.heads(&self.trunk(obs)?)?;
+        let (b, a) = mu.dims2()?;
+        let eps = Tensor::from_vec(randn_vec(rng, b * a), (b, a), mu.device())?;
+        let act = (&mu + (ls.exp()? * &eps)?)?.tanh()?;
+        let gauss = ((eps.sqr()? * -0.5)? - &ls)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        let squash = ((act.sqr()? * -1.0)? + (1.0 + 1e-6))?.log()?;
+        let logp = (gauss?.sum_keepdim(1)? - squash.sum_keepdim(1)?)?;
+        Ok((act, logp))
+    }
+}
+
+/// Twin Q networks on `(obs, chunk)`.
+struct Critic {
+    q: [[Dense; 3]; 2],
+}
+
+impl Critic {
+    fn new(ps: &mut ParamSet, net: &SacNet, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+        let din = net.obs_dim + net.chunk_dim();
+        let mut mk = |i: usize, ps: &mut ParamSet| -> Result<[Dense; 3]> {
+            Ok([
+                Dense::new(ps, &format!("q{i}.l1"), din, net.hidden, 1.0, rng, dev)?,
+                Dense::new(ps, &format!("q{i}.l2"), net.hidden, net.hidden, 1.0, rng, dev)?,
+                Dense::new(ps, &format!("q{i}.l3"), net.hidden, 1, 1.0, rng, dev)?,
+            ])
+        };
+        let q1 = mk(1, ps)?;
+        let q2 = mk(2, ps)?;
+        Ok(Self { q: [q1, q2] })
+    }
+
+    fn forward(&self, obs: &Tensor, act: &Tensor) -> Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[obs, act], 1)?;
+        let one = |q: &[Dense; 3]| -> Result<Tensor> {
+            let h = q[0].forward(&x)?.relu()?;
+            let h = q[1].forward(&h)?.relu()?;
+            q[2].forward(&h)
+        };
+        Ok((one(&self.q[0])?, one(&self.q[1])?))
+    }
+}
+
+/// A trained SAC actor: the inference half, what a checkpoint holds.
+pub struct SacPolicy {
+    net: SacNet,
+    ps: ParamSet,
+    actor: Actor,
+    meta: PolicyMeta,
+    dev: Device,
+}
+
+impl SacPolicy {
+    /// A freshly initialised actor for `task`.
+    pub fn new(task: Task, net: SacNet, seed: u64, dev: &Device) -> Result<Self> {
+        if net.k == 0 || net.hidden == 0 || net.obs_dim == 0 || net.action_dim == 0 {
+            return Err(PolicyError::InvalidConfig(format!("SAC network sizes must be positive: {net:?}")));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut ps = ParamSet::default();
+        let actor = Actor::new(&mut ps, &net, &mut rng, dev)?;
+        let meta = PolicyMeta {
+            format: FORMAT.to_string(),
+            algo: Algo::Sac,
+            tasks: vec![task],
+            obs_dim: net.obs_dim,
+            action_dim: net.action_dim,
+            k: net.k,
+            latent_dim: net.hidden,
+            train_env_steps: 0,
+            train_updates: 0,
+            train_wall_s: 0.0,
+            measured_success: None,
+            expert_seeding: None,
+            command: String::new(),
+            label: "init".into(),
+            net: serde_json::to_value(&net)?,
+        };
+        Ok(Self {
+            net,
+            ps,
+            actor,
+            meta,
+            dev: dev.clone(),
+        })
+    }
+
+    /// The network shape.
+    pub fn net(&self) -> &SacNet {
+        &self.net
+    }
+
+    /// Load a checkpoint folder written by [`Policy::save`], validating every tensor's shape.
+    pub fn load(dir: &Path, dev: &Device) -> Result<Self> {
+        let (tensors, meta_json) = checkpoint::load_folder(dir, dev)?;
+        let meta = checkpoint::parse_meta(dir, &meta_json)?;
+        if meta.algo != Algo::Sac {
+            return Err(PolicyError::ckpt(dir, format!("holds a {} policy, not sac", meta.algo)));
+        }
+        let net: SacNet = serde_json::from_value(meta.net.clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("meta.json 'net' is not a SAC network: {e}")))?;
+        if net.hidden != meta.latent_dim || net.k != meta.k || net.action_dim != meta.action_dim {
+            return Err(PolicyError::ckpt(dir, "meta.json disagrees with its own 'net' section"));
+        }
+        let task = *meta
+            .tasks
+            .first()
+            .ok_or_else(|| PolicyError::ckpt(dir, "meta.json names no task"))?;
+        let mut p = Self::new(task, net, 0, dev)?;
+        p.ps.load_from(&tensors, "", &dir.join(checkpoint::WEIGHTS))?;
+        p.meta = meta;
+        Ok(p)
+    }
+
+    fn obs_tensor(&self, obs: &[f64]) -> Result<Tensor> {
+        validate_obs(obs, self.net.obs_dim)?;
+        let v: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        Ok(Tensor::from_vec(v, (1, self.net.obs_dim), &self.dev)?)
+    }
+
+    fn latent_tensor(&self, latent: &Latent) -> Result<Tensor> {
+        latent.expect_dim(self.net.hidden)?;
+        Ok(Tensor::from_slice(latent.as_slice(), (1, self.net.hidden), &self.dev)?)
+    }
+
+    fn chunk(&self, v: Vec<f32>) -> Result<ActionChunk> {
+        // tanh can round to exactly +-1 in f32; that is inside the action box.
+        ActionChunk::new(self.net.k, self.net.action_dim, v)
+    }
+
+    /// A stochastic chunk for an observation (exploration during training).
+    fn sample_for_obs(&self, obs: &[f64], rng: &mut dyn RngCore) -> Result<Vec<f32>> {
+        let z = self.actor.trunk(&self.obs_tensor(obs)?)?;
+        let (mu, ls) = self.actor.heads(&z)?;
+        let mu = mu.flatten_all()?.to_vec1::<f32>()?;
+        let ls = ls.flatten_all()?.to_vec1::<f32>()?;
+        Ok(mu.iter().zip(&ls).map(|(m, l)| (m + l.exp() * randn(rng)).tanh()).collect())
+    }
+}
+
+impl Policy for SacPolicy {
+    fn meta(&self) -> &PolicyMeta {
+        &self.meta
+    }
+
+    fn meta_mut(&mut self) -> &mut PolicyMeta {
+        &mut self.meta
+    }
+
+    fn encode(&self, task: Task, obs: &[f64]) -> Result<Latent> {
+        crate::check_task(&self.meta, task)?;
+        let z = self.actor.trunk(&self.obs_tensor(obs)?)?;
+        Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    fn propose(
+        &self,
+        latent: &Latent,
+        task: Task,
+        _obs: &[f64],
+        n: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>> {
+        crate::check_task(&self.meta, task)?;
+        let (mu, ls) = self.actor.heads(&self.latent_tensor(latent)?)?;
+        let mu = mu.flatten_all()?.to_vec1::<f32>()?;
+        let sd: Vec<f32> = ls.flatten_all()?.to_vec1::<f32>()?.iter().map(|l| l.exp()).collect();
+        (0..n)
+            .map(|_| {
+                let v = mu.iter().zip(&sd).map(|(m, s)| (m + s * randn(rng)).tanh()).collect();
+                self.chunk(v)
+            })
+            .collect()
+    }
+
+    fn act(&self, latent: &Latent, task: Task, _obs: &[f64]) -> Result<ActionChunk> {
+        crate::check_task(&self.meta, task)?;
+        let (mu, _) = self.actor.heads(&self.latent_tensor(latent)?)?;
+        self.chunk(mu.tanh()?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        checkpoint::save_folder(dir, &self.ps.tensors(""), &serde_json::to_value(&self.meta)?)
+    }
+}
+
+/// SAC hyper-parameters (defaults in brackets).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SacConfig {
+    /// Chunk length k [5]; see the module docs.
+    pub k: usize,
+    /// Hidden width of actor and critics; the actor's is D_z [256].
+    pub hidden: usize,
+    /// Per-env-step discount; a chunk is discounted by `gamma^k` [0.99].
+    pub gamma: f64,
+    /// Polyak rate of the target critics [0.005].
+    pub tau: f64,
+    /// Adam learning rate of actor, critics and temperature [3e-4].
+    pub lr: f64,
+    /// Batch size [256].
+    pub batch_size: usize,
+    /// Replay capacity in chunk transitions [200000].
+    pub buffer_capacity: usize,
+    /// Multiplies every env reward before summing over the chunk [0.1] (MetaWorld rewards are in [0, 10]).
+    pub reward_scale: f64,
+    /// Initial entropy temperature alpha [0.1].
+    pub init_alpha: f64,
+    /// Entropy target; `None` = `-(k * action_dim)` [None].
+    pub target_entropy: Option<f64>,
+    /// Decisions with uniformly random chunks before learning starts [1000].
+    pub warmup_decisions: usize,
+    /// Gradient updates per decision [1].
+    pub updates_per_decision: usize,
+    /// Scripted-expert episodes in the expert buffer; 0 = pure SAC [0].
+    pub expert_episodes: usize,
+    /// Std of the Gaussian noise on expert actions [0.1].
+    pub expert_action_noise: f64,
+    /// Fraction of each batch from the expert buffer when it is used [0.5].
+    pub expert_fraction: f64,
+    /// Behaviour-cloning updates of the actor mean on expert data before SAC [0].
+    pub bc_warm_start_updates: usize,
+    /// A training episode ends this many env steps after its first success (bootstrapped) [50].
+    pub post_success_steps: usize,
+    /// Seed of initialisation, exploration and sampling [0].
+    pub seed: u64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            k: 5,
+            hidden: 256,
+            gamma: 0.99,
+            tau: 0.005,
+            lr: 3e-4,
+            batch_size: 256,
+            buffer_capacity: 200_000,
+            reward_scale: 0.1,
+            init_alpha: 0.1,
+            target_entropy: None,
+            warmup_decisions: 1000,
+            updates_per_decision: 1,
+            expert_episodes: 0,
+            expert_action_noise: 0.1,
+            expert_fraction: 0.5,
+            bc_warm_start_updates: 0,
+            post_success_steps: 50,
+            seed: 0,
+        }
+    }
+}
+
+/// Training-run settings shared by the algorithms (defaults in brackets).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Output folder: checkpoints, `resume/`, `evals.jsonl`.
+    pub out: PathBuf,
+    /// Env steps to train for [300000].
+    pub total_env_steps: u64,
+    /// Evaluate every this many env steps [10000].
+    pub eval_every: u64,
+    /// Episodes per periodic evaluation (held-out variants) [20].
+    pub eval_episodes: usize,
+    /// Episodes of the final evaluation [50].
+    pub final_eval_episodes: usize,
+    /// MT1 seed of the training variants [42].
+    pub train_variant_seed: u32,
+    /// MT1 seed of the held-out evaluation variants [1042].
+    pub eval_variant_seed: u32,
+    /// Save a checkpoint when evaluated success first reaches each of these [0.2, 0.5, 0.8].
+    pub thresholds: Vec<f64>,
+    /// Write the resume state every this many env steps [25000].
+    pub resume_every: u64,
+    /// Keep the actor of every periodic evaluation under `evals/` (about 0.4 MB each) [true].
+    pub keep_eval_checkpoints: bool,
+    /// The command line, recorded in the metadata.
+    pub command: String,
+    /// Show a progress bar [true].
+    pub progress: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("runs/policy"),
+            total_env_steps: 300_000,
+            eval_every: 10_000,
+            eval_episodes: 20,
+            final_eval_episodes: 50,
+            train_variant_seed: 42,
+            eval_variant_seed: eval::HELD_OUT_VARIANT_SEED,
+            thresholds: vec![0.2, 0.5, 0.8],
+            resume_every: 25_000,
+            keep_eval_checkpoints: true,
+            command: String::new(),
+            progress: true,
+        }
+    }
+}
+
+/// One periodic evaluation (a line of `evals.jsonl`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// Env steps so far.
+    pub env_steps: u64,
+    /// Gradient updates so far.
+    pub updates: u64,
+    /// Training wall time so far, seconds.
+    pub wall_s: f64,
+    /// The measurement.
+    pub success: SuccessStats,
+    /// Mean training-episode return over the last interval.
+    pub train_return: f64,
+    /// Current temperature.
+    pub alpha: f64,
+    /// Mean critic loss over the last interval.
+    pub critic_loss: f64,
+    /// Mean milliseconds per gradient update over the last interval.
+    pub ms_per_update: f64,
+}
+
+/// Counters saved with the resume state.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct Progress {
+    env_steps: u64,
+    decisions: u64,
+    updates: u64,
+    episodes: u64,
+    wall_s: f64,
+    thresholds_hit: Vec<f64>,
+    next_eval: u64,
+    next_resume: u64,
+}
+
+/// The learner: actor (as a [`SacPolicy`]), critics, targets, temperature, optimisers, buffers.
+pub struct SacTrainer {
+    cfg: SacConfig,
+    task: Task,
+    dev: Device,
+    policy: SacPolicy,
+    critic_ps: ParamSet,
+    critic: Critic,
+    target_ps: ParamSet,
+    target: Critic,
+    log_alpha_ps: ParamSet,
+    log_alpha: Var,
+    opt_actor: Adam,
+    opt_critic: Adam,
+    opt_alpha: Adam,
+    buffer: ReplayBuffer,
+    expert: ReplayBuffer,
+    rng: ChaCha8Rng,
+    target_entropy: f64,
+    progress: Progress,
+}
+
+/// Statistics of one gradient update.
+#[derive(Debug, Clone, Copy)]
+pub struct UpdateStats {
+    /// Twin-critic MSE.
+    pub critic_loss: f32,
+    /// Actor loss.
+    pub actor_loss: f32,
+    /// Temperature after the update.
+    pub alpha: f32,
+}
+
+impl SacTrainer {
+    /// A fresh learner for `task`.
+    pub fn new(task: Task, cfg: SacConfig, dev: &Device) -> Result<Self> {
+        if cfg.batch_size == 0 || cfg.k == 0 || cfg.hidden == 0 || !(0.0..1.0).contains(&cfg.gamma) {
+            return Err(PolicyError::InvalidConfig(format!(
+                "batch_size, k and hidden must be positive and gamma in [0, 1): {cfg:?}"
+            )));
+        }
+        if !(0.0..=1.0).contains(&cfg.expert_fraction) || cfg.init_alpha <= 0.0 {
+            return Err(PolicyError::InvalidConfig("expert_fraction must lie in [0, 1] and init_alpha be > 0".into()));
+        }
+        let net = SacNet {
+            obs_dim: OBS_DIM,
+            action_dim: ACTION_DIM,
+            k: cfg.k,
+            hidden: cfg.hidden,
+        };
+        let policy = SacPolicy::new(task, net.clone(), cfg.seed, dev)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_c417);
+        let mut critic_ps = ParamSet::default();
+        let critic = Critic::new(&mut critic_ps, &net, &mut rng, dev)?;
+        let mut target_ps = ParamSet::default();
+        let target = Critic::new(&mut target_ps, &net, &mut rng, dev)?;
+        target_ps.soft_update_from(&critic_ps, 1.0)?;
+        let mut log_alpha_ps = ParamSet::default();
+        let log_alpha = log_alpha_ps.add("log_alpha", Tensor::new(&[cfg.init_alpha.ln() as f32], dev)?)?;
+        let opt_actor = Adam::new(&policy.ps, cfg.lr)?;
+        let opt_critic = Adam::new(&critic_ps, cfg.lr)?;
+        let opt_alpha = Adam::new(&log_alpha_ps, cfg.lr)?;
+        let chunk_dim = net.chunk_dim();
+        Ok(Self {
+            target_entropy: cfg.target_entropy.unwrap_or(-(chunk_dim as f64)),
+            buffer: ReplayBuffer::new(OBS_DIM, chunk_dim, cfg.buffer_capacity),
+            expert: ReplayBuffer::new(OBS_DIM, chunk_dim, cfg.expert_episodes.max(1) * MAX_PATH_LENGTH),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1)),
+            cfg,
+            task,
+            dev: dev.clone(),
+            policy,
+            critic_ps,
+            critic,
+            target_ps,
+            target,
+            log_alpha_ps,
+            log_alpha,
+            opt_actor,
+            opt_critic,
+            opt_alpha,
+            progress: Progress::default(),
+        })
+    }
+
+    /// The current actor.
+    pub fn policy(&self) -> &SacPolicy {
+        &self.policy
+    }
+
+    /// The current temperature.
+    pub fn alpha(&self) -> Result<f64> {
+        Ok(self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64)
+    }
+
+    /// Transitions in the replay buffer (agent, expert).
+    pub fn buffer_lens(&self) -> (usize, usize) {
+        (self.buffer.len(), self.expert.len())
+    }
+
+    fn expert_seeding(&self) -> Option<ExpertSeeding> {
+        (self.cfg.expert_episodes > 0).then(|| ExpertSeeding {
+            episodes: self.cfg.expert_episodes,
+            action_noise: self.cfg.expert_action_noise,
+            batch_fraction: self.cfg.expert_fraction,
+            bc_warm_start: self.cfg.bc_warm_start_updates > 0,
+        })
+    }
+
+    /// Fill the expert buffer with `cfg.expert_episodes` noisy scripted-expert episodes on training
+    /// variants; returns how many succeeded.
+    pub fn seed_with_expert(&mut self, env: &mut MetaWorldEnv, variants: &[TaskVariant]) -> Result<usize> {
+        let expert = ScriptedExpert::new(self.task);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0xe4be_27);
+        let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
+        let mut ok = 0;
+        for e in 0..self.cfg.expert_episodes {
+            let mut obs = env.reset(&variants[e % variants.len()])?;
+            let (mut steps, mut success_at) = (0usize, None::<usize>);
+            'episode: loop {
+                let start = obs.clone();
+                let mut chunk = Vec::with_capacity(k * ACTION_DIM);
+                let mut rew = 0.0;
+                let mut len = 0;
+                let mut end = false;
+                for _ in 0..k {
+                    let a = expert.act(&obs);
+                    let a: Vec<f32> = a
+                        .iter()
+                        .map(|&x| (x + self.cfg.expert_action_noise as f32 * randn(&mut rng)).clamp(-1.0, 1.0))
+                        .collect();
+                    let s = env.step(&a)?;
+                    chunk.extend_from_slice(&a);
+                    rew += s.reward * scale;
+                    len += 1;
+                    steps += 1;
+                    obs = s.obs;
+                    if s.success && success_at.is_none() {
+                        success_at = Some(steps);
+                    }
+                    if s.truncated || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps) {
+                        end = true;
+                        break;
+                    }
+                }
+                // Pad a chunk cut short with zeros (never executed; the discount covers its length).
+                chunk.resize(k * ACTION_DIM, 0.0);
+                self.expert.push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
+                if end {
+                    break 'episode;
+                }
+            }
+            ok += success_at.is_some() as usize;
+        }
+        Ok(ok)
+    }
+
+    /// Behaviour-clone the actor's mean onto the expert buffer for `updates` steps; returns the last loss.
+    pub fn bc_warm_start(&mut self, updates: usize) -> Result<f32> {
+        let mut last = f32::NAN;
+        for _ in 0..updates {
+            let b = self.expert.sample(self.cfg.batch_size, &mut self.rng, &self.dev)?;
+            let (mu, _) = self.policy.actor.heads(&self.policy.actor.trunk(&b.obs)?)?;
+            let loss = (mu.tanh()? - &b.act)?.sqr()?.mean_all()?;
+            last = loss.to_scalar::<f32>()?;
+            self.opt_actor.backward_step(&self.policy.ps, &loss)?;
+        }
+        Ok(last)
+    }
+
+    /// One SAC gradient update (critics, actor, temperature, targets).
+    pub fn update(&mut self) -> Result<UpdateStats> {
+        let frac = if self.expert.is_empty() { 0.0 } else { self.cfg.expert_fraction };
+        let b = self
+            .buffer
+            .sample_mixed(Some(&self.expert), frac, self.cfg.batch_size, &mut self.rng, &self.dev)?;
+        let alpha = self.log_alpha.as_tensor().exp()?.detach();
+        // Critic target.
+        let (next_a, next_logp) = self.policy.actor.sample(&b.next_obs, &mut self.rng)?;
+        let (t1, t2) = self.target.forward(&b.next_obs, &next_a)?;
+        let soft = (t1.minimum(&t2)? - next_logp.broadcast_mul(&alpha)?)?;
+        let y = (&b.rew + (&b.discount * soft)?)?.detach();
+        let (q1, q2) = self.critic.forward(&b.obs, &b.act)?;
+        let critic_loss = ((q1 - &y)?.sqr()?.mean_all()? + (q2 - &y)?.sqr()?.mean_all()?)?;
+        self.opt_critic.backward_step(&self.critic_ps, &critic_loss)?;
+        // Actor: the critic's weights enter as constants (their gradients would be discarded).
+        let (a, logp) = self.policy.actor.sample(&b.obs, &mut self.rng)?;
+        let (p1, p2) = self.critic.forward(&b.obs, &a)?;
+        let actor_loss = (logp.broadcast_mul(&alpha)? - p1.minimum(&p2)?)?.mean_all()?;
+        self.opt_actor.backward_step(&self.policy.ps, &actor_loss)?;
+        // Temperature.
+        let gap = (logp.detach() + self.target_entropy)?;
+        let alpha_loss = (gap.broadcast_mul(self.log_alpha.as_tensor())?.mean_all()? * -1.0)?;
+        self.opt_alpha.backward_step(&self.log_alpha_ps, &alpha_loss)?;
+        self.target_ps.soft_update_from(&self.critic_ps, self.cfg.tau)?;
+        self.progress.updates += 1;
+        Ok(UpdateStats {
+            critic_loss: critic_loss.to_scalar::<f32>()?,
+            actor_loss: actor_loss.to_scalar::<f32>()?,
+            alpha: self.alpha()? as f32,
+        })
+    }
+
+    fn snapshot_policy(&self, label: &str, tc: &TrainConfig, success: Option<SuccessStats>) -> Result<SacPolicy> {
+        let mut p = SacPolicy::new(self.task, self.policy.net.clone(), 0, &self.dev)?;
+        p.ps.soft_update_from(&self.policy.ps, 1.0)?;
+        p.meta.train_env_steps = self.progress.env_steps;
+        p.meta.train_updates = self.progress.updates;
+        p.meta.train_wall_s = self.progress.wall_s;
+        p.meta.measured_success = success;
+        p.meta.expert_seeding = self.expert_seeding();
+        p.meta.command = tc.command.clone();
+        p.meta.label = label.to_string();
+        Ok(p)
+    }
+
+    fn resume_dir(tc: &TrainConfig) -> PathBuf {
+        tc.out.join("resume")
+    }
+
+    /// Write everything needed to continue: networks, targets, temperature, optimiser moments,
+    /// replay buffer, counters.
+    fn save_resume(&self, tc: &TrainConfig) -> Result<()> {
+        let mut t: HashMap<String, Tensor> = self.policy.ps.tensors("");
+        t.extend(self.critic_ps.tensors(""));
+        t.extend(self.target_ps.tensors("target."));
+        t.extend(self.log_alpha_ps.tensors(""));
+        t.extend(self.opt_actor.tensors(&self.policy.ps, "adam.actor.")?);
+        t.extend(self.opt_critic.tensors(&self.critic_ps, "adam.critic.")?);
+        t.extend(self.opt_alpha.tensors(&self.log_alpha_ps, "adam.alpha.")?);
+        t.extend(self.buffer.tensors("replay.")?);
+        let meta = serde_json::json!({
+            "kind": "dillo-policy/sac-resume",
+            "task": self.task,
+            "sac": self.cfg,
+            "progress": self.progress,
+        });
+        checkpoint::save_folder(&Self::resume_dir(tc), &t, &meta)
+    }
+
+    /// Continue from `dir` (a `resume/` folder); the configuration must match.
+    fn load_resume(&mut self, dir: &Path) -> Result<()> {
+        let (t, meta) = checkpoint::load_folder(dir, &self.dev)?;
+        let cfg: SacConfig = serde_json::from_value(meta["sac"].clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no SAC config: {e}")))?;
+        let task: Task = serde_json::from_value(meta["task"].clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no task: {e}")))?;
+        if task != self.task || cfg.k != self.cfg.k || cfg.hidden != self.cfg.hidden {
+            return Err(PolicyError::ckpt(
+                dir,
+                format!(
+                    "resume state is for {task} with k={} hidden={}, this run is {} with k={} hidden={}",
+                    cfg.k, cfg.hidden, self.task, self.cfg.k, self.cfg.hidden
+                ),
+            ));
+        }
+        let w = dir.join(checkpoint::WEIGHTS);
+        self.policy.ps.load_from(&t, "", &w)?;
+        self.critic_ps.load_from(&t, "", &w)?;
+        self.target_ps.load_from(&t, "target.", &w)?;
+        self.log_alpha_ps.load_from(&t, "", &w)?;
+        self.opt_actor.load_from(&self.policy.ps, &t, "adam.actor.", &w)?;
+        self.opt_critic.load_from(&self.critic_ps, &t, "adam.critic.", &w)?;
+        self.opt_alpha.load_from(&self.log_alpha_ps, &t, "adam.alpha.", &w)?;
+        self.buffer.load_from(&t, "replay.", &w)?;
+        self.progress = serde_json::from_value(meta["progress"].clone())?;
+        self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(self.progress.env_steps));
+        Ok(())
+    }
+
+    fn log(pb: &indicatif::ProgressBar, msg: String) {
+        if pb.is_hidden() {
+            eprintln!("{msg}");
+        } else {
+            pb.println(msg);
+        }
+    }
+
+    /// Train: resumes from `tc.out/resume` when present, evaluates every `eval_every` env steps,
+    /// saves `threshold-X.XX` checkpoints when evaluated success first reaches each threshold and
+    /// `final` at the end. Returns the final evaluation.
+    pub fn train(&mut self, tc: &TrainConfig) -> Result<SuccessStats> {
+        let t0 = Instant::now();
+        std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
+        let mut env = MetaWorldEnv::new(self.task)?;
+        let variants = TaskVariant::mt1_all(self.task, tc.train_variant_seed);
+        let pb = if tc.progress {
+            indicatif::ProgressBar::new(tc.total_env_steps)
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        pb.set_style(
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}, eta {eta}) {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        if self.cfg.expert_episodes > 0 {
+            let ok = self.seed_with_expert(&mut env, &variants)?;
+            Self::log(&pb, format!(
+                "expert buffer: {} episodes ({ok} successful), {} chunk transitions",
+                self.cfg.expert_episodes,
+                self.expert.len()
+            ));
+        }
+        let resume = Self::resume_dir(tc);
+        let resumed = resume.join(checkpoint::META).is_file();
+        if resumed {
+            self.load_resume(&resume)?;
+            Self::log(&pb, format!(
+                "resumed from {} at {} env steps ({} updates, {} transitions)",
+                resume.display(),
+                self.progress.env_steps,
+                self.progress.updates,
+                self.buffer.len()
+            ));
+        } else if self.cfg.bc_warm_start_updates > 0 && !self.expert.is_empty() {
+            let l = self.bc_warm_start(self.cfg.bc_warm_start_updates)?;
+            Self::log(&pb, format!("BC warm start: {} updates, final MSE {l:.4}", self.cfg.bc_warm_start_updates));
+        }
+        if self.progress.next_eval == 0 {
+            self.progress.next_eval = tc.eval_every;
+            self.progress.next_resume = tc.resume_every;
+        }
+        let wall_base = self.progress.wall_s;
+        pb.set_position(self.progress.env_steps);
+        let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
+        let eval_cfg = |episodes: usize| EvalConfig {
+            episodes,
+            variant_seed: tc.eval_variant_seed,
+            seed: 7,
+            ..EvalConfig::default()
+        };
+        let mut eval_env = MetaWorldEnv::new(self.task)?;
+        let (mut ret_sum, mut ret_n, mut closs_sum, mut n_upd, mut upd_time) = (0.0, 0usize, 0.0, 0usize, 0.0);
+        let mut evals = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(tc.out.join("evals.jsonl"))
+            .map_err(|e| PolicyError::io(tc.out.join("evals.jsonl"), e))?;
+        while self.progress.env_steps < tc.total_env_steps {
+            // One episode.
+            let variant = &variants[self.rng.gen_range(0..variants.len())];
+            let mut obs = env.reset(variant)?;
+            let (mut steps, mut success_at, mut ep_ret) = (0usize, None::<usize>, 0.0);
+            loop {
+                let chunk: Vec<f32> = if (self.progress.decisions as usize) < self.cfg.warmup_decisions {
+                    (0..k * ACTION_DIM).map(|_| self.rng.gen_range(-1.0f32..=1.0)).collect()
+                } else {
+                    self.policy.sample_for_obs(&obs, &mut self.rng)?
+                };
+                let start = obs.clone();
+                let (mut rew, mut len, mut end) = (0.0, 0, false);
+                for a in chunk.chunks_exact(ACTION_DIM) {
+                    let s = env.step(a)?;
+                    rew += s.reward * scale;
+                    ep_ret += s.reward;
+                    len += 1;
+                    steps += 1;
+                    obs = s.obs;
+                    if s.success && success_at.is_none() {
+                        success_at = Some(steps);
+                    }
+                    if s.truncated || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps) {
+                        end = true;
+                        break;
+                    }
+                }
+                self.buffer.push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
+                self.progress.decisions += 1;
+                self.progress.env_steps += len as u64;
+                pb.inc(len as u64);
+                if self.progress.decisions as usize >= self.cfg.warmup_decisions
+                    && self.buffer.len() + self.expert.len() >= self.cfg.batch_size
+                {
+                    let tu = Instant::now();
+                    for _ in 0..self.cfg.updates_per_decision {
+                        let s = self.update()?;
+                        closs_sum += s.critic_loss as f64;
+                        n_upd += 1;
+                    }
+                    upd_time += tu.elapsed().as_secs_f64();
+                }
+                if end || self.progress.env_steps >= tc.total_env_steps {
+                    break;
+                }
+            }
+            self.progress.episodes += 1;
+            ret_sum += ep_ret;
+            ret_n += 1;
+            self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
+            // Periodic evaluation and threshold checkpoints.
+            if self.progress.env_steps >= self.progress.next_eval {
+                self.progress.next_eval += tc.eval_every;
+                let st = eval::evaluate(&self.policy, &mut eval_env, &eval_cfg(tc.eval_episodes))?;
+                let rec = EvalRecord {
+                    env_steps: self.progress.env_steps,
+                    updates: self.progress.updates,
+                    wall_s: self.progress.wall_s,
+                    success: st,
+                    train_return: ret_sum / ret_n.max(1) as f64,
+                    alpha: self.alpha()?,
+                    critic_loss: closs_sum / n_upd.max(1) as f64,
+                    ms_per_update: 1000.0 * upd_time / n_upd.max(1) as f64,
+                };
+                use std::io::Write;
+                writeln!(evals, "{}", serde_json::to_string(&rec)?).map_err(|e| PolicyError::io(tc.out.join("evals.jsonl"), e))?;
+                Self::log(&pb, format!(
+                    "[{:>7} steps, {:>6.0} s] eval success {st}; train return {:.0}, alpha {:.4}, critic loss {:.3}, {:.2} ms/update",
+                    rec.env_steps, rec.wall_s, rec.train_return, rec.alpha, rec.critic_loss, rec.ms_per_update
+                ));
+                pb.set_message(format!("success {:.0} %", 100.0 * st.rate));
+                (ret_sum, ret_n, closs_sum, n_upd, upd_time) = (0.0, 0, 0.0, 0, 0.0);
+                if tc.keep_eval_checkpoints {
+                    let dir = tc.out.join("evals").join(format!("step-{:09}", self.progress.env_steps));
+                    self.snapshot_policy("periodic-eval", tc, Some(st))?.save(&dir)?;
+                }
+                for &th in &tc.thresholds {
+                    if st.rate >= th && !self.progress.thresholds_hit.contains(&th) {
+                        self.progress.thresholds_hit.push(th);
+                        let label = format!("threshold-{th:.2}");
+                        self.snapshot_policy(&label, tc, Some(st))?.save(&tc.out.join(&label))?;
+                        Self::log(&pb, format!("saved {label} ({st})"));
+                    }
+                }
+            }
+            if self.progress.env_steps >= self.progress.next_resume {
+                self.progress.next_resume += tc.resume_every;
+                self.save_resume(tc)?;
+            }
+        }
+        pb.finish_and_clear();
+        self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
+        let st = eval::evaluate(&self.policy, &mut eval_env, &eval_cfg(tc.final_eval_episodes))?;
+        self.snapshot_policy("final", tc, Some(st))?.save(&tc.out.join("final"))?;
+        self.save_resume(tc)?;
+        Self::log(&pb, format!(
+            "final: {st} after {} env steps, {} updates, {:.0} s",
+            self.progress.env_steps, self.progress.updates, self.progress.wall_s
+        ));
+        Ok(st)
+    }
+}
