@@ -3,9 +3,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
+use dillo_policy::checkpoint;
 use dillo_policy::eval::{self, EvalConfig};
 use dillo_policy::sac::{SacConfig, SacTrainer, TrainConfig};
-use dillo_policy::{checkpoint, Policy};
 use dillo_sim::Task;
 
 /// Train and evaluate policies with readable latents.
@@ -184,7 +184,10 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         progress: !no_progress,
                         ..TrainConfig::default()
                     };
-                    eprintln!("training SAC on {task}: k={k}, hidden={hidden}, {n} threads -> {}", tc.out.display());
+                    eprintln!(
+                        "training SAC on {task}: k={k}, hidden={hidden}, {n} threads -> {}",
+                        tc.out.display()
+                    );
                     let mut trainer = SacTrainer::new(task, cfg, &dev)?;
                     let st = trainer.train(&tc)?;
                     println!("final {task}: {st}");
@@ -208,7 +211,8 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             if obs_noise < 0.0 || !obs_noise.is_finite() {
                 bail!("--obs-noise must be a finite value >= 0");
             }
-            let policy = checkpoint::load_any(&dir, &dev).with_context(|| format!("loading {}", dir.display()))?;
+            let policy = checkpoint::load_any(&dir, &dev)
+                .with_context(|| format!("loading {}", dir.display()))?;
             let meta = policy.meta();
             let tasks = match task {
                 Some(t) => vec![t],
@@ -221,7 +225,11 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                 meta.k,
                 meta.latent_dim,
                 meta.train_env_steps,
-                if meta.expert_seeding.is_some() { "expert-seeded" } else { "pure RL" },
+                if meta.expert_seeding.is_some() {
+                    "expert-seeded"
+                } else {
+                    "pure RL"
+                },
                 meta.label
             );
             for t in tasks {
@@ -235,7 +243,10 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                 };
                 let st = eval::evaluate_task(policy.as_ref(), t, &cfg)?;
                 if json {
-                    println!("{}", serde_json::json!({"checkpoint": dir, "task": t, "success": st}));
+                    println!(
+                        "{}",
+                        serde_json::json!({"checkpoint": dir, "task": t, "success": st})
+                    );
                 } else {
                     println!("{t}: success {st} (obs noise {obs_noise}, variants MT1 seed {variant_seed})");
                 }

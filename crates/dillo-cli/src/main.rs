@@ -3,6 +3,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod cmd_eval;
+mod cmd_lm;
 mod cmd_policy;
 mod cmd_sim;
 
@@ -22,6 +23,8 @@ enum Command {
     Eval(cmd_eval::EvalArgs),
     /// Policies with readable latents: train chunked SAC / ACT, evaluate checkpoints.
     Policy(cmd_policy::PolicyArgs),
+    /// Language-model backbone: perplexity, generation, speed, OpenAI-compatible server.
+    Lm(cmd_lm::LmArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -41,5 +44,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sim(args) => cmd_sim::run(args),
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
+        Command::Lm(args) => cmd_lm::run(args),
     }
 }

@@ -107,8 +107,12 @@ pub fn write_annotations(path: &Path, rows: &[Annotation]) -> Result<(), DataErr
         Arc::new(StringArray::from_iter_values(rows.iter().map(f)))
     };
     let columns: Vec<ArrayRef> = vec![
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|a| a.episode_id))),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|a| a.decision_index))),
+        Arc::new(UInt64Array::from_iter_values(
+            rows.iter().map(|a| a.episode_id),
+        )),
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().map(|a| a.decision_index),
+        )),
         strings(|a| &a.description),
         strings(|a| a.verdict.as_str()),
         strings(|a| &a.teacher),
@@ -116,7 +120,9 @@ pub fn write_annotations(path: &Path, rows: &[Annotation]) -> Result<(), DataErr
             AnnotationStatus::Ok => "ok",
             AnnotationStatus::Failed => "failed",
         }),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|a| a.attempts))),
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().map(|a| a.attempts),
+        )),
         strings(|a| &a.error),
     ];
     let err = |message: String| DataError::Shard {

@@ -68,7 +68,8 @@ pub struct DatasetInfo {
 impl DatasetInfo {
     fn new(dims: Dims, config: serde_json::Value) -> Self {
         let n = dims.chunk_len + 1;
-        let feature = |dtype: &str, shape: &[usize]| serde_json::json!({"dtype": dtype, "shape": shape});
+        let feature =
+            |dtype: &str, shape: &[usize]| serde_json::json!({"dtype": dtype, "shape": shape});
         let mut features = BTreeMap::new();
         for (name, dtype, shape) in [
             ("episode_id", "uint64", vec![1]),
@@ -157,7 +158,8 @@ impl DatasetWriter {
         config: serde_json::Value,
     ) -> Result<Self, DataError> {
         for sub in ["meta", "data"] {
-            std::fs::create_dir_all(root.join(sub)).map_err(|e| DataError::io(root.join(sub), e))?;
+            std::fs::create_dir_all(root.join(sub))
+                .map_err(|e| DataError::io(root.join(sub), e))?;
         }
         let info_path = root.join("meta/info.json");
         let info = if info_path.exists() {
@@ -203,7 +205,9 @@ impl DatasetWriter {
     /// Validate and write the rows of plan unit `unit` as one shard, then update `meta/info.json`.
     pub fn write_shard(&mut self, unit: usize, rows: &[DecisionStep]) -> Result<(), DataError> {
         if self.info.shards.iter().any(|s| s.unit == unit) {
-            return Err(DataError::Invalid(format!("unit {unit} was already written")));
+            return Err(DataError::Invalid(format!(
+                "unit {unit} was already written"
+            )));
         }
         for r in rows {
             r.validate(&self.info.dims)?;
@@ -292,7 +296,10 @@ impl Dataset {
         for s in &info.shards {
             let p = root.join("data").join(&s.file);
             if !p.is_file() {
-                return Err(meta_err(format!("shard {} is listed but missing", p.display())));
+                return Err(meta_err(format!(
+                    "shard {} is listed but missing",
+                    p.display()
+                )));
             }
         }
         Ok(Self {

@@ -128,7 +128,9 @@ impl DecisionStep {
                 return Err(DataError::Record {
                     episode: e,
                     decision: d,
-                    message: format!("{name} has {got} values, the dataset's dimensions need {want}"),
+                    message: format!(
+                        "{name} has {got} values, the dataset's dimensions need {want}"
+                    ),
                 });
             }
         }

@@ -89,7 +89,7 @@ impl Splits {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
         let fraction = config.test_fraction;
-        
+
         let episodes: BTreeSet<u64> = rows.iter().map(|r| r.episode_id).collect();
         if episodes.len() < 2 {
             return Err(DataError::Invalid(
@@ -97,7 +97,10 @@ impl Splits {
             ));
         }
         let (test_episodes, test_variants) = match config.by {
-            SplitBy::Episode => (pick_fraction(episodes.into_iter().collect(), fraction, &mut rng), BTreeSet::new()),
+            SplitBy::Episode => (
+                pick_fraction(episodes.into_iter().collect(), fraction, &mut rng),
+                BTreeSet::new(),
+            ),
             SplitBy::Variant => {
                 let variants: BTreeSet<(u32, u32)> = rows
                     .iter()
@@ -108,7 +111,8 @@ impl Splits {
                         "a variant split needs at least two task variants".into(),
                     ));
                 }
-                let test_variants = pick_fraction(variants.into_iter().collect(), fraction, &mut rng);
+                let test_variants =
+                    pick_fraction(variants.into_iter().collect(), fraction, &mut rng);
                 let test_episodes = rows
                     .iter()
                     .filter(|r| test_variants.contains(&(r.variant_seed, r.variant_index)))

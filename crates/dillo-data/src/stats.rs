@@ -65,8 +65,12 @@ impl Stats {
     /// Compute over all rows.
     pub fn compute(rows: &[DecisionStep]) -> Self {
         let dim = |f: fn(&DecisionStep) -> usize| rows.first().map_or(0, f);
-        let latent = rows.iter().map(|r| r.latent.iter().map(|&x| x as f64).collect());
-        let chunk = rows.iter().map(|r| r.chunk.iter().map(|&x| x as f64).collect());
+        let latent = rows
+            .iter()
+            .map(|r| r.latent.iter().map(|&x| x as f64).collect());
+        let chunk = rows
+            .iter()
+            .map(|r| r.chunk.iter().map(|&x| x as f64).collect());
         let obs = rows.iter().map(|r| r.obs_t.clone());
         Self {
             tuples: rows.len(),

@@ -30,7 +30,10 @@ pub(crate) fn schema(dims: &Dims) -> SchemaRef {
         f("policy_id", DataType::Utf8),
         f("obs_noise", DataType::Float32),
         f("latent", fsl(DataType::Float32, dims.latent)),
-        f("chunk", fsl(DataType::Float32, dims.chunk_len * dims.action_dim)),
+        f(
+            "chunk",
+            fsl(DataType::Float32, dims.chunk_len * dims.action_dim),
+        ),
         f("obs_t", fsl(DataType::Float64, dims.obs)),
         f("obs_tk", fsl(DataType::Float64, dims.obs)),
         f("goal", fsl(DataType::Float64, 3)),
@@ -79,14 +82,22 @@ pub(crate) fn to_batch(rows: &[DecisionStep], dims: &Dims) -> Result<RecordBatch
         .flat_map(|r| r.states.touching.iter().copied())
         .collect();
     let columns: Vec<ArrayRef> = vec![
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episode_id))),
+        Arc::new(UInt64Array::from_iter_values(
+            rows.iter().map(|r| r.episode_id),
+        )),
         u32s(|r| r.decision_index),
         u32s(|r| r.env_step),
-        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.task.as_str()))),
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().map(|r| r.task.as_str()),
+        )),
         u32s(|r| r.variant_index),
         u32s(|r| r.variant_seed),
-        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.policy_id.as_str()))),
-        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.obs_noise))),
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().map(|r| r.policy_id.as_str()),
+        )),
+        Arc::new(Float32Array::from_iter_values(
+            rows.iter().map(|r| r.obs_noise),
+        )),
         f32_list(rows, dims.latent, |r| &r.latent),
         f32_list(rows, dims.chunk_len * dims.action_dim, |r| &r.chunk),
         f64_list(rows, dims.obs, |r| &r.obs_t),
@@ -100,10 +111,14 @@ pub(crate) fn to_batch(rows: &[DecisionStep], dims: &Dims) -> Result<RecordBatch
         list(Arc::new(BooleanArray::from(touching)), DataType::Boolean, n),
         f64_list(rows, n, |r| &r.states.obj_to_target),
         u32s(|r| r.steps_executed),
-        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.chunk_reward))),
+        Arc::new(Float32Array::from_iter_values(
+            rows.iter().map(|r| r.chunk_reward),
+        )),
         bools(|r| r.chunk_success),
         bools(|r| r.episode_success),
-        Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.episode_success_step))),
+        Arc::new(Int32Array::from_iter_values(
+            rows.iter().map(|r| r.episode_success_step),
+        )),
         u32s(|r| r.episode_length),
     ];
     RecordBatch::try_new(schema(dims), columns).map_err(|e| e.to_string())
@@ -128,16 +143,24 @@ impl<'a> Columns<'a> {
         f(c).ok_or_else(|| format!("column '{name}' has type {}", c.data_type()))
     }
     fn u64(&self, name: &str) -> Result<&'a [u64], String> {
-        self.typed(name, |c| c.as_primitive_opt::<UInt64Type>().map(|a| &a.values()[..]))
+        self.typed(name, |c| {
+            c.as_primitive_opt::<UInt64Type>().map(|a| &a.values()[..])
+        })
     }
     fn u32(&self, name: &str) -> Result<&'a [u32], String> {
-        self.typed(name, |c| c.as_primitive_opt::<UInt32Type>().map(|a| &a.values()[..]))
+        self.typed(name, |c| {
+            c.as_primitive_opt::<UInt32Type>().map(|a| &a.values()[..])
+        })
     }
     fn i32(&self, name: &str) -> Result<&'a [i32], String> {
-        self.typed(name, |c| c.as_primitive_opt::<Int32Type>().map(|a| &a.values()[..]))
+        self.typed(name, |c| {
+            c.as_primitive_opt::<Int32Type>().map(|a| &a.values()[..])
+        })
     }
     fn f32(&self, name: &str) -> Result<&'a [f32], String> {
-        self.typed(name, |c| c.as_primitive_opt::<Float32Type>().map(|a| &a.values()[..]))
+        self.typed(name, |c| {
+            c.as_primitive_opt::<Float32Type>().map(|a| &a.values()[..])
+        })
     }
     fn str(&self, name: &str) -> Result<&'a StringArray, String> {
         self.typed(name, |c| c.as_string_opt::<i32>())
@@ -178,7 +201,9 @@ impl<'a> Columns<'a> {
             .as_boolean_opt()
             .ok_or_else(|| format!("column '{name}' does not hold booleans"))?;
         let start = l.offset() * size;
-        Ok((start..start + l.len() * size).map(|i| b.value(i)).collect())
+        Ok((start..start + l.len() * size)
+            .map(|i| b.value(i))
+            .collect())
     }
 }
 

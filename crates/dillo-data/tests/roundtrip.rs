@@ -26,8 +26,12 @@ fn row(episode: u64, decision: u32, success: bool) -> DecisionStep {
         variant_seed: 42,
         policy_id: "sac-drawer@0.5".into(),
         obs_noise: 0.01,
-        latent: (0..DIMS.latent).map(|i| i as f32 * 0.5 - decision as f32).collect(),
-        chunk: (0..DIMS.chunk_len * DIMS.action_dim).map(|i| (i as f32).sin()).collect(),
+        latent: (0..DIMS.latent)
+            .map(|i| i as f32 * 0.5 - decision as f32)
+            .collect(),
+        chunk: (0..DIMS.chunk_len * DIMS.action_dim)
+            .map(|i| (i as f32).sin())
+            .collect(),
         obs_t: f(39, episode as f64),
         obs_tk: f(39, episode as f64 + 0.5),
         goal: [0.1, 0.54, 0.09],
@@ -90,7 +94,10 @@ fn bad_rows_are_rejected_before_anything_is_written() {
     let mut bad = row(0, 0, true);
     bad.latent.pop();
     let e = w.write_shard(0, &[bad]).unwrap_err().to_string();
-    assert!(e.contains("latent has 7 values") && e.contains("need 8"), "{e}");
+    assert!(
+        e.contains("latent has 7 values") && e.contains("need 8"),
+        "{e}"
+    );
     let mut nan = row(0, 0, true);
     nan.chunk[3] = f32::NAN;
     let e = w.write_shard(0, &[nan]).unwrap_err().to_string();
@@ -128,7 +135,10 @@ fn corrupt_missing_or_foreign_files_give_clear_errors() {
     std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
     let ds = Dataset::open(dir.path()).unwrap();
     let e = ds.read_all().unwrap_err().to_string();
-    assert!(e.contains("shard-00000.parquet") && e.contains("not a readable Parquet"), "{e}");
+    assert!(
+        e.contains("shard-00000.parquet") && e.contains("not a readable Parquet"),
+        "{e}"
+    );
 
     std::fs::remove_file(&shard).unwrap();
     let e = Dataset::open(dir.path()).unwrap_err().to_string();
@@ -136,7 +146,10 @@ fn corrupt_missing_or_foreign_files_give_clear_errors() {
 
     std::fs::write(dir.path().join("meta/info.json"), "{ not json").unwrap();
     let e = Dataset::open(dir.path()).unwrap_err().to_string();
-    assert!(e.contains("info.json") && e.contains("invalid metadata"), "{e}");
+    assert!(
+        e.contains("info.json") && e.contains("invalid metadata"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -144,13 +157,19 @@ fn authors_sampling_keeps_two_chunks_past_success_and_windows_failures() {
     let mode = SamplingMode::default();
     let kept = mode.select(episode(0, 20, true), 1);
     // first chunk_success at decision 3 -> keep 0..=5
-    assert_eq!(kept.iter().map(|r| r.decision_index).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5]);
+    assert_eq!(
+        kept.iter().map(|r| r.decision_index).collect::<Vec<_>>(),
+        vec![0, 1, 2, 3, 4, 5]
+    );
     let kept = mode.select(episode(1, 40, false), 7);
     assert_eq!(kept.len(), 10);
     let idx: Vec<u32> = kept.iter().map(|r| r.decision_index).collect();
     assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "{idx:?}");
     assert_eq!(mode.select(episode(1, 40, false), 7), kept, "seeded");
-    assert_eq!(SamplingMode::KeepAll.select(episode(2, 40, false), 7).len(), 40);
+    assert_eq!(
+        SamplingMode::KeepAll.select(episode(2, 40, false), 7).len(),
+        40
+    );
 }
 
 #[test]
@@ -168,9 +187,23 @@ fn variant_splits_hold_out_whole_variants() {
         assert_eq!(s.test_episodes.contains(&r.episode_id), held);
     }
     assert_eq!(Splits::make(&rows, cfg).unwrap(), s, "seeded");
-    let by_episode = Splits::make(&rows, SplitConfig { by: SplitBy::Episode, ..cfg }).unwrap();
+    let by_episode = Splits::make(
+        &rows,
+        SplitConfig {
+            by: SplitBy::Episode,
+            ..cfg
+        },
+    )
+    .unwrap();
     assert_eq!(by_episode.test_episodes.len(), 9);
-    assert!(Splits::make(&rows, SplitConfig { test_fraction: 1.0, ..cfg }).is_err());
+    assert!(Splits::make(
+        &rows,
+        SplitConfig {
+            test_fraction: 1.0,
+            ..cfg
+        }
+    )
+    .is_err());
 }
 
 #[test]
@@ -193,7 +226,10 @@ fn annotations_round_trip_and_incomplete_sets_are_reported() {
         error: String::new(),
     };
     for (i, shard) in ds.info().shards.iter().enumerate() {
-        let rows = vec![ann(i as u64, 0, Verdict::Positive), ann(i as u64, 1, Verdict::Negative)];
+        let rows = vec![
+            ann(i as u64, 0, Verdict::Positive),
+            ann(i as u64, 1, Verdict::Negative),
+        ];
         let p = annotation_shard_path(&ds, "geometric", shard);
         write_annotations(&p, &rows).unwrap();
         assert_eq!(read_annotations(&p).unwrap(), rows);

@@ -123,10 +123,7 @@ impl PromptCache {
             .layers
             .iter()
             .map(|l| match l {
-                Some((k, v)) => Ok(Some((
-                    k.repeat((n, 1, 1, 1))?,
-                    v.repeat((n, 1, 1, 1))?,
-                ))),
+                Some((k, v)) => Ok(Some((k.repeat((n, 1, 1, 1))?, v.repeat((n, 1, 1, 1))?))),
                 None => Ok(None),
             })
             .collect::<Result<Vec<_>>>()?;

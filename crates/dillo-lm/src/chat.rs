@@ -35,7 +35,10 @@ impl ChatMessage {
 
 /// Renders messages with the Gemma template (BOS included as the text `<bos>`, which the tokenizer maps to
 /// its control token). With `add_generation_prompt`, ends with `<start_of_turn>model\n`.
-pub fn apply_chat_template(messages: &[ChatMessage], add_generation_prompt: bool) -> Result<String> {
+pub fn apply_chat_template(
+    messages: &[ChatMessage],
+    add_generation_prompt: bool,
+) -> Result<String> {
     let mut out = String::from("<bos>");
     let mut system: Option<String> = None;
     let mut first_user = true;

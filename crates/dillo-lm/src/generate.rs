@@ -70,7 +70,9 @@ pub fn generate(
 ) -> Result<GenerationOutput> {
     let (n, t, _) = start.dims3()?;
     if t == 0 {
-        return Err(LmError::Invalid("generation needs at least one start position".into()));
+        return Err(LmError::Invalid(
+            "generation needs at least one start position".into(),
+        ));
     }
     let mut stops: HashSet<u32> = cfg.stop_tokens.iter().copied().collect();
     stops.insert(bb.tokenizer().eos_id());
@@ -85,14 +87,20 @@ pub fn generate(
     let mut stopped = vec![false; n];
     let mut active: Vec<usize> = (0..n).collect();
     if cfg.max_new_tokens == 0 {
-        return Ok(GenerationOutput { tokens: out, stopped });
+        return Ok(GenerationOutput {
+            tokens: out,
+            stopped,
+        });
     }
     let pos_of: Option<HashMap<u32, usize>> =
         subset.map(|s| s.ids.iter().enumerate().map(|(p, &id)| (id, p)).collect());
     let (h, mut cache) = bb.forward_after_prompt(prompt, start)?;
     let mut last = h.narrow(1, t - 1, 1)?.squeeze(1)?;
     for _step in 0..cfg.max_new_tokens {
-        let logits = bb.logits(&last, subset)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let logits = bb
+            .logits(&last, subset)?
+            .to_dtype(DType::F32)?
+            .to_vec2::<f32>()?;
         let mut next = Vec::with_capacity(active.len());
         let mut keep = Vec::new();
         for (row, &i) in active.iter().enumerate() {
@@ -238,9 +246,7 @@ pub fn generate_from_ids(
     } else {
         bb.prompt_cache(&bb.embed_ids(head)?)?.0
     };
-    let start = bb
-        .embed_ids(last)?
-        .repeat((n, 1, 1))?;
+    let start = bb.embed_ids(last)?.repeat((n, 1, 1))?;
     let hist = vec![prompt_ids.to_vec(); n];
     generate(bb, &prompt, &start, &hist, subset, cfg)
 }

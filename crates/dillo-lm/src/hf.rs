@@ -46,7 +46,8 @@ pub fn read_hf_dir(
     let index = dir.join("model.safetensors.index.json");
     if index.exists() {
         let s = std::fs::read_to_string(&index).map_err(|e| LmError::io(&index, e))?;
-        let v: serde_json::Value = serde_json::from_str(&s).map_err(|e| LmError::json(&index, e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&s).map_err(|e| LmError::json(&index, e))?;
         let map = v
             .get("weight_map")
             .and_then(|m| m.as_object())
@@ -85,7 +86,11 @@ pub fn random_weights(
 ) -> Result<HashMap<String, Tensor>> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut out = HashMap::new();
-    let mut mat = |name: String, shape: (usize, usize), std: f64, rng: &mut rand::rngs::StdRng| -> Result<()> {
+    let mut mat = |name: String,
+                   shape: (usize, usize),
+                   std: f64,
+                   rng: &mut rand::rngs::StdRng|
+     -> Result<()> {
         let v: Vec<f64> = (0..shape.0 * shape.1)
             .map(|_| rng.gen_range(-1.0..1.0) * std * 1.732)
             .collect();
@@ -100,18 +105,48 @@ pub fn random_weights(
         cfg.intermediate_size,
     );
     let mut norms = Vec::new();
-    mat("model.embed_tokens.weight".into(), (cfg.vocab_size, h), 0.5, &mut rng)?;
+    mat(
+        "model.embed_tokens.weight".into(),
+        (cfg.vocab_size, h),
+        0.5,
+        &mut rng,
+    )?;
     norms.push(("model.norm.weight".to_string(), h));
     for i in 0..cfg.num_hidden_layers {
         let p = format!("model.layers.{i}.");
         let s = 1.0 / (h as f64).sqrt();
-        mat(format!("{p}self_attn.q_proj.weight"), (nh * hd, h), s, &mut rng)?;
-        mat(format!("{p}self_attn.k_proj.weight"), (nkv * hd, h), s, &mut rng)?;
-        mat(format!("{p}self_attn.v_proj.weight"), (nkv * hd, h), s, &mut rng)?;
-        mat(format!("{p}self_attn.o_proj.weight"), (h, nh * hd), 1.0 / ((nh * hd) as f64).sqrt(), &mut rng)?;
+        mat(
+            format!("{p}self_attn.q_proj.weight"),
+            (nh * hd, h),
+            s,
+            &mut rng,
+        )?;
+        mat(
+            format!("{p}self_attn.k_proj.weight"),
+            (nkv * hd, h),
+            s,
+            &mut rng,
+        )?;
+        mat(
+            format!("{p}self_attn.v_proj.weight"),
+            (nkv * hd, h),
+            s,
+            &mut rng,
+        )?;
+        mat(
+            format!("{p}self_attn.o_proj.weight"),
+            (h, nh * hd),
+            1.0 / ((nh * hd) as f64).sqrt(),
+            &mut rng,
+        )?;
         mat(format!("{p}mlp.gate_proj.weight"), (f, h), s, &mut rng)?;
         mat(format!("{p}mlp.up_proj.weight"), (f, h), s, &mut rng)?;
-        mat(format!("{p}mlp.down_proj.weight"), (h, f), 1.0 / (f as f64).sqrt(), &mut rng)?;
+        mat(
+            format!("{p}mlp.down_proj.weight"),
+            (h, f),
+            1.0 / (f as f64).sqrt(),
+            &mut rng,
+        )?;
         for n in [
             "input_layernorm",
             "post_attention_layernorm",
@@ -211,9 +246,11 @@ pub fn write_hf_dir(
     c["architectures"] = serde_json::json!(["Gemma3ForCausalLM"]);
     c["model_type"] = serde_json::json!("gemma3_text");
     let p = dir.join("config.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&c).unwrap()).map_err(|e| LmError::io(&p, e))?;
+    std::fs::write(&p, serde_json::to_string_pretty(&c).unwrap())
+        .map_err(|e| LmError::io(&p, e))?;
     let p = dir.join("tokenizer.json");
-    std::fs::write(&p, tokenizer.to_tokenizer_json().to_string()).map_err(|e| LmError::io(&p, e))?;
+    std::fs::write(&p, tokenizer.to_tokenizer_json().to_string())
+        .map_err(|e| LmError::io(&p, e))?;
     candle_core::safetensors::save(tensors, dir.join("model.safetensors"))?;
     Ok(())
 }
@@ -256,23 +293,45 @@ pub fn write_gguf(
             TokenKind::Unused => 5,
             TokenKind::Byte => 6,
         }));
-        scores.push(V::F32(
-            score_of.get(&i).copied().unwrap_or(if k == TokenKind::Normal { -1e6 } else { -1000.0 }),
-        ));
+        scores.push(V::F32(score_of.get(&i).copied().unwrap_or(
+            if k == TokenKind::Normal {
+                -1e6
+            } else {
+                -1000.0
+            },
+        )));
     }
     let md: Vec<(&str, V)> = vec![
         ("general.architecture", V::String("gemma3".into())),
-        ("gemma3.context_length", V::U32(cfg.max_position_embeddings as u32)),
+        (
+            "gemma3.context_length",
+            V::U32(cfg.max_position_embeddings as u32),
+        ),
         ("gemma3.embedding_length", V::U32(cfg.hidden_size as u32)),
         ("gemma3.block_count", V::U32(cfg.num_hidden_layers as u32)),
-        ("gemma3.feed_forward_length", V::U32(cfg.intermediate_size as u32)),
-        ("gemma3.attention.head_count", V::U32(cfg.num_attention_heads as u32)),
-        ("gemma3.attention.head_count_kv", V::U32(cfg.num_key_value_heads as u32)),
+        (
+            "gemma3.feed_forward_length",
+            V::U32(cfg.intermediate_size as u32),
+        ),
+        (
+            "gemma3.attention.head_count",
+            V::U32(cfg.num_attention_heads as u32),
+        ),
+        (
+            "gemma3.attention.head_count_kv",
+            V::U32(cfg.num_key_value_heads as u32),
+        ),
         ("gemma3.attention.key_length", V::U32(cfg.head_dim as u32)),
         ("gemma3.attention.value_length", V::U32(cfg.head_dim as u32)),
-        ("gemma3.attention.layer_norm_rms_epsilon", V::F32(cfg.rms_norm_eps as f32)),
+        (
+            "gemma3.attention.layer_norm_rms_epsilon",
+            V::F32(cfg.rms_norm_eps as f32),
+        ),
         ("gemma3.rope.freq_base", V::F32(cfg.rope_theta as f32)),
-        ("gemma3.attention.sliding_window", V::U32(cfg.sliding_window as u32)),
+        (
+            "gemma3.attention.sliding_window",
+            V::U32(cfg.sliding_window as u32),
+        ),
         (
             "gemma3.attention.sliding_window_pattern",
             V::U32(cfg.sliding_window_pattern as u32),
@@ -283,9 +342,18 @@ pub fn write_gguf(
         ("tokenizer.ggml.token_type", V::Array(types)),
         ("tokenizer.ggml.bos_token_id", V::U32(tokenizer.bos_id())),
         ("tokenizer.ggml.eos_token_id", V::U32(tokenizer.eos_id())),
-        ("tokenizer.ggml.unknown_token_id", V::U32(tokenizer.unk_id())),
-        ("tokenizer.ggml.padding_token_id", V::U32(tokenizer.pad_id())),
-        ("tokenizer.ggml.add_bos_token", V::Bool(tokenizer.adds_bos())),
+        (
+            "tokenizer.ggml.unknown_token_id",
+            V::U32(tokenizer.unk_id()),
+        ),
+        (
+            "tokenizer.ggml.padding_token_id",
+            V::U32(tokenizer.pad_id()),
+        ),
+        (
+            "tokenizer.ggml.add_bos_token",
+            V::Bool(tokenizer.adds_bos()),
+        ),
         ("tokenizer.ggml.add_space_prefix", V::Bool(false)),
     ];
     let mut qs: Vec<(String, QTensor)> = Vec::new();

@@ -11,6 +11,7 @@
 //! - LoRA: [`Backbone::attach_lora`], [`Backbone::lora_vars`], [`Backbone::save_lora`] (PEFT layout),
 //!   [`Backbone::load_lora`], [`Backbone::merge_lora`].
 //! - [`serve`]: an OpenAI-compatible chat-completions server.
+pub mod bench;
 pub mod cache;
 pub mod chat;
 pub mod config;

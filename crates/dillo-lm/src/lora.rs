@@ -12,7 +12,13 @@ use crate::ops::frozen_linear;
 
 /// Names of the projections LoRA can target (PEFT `target_modules`).
 pub const ALL_TARGETS: [&str; 7] = [
-    "q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj",
+    "q_proj",
+    "k_proj",
+    "v_proj",
+    "o_proj",
+    "gate_proj",
+    "up_proj",
+    "down_proj",
 ];
 
 /// LoRA hyper-parameters (defaults: the DILLO code's r = 16, alpha = 32, dropout 0.05, all seven
@@ -164,13 +170,20 @@ pub fn peft_adapter_config(cfg: &LoraConfig, base_model: &str) -> serde_json::Va
 
 /// Parses a PEFT `adapter_config.json`.
 pub fn parse_peft_adapter_config(s: &str) -> Result<LoraConfig> {
-    let v: serde_json::Value =
-        serde_json::from_str(s).map_err(|e| LmError::Format(format!("adapter_config.json: {e}")))?;
+    let v: serde_json::Value = serde_json::from_str(s)
+        .map_err(|e| LmError::Format(format!("adapter_config.json: {e}")))?;
     let bad = |m: &str| LmError::Format(format!("adapter_config.json: {m}"));
-    if v.get("peft_type").and_then(|x| x.as_str()).unwrap_or("LORA") != "LORA" {
+    if v.get("peft_type")
+        .and_then(|x| x.as_str())
+        .unwrap_or("LORA")
+        != "LORA"
+    {
         return Err(bad("peft_type is not LORA"));
     }
-    let r = v.get("r").and_then(|x| x.as_u64()).ok_or_else(|| bad("r"))? as usize;
+    let r = v
+        .get("r")
+        .and_then(|x| x.as_u64())
+        .ok_or_else(|| bad("r"))? as usize;
     let alpha = v
         .get("lora_alpha")
         .and_then(|x| x.as_f64())
@@ -199,7 +212,6 @@ pub fn parse_peft_adapter_config(s: &str) -> Result<LoraConfig> {
     cfg.validate()?;
     Ok(cfg)
 }
-
 
 #[cfg(test)]
 mod tests {

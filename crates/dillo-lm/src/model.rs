@@ -13,7 +13,9 @@ use crate::cache::{KvCache, PromptCache};
 use crate::config::GemmaConfig;
 use crate::error::{LmError, Result};
 use crate::lora::{Linear, LoraConfig};
-use crate::ops::{frozen_linear, gelu_tanh, masked_cross_entropy, rms_norm, rope, rope_tables, softcap, softmax};
+use crate::ops::{
+    frozen_linear, gelu_tanh, masked_cross_entropy, rms_norm, rope, rope_tables, softcap, softmax,
+};
 use crate::tokenizer::Tokenizer;
 
 /// Additive mask value for disallowed attention positions.
@@ -166,7 +168,9 @@ impl Backbone {
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
         for i in 0..cfg.num_hidden_layers {
             let p = format!("model.layers.{i}.");
-            let lin = |n: &str, s: &[usize]| -> Result<Linear> { Ok(Linear::new(get(&format!("{p}{n}.weight"), s)?)) };
+            let lin = |n: &str, s: &[usize]| -> Result<Linear> {
+                Ok(Linear::new(get(&format!("{p}{n}.weight"), s)?))
+            };
             layers.push(Layer {
                 input_norm: norm(&format!("{p}input_layernorm.weight"), h)?,
                 post_attn_norm: norm(&format!("{p}post_attention_layernorm.weight"), h)?,
@@ -231,7 +235,12 @@ impl Backbone {
     }
     /// Total number of output rows (base vocabulary + added tokens).
     pub fn vocab_size(&self) -> usize {
-        self.cfg.vocab_size + self.extra.as_ref().map(|e| e.dim(0).unwrap_or(0)).unwrap_or(0)
+        self.cfg.vocab_size
+            + self
+                .extra
+                .as_ref()
+                .map(|e| e.dim(0).unwrap_or(0))
+                .unwrap_or(0)
     }
     /// Name and source of the weights.
     pub fn info(&self) -> &ModelInfo {
@@ -315,8 +324,12 @@ impl Backbone {
                 let ex_ids: Vec<u32> = ids.iter().map(|&i| i.saturating_sub(v)).collect();
                 let is_ex: Vec<u8> = ids.iter().map(|&i| (i >= v) as u8).collect();
                 let n = ids.len();
-                let base = self.embed.index_select(&Tensor::new(base_ids, &self.device)?, 0)?;
-                let ex = extra.as_tensor().index_select(&Tensor::new(ex_ids, &self.device)?, 0)?;
+                let base = self
+                    .embed
+                    .index_select(&Tensor::new(base_ids, &self.device)?, 0)?;
+                let ex = extra
+                    .as_tensor()
+                    .index_select(&Tensor::new(ex_ids, &self.device)?, 0)?;
                 let m = Tensor::from_vec(is_ex, (n, 1), &self.device)?
                     .broadcast_as((n, self.cfg.hidden_size))?;
                 Ok(m.where_cond(&ex, &base)?)
@@ -359,8 +372,24 @@ impl Backbone {
             Some(r) if r.rope_type == "linear" => r.factor,
             _ => 1.0,
         };
-        let (cos_g, sin_g) = rope_tables(hd, self.cfg.rope_theta, global_scale, offset, t, dt, &self.device)?;
-        let (cos_l, sin_l) = rope_tables(hd, self.cfg.rope_local_base_freq, 1.0, offset, t, dt, &self.device)?;
+        let (cos_g, sin_g) = rope_tables(
+            hd,
+            self.cfg.rope_theta,
+            global_scale,
+            offset,
+            t,
+            dt,
+            &self.device,
+        )?;
+        let (cos_l, sin_l) = rope_tables(
+            hd,
+            self.cfg.rope_local_base_freq,
+            1.0,
+            offset,
+            t,
+            dt,
+            &self.device,
+        )?;
         let mask_g = self.mask(t, offset, None, dt)?;
         let mask_l = self.mask(t, offset, Some(self.cfg.sliding_window), dt)?;
         let mut x = embeds.clone();
@@ -380,7 +409,13 @@ impl Backbone {
     }
 
     /// Additive mask (t, offset + t) or None when nothing is masked.
-    fn mask(&self, t: usize, offset: usize, window: Option<usize>, dt: DType) -> Result<Option<Tensor>> {
+    fn mask(
+        &self,
+        t: usize,
+        offset: usize,
+        window: Option<usize>,
+        dt: DType,
+    ) -> Result<Option<Tensor>> {
         let s = offset + t;
         let mut any = false;
         let mut m = vec![0f64; t * s];
@@ -397,7 +432,9 @@ impl Backbone {
         if !any {
             return Ok(None);
         }
-        Ok(Some(Tensor::from_vec(m, (t, s), &self.device)?.to_dtype(dt)?))
+        Ok(Some(
+            Tensor::from_vec(m, (t, s), &self.device)?.to_dtype(dt)?,
+        ))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -423,9 +460,18 @@ impl Backbone {
         // attention
         let hn = rms_norm(x, &layer.input_norm, eps)?;
         let a = &layer.attn;
-        let q = a.q.forward(&hn, train)?.reshape((b, t, nh, hd))?.transpose(1, 2)?;
-        let k = a.k.forward(&hn, train)?.reshape((b, t, nkv, hd))?.transpose(1, 2)?;
-        let v = a.v.forward(&hn, train)?.reshape((b, t, nkv, hd))?.transpose(1, 2)?;
+        let q =
+            a.q.forward(&hn, train)?
+                .reshape((b, t, nh, hd))?
+                .transpose(1, 2)?;
+        let k =
+            a.k.forward(&hn, train)?
+                .reshape((b, t, nkv, hd))?
+                .transpose(1, 2)?;
+        let v =
+            a.v.forward(&hn, train)?
+                .reshape((b, t, nkv, hd))?
+                .transpose(1, 2)?;
         let q = rope(&rms_norm(&q, &a.q_norm, eps)?, cos, sin)?;
         let k = rope(&rms_norm(&k, &a.k_norm, eps)?, cos, sin)?;
         let v = v.contiguous()?;
@@ -454,7 +500,11 @@ impl Backbone {
                 .reshape((b, nkv, n_rep * t, s))?;
         }
         let p = softmax(&scores)?;
-        let o = p.matmul(&v)?.reshape((b, nh, t, hd))?.transpose(1, 2)?.reshape((b, t, nh * hd))?;
+        let o = p
+            .matmul(&v)?
+            .reshape((b, nh, t, hd))?
+            .transpose(1, 2)?
+            .reshape((b, t, nh * hd))?;
         let o = a.o.forward(&o, train)?;
         let x = (x + rms_norm(&o, &layer.post_attn_norm, eps)?)?;
         // mlp
@@ -470,7 +520,9 @@ impl Backbone {
     pub fn vocab_subset(&self, ids: &[u32]) -> Result<VocabSubset> {
         let n = self.vocab_size() as u32;
         if let Some(bad) = ids.iter().find(|&&i| i >= n) {
-            return Err(LmError::Invalid(format!("token id {bad} outside the vocabulary ({n})")));
+            return Err(LmError::Invalid(format!(
+                "token id {bad} outside the vocabulary ({n})"
+            )));
         }
         let ids_t = Tensor::new(ids, &self.device)?;
         let base = self.cfg.vocab_size as u32;
@@ -528,7 +580,11 @@ impl Backbone {
 
     /// Runs `embeds` (n, t, H) for n sequences after a shared prompt. Returns the hidden states (n, t, H) and
     /// the per-batch cache (prompt + these t positions) for further decoding.
-    pub fn forward_after_prompt(&self, prompt: &PromptCache, embeds: &Tensor) -> Result<(Tensor, KvCache)> {
+    pub fn forward_after_prompt(
+        &self,
+        prompt: &PromptCache,
+        embeds: &Tensor,
+    ) -> Result<(Tensor, KvCache)> {
         let n = embeds.dim(0)?;
         let mut c = prompt.expand(n)?;
         let h = self.forward_embeds(embeds, Some(&mut c))?;
@@ -556,7 +612,9 @@ impl Backbone {
     /// prefix), computed in chunks of `chunk` positions with the KV cache. Returns (predicted tokens, ppl).
     pub fn perplexity(&self, ids: &[u32], chunk: usize) -> Result<(usize, f64)> {
         if ids.len() < 2 {
-            return Err(LmError::Invalid("perplexity needs at least two tokens".into()));
+            return Err(LmError::Invalid(
+                "perplexity needs at least two tokens".into(),
+            ));
         }
         let mut cache = KvCache::new();
         let mut nll = 0f64;
@@ -569,7 +627,10 @@ impl Backbone {
             let logits = self.logits(&h, None)?.squeeze(0)?.to_dtype(DType::F32)?;
             let lsm = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
             let tg = Tensor::new(&ids[pos + 1..pos + len + 1], &self.device)?;
-            let picked = lsm.gather(&tg.unsqueeze(1)?, 1)?.sum_all()?.to_scalar::<f32>()?;
+            let picked = lsm
+                .gather(&tg.unsqueeze(1)?, 1)?
+                .sum_all()?
+                .to_scalar::<f32>()?;
             nll -= picked as f64;
             pos += len;
         }

@@ -121,7 +121,12 @@ impl CustomOp1 for FrozenLinear {
         }
     }
 
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
         Ok(Some(grad.matmul(&self.w)?))
     }
 }
@@ -136,7 +141,11 @@ pub fn softcap(x: &Tensor, cap: f64) -> Result<Tensor> {
 pub fn masked_cross_entropy(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let lsm = candle_nn::ops::log_softmax(logits, D::Minus1)?;
     let picked = lsm.gather(&targets.unsqueeze(1)?, 1)?.squeeze(1)?;
-    let denom = mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?.max(1.0);
+    let denom = mask
+        .sum_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?
+        .max(1.0);
     Ok(((picked * mask)?.sum_all()?.neg()? / denom)?)
 }
 

@@ -106,7 +106,10 @@ impl Backbone {
         let j = peft_adapter_config(cfg, &self.info.name);
         std::fs::write(&p, serde_json::to_string_pretty(&j).unwrap())
             .map_err(|e| LmError::io(&p, e))?;
-        candle_core::safetensors::save(&self.lora_tensors(), dir.join("adapter_model.safetensors"))?;
+        candle_core::safetensors::save(
+            &self.lora_tensors(),
+            dir.join("adapter_model.safetensors"),
+        )?;
         Ok(())
     }
 
@@ -115,7 +118,8 @@ impl Backbone {
         let p = dir.join("adapter_config.json");
         let s = std::fs::read_to_string(&p).map_err(|e| LmError::io(&p, e))?;
         let cfg = parse_peft_adapter_config(&s)?;
-        let tensors = candle_core::safetensors::load(dir.join("adapter_model.safetensors"), &self.device)?;
+        let tensors =
+            candle_core::safetensors::load(dir.join("adapter_model.safetensors"), &self.device)?;
         let mut found: HashMap<(usize, String), (Option<Tensor>, Option<Tensor>)> = HashMap::new();
         for (name, t) in tensors {
             let Some(pos) = name.find("layers.") else {
@@ -137,17 +141,20 @@ impl Backbone {
             }
         }
         if found.is_empty() {
-            return Err(LmError::Format("adapter_model.safetensors has no LoRA tensors".into()));
+            return Err(LmError::Format(
+                "adapter_model.safetensors has no LoRA tensors".into(),
+            ));
         }
         let dtype = self.dtype;
         for ((i, proj), (a, b)) in found {
             let (Some(a), Some(b)) = (a, b) else {
-                return Err(LmError::Format(format!("layer {i} {proj}: lora_A or lora_B missing")));
+                return Err(LmError::Format(format!(
+                    "layer {i} {proj}: lora_A or lora_B missing"
+                )));
             };
-            let layer = self
-                .layers
-                .get_mut(i)
-                .ok_or_else(|| LmError::Format(format!("adapter for layer {i}, model has fewer")))?;
+            let layer = self.layers.get_mut(i).ok_or_else(|| {
+                LmError::Format(format!("adapter for layer {i}, model has fewer"))
+            })?;
             let lin = layer
                 .linear_mut(&proj)
                 .ok_or_else(|| LmError::Format(format!("unknown module {proj}")))?;

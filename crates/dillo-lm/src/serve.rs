@@ -63,14 +63,24 @@ struct AppState {
 }
 
 /// An OpenAI-style error response.
-fn error(status: StatusCode, kind: &str, message: impl Into<String>, param: Option<&str>) -> Response {
+fn error(
+    status: StatusCode,
+    kind: &str,
+    message: impl Into<String>,
+    param: Option<&str>,
+) -> Response {
     let body = json!({"error": {"message": message.into(), "type": kind, "param": param,
         "code": status.canonical_reason().map(|s| s.to_lowercase().replace(' ', "_"))}});
     (status, Json(body)).into_response()
 }
 
 fn bad(message: impl Into<String>, param: Option<&str>) -> Response {
-    error(StatusCode::BAD_REQUEST, "invalid_request_error", message, param)
+    error(
+        StatusCode::BAD_REQUEST,
+        "invalid_request_error",
+        message,
+        param,
+    )
 }
 
 /// The router (exposed for embedding into other servers).
@@ -135,7 +145,10 @@ fn parse_request(st: &AppState, body: &[u8]) -> std::result::Result<ChatRequest,
             return Err(error(
                 StatusCode::NOT_FOUND,
                 "invalid_request_error",
-                format!("the model `{m}` does not exist (this server has `{}`)", st.cfg.model_id),
+                format!(
+                    "the model `{m}` does not exist (this server has `{}`)",
+                    st.cfg.model_id
+                ),
                 Some("model"),
             ))
         }
@@ -143,7 +156,10 @@ fn parse_request(st: &AppState, body: &[u8]) -> std::result::Result<ChatRequest,
         None => return Err(bad("you must provide a model parameter", Some("model"))),
     }
     if obj.get("stream").and_then(|s| s.as_bool()).unwrap_or(false) {
-        return Err(bad("streaming is not supported by this server", Some("stream")));
+        return Err(bad(
+            "streaming is not supported by this server",
+            Some("stream"),
+        ));
     }
     let msgs = obj
         .get("messages")
@@ -166,14 +182,27 @@ fn parse_request(st: &AppState, body: &[u8]) -> std::result::Result<ChatRequest,
             Some(Value::Array(parts)) => {
                 let mut s = String::new();
                 for p in parts {
-                    match (p.get("type").and_then(|t| t.as_str()), p.get("text").and_then(|t| t.as_str())) {
+                    match (
+                        p.get("type").and_then(|t| t.as_str()),
+                        p.get("text").and_then(|t| t.as_str()),
+                    ) {
                         (Some("text"), Some(t)) => s.push_str(t),
-                        _ => return Err(bad("only text content parts are supported", Some("messages"))),
+                        _ => {
+                            return Err(bad(
+                                "only text content parts are supported",
+                                Some("messages"),
+                            ))
+                        }
                     }
                 }
                 s
             }
-            _ => return Err(bad("each message needs a string `content`", Some("messages"))),
+            _ => {
+                return Err(bad(
+                    "each message needs a string `content`",
+                    Some("messages"),
+                ))
+            }
         };
         let role = if role == "developer" { "system" } else { role };
         messages.push(ChatMessage::new(role, &content));
@@ -202,7 +231,12 @@ fn parse_request(st: &AppState, body: &[u8]) -> std::result::Result<ChatRequest,
         let t = x
             .as_f64()
             .filter(|t| (0.0..=2.0).contains(t))
-            .ok_or_else(|| bad("`temperature` must be a number in [0, 2]", Some("temperature")))?;
+            .ok_or_else(|| {
+                bad(
+                    "`temperature` must be a number in [0, 2]",
+                    Some("temperature"),
+                )
+            })?;
         gen.temperature = t;
     }
     if let Some(x) = num("top_p") {
@@ -212,38 +246,50 @@ fn parse_request(st: &AppState, body: &[u8]) -> std::result::Result<ChatRequest,
             .ok_or_else(|| bad("`top_p` must be a number in (0, 1]", Some("top_p")))?;
     }
     if let Some(x) = num("seed") {
-        gen.seed = x
-            .as_i64()
-            .ok_or_else(|| bad("`seed` must be an integer", Some("seed")))? as u64;
+        gen.seed =
+            x.as_i64()
+                .ok_or_else(|| bad("`seed` must be an integer", Some("seed")))? as u64;
     }
     if let Some(x) = num("repetition_penalty") {
-        gen.repetition_penalty = x
-            .as_f64()
-            .filter(|t| *t > 0.0)
-            .ok_or_else(|| bad("`repetition_penalty` must be positive", Some("repetition_penalty")))?;
+        gen.repetition_penalty = x.as_f64().filter(|t| *t > 0.0).ok_or_else(|| {
+            bad(
+                "`repetition_penalty` must be positive",
+                Some("repetition_penalty"),
+            )
+        })?;
     }
     if let Some(x) = num("no_repeat_ngram_size") {
-        gen.no_repeat_ngram_size = x
-            .as_u64()
-            .ok_or_else(|| bad("`no_repeat_ngram_size` must be an integer", Some("no_repeat_ngram_size")))?
-            as usize;
+        gen.no_repeat_ngram_size = x.as_u64().ok_or_else(|| {
+            bad(
+                "`no_repeat_ngram_size` must be an integer",
+                Some("no_repeat_ngram_size"),
+            )
+        })? as usize;
     }
     let n = match num("n") {
         Some(x) => x
             .as_u64()
             .filter(|&n| n >= 1 && n as usize <= st.cfg.max_n)
-            .ok_or_else(|| bad(format!("`n` must be an integer in [1, {}]", st.cfg.max_n), Some("n")))?
-            as usize,
+            .ok_or_else(|| {
+                bad(
+                    format!("`n` must be an integer in [1, {}]", st.cfg.max_n),
+                    Some("n"),
+                )
+            })? as usize,
         None => 1,
     };
     let stop = match num("stop") {
         None => Vec::new(),
         Some(Value::String(s)) => vec![s.clone()],
-        Some(Value::Array(a)) if a.len() <= 4 && a.iter().all(|x| x.is_string()) => a
-            .iter()
-            .map(|x| x.as_str().unwrap().to_string())
-            .collect(),
-        Some(_) => return Err(bad("`stop` must be a string or up to 4 strings", Some("stop"))),
+        Some(Value::Array(a)) if a.len() <= 4 && a.iter().all(|x| x.is_string()) => {
+            a.iter().map(|x| x.as_str().unwrap().to_string()).collect()
+        }
+        Some(_) => {
+            return Err(bad(
+                "`stop` must be a string or up to 4 strings",
+                Some("stop"),
+            ))
+        }
     };
     Ok(ChatRequest {
         messages,
@@ -267,7 +313,12 @@ async fn chat_completions(State(st): State<Arc<AppState>>, body: Bytes) -> Respo
         );
     };
     let Ok(_slot) = st.workers.acquire().await else {
-        return error(StatusCode::SERVICE_UNAVAILABLE, "server_error", "shutting down", None);
+        return error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "server_error",
+            "shutting down",
+            None,
+        );
     };
     let bb = st.bb.clone();
     let model = st.cfg.model_id.clone();
@@ -297,8 +348,18 @@ async fn chat_completions(State(st): State<Arc<AppState>>, body: Bytes) -> Respo
             }))
             .into_response()
         }
-        Ok(Err(e)) => error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", e.to_string(), None),
-        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", e.to_string(), None),
+        Ok(Err(e)) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "server_error",
+            e.to_string(),
+            None,
+        ),
+        Err(e) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "server_error",
+            e.to_string(),
+            None,
+        ),
     }
 }
 
@@ -391,7 +452,11 @@ impl RunningServer {
         let addr = match addr_rx.recv() {
             Ok(Ok(a)) => a,
             Ok(Err(e)) => return Err(LmError::Invalid(format!("server failed to start: {e}"))),
-            Err(_) => return Err(LmError::Invalid("server thread ended before binding".into())),
+            Err(_) => {
+                return Err(LmError::Invalid(
+                    "server thread ended before binding".into(),
+                ))
+            }
         };
         Ok(RunningServer {
             addr,
@@ -410,5 +475,41 @@ impl RunningServer {
             Some(Err(_)) => Err(LmError::Invalid("server thread panicked".into())),
             None => Ok(()),
         }
+    }
+}
+
+/// Serves on a fresh tokio runtime until Ctrl-C (SIGINT) or SIGTERM, then shuts down gracefully.
+pub fn serve_blocking(
+    bb: Arc<Backbone>,
+    cfg: ServeConfig,
+    on_bound: impl FnOnce(SocketAddr),
+) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| LmError::io("tokio runtime", e))?;
+    rt.block_on(serve(bb, cfg, shutdown_signal(), on_bound))
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
     }
 }

@@ -249,7 +249,10 @@ impl Tokenizer {
             };
         }
         for a in &added {
-            let id = a.get("id").and_then(|x| x.as_u64()).ok_or_else(|| bad("added id"))? as usize;
+            let id = a
+                .get("id")
+                .and_then(|x| x.as_u64())
+                .ok_or_else(|| bad("added id"))? as usize;
             let content = a
                 .get("content")
                 .and_then(|x| x.as_str())
@@ -294,15 +297,23 @@ impl Tokenizer {
         let special = SpecialIds {
             bos: find("<bos>", 2),
             eos: find("<eos>", 1),
-            unk: unk_piece.map(|u| find(u, 3)).unwrap_or_else(|| find("<unk>", 3)),
+            unk: unk_piece
+                .map(|u| find(u, 3))
+                .unwrap_or_else(|| find("<unk>", 3)),
             pad: find("<pad>", 0),
         };
         if (special.unk as usize) < n {
             kinds[special.unk as usize] = TokenKind::Unknown;
         }
-        let norm = v.get("normalizer").map(|x| x.to_string()).unwrap_or_default();
+        let norm = v
+            .get("normalizer")
+            .map(|x| x.to_string())
+            .unwrap_or_default();
         let prefix_space = norm.contains("Prepend");
-        let post = v.get("post_processor").map(|x| x.to_string()).unwrap_or_default();
+        let post = v
+            .get("post_processor")
+            .map(|x| x.to_string())
+            .unwrap_or_default();
         let add_bos = post.is_empty() || post == "null" || post.contains("<bos>");
         let scores = vec![0.0; n];
         Self::build(
@@ -643,10 +654,18 @@ pub(crate) mod tests {
 
     /// A small Gemma-like vocabulary: control tokens, "\n", bytes, a few merges.
     pub fn toy() -> Tokenizer {
-        let mut pieces: Vec<String> = ["<pad>", "<eos>", "<bos>", "<unk>", "<start_of_turn>", "\n", "  "]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut pieces: Vec<String> = [
+            "<pad>",
+            "<eos>",
+            "<bos>",
+            "<unk>",
+            "<start_of_turn>",
+            "\n",
+            "  ",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
         let mut kinds = vec![
             TokenKind::Control,
             TokenKind::Control,
@@ -686,7 +705,9 @@ pub(crate) mod tests {
     }
 
     fn pieces_of(t: &Tokenizer, ids: &[u32]) -> Vec<String> {
-        ids.iter().map(|&i| t.piece(i).unwrap().to_string()).collect()
+        ids.iter()
+            .map(|&i| t.piece(i).unwrap().to_string())
+            .collect()
     }
 
     #[test]
@@ -716,7 +737,11 @@ pub(crate) mod tests {
         let t = toy();
         let j = t.to_tokenizer_json().to_string();
         let t2 = Tokenizer::from_tokenizer_json_str(&j).unwrap();
-        for text in ["the cat sat", " the  cats\n<start_of_turn>x", "hat at the cat"] {
+        for text in [
+            "the cat sat",
+            " the  cats\n<start_of_turn>x",
+            "hat at the cat",
+        ] {
             assert_eq!(t.encode(text, true), t2.encode(text, true), "{text}");
         }
         assert_eq!(t2.bos_id(), 2);
@@ -727,7 +752,10 @@ pub(crate) mod tests {
     fn added_special_tokens_are_matched() {
         let mut t = toy();
         let ids = t.add_special_tokens(&["<success>", "<failure>"]);
-        assert_eq!(ids, vec![t.vocab_size() as u32 - 2, t.vocab_size() as u32 - 1]);
+        assert_eq!(
+            ids,
+            vec![t.vocab_size() as u32 - 2, t.vocab_size() as u32 - 1]
+        );
         let enc = t.encode("<success> the cat", false);
         assert_eq!(enc[0], ids[0]);
         assert_eq!(t.decode(&enc, true), " the cat");

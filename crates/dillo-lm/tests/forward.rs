@@ -18,7 +18,10 @@ fn kv_cache_matches_full_forward_past_the_window() {
     let mut cache = KvCache::new();
     let mut parts = Vec::new();
     for (s, l) in [(0, 5), (5, 1), (6, 3), (9, 1), (10, 2)] {
-        parts.push(bb.forward_embeds(&x.narrow(1, s, l).unwrap(), Some(&mut cache)).unwrap());
+        parts.push(
+            bb.forward_embeds(&x.narrow(1, s, l).unwrap(), Some(&mut cache))
+                .unwrap(),
+        );
     }
     assert_eq!(cache.len(), 12);
     let chunked = Tensor::cat(&parts, 1).unwrap();
@@ -41,14 +44,21 @@ fn sliding_window_limits_the_receptive_field() {
     let d_near = max_diff(&ha.narrow(1, 3, 1).unwrap(), &hb.narrow(1, 3, 1).unwrap());
     let d_far = max_diff(&ha.narrow(1, 4, 4).unwrap(), &hb.narrow(1, 4, 4).unwrap());
     assert!(d_near > 1e-6, "position 3 should see position 0");
-    assert!(d_far < 1e-12, "positions >= 4 must not see position 0 ({d_far})");
+    assert!(
+        d_far < 1e-12,
+        "positions >= 4 must not see position 0 ({d_far})"
+    );
     // with a global layer the change propagates
     let bb2 = tiny(DType::F64, 2);
     let a2 = ids(8, 5, 263, 300);
     let mut b2 = a2.clone();
     b2[0] = if b2[0] == 270 { 271 } else { 270 };
-    let h1 = bb2.forward_embeds(&bb2.embed_ids(&a2).unwrap(), None).unwrap();
-    let h2 = bb2.forward_embeds(&bb2.embed_ids(&b2).unwrap(), None).unwrap();
+    let h1 = bb2
+        .forward_embeds(&bb2.embed_ids(&a2).unwrap(), None)
+        .unwrap();
+    let h2 = bb2
+        .forward_embeds(&bb2.embed_ids(&b2).unwrap(), None)
+        .unwrap();
     assert!(max_diff(&h1.narrow(1, 7, 1).unwrap(), &h2.narrow(1, 7, 1).unwrap()) > 1e-6);
 }
 
@@ -83,7 +93,12 @@ fn text_embeddings_are_scaled_soft_ones_are_not() {
     let e = bb.embed_ids(&t).unwrap();
     // logits of the tied head give <e_row, e_row'>; recover the unscaled rows through a one-hot trick
     let sub = bb.vocab_subset(&t).unwrap();
-    let raw = bb.logits(&Tensor::eye(bb.hidden_size(), DType::F64, &Device::Cpu).unwrap(), Some(&sub)).unwrap();
+    let raw = bb
+        .logits(
+            &Tensor::eye(bb.hidden_size(), DType::F64, &Device::Cpu).unwrap(),
+            Some(&sub),
+        )
+        .unwrap();
     // raw: (H, 2) = rows^T
     let rows = raw.t().unwrap().unsqueeze(0).unwrap();
     let scaled = (rows * (bb.hidden_size() as f64).sqrt()).unwrap();
@@ -141,7 +156,15 @@ fn batched_generation_equals_one_at_a_time() {
     };
     let out = generate(&bb, &pc, &start, &starts, None, &cfg).unwrap();
     for (i, s) in starts.iter().enumerate() {
-        let one = generate(&bb, &pc, &bb.embed_ids(s).unwrap(), &[s.clone()], None, &cfg).unwrap();
+        let one = generate(
+            &bb,
+            &pc,
+            &bb.embed_ids(s).unwrap(),
+            &[s.clone()],
+            None,
+            &cfg,
+        )
+        .unwrap();
         assert_eq!(one.tokens[0], out.tokens[i], "sequence {i}");
     }
     // no-repeat-2-gram holds in each history

@@ -31,13 +31,28 @@ fn hf_dir_and_gguf_give_the_same_logits() {
     let ib = b.tokenizer().encode(text, true);
     assert_eq!(ia, ib);
     assert_eq!(ia, tok.encode(text, true));
-    let la = a.logits(&a.forward_embeds(&a.embed_ids(&ia).unwrap(), None).unwrap(), None).unwrap();
-    let lb = b.logits(&b.forward_embeds(&b.embed_ids(&ib).unwrap(), None).unwrap(), None).unwrap();
+    let la = a
+        .logits(
+            &a.forward_embeds(&a.embed_ids(&ia).unwrap(), None).unwrap(),
+            None,
+        )
+        .unwrap();
+    let lb = b
+        .logits(
+            &b.forward_embeds(&b.embed_ids(&ib).unwrap(), None).unwrap(),
+            None,
+        )
+        .unwrap();
     let d = max_diff(&la, &lb);
     assert!(d < 1e-4, "logits differ by {d}");
     // a direct in-memory build agrees as well
     let c = dillo_lm::Backbone::from_tensors(cfg, tok, &w, &Device::Cpu, DType::F32).unwrap();
-    let lc = c.logits(&c.forward_embeds(&c.embed_ids(&ia).unwrap(), None).unwrap(), None).unwrap();
+    let lc = c
+        .logits(
+            &c.forward_embeds(&c.embed_ids(&ia).unwrap(), None).unwrap(),
+            None,
+        )
+        .unwrap();
     assert!(max_diff(&la, &lc) < 1e-5);
 }
 
@@ -69,21 +84,57 @@ fn quantized_gguf_is_close_and_multimodal_names_load() {
     write_hf_dir(&hf, &cfg, &tok, &mm).unwrap();
     let f = load_backbone(&hf, &LoadOptions::default()).unwrap();
     let ids = tok.encode("the cat sat on the mat", true);
-    let direct = dillo_lm::Backbone::from_tensors(cfg.clone(), tok, &w, &Device::Cpu, DType::F32).unwrap();
-    let ld = direct.logits(&direct.forward_embeds(&direct.embed_ids(&ids).unwrap(), None).unwrap(), None).unwrap();
-    let lf = f.logits(&f.forward_embeds(&f.embed_ids(&ids).unwrap(), None).unwrap(), None).unwrap();
+    let direct =
+        dillo_lm::Backbone::from_tensors(cfg.clone(), tok, &w, &Device::Cpu, DType::F32).unwrap();
+    let ld = direct
+        .logits(
+            &direct
+                .forward_embeds(&direct.embed_ids(&ids).unwrap(), None)
+                .unwrap(),
+            None,
+        )
+        .unwrap();
+    let lf = f
+        .logits(
+            &f.forward_embeds(&f.embed_ids(&ids).unwrap(), None).unwrap(),
+            None,
+        )
+        .unwrap();
     assert!(max_diff(&ld, &lf) < 1e-5, "multimodal names");
     // Q8_0 weights dequantize to within the block quantization error
     for (name, t) in [
         ("emb", (q.embedding(), &w["model.embed_tokens.weight"])),
-        ("q0", (q.base_weight(0, "q_proj").unwrap(), &w["model.layers.0.self_attn.q_proj.weight"])),
-        ("d2", (q.base_weight(2, "down_proj").unwrap(), &w["model.layers.2.mlp.down_proj.weight"])),
+        (
+            "q0",
+            (
+                q.base_weight(0, "q_proj").unwrap(),
+                &w["model.layers.0.self_attn.q_proj.weight"],
+            ),
+        ),
+        (
+            "d2",
+            (
+                q.base_weight(2, "down_proj").unwrap(),
+                &w["model.layers.2.mlp.down_proj.weight"],
+            ),
+        ),
     ] {
         let (a, b) = t;
-        let amax = b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() as f64;
+        let amax = b
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
         let d = max_diff(a, b);
         assert!(d > 0.0 && d <= amax / 127.0, "{name}: {d} vs max {amax}");
     }
-    let lq = q.logits(&q.forward_embeds(&q.embed_ids(&ids).unwrap(), None).unwrap(), None).unwrap();
+    let lq = q
+        .logits(
+            &q.forward_embeds(&q.embed_ids(&ids).unwrap(), None).unwrap(),
+            None,
+        )
+        .unwrap();
     assert_eq!(lq.dims(), lf.dims());
 }

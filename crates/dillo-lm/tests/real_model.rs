@@ -46,7 +46,10 @@ fn gemma3_270m_perplexity_and_tokenizer() {
     let json = tok.to_tokenizer_json().to_string();
     let tj = dillo_lm::Tokenizer::from_tokenizer_json_str(&json).unwrap();
     eprintln!("tokenizer.json: {} bytes, {:?}", json.len(), t0.elapsed());
-    for text in [PARAGRAPH, "<start_of_turn>user\nHello,  world!\t\tÜber naïve café 東京 🤖<end_of_turn>\n"] {
+    for text in [
+        PARAGRAPH,
+        "<start_of_turn>user\nHello,  world!\t\tÜber naïve café 東京 🤖<end_of_turn>\n",
+    ] {
         assert_eq!(tj.encode(text, true), tok.encode(text, true), "{text}");
         assert_eq!(tok.decode(&tok.encode(text, false), false), text);
     }

@@ -52,7 +52,10 @@ fn chat_completions_and_models() {
     assert_eq!(v["choices"].as_array().unwrap().len(), 2);
     assert_eq!(v["choices"][0]["message"]["role"], "assistant");
     // greedy: both choices are the same
-    assert_eq!(v["choices"][0]["message"]["content"], v["choices"][1]["message"]["content"]);
+    assert_eq!(
+        v["choices"][0]["message"]["content"],
+        v["choices"][1]["message"]["content"]
+    );
     let usage = &v["usage"];
     assert!(usage["prompt_tokens"].as_u64().unwrap() > 5);
     assert!(usage["completion_tokens"].as_u64().unwrap() <= 10);
@@ -68,13 +71,55 @@ fn bad_requests_get_openai_errors() {
     let srv = start(8);
     let cases = [
         ("POST", "/v1/chat/completions", "{not json", 400, None),
-        ("POST", "/v1/chat/completions", r#"{"messages":[]}"#, 400, Some("model")),
-        ("POST", "/v1/chat/completions", r#"{"model":"tiny","messages":[]}"#, 400, Some("messages")),
-        ("POST", "/v1/chat/completions", r#"{"model":"other","messages":[{"role":"user","content":"x"}]}"#, 404, Some("model")),
-        ("POST", "/v1/chat/completions", r#"{"model":"tiny","messages":[{"role":"user","content":"x"}],"temperature":9}"#, 400, Some("temperature")),
-        ("POST", "/v1/chat/completions", r#"{"model":"tiny","messages":[{"role":"user","content":"x"}],"max_tokens":0}"#, 400, Some("max_tokens")),
-        ("POST", "/v1/chat/completions", r#"{"model":"tiny","messages":[{"role":"user","content":"x"}],"stream":true}"#, 400, Some("stream")),
-        ("POST", "/v1/chat/completions", r#"{"model":"tiny","messages":[{"role":"robot","content":"x"}]}"#, 400, Some("messages")),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"messages":[]}"#,
+            400,
+            Some("model"),
+        ),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"model":"tiny","messages":[]}"#,
+            400,
+            Some("messages"),
+        ),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"model":"other","messages":[{"role":"user","content":"x"}]}"#,
+            404,
+            Some("model"),
+        ),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"model":"tiny","messages":[{"role":"user","content":"x"}],"temperature":9}"#,
+            400,
+            Some("temperature"),
+        ),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"model":"tiny","messages":[{"role":"user","content":"x"}],"max_tokens":0}"#,
+            400,
+            Some("max_tokens"),
+        ),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"model":"tiny","messages":[{"role":"user","content":"x"}],"stream":true}"#,
+            400,
+            Some("stream"),
+        ),
+        (
+            "POST",
+            "/v1/chat/completions",
+            r#"{"model":"tiny","messages":[{"role":"robot","content":"x"}]}"#,
+            400,
+            Some("messages"),
+        ),
         ("GET", "/v1/chat/completions", "", 405, None),
         ("GET", "/v1/nothing", "", 404, None),
     ];
@@ -103,10 +148,14 @@ fn overload_is_refused_and_shutdown_is_graceful() {
     assert!(codes.contains(&200), "{codes:?}");
     assert!(codes.iter().all(|&c| c == 200 || c == 429), "{codes:?}");
     // shutdown while a request is in flight: it still completes
-    let inflight = std::thread::spawn(move || request(addr, "POST", "/v1/chat/completions", body).0);
+    let inflight =
+        std::thread::spawn(move || request(addr, "POST", "/v1/chat/completions", body).0);
     std::thread::sleep(Duration::from_millis(20));
     srv.shutdown().unwrap();
     let code = inflight.join().unwrap();
     assert!(code == 200 || code == 429, "{code}");
-    assert!(TcpStream::connect(addr).is_err(), "server still accepting after shutdown");
+    assert!(
+        TcpStream::connect(addr).is_err(),
+        "server still accepting after shutdown"
+    );
 }

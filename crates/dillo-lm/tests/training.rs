@@ -23,7 +23,8 @@ fn gradient_of_soft_prefix_through_the_decoder() {
     let bb = tiny(DType::F64, 11);
     let h = bb.hidden_size();
     // soft prefix of 2 rows + 6 text tokens (window 4: sliding and global layers both used)
-    let prefix = Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, h), &Device::Cpu).unwrap()).unwrap();
+    let prefix =
+        Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, h), &Device::Cpu).unwrap()).unwrap();
     let toks = ids(7, 4, 263, 300);
     let text = bb.embed_ids(&toks[..6]).unwrap();
     let tg: Vec<u32> = [vec![0u32, 0], toks[1..].to_vec()].concat();
@@ -49,7 +50,8 @@ fn gradient_of_lora_and_added_rows_with_restricted_vocab() {
     .unwrap();
     // B starts at zero: give every B a random value so that gradients wrt A are non-zero too
     for v in bb.lora_vars().iter().skip(1).step_by(2) {
-        v.set(&(Tensor::randn(0f64, 0.3, v.shape(), &Device::Cpu).unwrap())).unwrap();
+        v.set(&(Tensor::randn(0f64, 0.3, v.shape(), &Device::Cpu).unwrap()))
+            .unwrap();
     }
     let seqs = vec![
         [ids(5, 1, 263, 300), vec![new[0]]].concat(),
@@ -71,7 +73,12 @@ fn gradient_of_lora_and_added_rows_with_restricted_vocab() {
     let vars = bb.trainable_vars();
     // check an A and a B of q_proj (layer 0), of down_proj (layer 2) and the added rows
     let loss = || bb.loss(&x, &tpos, &mask, Some(&sub)).unwrap();
-    for v in [&vars[0], &vars[1], &vars[vars.len() - 3], vars.last().unwrap()] {
+    for v in [
+        &vars[0],
+        &vars[1],
+        &vars[vars.len() - 3],
+        vars.last().unwrap(),
+    ] {
         check_var_grad(v, &loss, 10);
     }
     // the embedding of new tokens receives gradient when used as input
@@ -110,7 +117,11 @@ fn lora_memorises_and_keeps_the_base_frozen() {
         },
     )
     .unwrap();
-    let first = bb.loss(&x, &tgt, &mask, None).unwrap().to_scalar::<f32>().unwrap();
+    let first = bb
+        .loss(&x, &tgt, &mask, None)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     let mut last = first;
     for _ in 0..40 {
         let l = bb.loss(&x, &tgt, &mask, None).unwrap();
@@ -123,7 +134,11 @@ fn lora_memorises_and_keeps_the_base_frozen() {
         last = l.to_scalar::<f32>().unwrap();
     }
     bb.set_training(false);
-    let eval = bb.loss(&x, &tgt, &mask, None).unwrap().to_scalar::<f32>().unwrap();
+    let eval = bb
+        .loss(&x, &tgt, &mask, None)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     eprintln!("memorisation loss {first:.3} -> {last:.3} (eval {eval:.3})");
     assert!(eval < 0.3 * first, "loss {first} -> {eval}");
 }
@@ -140,33 +155,52 @@ fn peft_save_load_and_merge_preserve_logits() {
     };
     bb.attach_lora(&cfg).unwrap();
     for v in bb.lora_vars().iter().skip(1).step_by(2) {
-        v.set(&Tensor::randn(0f32, 0.5, v.shape(), &Device::Cpu).unwrap()).unwrap();
+        v.set(&Tensor::randn(0f32, 0.5, v.shape(), &Device::Cpu).unwrap())
+            .unwrap();
     }
     let x = bb.embed_ids(&ids(6, 3, 263, 300)).unwrap();
-    let want = bb.logits(&bb.forward_embeds(&x, None).unwrap(), None).unwrap();
+    let want = bb
+        .logits(&bb.forward_embeds(&x, None).unwrap(), None)
+        .unwrap();
     let dir = tempfile::tempdir().unwrap();
     bb.save_lora(dir.path()).unwrap();
     // PEFT layout
-    let conf: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("adapter_config.json")).unwrap()).unwrap();
+    let conf: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("adapter_config.json")).unwrap(),
+    )
+    .unwrap();
     assert_eq!(conf["peft_type"], "LORA");
     assert_eq!(conf["r"], 3);
     assert_eq!(conf["lora_alpha"], 6.0);
-    let t = candle_core::safetensors::load(dir.path().join("adapter_model.safetensors"), &Device::Cpu).unwrap();
+    let t =
+        candle_core::safetensors::load(dir.path().join("adapter_model.safetensors"), &Device::Cpu)
+            .unwrap();
     let a = &t["base_model.model.model.layers.1.self_attn.q_proj.lora_A.weight"];
     assert_eq!(a.dims(), &[3, 16]);
-    assert_eq!(t["base_model.model.model.layers.2.mlp.down_proj.lora_B.weight"].dims(), &[16, 3]);
+    assert_eq!(
+        t["base_model.model.model.layers.2.mlp.down_proj.lora_B.weight"].dims(),
+        &[16, 3]
+    );
     assert_eq!(t.len(), 3 * 3 * 2);
     // reload into a fresh copy of the base
     let mut bb2 = tiny(DType::F32, 14);
-    let base = bb2.logits(&bb2.forward_embeds(&x, None).unwrap(), None).unwrap();
-    assert!(max_diff(&base, &want) > 1e-4, "adapters should change the output");
+    let base = bb2
+        .logits(&bb2.forward_embeds(&x, None).unwrap(), None)
+        .unwrap();
+    assert!(
+        max_diff(&base, &want) > 1e-4,
+        "adapters should change the output"
+    );
     bb2.load_lora(dir.path()).unwrap();
     assert_eq!(bb2.lora_config().unwrap().r, 3);
-    let got = bb2.logits(&bb2.forward_embeds(&x, None).unwrap(), None).unwrap();
+    let got = bb2
+        .logits(&bb2.forward_embeds(&x, None).unwrap(), None)
+        .unwrap();
     assert!(max_diff(&got, &want) < 1e-5);
     bb2.merge_lora().unwrap();
     assert!(bb2.lora_vars().is_empty());
-    let merged = bb2.logits(&bb2.forward_embeds(&x, None).unwrap(), None).unwrap();
+    let merged = bb2
+        .logits(&bb2.forward_embeds(&x, None).unwrap(), None)
+        .unwrap();
     assert!(max_diff(&merged, &want) < 1e-4);
 }

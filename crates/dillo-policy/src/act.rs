@@ -11,6 +11,9 @@ pub struct ActPolicy;
 impl ActPolicy {
     /// Load a checkpoint.
     pub fn load(dir: &Path, _dev: &Device) -> Result<Box<dyn crate::Policy>> {
-        Err(PolicyError::ckpt(dir, "ACT policies are not implemented yet"))
+        Err(PolicyError::ckpt(
+            dir,
+            "ACT policies are not implemented yet",
+        ))
     }
 }

@@ -19,7 +19,10 @@ pub const WEIGHTS: &str = "weights.safetensors";
 pub const META: &str = "meta.json";
 
 fn tmp_sibling(dir: &Path, tag: &str) -> PathBuf {
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     dir.with_file_name(format!(".{name}.{tag}-{}", std::process::id()))
 }
 
@@ -54,7 +57,11 @@ pub(crate) fn write_dir_atomically(
 }
 
 /// Save named tensors and a JSON value into checkpoint folder `dir`, atomically.
-pub fn save_folder(dir: &Path, tensors: &HashMap<String, Tensor>, meta: &serde_json::Value) -> Result<()> {
+pub fn save_folder(
+    dir: &Path,
+    tensors: &HashMap<String, Tensor>,
+    meta: &serde_json::Value,
+) -> Result<()> {
     write_dir_atomically(dir, |tmp| {
         let w = tmp.join(WEIGHTS);
         candle_core::safetensors::save(tensors, &w)
@@ -67,14 +74,21 @@ pub fn save_folder(dir: &Path, tensors: &HashMap<String, Tensor>, meta: &serde_j
 }
 
 /// Read a checkpoint folder: its tensors and its JSON metadata.
-pub fn load_folder(dir: &Path, dev: &Device) -> Result<(HashMap<String, Tensor>, serde_json::Value)> {
+pub fn load_folder(
+    dir: &Path,
+    dev: &Device,
+) -> Result<(HashMap<String, Tensor>, serde_json::Value)> {
     if !dir.is_dir() {
-        return Err(PolicyError::ckpt(dir, "not a checkpoint folder (expected a folder with meta.json and weights.safetensors)"));
+        return Err(PolicyError::ckpt(
+            dir,
+            "not a checkpoint folder (expected a folder with meta.json and weights.safetensors)",
+        ));
     }
     let m = dir.join(META);
-    let text = std::fs::read_to_string(&m).map_err(|e| PolicyError::ckpt(&m, format!("cannot read: {e}")))?;
-    let meta: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| PolicyError::ckpt(&m, format!("invalid JSON: {e}")))?;
+    let text = std::fs::read_to_string(&m)
+        .map_err(|e| PolicyError::ckpt(&m, format!("cannot read: {e}")))?;
+    let meta: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| PolicyError::ckpt(&m, format!("invalid JSON: {e}")))?;
     let w = dir.join(WEIGHTS);
     if !w.is_file() {
         return Err(PolicyError::ckpt(&w, "weights file is missing"));
@@ -89,7 +103,10 @@ pub fn parse_meta(dir: &Path, meta: &serde_json::Value) -> Result<PolicyMeta> {
     let pm: PolicyMeta = serde_json::from_value(meta.clone())
         .map_err(|e| PolicyError::ckpt(dir, format!("meta.json is not policy metadata: {e}")))?;
     if pm.format != FORMAT {
-        return Err(PolicyError::ckpt(dir, format!("format '{}' is not '{FORMAT}'", pm.format)));
+        return Err(PolicyError::ckpt(
+            dir,
+            format!("format '{}' is not '{FORMAT}'", pm.format),
+        ));
     }
     Ok(pm)
 }
@@ -97,9 +114,10 @@ pub fn parse_meta(dir: &Path, meta: &serde_json::Value) -> Result<PolicyMeta> {
 /// Read only the metadata of a policy checkpoint.
 pub fn read_meta(dir: &Path) -> Result<PolicyMeta> {
     let m = dir.join(META);
-    let text = std::fs::read_to_string(&m).map_err(|e| PolicyError::ckpt(&m, format!("cannot read: {e}")))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| PolicyError::ckpt(&m, format!("invalid JSON: {e}")))?;
+    let text = std::fs::read_to_string(&m)
+        .map_err(|e| PolicyError::ckpt(&m, format!("cannot read: {e}")))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| PolicyError::ckpt(&m, format!("invalid JSON: {e}")))?;
     parse_meta(dir, &v)
 }
 

@@ -35,12 +35,21 @@ pub fn wilson_interval_z(successes: usize, n: usize, z: f64) -> (f64, f64) {
 }
 
 /// Build [`SuccessStats`] from counts.
-pub fn success_stats(successes: usize, episodes: usize, obs_noise: f64, variant_seed: u32) -> SuccessStats {
+pub fn success_stats(
+    successes: usize,
+    episodes: usize,
+    obs_noise: f64,
+    variant_seed: u32,
+) -> SuccessStats {
     let (lo, hi) = wilson_interval(successes, episodes);
     SuccessStats {
         successes,
         episodes,
-        rate: if episodes == 0 { 0.0 } else { successes as f64 / episodes as f64 },
+        rate: if episodes == 0 {
+            0.0
+        } else {
+            successes as f64 / episodes as f64
+        },
         wilson_lo: lo,
         wilson_hi: hi,
         obs_noise,
@@ -139,7 +148,11 @@ pub fn run_episode(
 }
 
 /// Success rate of `policy` on `task` over `cfg.episodes` episodes of held-out variants.
-pub fn evaluate(policy: &dyn Policy, env: &mut MetaWorldEnv, cfg: &EvalConfig) -> Result<SuccessStats> {
+pub fn evaluate(
+    policy: &dyn Policy,
+    env: &mut MetaWorldEnv,
+    cfg: &EvalConfig,
+) -> Result<SuccessStats> {
     let variants = TaskVariant::mt1_all(env.task(), cfg.variant_seed);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut successes = 0;
@@ -148,7 +161,12 @@ pub fn evaluate(policy: &dyn Policy, env: &mut MetaWorldEnv, cfg: &EvalConfig) -
             successes += 1;
         }
     }
-    Ok(success_stats(successes, cfg.episodes, cfg.obs_noise, cfg.variant_seed))
+    Ok(success_stats(
+        successes,
+        cfg.episodes,
+        cfg.obs_noise,
+        cfg.variant_seed,
+    ))
 }
 
 /// [`evaluate`] with a fresh environment for `task`.
@@ -165,13 +183,19 @@ mod tests {
     fn wilson_matches_known_values() {
         // Reference values from statsmodels' proportion_confint(method="wilson").
         let (lo, hi) = wilson_interval(8, 10);
-        assert!((lo - 0.490_162).abs() < 1e-5 && (hi - 0.943_318).abs() < 1e-5, "{lo} {hi}");
+        assert!(
+            (lo - 0.490_162).abs() < 1e-5 && (hi - 0.943_318).abs() < 1e-5,
+            "{lo} {hi}"
+        );
         let (lo, hi) = wilson_interval(0, 20);
         assert!(lo == 0.0 && (hi - 0.161_125).abs() < 1e-5, "{lo} {hi}");
         let (lo, hi) = wilson_interval(50, 50);
         assert!((lo - 0.928_652).abs() < 1e-5 && hi == 1.0, "{lo} {hi}");
         let (lo, hi) = wilson_interval(1, 2);
-        assert!((lo - 0.094_531).abs() < 1e-5 && (hi - 0.905_469).abs() < 1e-5, "{lo} {hi}");
+        assert!(
+            (lo - 0.094_531).abs() < 1e-5 && (hi - 0.905_469).abs() < 1e-5,
+            "{lo} {hi}"
+        );
         assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
     }
 
@@ -183,7 +207,10 @@ mod tests {
         let d: Vec<f64> = noisy.iter().map(|x| x - 0.5).collect();
         let mean = d.iter().sum::<f64>() / d.len() as f64;
         let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
-        assert!(mean.abs() < 0.002 && (sd - 0.05).abs() < 0.002, "{mean} {sd}");
+        assert!(
+            mean.abs() < 0.002 && (sd - 0.05).abs() < 0.002,
+            "{mean} {sd}"
+        );
         assert_eq!(add_obs_noise(&obs[..3], 0.0, &mut rng), obs[..3].to_vec());
     }
 }

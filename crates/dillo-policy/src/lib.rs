@@ -94,11 +94,17 @@ pub trait Policy: Send {
 /// reads) and builds rayon's global pool; returns the number in force.
 pub fn set_threads(n: Option<usize>) -> usize {
     let n = n
-        .or_else(|| std::env::var("DILLO_THREADS").ok().and_then(|s| s.parse().ok()))
+        .or_else(|| {
+            std::env::var("DILLO_THREADS")
+                .ok()
+                .and_then(|s| s.parse().ok())
+        })
         .filter(|&n| n > 0)
         .unwrap_or(2);
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global();
     n
 }
 

@@ -43,7 +43,12 @@ impl ParamSet {
     }
 
     /// Overwrite every variable from `map[prefix + name]`, checking shapes and finiteness.
-    pub fn load_from(&self, map: &HashMap<String, Tensor>, prefix: &str, path: &std::path::Path) -> Result<()> {
+    pub fn load_from(
+        &self,
+        map: &HashMap<String, Tensor>,
+        prefix: &str,
+        path: &std::path::Path,
+    ) -> Result<()> {
         for (n, v) in &self.vars {
             let key = format!("{prefix}{n}");
             let t = map
@@ -60,9 +65,16 @@ impl ParamSet {
                 ));
             }
             let t = t.to_dtype(DType::F32)?;
-            let finite = t.flatten_all()?.to_vec1::<f32>()?.iter().all(|x| x.is_finite());
+            let finite = t
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .all(|x| x.is_finite());
             if !finite {
-                return Err(PolicyError::ckpt(path, format!("tensor '{key}' has non-finite values")));
+                return Err(PolicyError::ckpt(
+                    path,
+                    format!("tensor '{key}' has non-finite values"),
+                ));
             }
             v.set(&t)?;
         }
@@ -107,7 +119,8 @@ impl Dense {
         dev: &Device,
     ) -> Result<Self> {
         let bound = scale / (din as f32).sqrt();
-        let mut uni = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-bound..=bound)).collect() };
+        let mut uni =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-bound..=bound)).collect() };
         let w = Tensor::from_vec(uni(din * dout), (din, dout), dev)?;
         let b = Tensor::from_vec(uni(dout), (1, dout), dev)?;
         Ok(Self {
@@ -118,12 +131,20 @@ impl Dense {
 
     /// `x: [B, in] -> [B, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?)
+        Ok(x.matmul(self.w.as_tensor())?
+            .broadcast_add(self.b.as_tensor())?)
+    }
+
+    /// Like [`Dense::forward`] with the weights as constants: no gradient flows into them.
+    pub fn forward_const(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.matmul(&self.w.as_tensor().detach())?
+            .broadcast_add(&self.b.as_tensor().detach())?)
     }
 
     /// `x: [B, T, in] -> [B, T, out]`.
     pub fn forward3(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.broadcast_matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?)
+        Ok(x.broadcast_matmul(self.w.as_tensor())?
+            .broadcast_add(self.b.as_tensor())?)
     }
 }
 
@@ -148,8 +169,16 @@ impl Adam {
             beta2: 0.999,
             eps: 1e-8,
             step: 0,
-            m: ps.vars.iter().map(|(_, v)| zeros(v)).collect::<candle_core::Result<_>>()?,
-            v: ps.vars.iter().map(|(_, v)| zeros(v)).collect::<candle_core::Result<_>>()?,
+            m: ps
+                .vars
+                .iter()
+                .map(|(_, v)| zeros(v))
+                .collect::<candle_core::Result<_>>()?,
+            v: ps
+                .vars
+                .iter()
+                .map(|(_, v)| zeros(v))
+                .collect::<candle_core::Result<_>>()?,
         })
     }
 
@@ -165,10 +194,12 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
-            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            // Gradients can carry a graph; detach so that the moments never chain one.
+            let g = g.detach();
+            let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?.detach();
+            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
             let upd = (&m / (v.sqrt()? + self.eps)?)?;
-            var.set(&(var.as_tensor() - (upd * step_size)?)?)?;
+            var.set(&(var.as_tensor() - (upd * step_size)?)?.detach())?;
             self.m[i] = m;
             self.v[i] = v;
         }
@@ -182,29 +213,45 @@ impl Adam {
             out.insert(format!("{prefix}m.{n}"), self.m[i].clone());
             out.insert(format!("{prefix}v.{n}"), self.v[i].clone());
         }
-        let dev = self.m.first().map(|t| t.device().clone()).unwrap_or(Device::Cpu);
-        out.insert(format!("{prefix}step"), Tensor::new(&[self.step as f32], &dev)?);
+        let dev = self
+            .m
+            .first()
+            .map(|t| t.device().clone())
+            .unwrap_or(Device::Cpu);
+        out.insert(
+            format!("{prefix}step"),
+            Tensor::new(&[self.step as f32], &dev)?,
+        );
         Ok(out)
     }
 
     /// Restore moments saved by [`Adam::tensors`].
-    pub fn load_from(&mut self, ps: &ParamSet, map: &HashMap<String, Tensor>, prefix: &str, path: &std::path::Path) -> Result<()> {
+    pub fn load_from(
+        &mut self,
+        ps: &ParamSet,
+        map: &HashMap<String, Tensor>,
+        prefix: &str,
+        path: &std::path::Path,
+    ) -> Result<()> {
         for (i, (n, var)) in ps.vars.iter().enumerate() {
             for (slot, which) in [(&mut self.m[i], "m"), (&mut self.v[i], "v")] {
                 let key = format!("{prefix}{which}.{n}");
-                let t = map
-                    .get(&key)
-                    .ok_or_else(|| PolicyError::ckpt(path, format!("optimiser tensor '{key}' is missing")))?;
+                let t = map.get(&key).ok_or_else(|| {
+                    PolicyError::ckpt(path, format!("optimiser tensor '{key}' is missing"))
+                })?;
                 if t.dims() != var.dims() {
-                    return Err(PolicyError::ckpt(path, format!("optimiser tensor '{key}' has the wrong shape")));
+                    return Err(PolicyError::ckpt(
+                        path,
+                        format!("optimiser tensor '{key}' has the wrong shape"),
+                    ));
                 }
                 *slot = t.clone();
             }
         }
         let key = format!("{prefix}step");
-        let s = map
-            .get(&key)
-            .ok_or_else(|| PolicyError::ckpt(path, format!("optimiser tensor '{key}' is missing")))?;
+        let s = map.get(&key).ok_or_else(|| {
+            PolicyError::ckpt(path, format!("optimiser tensor '{key}' is missing"))
+        })?;
         self.step = s.to_vec1::<f32>()?[0] as u64;
         Ok(())
     }

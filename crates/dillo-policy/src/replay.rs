@@ -125,7 +125,9 @@ impl ReplayBuffer {
         self.gather(n_self, rng, &mut out);
         let b = out[2].len();
         if b == 0 {
-            return Err(PolicyError::InvalidInput("cannot sample from empty replay buffers".into()));
+            return Err(PolicyError::InvalidInput(
+                "cannot sample from empty replay buffers".into(),
+            ));
         }
         let [o, a, r, no, d] = out;
         Ok(Batch {
@@ -145,27 +147,57 @@ impl ReplayBuffer {
         if n == 0 {
             return Ok(m);
         }
-        m.insert(format!("{prefix}obs"), Tensor::from_slice(&self.obs, (n, self.obs_dim), &dev)?);
-        m.insert(format!("{prefix}act"), Tensor::from_slice(&self.act, (n, self.act_dim), &dev)?);
-        m.insert(format!("{prefix}rew"), Tensor::from_slice(&self.rew, n, &dev)?);
-        m.insert(format!("{prefix}next_obs"), Tensor::from_slice(&self.next_obs, (n, self.obs_dim), &dev)?);
-        m.insert(format!("{prefix}discount"), Tensor::from_slice(&self.discount, n, &dev)?);
-        m.insert(format!("{prefix}next"), Tensor::new(&[self.next as u32], &dev)?);
+        m.insert(
+            format!("{prefix}obs"),
+            Tensor::from_slice(&self.obs, (n, self.obs_dim), &dev)?,
+        );
+        m.insert(
+            format!("{prefix}act"),
+            Tensor::from_slice(&self.act, (n, self.act_dim), &dev)?,
+        );
+        m.insert(
+            format!("{prefix}rew"),
+            Tensor::from_slice(&self.rew, n, &dev)?,
+        );
+        m.insert(
+            format!("{prefix}next_obs"),
+            Tensor::from_slice(&self.next_obs, (n, self.obs_dim), &dev)?,
+        );
+        m.insert(
+            format!("{prefix}discount"),
+            Tensor::from_slice(&self.discount, n, &dev)?,
+        );
+        m.insert(
+            format!("{prefix}next"),
+            Tensor::new(&[self.next as u32], &dev)?,
+        );
         Ok(m)
     }
 
     /// Restore from [`ReplayBuffer::tensors`]; an absent buffer restores as empty.
-    pub fn load_from(&mut self, map: &HashMap<String, Tensor>, prefix: &str, path: &std::path::Path) -> Result<()> {
+    pub fn load_from(
+        &mut self,
+        map: &HashMap<String, Tensor>,
+        prefix: &str,
+        path: &std::path::Path,
+    ) -> Result<()> {
         let Some(obs) = map.get(&format!("{prefix}obs")) else {
             return Ok(());
         };
         let get = |k: &str| {
-            map.get(&format!("{prefix}{k}"))
-                .ok_or_else(|| PolicyError::ckpt(path, format!("replay tensor '{prefix}{k}' is missing")))
+            map.get(&format!("{prefix}{k}")).ok_or_else(|| {
+                PolicyError::ckpt(path, format!("replay tensor '{prefix}{k}' is missing"))
+            })
         };
         let n = obs.dims()[0];
-        if obs.dims() != [n, self.obs_dim] || get("act")?.dims() != [n, self.act_dim] || n > self.capacity {
-            return Err(PolicyError::ckpt(path, "replay buffer has the wrong shape for this configuration"));
+        if obs.dims() != [n, self.obs_dim]
+            || get("act")?.dims() != [n, self.act_dim]
+            || n > self.capacity
+        {
+            return Err(PolicyError::ckpt(
+                path,
+                "replay buffer has the wrong shape for this configuration",
+            ));
         }
         self.obs = obs.flatten_all()?.to_vec1()?;
         self.act = get("act")?.flatten_all()?.to_vec1()?;

@@ -39,7 +39,9 @@ use crate::error::{PolicyError, Result};
 use crate::eval::{self, EvalConfig};
 use crate::nn::{randn, randn_vec, Adam, Dense, ParamSet};
 use crate::replay::ReplayBuffer;
-use crate::types::{validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT};
+use crate::types::{
+    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT,
+};
 use crate::Policy;
 
 const LOG_STD_MIN: f64 = -5.0;
@@ -79,7 +81,15 @@ impl Actor {
             l1: Dense::new(ps, "actor.l1", net.obs_dim, net.hidden, 1.0, rng, dev)?,
             l2: Dense::new(ps, "actor.l2", net.hidden, net.hidden, 1.0, rng, dev)?,
             mu: Dense::new(ps, "actor.mu", net.hidden, net.chunk_dim(), 0.1, rng, dev)?,
-            log_std: Dense::new(ps, "actor.log_std", net.hidden, net.chunk_dim(), 0.1, rng, dev)?,
+            log_std: Dense::new(
+                ps,
+                "actor.log_std",
+                net.hidden,
+                net.chunk_dim(),
+                0.1,
+                rng,
+                dev,
+            )?,
         })
     }
 
@@ -120,7 +130,15 @@ impl Critic {
         let mut mk = |i: usize, ps: &mut ParamSet| -> Result<[Dense; 3]> {
             Ok([
                 Dense::new(ps, &format!("q{i}.l1"), din, net.hidden, 1.0, rng, dev)?,
-                Dense::new(ps, &format!("q{i}.l2"), net.hidden, net.hidden, 1.0, rng, dev)?,
+                Dense::new(
+                    ps,
+                    &format!("q{i}.l2"),
+                    net.hidden,
+                    net.hidden,
+                    1.0,
+                    rng,
+                    dev,
+                )?,
                 Dense::new(ps, &format!("q{i}.l3"), net.hidden, 1, 1.0, rng, dev)?,
             ])
         };
@@ -129,12 +147,26 @@ impl Critic {
         Ok(Self { q: [q1, q2] })
     }
 
-    fn forward(&self, obs: &Tensor, act: &Tensor) -> Result<(Tensor, Tensor)> {
+    /// Both Q values; with `constant_weights` no gradient reaches the critic's weights (the actor
+    /// loss only needs gradients with respect to the action).
+    fn forward(
+        &self,
+        obs: &Tensor,
+        act: &Tensor,
+        constant_weights: bool,
+    ) -> Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[obs, act], 1)?;
+        let f = |d: &Dense, x: &Tensor| {
+            if constant_weights {
+                d.forward_const(x)
+            } else {
+                d.forward(x)
+            }
+        };
         let one = |q: &[Dense; 3]| -> Result<Tensor> {
-            let h = q[0].forward(&x)?.relu()?;
-            let h = q[1].forward(&h)?.relu()?;
-            q[2].forward(&h)
+            let h = f(&q[0], &x)?.relu()?;
+            let h = f(&q[1], &h)?.relu()?;
+            f(&q[2], &h)
         };
         Ok((one(&self.q[0])?, one(&self.q[1])?))
     }
@@ -153,7 +185,9 @@ impl SacPolicy {
     /// A freshly initialised actor for `task`.
     pub fn new(task: Task, net: SacNet, seed: u64, dev: &Device) -> Result<Self> {
         if net.k == 0 || net.hidden == 0 || net.obs_dim == 0 || net.action_dim == 0 {
-            return Err(PolicyError::InvalidConfig(format!("SAC network sizes must be positive: {net:?}")));
+            return Err(PolicyError::InvalidConfig(format!(
+                "SAC network sizes must be positive: {net:?}"
+            )));
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut ps = ParamSet::default();
@@ -194,12 +228,19 @@ impl SacPolicy {
         let (tensors, meta_json) = checkpoint::load_folder(dir, dev)?;
         let meta = checkpoint::parse_meta(dir, &meta_json)?;
         if meta.algo != Algo::Sac {
-            return Err(PolicyError::ckpt(dir, format!("holds a {} policy, not sac", meta.algo)));
+            return Err(PolicyError::ckpt(
+                dir,
+                format!("holds a {} policy, not sac", meta.algo),
+            ));
         }
-        let net: SacNet = serde_json::from_value(meta.net.clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("meta.json 'net' is not a SAC network: {e}")))?;
+        let net: SacNet = serde_json::from_value(meta.net.clone()).map_err(|e| {
+            PolicyError::ckpt(dir, format!("meta.json 'net' is not a SAC network: {e}"))
+        })?;
         if net.hidden != meta.latent_dim || net.k != meta.k || net.action_dim != meta.action_dim {
-            return Err(PolicyError::ckpt(dir, "meta.json disagrees with its own 'net' section"));
+            return Err(PolicyError::ckpt(
+                dir,
+                "meta.json disagrees with its own 'net' section",
+            ));
         }
         let task = *meta
             .tasks
@@ -219,7 +260,11 @@ impl SacPolicy {
 
     fn latent_tensor(&self, latent: &Latent) -> Result<Tensor> {
         latent.expect_dim(self.net.hidden)?;
-        Ok(Tensor::from_slice(latent.as_slice(), (1, self.net.hidden), &self.dev)?)
+        Ok(Tensor::from_slice(
+            latent.as_slice(),
+            (1, self.net.hidden),
+            &self.dev,
+        )?)
     }
 
     fn chunk(&self, v: Vec<f32>) -> Result<ActionChunk> {
@@ -233,7 +278,11 @@ impl SacPolicy {
         let (mu, ls) = self.actor.heads(&z)?;
         let mu = mu.flatten_all()?.to_vec1::<f32>()?;
         let ls = ls.flatten_all()?.to_vec1::<f32>()?;
-        Ok(mu.iter().zip(&ls).map(|(m, l)| (m + l.exp() * randn(rng)).tanh()).collect())
+        Ok(mu
+            .iter()
+            .zip(&ls)
+            .map(|(m, l)| (m + l.exp() * randn(rng)).tanh())
+            .collect())
     }
 }
 
@@ -263,10 +312,19 @@ impl Policy for SacPolicy {
         crate::check_task(&self.meta, task)?;
         let (mu, ls) = self.actor.heads(&self.latent_tensor(latent)?)?;
         let mu = mu.flatten_all()?.to_vec1::<f32>()?;
-        let sd: Vec<f32> = ls.flatten_all()?.to_vec1::<f32>()?.iter().map(|l| l.exp()).collect();
+        let sd: Vec<f32> = ls
+            .flatten_all()?
+            .to_vec1::<f32>()?
+            .iter()
+            .map(|l| l.exp())
+            .collect();
         (0..n)
             .map(|_| {
-                let v = mu.iter().zip(&sd).map(|(m, s)| (m + s * randn(rng)).tanh()).collect();
+                let v = mu
+                    .iter()
+                    .zip(&sd)
+                    .map(|(m, s)| (m + s * randn(rng)).tanh())
+                    .collect();
                 self.chunk(v)
             })
             .collect()
@@ -279,7 +337,11 @@ impl Policy for SacPolicy {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        checkpoint::save_folder(dir, &self.ps.tensors(""), &serde_json::to_value(&self.meta)?)
+        checkpoint::save_folder(
+            dir,
+            &self.ps.tensors(""),
+            &serde_json::to_value(&self.meta)?,
+        )
     }
 }
 
@@ -467,13 +529,16 @@ pub struct UpdateStats {
 impl SacTrainer {
     /// A fresh learner for `task`.
     pub fn new(task: Task, cfg: SacConfig, dev: &Device) -> Result<Self> {
-        if cfg.batch_size == 0 || cfg.k == 0 || cfg.hidden == 0 || !(0.0..1.0).contains(&cfg.gamma) {
+        if cfg.batch_size == 0 || cfg.k == 0 || cfg.hidden == 0 || !(0.0..1.0).contains(&cfg.gamma)
+        {
             return Err(PolicyError::InvalidConfig(format!(
                 "batch_size, k and hidden must be positive and gamma in [0, 1): {cfg:?}"
             )));
         }
         if !(0.0..=1.0).contains(&cfg.expert_fraction) || cfg.init_alpha <= 0.0 {
-            return Err(PolicyError::InvalidConfig("expert_fraction must lie in [0, 1] and init_alpha be > 0".into()));
+            return Err(PolicyError::InvalidConfig(
+                "expert_fraction must lie in [0, 1] and init_alpha be > 0".into(),
+            ));
         }
         let net = SacNet {
             obs_dim: OBS_DIM,
@@ -489,7 +554,10 @@ impl SacTrainer {
         let target = Critic::new(&mut target_ps, &net, &mut rng, dev)?;
         target_ps.soft_update_from(&critic_ps, 1.0)?;
         let mut log_alpha_ps = ParamSet::default();
-        let log_alpha = log_alpha_ps.add("log_alpha", Tensor::new(&[cfg.init_alpha.ln() as f32], dev)?)?;
+        let log_alpha = log_alpha_ps.add(
+            "log_alpha",
+            Tensor::new(&[cfg.init_alpha.ln() as f32], dev)?,
+        )?;
         let opt_actor = Adam::new(&policy.ps, cfg.lr)?;
         let opt_critic = Adam::new(&critic_ps, cfg.lr)?;
         let opt_alpha = Adam::new(&log_alpha_ps, cfg.lr)?;
@@ -497,7 +565,11 @@ impl SacTrainer {
         Ok(Self {
             target_entropy: cfg.target_entropy.unwrap_or(-(chunk_dim as f64)),
             buffer: ReplayBuffer::new(OBS_DIM, chunk_dim, cfg.buffer_capacity),
-            expert: ReplayBuffer::new(OBS_DIM, chunk_dim, cfg.expert_episodes.max(1) * MAX_PATH_LENGTH),
+            expert: ReplayBuffer::new(
+                OBS_DIM,
+                chunk_dim,
+                cfg.expert_episodes.max(1) * MAX_PATH_LENGTH,
+            ),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1)),
             cfg,
             task,
@@ -542,7 +614,11 @@ impl SacTrainer {
 
     /// Fill the expert buffer with `cfg.expert_episodes` noisy scripted-expert episodes on training
     /// variants; returns how many succeeded.
-    pub fn seed_with_expert(&mut self, env: &mut MetaWorldEnv, variants: &[TaskVariant]) -> Result<usize> {
+    pub fn seed_with_expert(
+        &mut self,
+        env: &mut MetaWorldEnv,
+        variants: &[TaskVariant],
+    ) -> Result<usize> {
         let expert = ScriptedExpert::new(self.task);
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0xe4be_27);
         let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
@@ -560,7 +636,10 @@ impl SacTrainer {
                     let a = expert.act(&obs);
                     let a: Vec<f32> = a
                         .iter()
-                        .map(|&x| (x + self.cfg.expert_action_noise as f32 * randn(&mut rng)).clamp(-1.0, 1.0))
+                        .map(|&x| {
+                            (x + self.cfg.expert_action_noise as f32 * randn(&mut rng))
+                                .clamp(-1.0, 1.0)
+                        })
                         .collect();
                     let s = env.step(&a)?;
                     chunk.extend_from_slice(&a);
@@ -571,14 +650,17 @@ impl SacTrainer {
                     if s.success && success_at.is_none() {
                         success_at = Some(steps);
                     }
-                    if s.truncated || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps) {
+                    if s.truncated
+                        || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps)
+                    {
                         end = true;
                         break;
                     }
                 }
                 // Pad a chunk cut short with zeros (never executed; the discount covers its length).
                 chunk.resize(k * ACTION_DIM, 0.0);
-                self.expert.push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
+                self.expert
+                    .push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
                 if end {
                     break 'episode;
                 }
@@ -592,7 +674,9 @@ impl SacTrainer {
     pub fn bc_warm_start(&mut self, updates: usize) -> Result<f32> {
         let mut last = f32::NAN;
         for _ in 0..updates {
-            let b = self.expert.sample(self.cfg.batch_size, &mut self.rng, &self.dev)?;
+            let b = self
+                .expert
+                .sample(self.cfg.batch_size, &mut self.rng, &self.dev)?;
             let (mu, _) = self.policy.actor.heads(&self.policy.actor.trunk(&b.obs)?)?;
             let loss = (mu.tanh()? - &b.act)?.sqr()?.mean_all()?;
             last = loss.to_scalar::<f32>()?;
@@ -603,29 +687,40 @@ impl SacTrainer {
 
     /// One SAC gradient update (critics, actor, temperature, targets).
     pub fn update(&mut self) -> Result<UpdateStats> {
-        let frac = if self.expert.is_empty() { 0.0 } else { self.cfg.expert_fraction };
-        let b = self
-            .buffer
-            .sample_mixed(Some(&self.expert), frac, self.cfg.batch_size, &mut self.rng, &self.dev)?;
+        let frac = if self.expert.is_empty() {
+            0.0
+        } else {
+            self.cfg.expert_fraction
+        };
+        let b = self.buffer.sample_mixed(
+            Some(&self.expert),
+            frac,
+            self.cfg.batch_size,
+            &mut self.rng,
+            &self.dev,
+        )?;
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
         // Critic target.
         let (next_a, next_logp) = self.policy.actor.sample(&b.next_obs, &mut self.rng)?;
-        let (t1, t2) = self.target.forward(&b.next_obs, &next_a)?;
+        let (t1, t2) = self.target.forward(&b.next_obs, &next_a.detach(), true)?;
         let soft = (t1.minimum(&t2)? - next_logp.broadcast_mul(&alpha)?)?;
         let y = (&b.rew + (&b.discount * soft)?)?.detach();
-        let (q1, q2) = self.critic.forward(&b.obs, &b.act)?;
+        let (q1, q2) = self.critic.forward(&b.obs, &b.act, false)?;
         let critic_loss = ((q1 - &y)?.sqr()?.mean_all()? + (q2 - &y)?.sqr()?.mean_all()?)?;
-        self.opt_critic.backward_step(&self.critic_ps, &critic_loss)?;
+        self.opt_critic
+            .backward_step(&self.critic_ps, &critic_loss)?;
         // Actor: the critic's weights enter as constants (their gradients would be discarded).
         let (a, logp) = self.policy.actor.sample(&b.obs, &mut self.rng)?;
-        let (p1, p2) = self.critic.forward(&b.obs, &a)?;
+        let (p1, p2) = self.critic.forward(&b.obs, &a, true)?;
         let actor_loss = (logp.broadcast_mul(&alpha)? - p1.minimum(&p2)?)?.mean_all()?;
         self.opt_actor.backward_step(&self.policy.ps, &actor_loss)?;
         // Temperature.
         let gap = (logp.detach() + self.target_entropy)?;
         let alpha_loss = (gap.broadcast_mul(self.log_alpha.as_tensor())?.mean_all()? * -1.0)?;
-        self.opt_alpha.backward_step(&self.log_alpha_ps, &alpha_loss)?;
-        self.target_ps.soft_update_from(&self.critic_ps, self.cfg.tau)?;
+        self.opt_alpha
+            .backward_step(&self.log_alpha_ps, &alpha_loss)?;
+        self.target_ps
+            .soft_update_from(&self.critic_ps, self.cfg.tau)?;
         self.progress.updates += 1;
         Ok(UpdateStats {
             critic_loss: critic_loss.to_scalar::<f32>()?,
@@ -634,7 +729,12 @@ impl SacTrainer {
         })
     }
 
-    fn snapshot_policy(&self, label: &str, tc: &TrainConfig, success: Option<SuccessStats>) -> Result<SacPolicy> {
+    fn snapshot_policy(
+        &self,
+        label: &str,
+        tc: &TrainConfig,
+        success: Option<SuccessStats>,
+    ) -> Result<SacPolicy> {
         let mut p = SacPolicy::new(self.task, self.policy.net.clone(), 0, &self.dev)?;
         p.ps.soft_update_from(&self.policy.ps, 1.0)?;
         p.meta.train_env_steps = self.progress.env_steps;
@@ -692,9 +792,12 @@ impl SacTrainer {
         self.critic_ps.load_from(&t, "", &w)?;
         self.target_ps.load_from(&t, "target.", &w)?;
         self.log_alpha_ps.load_from(&t, "", &w)?;
-        self.opt_actor.load_from(&self.policy.ps, &t, "adam.actor.", &w)?;
-        self.opt_critic.load_from(&self.critic_ps, &t, "adam.critic.", &w)?;
-        self.opt_alpha.load_from(&self.log_alpha_ps, &t, "adam.alpha.", &w)?;
+        self.opt_actor
+            .load_from(&self.policy.ps, &t, "adam.actor.", &w)?;
+        self.opt_critic
+            .load_from(&self.critic_ps, &t, "adam.critic.", &w)?;
+        self.opt_alpha
+            .load_from(&self.log_alpha_ps, &t, "adam.alpha.", &w)?;
         self.buffer.load_from(&t, "replay.", &w)?;
         self.progress = serde_json::from_value(meta["progress"].clone())?;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(self.progress.env_steps));
@@ -723,31 +826,45 @@ impl SacTrainer {
             indicatif::ProgressBar::hidden()
         };
         pb.set_style(
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}, eta {eta}) {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}, eta {eta}) {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         if self.cfg.expert_episodes > 0 {
             let ok = self.seed_with_expert(&mut env, &variants)?;
-            Self::log(&pb, format!(
-                "expert buffer: {} episodes ({ok} successful), {} chunk transitions",
-                self.cfg.expert_episodes,
-                self.expert.len()
-            ));
+            Self::log(
+                &pb,
+                format!(
+                    "expert buffer: {} episodes ({ok} successful), {} chunk transitions",
+                    self.cfg.expert_episodes,
+                    self.expert.len()
+                ),
+            );
         }
         let resume = Self::resume_dir(tc);
         let resumed = resume.join(checkpoint::META).is_file();
         if resumed {
             self.load_resume(&resume)?;
-            Self::log(&pb, format!(
-                "resumed from {} at {} env steps ({} updates, {} transitions)",
-                resume.display(),
-                self.progress.env_steps,
-                self.progress.updates,
-                self.buffer.len()
-            ));
+            Self::log(
+                &pb,
+                format!(
+                    "resumed from {} at {} env steps ({} updates, {} transitions)",
+                    resume.display(),
+                    self.progress.env_steps,
+                    self.progress.updates,
+                    self.buffer.len()
+                ),
+            );
         } else if self.cfg.bc_warm_start_updates > 0 && !self.expert.is_empty() {
             let l = self.bc_warm_start(self.cfg.bc_warm_start_updates)?;
-            Self::log(&pb, format!("BC warm start: {} updates, final MSE {l:.4}", self.cfg.bc_warm_start_updates));
+            Self::log(
+                &pb,
+                format!(
+                    "BC warm start: {} updates, final MSE {l:.4}",
+                    self.cfg.bc_warm_start_updates
+                ),
+            );
         }
         if self.progress.next_eval == 0 {
             self.progress.next_eval = tc.eval_every;
@@ -763,7 +880,8 @@ impl SacTrainer {
             ..EvalConfig::default()
         };
         let mut eval_env = MetaWorldEnv::new(self.task)?;
-        let (mut ret_sum, mut ret_n, mut closs_sum, mut n_upd, mut upd_time) = (0.0, 0usize, 0.0, 0usize, 0.0);
+        let (mut ret_sum, mut ret_n, mut closs_sum, mut n_upd, mut upd_time) =
+            (0.0, 0usize, 0.0, 0usize, 0.0);
         let mut evals = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -775,11 +893,14 @@ impl SacTrainer {
             let mut obs = env.reset(variant)?;
             let (mut steps, mut success_at, mut ep_ret) = (0usize, None::<usize>, 0.0);
             loop {
-                let chunk: Vec<f32> = if (self.progress.decisions as usize) < self.cfg.warmup_decisions {
-                    (0..k * ACTION_DIM).map(|_| self.rng.gen_range(-1.0f32..=1.0)).collect()
-                } else {
-                    self.policy.sample_for_obs(&obs, &mut self.rng)?
-                };
+                let chunk: Vec<f32> =
+                    if (self.progress.decisions as usize) < self.cfg.warmup_decisions {
+                        (0..k * ACTION_DIM)
+                            .map(|_| self.rng.gen_range(-1.0f32..=1.0))
+                            .collect()
+                    } else {
+                        self.policy.sample_for_obs(&obs, &mut self.rng)?
+                    };
                 let start = obs.clone();
                 let (mut rew, mut len, mut end) = (0.0, 0, false);
                 for a in chunk.chunks_exact(ACTION_DIM) {
@@ -792,12 +913,15 @@ impl SacTrainer {
                     if s.success && success_at.is_none() {
                         success_at = Some(steps);
                     }
-                    if s.truncated || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps) {
+                    if s.truncated
+                        || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps)
+                    {
                         end = true;
                         break;
                     }
                 }
-                self.buffer.push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
+                self.buffer
+                    .push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
                 self.progress.decisions += 1;
                 self.progress.env_steps += len as u64;
                 pb.inc(len as u64);
@@ -835,7 +959,8 @@ impl SacTrainer {
                     ms_per_update: 1000.0 * upd_time / n_upd.max(1) as f64,
                 };
                 use std::io::Write;
-                writeln!(evals, "{}", serde_json::to_string(&rec)?).map_err(|e| PolicyError::io(tc.out.join("evals.jsonl"), e))?;
+                writeln!(evals, "{}", serde_json::to_string(&rec)?)
+                    .map_err(|e| PolicyError::io(tc.out.join("evals.jsonl"), e))?;
                 Self::log(&pb, format!(
                     "[{:>7} steps, {:>6.0} s] eval success {st}; train return {:.0}, alpha {:.4}, critic loss {:.3}, {:.2} ms/update",
                     rec.env_steps, rec.wall_s, rec.train_return, rec.alpha, rec.critic_loss, rec.ms_per_update
@@ -843,14 +968,19 @@ impl SacTrainer {
                 pb.set_message(format!("success {:.0} %", 100.0 * st.rate));
                 (ret_sum, ret_n, closs_sum, n_upd, upd_time) = (0.0, 0, 0.0, 0, 0.0);
                 if tc.keep_eval_checkpoints {
-                    let dir = tc.out.join("evals").join(format!("step-{:09}", self.progress.env_steps));
-                    self.snapshot_policy("periodic-eval", tc, Some(st))?.save(&dir)?;
+                    let dir = tc
+                        .out
+                        .join("evals")
+                        .join(format!("step-{:09}", self.progress.env_steps));
+                    self.snapshot_policy("periodic-eval", tc, Some(st))?
+                        .save(&dir)?;
                 }
                 for &th in &tc.thresholds {
                     if st.rate >= th && !self.progress.thresholds_hit.contains(&th) {
                         self.progress.thresholds_hit.push(th);
                         let label = format!("threshold-{th:.2}");
-                        self.snapshot_policy(&label, tc, Some(st))?.save(&tc.out.join(&label))?;
+                        self.snapshot_policy(&label, tc, Some(st))?
+                            .save(&tc.out.join(&label))?;
                         Self::log(&pb, format!("saved {label} ({st})"));
                     }
                 }
@@ -862,13 +992,21 @@ impl SacTrainer {
         }
         pb.finish_and_clear();
         self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
-        let st = eval::evaluate(&self.policy, &mut eval_env, &eval_cfg(tc.final_eval_episodes))?;
-        self.snapshot_policy("final", tc, Some(st))?.save(&tc.out.join("final"))?;
+        let st = eval::evaluate(
+            &self.policy,
+            &mut eval_env,
+            &eval_cfg(tc.final_eval_episodes),
+        )?;
+        self.snapshot_policy("final", tc, Some(st))?
+            .save(&tc.out.join("final"))?;
         self.save_resume(tc)?;
-        Self::log(&pb, format!(
-            "final: {st} after {} env steps, {} updates, {:.0} s",
-            self.progress.env_steps, self.progress.updates, self.progress.wall_s
-        ));
+        Self::log(
+            &pb,
+            format!(
+                "final: {st} after {} env steps, {} updates, {:.0} s",
+                self.progress.env_steps, self.progress.updates, self.progress.wall_s
+            ),
+        );
         Ok(st)
     }
 }

@@ -14,7 +14,9 @@ impl Latent {
     /// A latent from its values; fails on an empty vector or non-finite values.
     pub fn new(data: Vec<f32>) -> Result<Self> {
         if data.is_empty() {
-            return Err(PolicyError::InvalidInput("a latent needs at least one value".into()));
+            return Err(PolicyError::InvalidInput(
+                "a latent needs at least one value".into(),
+            ));
         }
         check_finite("latent", &data)?;
         Ok(Self { data })
@@ -79,7 +81,11 @@ impl ActionChunk {
                 data[i]
             )));
         }
-        Ok(Self { k, action_dim, data })
+        Ok(Self {
+            k,
+            action_dim,
+            data,
+        })
     }
 
     /// Chunk length k (env steps executed open-loop).

@@ -147,9 +147,13 @@ mod tests {
         assert!(validate_action(&[0.0; 4], 4).is_ok());
         let e = validate_action(&[0.0; 3], 4).unwrap_err().to_string();
         assert!(e.contains("expected 4 values, got 3"), "{e}");
-        let e = validate_action(&[0.0, f32::NAN, 0.0, 0.0], 4).unwrap_err().to_string();
+        let e = validate_action(&[0.0, f32::NAN, 0.0, 0.0], 4)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("value 1 is NaN"), "{e}");
-        let e = validate_action(&[0.0, 0.0, f32::INFINITY, 0.0], 4).unwrap_err().to_string();
+        let e = validate_action(&[0.0, 0.0, f32::INFINITY, 0.0], 4)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("value 2 is inf"), "{e}");
     }
 }

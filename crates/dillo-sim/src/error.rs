@@ -33,5 +33,8 @@ pub enum SimError {
     Fixture { path: PathBuf, message: String },
     /// An I/O error with the file it happened on.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }

@@ -11,7 +11,11 @@ pub struct ScriptedExpert {
 }
 
 fn move_to(hand: [f64; 3], to: [f64; 3], p: f64) -> [f64; 3] {
-    [(to[0] - hand[0]) * p, (to[1] - hand[1]) * p, (to[2] - hand[2]) * p]
+    [
+        (to[0] - hand[0]) * p,
+        (to[1] - hand[1]) * p,
+        (to[2] - hand[2]) * p,
+    ]
 }
 
 fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -43,10 +47,18 @@ impl ScriptedExpert {
         let goal = [obs[36], obs[37], obs[38]];
         let (delta, grab) = match self.task {
             Task::DrawerOpen => Self::drawer_open(hand, obj),
-            Task::Soccer => (move_to(hand, Self::soccer_waypoint(hand, obj, goal), 25.0), 1.0),
+            Task::Soccer => (
+                move_to(hand, Self::soccer_waypoint(hand, obj, goal), 25.0),
+                1.0,
+            ),
             Task::SweepInto => Self::sweep_into(hand, obj, goal),
         };
-        [delta[0] as f32, delta[1] as f32, delta[2] as f32, grab as f32]
+        [
+            delta[0] as f32,
+            delta[1] as f32,
+            delta[2] as f32,
+            grab as f32,
+        ]
     }
 
     fn drawer_open(hand: [f64; 3], drawer: [f64; 3]) -> ([f64; 3], f64) {
@@ -63,7 +75,11 @@ impl ScriptedExpert {
 
     fn soccer_waypoint(hand: [f64; 3], ball: [f64; 3], goal: [f64; 3]) -> [f64; 3] {
         let ball = add(ball, [0.0, 0.0, 0.03]);
-        let desired_z = if dist_xy(hand, ball) < 0.02 { 0.1 } else { 0.03 };
+        let desired_z = if dist_xy(hand, ball) < 0.02 {
+            0.1
+        } else {
+            0.03
+        };
         let offset = 0.03;
         let mut push = if ball[0] - goal[0] < -0.05 {
             add(ball, [-offset, 0.0, 0.0])

@@ -148,7 +148,12 @@ pub fn parse_fixture(path: &Path, reader: impl BufRead) -> Result<Vec<RecordedEp
                     ));
                 }
                 ep.steps.push(RecordedStep {
-                    action: [head[1] as f32, head[2] as f32, head[3] as f32, head[4] as f32],
+                    action: [
+                        head[1] as f32,
+                        head[2] as f32,
+                        head[3] as f32,
+                        head[4] as f32,
+                    ],
                     obs,
                     reward: tail[0],
                     success: tail[1] != 0.0,
@@ -231,23 +236,32 @@ mod tests {
     #[test]
     fn parse_errors_name_the_line() {
         let p = Path::new("x.txt");
-        let e = parse_fixture(p, "R 1 2 3\n".as_bytes()).unwrap_err().to_string();
+        let e = parse_fixture(p, "R 1 2 3\n".as_bytes())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 1") && e.contains("R before any EP"), "{e}");
         let e = parse_fixture(p, "EP soccer-v3 0 0.1\nS 0 1 2 3 | 4\n".as_bytes())
             .unwrap_err()
             .to_string();
         assert!(e.contains("line 2"), "{e}");
-        let e = parse_fixture(p, "EP nope-v3 0 1\n".as_bytes()).unwrap_err().to_string();
+        let e = parse_fixture(p, "EP nope-v3 0 1\n".as_bytes())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("unknown task 'nope-v3'"), "{e}");
         let e = parse_fixture(p, "".as_bytes()).unwrap_err().to_string();
         assert!(e.contains("no episodes"), "{e}");
-        let e = parse_fixture(p, "EP soccer-v3 0 abc\n".as_bytes()).unwrap_err().to_string();
+        let e = parse_fixture(p, "EP soccer-v3 0 abc\n".as_bytes())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("'abc' is not a number"), "{e}");
     }
 
     #[test]
     fn nan_differences_count_as_infinite() {
-        assert_eq!(max_abs_diff(&[1.0, f64::NAN], &[1.0, 2.0]), (f64::INFINITY, 1));
+        assert_eq!(
+            max_abs_diff(&[1.0, f64::NAN], &[1.0, 2.0]),
+            (f64::INFINITY, 1)
+        );
         assert_eq!(max_abs_diff(&[1.0, 2.5], &[1.0, 2.0]), (0.5, 1));
     }
 }

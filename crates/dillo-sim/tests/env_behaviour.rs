@@ -16,7 +16,10 @@ fn bad_actions_are_rejected_with_a_clear_error() {
     env.reset(&v).unwrap();
     let err = env.step(&[0.0; 3]).unwrap_err().to_string();
     assert!(err.contains("expected 4 values, got 3"), "{err}");
-    let err = env.step(&[0.0, 0.0, f32::NAN, 0.0]).unwrap_err().to_string();
+    let err = env
+        .step(&[0.0, 0.0, f32::NAN, 0.0])
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("NaN"), "{err}");
     // The rejected actions did not advance the episode.
     assert_eq!(env.privileged_state().unwrap().step, 0);
@@ -115,7 +118,11 @@ fn snapshot_and_restore_replay_bit_for_bit() {
         for (i, want) in first.iter().enumerate() {
             let s = other.step(&expert.act(&o)).unwrap();
             o = s.obs.clone();
-            assert_eq!((s.obs, s.reward, s.success), *want, "{task} step {i} after restore");
+            assert_eq!(
+                (s.obs, s.reward, s.success),
+                *want,
+                "{task} step {i} after restore"
+            );
         }
         // Snapshots survive JSON.
         let json = serde_json::to_string(&snap).unwrap();
@@ -150,7 +157,11 @@ fn rewards_rise_as_the_expert_works_and_success_is_reported() {
         let mut succeeded_at = None;
         for t in 2..=500 {
             let s = env.step(&expert.act(&obs)).unwrap();
-            assert!((0.0..=10.0).contains(&s.reward), "{task}: reward {}", s.reward);
+            assert!(
+                (0.0..=10.0).contains(&s.reward),
+                "{task}: reward {}",
+                s.reward
+            );
             best = best.max(s.reward);
             obs = s.obs;
             if s.success {
@@ -173,7 +184,8 @@ fn pushing_the_ball_moves_it_and_the_teacher_can_see_contact_state() {
         obs = env.step(&expert.act(&obs)).unwrap().obs;
     }
     let s = env.privileged_state().unwrap();
-    let moved = ((s.object_pos[0] - start[0]).powi(2) + (s.object_pos[1] - start[1]).powi(2)).sqrt();
+    let moved =
+        ((s.object_pos[0] - start[0]).powi(2) + (s.object_pos[1] - start[1]).powi(2)).sqrt();
     assert!(moved > 0.02, "ball moved only {moved} m");
     let qn: f64 = s.object_quat.iter().map(|q| q * q).sum();
     assert!((qn - 1.0).abs() < 1e-9);

@@ -28,10 +28,14 @@ pub fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
 
 /// Deterministic pseudo-random ids in [start, end).
 pub fn ids(n: usize, seed: u64, start: u32, end: u32) -> Vec<u32> {
-    let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut x = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             start + ((x >> 33) as u32) % (end - start)
         })
         .collect()
@@ -49,7 +53,12 @@ pub fn check_var_grad(var: &candle_core::Var, loss: &dyn Fn() -> Tensor, k: usiz
         .unwrap()
         .to_vec1::<f64>()
         .unwrap();
-    let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let base = var
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap();
     let shape = var.as_tensor().shape().clone();
     let n = base.len();
     let eps = 1e-5;

@@ -180,16 +180,20 @@ impl MetaWorldEnv {
     }
 
     fn episode(&self) -> Result<&Episode, SimError> {
-        self.episode
-            .as_ref()
-            .ok_or(SimError::NotReady("call reset before stepping the environment"))
+        self.episode.as_ref().ok_or(SimError::NotReady(
+            "call reset before stepping the environment",
+        ))
     }
 
     /// Tool-centre point: the mean of the two end-effector sites.
     fn tcp(&self) -> Vec3 {
         let r = self.physics.site_xpos(self.ids.right_end_effector);
         let l = self.physics.site_xpos(self.ids.left_end_effector);
-        [(r[0] + l[0]) / 2.0, (r[1] + l[1]) / 2.0, (r[2] + l[2]) / 2.0]
+        [
+            (r[0] + l[0]) / 2.0,
+            (r[1] + l[1]) / 2.0,
+            (r[2] + l[2]) / 2.0,
+        ]
     }
 
     /// Hand, gripper opening, object position and quaternion, zero padding (observation `[0:18]`).
@@ -275,8 +279,12 @@ impl MetaWorldEnv {
         let Some(obj) = self.ids.object_geom else {
             return false;
         };
-        let left = self.physics.contact_normal_force(self.ids.left_pad_geom, obj);
-        let right = self.physics.contact_normal_force(self.ids.right_pad_geom, obj);
+        let left = self
+            .physics
+            .contact_normal_force(self.ids.left_pad_geom, obj);
+        let right = self
+            .physics
+            .contact_normal_force(self.ids.right_pad_geom, obj);
         left > 0.0 && right > 0.0
     }
 }
@@ -399,8 +407,11 @@ impl Env for MetaWorldEnv {
             )));
         }
         snapshot.variant.validate(self.task)?;
-        let episode =
-            Episode::from_vec(snapshot.variant.clone(), snapshot.step, &snapshot.task_state)?;
+        let episode = Episode::from_vec(
+            snapshot.variant.clone(),
+            snapshot.step,
+            &snapshot.task_state,
+        )?;
         self.apply_model_edits(&snapshot.variant);
         self.physics.set_state(&snapshot.physics)?;
         self.episode = Some(episode);

@@ -206,7 +206,11 @@ fn evaluate_drawer(e: &EvalInput) -> Evaluation {
     let handle = v3(&e.obs[4..7]);
     let handle_error = norm(sub(handle, e.target));
     let opening = tolerance(handle_error, 0.0, 0.02, DRAWER_MAX_DIST);
-    let handle_pos_init = [e.target[0] + 0.0, e.target[1] + DRAWER_MAX_DIST, e.target[2] + 0.0];
+    let handle_pos_init = [
+        e.target[0] + 0.0,
+        e.target[1] + DRAWER_MAX_DIST,
+        e.target[2] + 0.0,
+    ];
     let xy_emphasis = [3.0, 3.0, 1.0];
     let gripper_error = scale(sub(handle, gripper), xy_emphasis);
     let gripper_error_init = scale(sub(handle_pos_init, e.init_tcp), xy_emphasis);
@@ -350,7 +354,10 @@ mod tests {
         let rx = [1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0];
         let q = quat_from_matrix_xyzw(&rx);
         let h = std::f64::consts::FRAC_1_SQRT_2;
-        assert!((q[0] - h).abs() < 1e-15 && (q[3] - h).abs() < 1e-15, "{q:?}");
+        assert!(
+            (q[0] - h).abs() < 1e-15 && (q[3] - h).abs() < 1e-15,
+            "{q:?}"
+        );
     }
 
     #[test]

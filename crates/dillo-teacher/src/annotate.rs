@@ -1,0 +1,84 @@
+//! Annotating a dataset shard by shard (resumable: finished shards are skipped).
+use dillo_data::annotations::{annotation_shard_path, write_annotations};
+use dillo_data::{Annotation, AnnotationStatus, Dataset, Verdict};
+use serde::Serialize;
+
+use crate::{Teacher, TeacherError};
+
+/// What an annotation run did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct AnnotateReport {
+    /// Shards annotated in this run.
+    pub shards_done: usize,
+    /// Shards that already had annotations.
+    pub shards_skipped: usize,
+    /// Decision steps annotated successfully in this run.
+    pub ok: usize,
+    /// Decision steps whose teacher failed (recorded with status `failed`).
+    pub failed: usize,
+    /// Positive verdicts among the successful ones.
+    pub positive: usize,
+}
+
+/// Annotate every shard of `dataset` that has no `annotations/<name>/` shard yet. `on_shard` is called
+/// after each shard with (done, total) for progress reporting.
+pub fn annotate_dataset(
+    dataset: &Dataset,
+    teacher: &dyn Teacher,
+    name: &str,
+    mut on_shard: impl FnMut(usize, usize),
+) -> Result<AnnotateReport, TeacherError> {
+    let mut report = AnnotateReport::default();
+    let shards = &dataset.info().shards;
+    let teacher_id = teacher.id();
+    for (i, shard) in shards.iter().enumerate() {
+        let path = annotation_shard_path(dataset, name, shard);
+        if path.is_file() {
+            report.shards_skipped += 1;
+            on_shard(i + 1, shards.len());
+            continue;
+        }
+        let rows = dataset.read_shard(shard)?;
+        let outputs = teacher.annotate_many(&rows);
+        let annotations: Vec<Annotation> = rows
+            .iter()
+            .zip(outputs)
+            .map(|(row, out)| match out {
+                Ok(o) => {
+                    report.ok += 1;
+                    report.positive += o.verdict.is_positive() as usize;
+                    Annotation {
+                        episode_id: row.episode_id,
+                        decision_index: row.decision_index,
+                        description: o.description,
+                        verdict: o.verdict,
+                        teacher: teacher_id.clone(),
+                        status: AnnotationStatus::Ok,
+                        attempts: o.attempts,
+                        error: String::new(),
+                    }
+                }
+                Err(e) => {
+                    report.failed += 1;
+                    Annotation {
+                        episode_id: row.episode_id,
+                        decision_index: row.decision_index,
+                        description: String::new(),
+                        verdict: Verdict::Negative,
+                        teacher: teacher_id.clone(),
+                        status: AnnotationStatus::Failed,
+                        attempts: match &e {
+                            TeacherError::BadAnswer { attempts, .. } => *attempts,
+                            _ => 1,
+                        },
+                        error: e.to_string(),
+                    }
+                }
+            })
+            .collect();
+        write_annotations(&path, &annotations)?;
+        report.shards_done += 1;
+        on_shard(i + 1, shards.len());
+    }
+    Ok(report)
+}
