@@ -378,6 +378,19 @@ pub fn write_gguf(
     Ok(())
 }
 
+/// A random backbone for tests: [`random_weights`] with [`test_tokenizer`] (the config's vocabulary must be
+/// at least 263).
+pub fn random_backbone(
+    cfg: &GemmaConfig,
+    seed: u64,
+    dtype: DType,
+    device: &Device,
+) -> Result<crate::model::Backbone> {
+    let w = random_weights(cfg, seed, dtype, device)?;
+    let tok = test_tokenizer(cfg.vocab_size)?;
+    crate::model::Backbone::from_tensors(cfg.clone(), tok, &w, device, dtype)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -395,17 +408,4 @@ mod tests {
         assert!(normalize_hf_name("vision_tower.encoder.x.weight").is_none());
         assert!(normalize_hf_name("model.vision_tower.x.weight").is_some());
     }
-}
-
-/// A random backbone for tests: [`random_weights`] with [`test_tokenizer`] (the config's vocabulary must be
-/// at least 263).
-pub fn random_backbone(
-    cfg: &GemmaConfig,
-    seed: u64,
-    dtype: DType,
-    device: &Device,
-) -> Result<crate::model::Backbone> {
-    let w = random_weights(cfg, seed, dtype, device)?;
-    let tok = test_tokenizer(cfg.vocab_size)?;
-    crate::model::Backbone::from_tensors(cfg.clone(), tok, &w, device, dtype)
 }

@@ -160,7 +160,7 @@ fn batched_generation_equals_one_at_a_time() {
             &bb,
             &pc,
             &bb.embed_ids(s).unwrap(),
-            &[s.clone()],
+            std::slice::from_ref(s),
             None,
             &cfg,
         )

@@ -26,7 +26,7 @@ fn tmp_sibling(dir: &Path, tag: &str) -> PathBuf {
     dir.with_file_name(format!(".{name}.{tag}-{}", std::process::id()))
 }
 
-/// Write `files` (name -> bytes-producing closure) into `dir` atomically.
+/// Fill a fresh temporary sibling of `dir` with `write`, then rename it into place.
 pub(crate) fn write_dir_atomically(
     dir: &Path,
     write: impl FnOnce(&Path) -> Result<()>,
@@ -111,8 +111,19 @@ pub fn parse_meta(dir: &Path, meta: &serde_json::Value) -> Result<PolicyMeta> {
     Ok(pm)
 }
 
+fn check_is_folder(dir: &Path) -> Result<()> {
+    if !dir.is_dir() {
+        return Err(PolicyError::ckpt(
+            dir,
+            "not a checkpoint folder (expected a folder with meta.json and weights.safetensors)",
+        ));
+    }
+    Ok(())
+}
+
 /// Read only the metadata of a policy checkpoint.
 pub fn read_meta(dir: &Path) -> Result<PolicyMeta> {
+    check_is_folder(dir)?;
     let m = dir.join(META);
     let text = std::fs::read_to_string(&m)
         .map_err(|e| PolicyError::ckpt(&m, format!("cannot read: {e}")))?;

@@ -604,7 +604,7 @@ impl SacTrainer {
     }
 
     fn expert_seeding(&self) -> Option<ExpertSeeding> {
-        (self.cfg.expert_episodes > 0).then(|| ExpertSeeding {
+        (self.cfg.expert_episodes > 0).then_some(ExpertSeeding {
             episodes: self.cfg.expert_episodes,
             action_noise: self.cfg.expert_action_noise,
             batch_fraction: self.cfg.expert_fraction,
@@ -620,7 +620,7 @@ impl SacTrainer {
         variants: &[TaskVariant],
     ) -> Result<usize> {
         let expert = ScriptedExpert::new(self.task);
-        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0xe4be_27);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x00e4_be27);
         let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
         let mut ok = 0;
         for e in 0..self.cfg.expert_episodes {

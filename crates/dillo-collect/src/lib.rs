@@ -1,0 +1,407 @@
+//! # dillo-collect
+//!
+//! Distillation data collection: every policy checkpoint x observation-noise level is rolled out on
+//! MT1 task variants; episodes are cut into decision steps (one per executed chunk) with the policy's
+//! latent z_t, the executed chunk, the noise-free observations at t and t+k, the privileged states along
+//! the chunk and the episode's outcome, and written as a [`dillo_data`] dataset.
+//!
+//! The collection plan is a fixed list of *units* (checkpoint, noise level, block of episodes); each
+//! unit becomes one shard, written atomically. A killed run resumes by skipping the units already
+//! written, and produces the same data as an uninterrupted one (every episode's randomness is seeded
+//! from the collection seed and the episode id).
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use dillo_data::{ChunkStates, DataError, DatasetWriter, DecisionStep, Dims, SamplingMode};
+use dillo_policy::eval::add_obs_noise;
+use dillo_policy::{checkpoint, Device, Policy, PolicyError};
+use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, SimError, Task, TaskVariant};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Errors of a collection run.
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// What to collect. Every field has a documented default in [`CollectConfig::new`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CollectConfig {
+    /// The task.
+    pub task: Task,
+    /// Policy checkpoint folders (the competency spectrum).
+    pub policies: Vec<PathBuf>,
+    /// Observation-noise standard deviations; each policy runs at each. Default `[0.0]`.
+    pub obs_noise: Vec<f64>,
+    /// Episodes per (policy, noise) pair.
+    pub episodes: usize,
+    /// Seed of the MT1 variant list episodes cycle through. Default 42 (training variants).
+    pub variant_seed: u32,
+    /// Seed of the episodes' randomness (noise, chunk sampling, sampling windows). Default 0.
+    pub seed: u64,
+    /// Which decision steps are kept. Default: the authors' option.
+    pub sampling: SamplingMode,
+    /// Episodes per shard (the unit of resumption). Default 10.
+    pub episodes_per_shard: usize,
+    /// Sample chunks from the policy (true) or take its deterministic chunk. Default true.
+    pub stochastic: bool,
+    /// Chunks run after the first success before the episode is cut. Default 3.
+    pub chunks_after_success: usize,
+    /// Worker threads (each with its own simulator and policies). Default 2.
+    pub workers: usize,
+}
+
+impl CollectConfig {
+    /// A configuration with the defaults above.
+    pub fn new(task: Task, policies: Vec<PathBuf>, episodes: usize) -> Self {
+        Self {
+            task,
+            policies,
+            obs_noise: vec![0.0],
+            episodes,
+            variant_seed: 42,
+            seed: 0,
+            sampling: SamplingMode::default(),
+            episodes_per_shard: 10,
+            stochastic: true,
+            chunks_after_success: 3,
+            workers: 2,
+        }
+    }
+
+    fn validate(&self) -> Result<(), CollectError> {
+        let bad = |m: &str| Err(CollectError::Config(m.to_string()));
+        if self.policies.is_empty() {
+            return bad("give at least one policy checkpoint");
+        }
+        if self.obs_noise.is_empty() || self.obs_noise.iter().any(|s| !s.is_finite() || *s < 0.0) {
+            return bad("observation noise levels must be finite and >= 0");
+        }
+        if self.episodes == 0 || self.episodes_per_shard == 0 || self.workers == 0 {
+            return bad("episodes, episodes per shard and workers must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// The plan: one unit per (policy, noise, block of episodes).
+    pub fn units(&self) -> Vec<Unit> {
+        let blocks = self.episodes.div_ceil(self.episodes_per_shard);
+        let mut units = Vec::new();
+        for p in 0..self.policies.len() {
+            for n in 0..self.obs_noise.len() {
+                for b in 0..blocks {
+                    let first = b * self.episodes_per_shard;
+                    let count = self.episodes_per_shard.min(self.episodes - first);
+                    units.push(Unit {
+                        index: units.len(),
+                        policy: p,
+                        noise: n,
+                        first_episode: first,
+                        episodes: count,
+                    });
+                }
+            }
+        }
+        units
+    }
+}
+
+/// One shard's worth of episodes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Unit {
+    pub index: usize,
+    pub policy: usize,
+    pub noise: usize,
+    /// Index of the first episode within its (policy, noise) pair.
+    pub first_episode: usize,
+    pub episodes: usize,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct CollectReport {
+    pub units_total: usize,
+    pub units_written: usize,
+    pub units_skipped: usize,
+    pub episodes: usize,
+    pub successes: usize,
+    pub tuples: usize,
+}
+
+fn policy_id(path: &std::path::Path) -> String {
+    let mut parts: Vec<String> = path
+        .components()
+        .rev()
+        .take(2)
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    parts.reverse();
+    parts.join("/")
+}
+
+fn push_state(s: &mut ChunkStates, p: &PrivilegedState) {
+    s.hand.extend(p.hand);
+    s.tcp.extend(p.tcp);
+    s.gripper.push(p.gripper_opening);
+    s.object_pos.extend(p.object_pos);
+    s.object_quat.extend(p.object_quat);
+    s.touching.push(p.touching);
+    s.obj_to_target.push(p.obj_to_target);
+}
+
+/// Roll out one episode and return its decision steps (before sampling).
+#[allow(clippy::too_many_arguments)]
+pub fn collect_episode(
+    policy: &dyn Policy,
+    policy_id: &str,
+    env: &mut MetaWorldEnv,
+    variant: &TaskVariant,
+    episode_id: u64,
+    obs_noise: f64,
+    cfg: &CollectConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<DecisionStep>, CollectError> {
+    let task = env.task();
+    let k = policy.k();
+    let max_steps = env.spec().max_episode_steps;
+    let mut obs = env.reset(variant)?;
+    let mut rows: Vec<DecisionStep> = Vec::new();
+    let mut t = 0usize;
+    let mut success_step: Option<usize> = None;
+    let mut chunks_since_success = 0usize;
+    while t < max_steps {
+        let seen = add_obs_noise(&obs, obs_noise, rng);
+        let z = policy.encode(task, &seen)?;
+        let chunk = if cfg.stochastic {
+            policy.propose(&z, task, &seen, 1, rng)?.swap_remove(0)
+        } else {
+            policy.act(&z, task, &seen)?
+        };
+        let obs_t = obs.clone();
+        let mut states = ChunkStates::default();
+        let start = env.privileged_state()?;
+        push_state(&mut states, &start);
+        let (mut reward, mut chunk_success, mut executed) = (0.0f64, false, 0u32);
+        for a in chunk.actions() {
+            let step = env.step(a)?;
+            t += 1;
+            executed += 1;
+            reward += step.reward;
+            obs = step.obs;
+            if step.success {
+                chunk_success = true;
+                success_step.get_or_insert(t);
+            }
+            push_state(&mut states, &env.privileged_state()?);
+            if step.truncated {
+                break;
+            }
+        }
+        let last = env.privileged_state()?;
+        for _ in executed as usize..k {
+            push_state(&mut states, &last);
+        }
+        rows.push(DecisionStep {
+            episode_id,
+            decision_index: rows.len() as u32,
+            env_step: (t - executed as usize) as u32,
+            task: task.name().to_string(),
+            variant_index: variant.index as u32,
+            variant_seed: cfg.variant_seed,
+            policy_id: policy_id.to_string(),
+            obs_noise: obs_noise as f32,
+            latent: z.into_vec(),
+            chunk: chunk.into_vec(),
+            obs_t,
+            obs_tk: obs.clone(),
+            goal: start.goal,
+            states,
+            steps_executed: executed,
+            chunk_reward: reward as f32,
+            chunk_success,
+            episode_success: false,
+            episode_success_step: -1,
+            episode_length: 0,
+        });
+        if success_step.is_some() {
+            chunks_since_success += 1;
+            if chunks_since_success > cfg.chunks_after_success {
+                break;
+            }
+        }
+    }
+    for r in &mut rows {
+        r.episode_success = success_step.is_some();
+        r.episode_success_step = success_step.map_or(-1, |s| s as i32);
+        r.episode_length = t as u32;
+    }
+    Ok(rows)
+}
+
+/// Progress after one unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct UnitProgress {
+    /// Units finished (including those skipped because an earlier run wrote them).
+    pub done: usize,
+    /// Units in the plan.
+    pub total: usize,
+    /// Episodes and successes of the unit just written.
+    pub episodes: usize,
+    pub successes: usize,
+}
+
+/// The part of the configuration that fixes the plan and the data (everything but `workers`).
+fn plan_identity(cfg: &CollectConfig) -> serde_json::Value {
+    let mut v = serde_json::to_value(cfg).expect("serialisable config");
+    v.as_object_mut().expect("struct").remove("workers");
+    v
+}
+
+/// Run (or resume) a collection into `out`. `on_unit` is called after each unit; returning `false`
+/// stops the run after the shards in flight (as a kill would, but cleanly): a later call resumes.
+/// Resuming requires the same configuration (workers may differ).
+pub fn collect(
+    cfg: &CollectConfig,
+    out: &std::path::Path,
+    on_unit: impl Fn(UnitProgress) -> bool + Sync,
+) -> Result<CollectReport, CollectError> {
+    cfg.validate()?;
+    let device = Device::Cpu;
+    // Dimensions from the first checkpoint; every other must agree.
+    let metas: Vec<_> = cfg
+        .policies
+        .iter()
+        .map(|p| checkpoint::read_meta(p))
+        .collect::<Result<_, _>>()?;
+    let first = &metas[0];
+    for (m, p) in metas.iter().zip(&cfg.policies) {
+        if !m.tasks.contains(&cfg.task) {
+            return Err(CollectError::Config(format!(
+                "{} was not trained on {}",
+                p.display(),
+                cfg.task
+            )));
+        }
+        if (m.latent_dim, m.k, m.action_dim) != (first.latent_dim, first.k, first.action_dim) {
+            return Err(CollectError::Config(format!(
+                "{} has D_z={}, k={}, action_dim={}, but {} has D_z={}, k={}, action_dim={}: one dataset needs one shape",
+                p.display(), m.latent_dim, m.k, m.action_dim,
+                cfg.policies[0].display(), first.latent_dim, first.k, first.action_dim
+            )));
+        }
+    }
+    let dims = Dims {
+        latent: first.latent_dim,
+        chunk_len: first.k,
+        action_dim: first.action_dim,
+        obs: first.obs_dim,
+    };
+    let config_json = serde_json::json!({
+        "collect": plan_identity(cfg),
+        "policies": metas.iter().zip(&cfg.policies).map(|(m, p)| serde_json::json!({
+            "path": p, "id": policy_id(p), "label": m.label, "algo": m.algo.to_string(),
+            "measured_success": m.measured_success, "command": m.command,
+        })).collect::<Vec<_>>(),
+    });
+    let writer = DatasetWriter::create_or_resume(out, dims, config_json)?;
+    if writer.info().config.get("collect") != Some(&plan_identity(cfg)) {
+        return Err(CollectError::Config(format!(
+            "{} was collected with another configuration ({}); use a new --out folder",
+            out.display(),
+            writer.info().config.get("collect").map_or("none".into(), |c| c.to_string())
+        )));
+    }
+    let done = writer.done_units();
+    let units = cfg.units();
+    let todo: Vec<Unit> = units.iter().copied().filter(|u| !done.contains(&u.index)).collect();
+    let report = Mutex::new(CollectReport {
+        units_total: units.len(),
+        units_skipped: units.len() - todo.len(),
+        ..CollectReport::default()
+    });
+    let writer = Mutex::new(writer);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let variants = TaskVariant::mt1_all(cfg.task, cfg.variant_seed);
+    let first_error: Mutex<Option<CollectError>> = Mutex::new(None);
+    let stopped = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        for _ in 0..cfg.workers.min(todo.len().max(1)) {
+            scope.spawn(|| {
+                let work = || -> Result<(), CollectError> {
+                    let mut env = MetaWorldEnv::new(cfg.task)?;
+                    let mut loaded: Vec<Option<Box<dyn Policy>>> =
+                        (0..cfg.policies.len()).map(|_| None).collect();
+                    loop {
+                        if first_error.lock().expect("lock").is_some()
+                            || stopped.load(std::sync::atomic::Ordering::SeqCst)
+                        {
+                            return Ok(());
+                        }
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        let Some(unit) = todo.get(i) else { return Ok(()) };
+                        if loaded[unit.policy].is_none() {
+                            loaded[unit.policy] =
+                                Some(checkpoint::load_any(&cfg.policies[unit.policy], &device)?);
+                        }
+                        let policy = loaded[unit.policy].as_deref().expect("loaded above");
+                        let pid = policy_id(&cfg.policies[unit.policy]);
+                        let sigma = cfg.obs_noise[unit.noise];
+                        let mut rows = Vec::new();
+                        let mut successes = 0;
+                        for j in 0..unit.episodes {
+                            let episode_id = (unit.index * cfg.episodes_per_shard + j) as u64;
+                            let n = unit.first_episode + j;
+                            let variant = &variants[n % variants.len()];
+                            let mut rng = ChaCha8Rng::seed_from_u64(
+                                cfg.seed.wrapping_mul(0x9E37_79B9).wrapping_add(episode_id),
+                            );
+                            let ep = collect_episode(
+                                policy, &pid, &mut env, variant, episode_id, sigma, cfg, &mut rng,
+                            )?;
+                            successes += ep.first().is_some_and(|r| r.episode_success) as usize;
+                            rows.extend(cfg.sampling.select(ep, cfg.seed ^ episode_id));
+                        }
+                        let n_rows = rows.len();
+                        writer.lock().expect("lock").write_shard(unit.index, &rows)?;
+                        let mut r = report.lock().expect("lock");
+                        r.units_written += 1;
+                        r.episodes += unit.episodes;
+                        r.successes += successes;
+                        r.tuples += n_rows;
+                        let progress = UnitProgress {
+                            done: r.units_written + r.units_skipped,
+                            total: r.units_total,
+                            episodes: unit.episodes,
+                            successes,
+                        };
+                        drop(r);
+                        if !on_unit(progress) {
+                            stopped.store(true, std::sync::atomic::Ordering::SeqCst);
+                        }
+                    }
+                };
+                if let Err(e) = work() {
+                    first_error.lock().expect("lock").get_or_insert(e);
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().expect("threads joined") {
+        return Err(e);
+    }
+    let writer = writer.into_inner().expect("threads joined");
+    if stopped.into_inner() {
+        return Ok(report.into_inner().expect("threads joined"));
+    }
+    writer.finish()?;
+    Ok(report.into_inner().expect("threads joined"))
+}

@@ -1,0 +1,351 @@
+//! Behaviour of the policies: sampling, encoding, checkpoints, SAC end to end.
+use std::path::Path;
+
+use dillo_policy::sac::{SacConfig, SacNet, SacPolicy, SacTrainer, TrainConfig};
+use dillo_policy::{checkpoint, ActionChunk, Device, Latent, Policy, PolicyError};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn tiny_net(k: usize) -> SacNet {
+    SacNet {
+        obs_dim: 39,
+        action_dim: 4,
+        k,
+        hidden: 16,
+    }
+}
+
+fn first_obs(task: Task) -> Vec<f64> {
+    dillo_policy::set_threads(Some(1));
+    let mut env = MetaWorldEnv::new(task).expect("scene loads (run scripts/setup.sh first)");
+    env.reset(&TaskVariant::mt1(task, 1042, 0).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn propose_returns_n_distinct_chunks_and_encode_is_deterministic() {
+    let obs = first_obs(Task::DrawerOpen);
+    let p = SacPolicy::new(Task::DrawerOpen, tiny_net(5), 3, &Device::Cpu).unwrap();
+    let z1 = p.encode(Task::DrawerOpen, &obs).unwrap();
+    let z2 = p.encode(Task::DrawerOpen, &obs).unwrap();
+    assert_eq!(z1, z2);
+    assert_eq!(z1.dim(), p.latent_dim());
+    assert_eq!(p.latent_dim(), 16);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let chunks = p.propose(&z1, Task::DrawerOpen, &obs, 6, &mut rng).unwrap();
+    assert_eq!(chunks.len(), 6);
+    for c in &chunks {
+        assert_eq!(c.shape(), [5, 4]);
+        assert_eq!(c.as_slice().len(), 20);
+        assert!(c.as_slice().iter().all(|a| a.is_finite() && a.abs() <= 1.0));
+    }
+    for i in 0..chunks.len() {
+        for j in i + 1..chunks.len() {
+            assert_ne!(chunks[i], chunks[j], "chunks {i} and {j} are equal");
+        }
+    }
+    // The deterministic chunk does not depend on any generator.
+    assert_eq!(
+        p.act(&z1, Task::DrawerOpen, &obs).unwrap(),
+        p.act(&z2, Task::DrawerOpen, &obs).unwrap()
+    );
+    // Wrong inputs are refused with clear errors.
+    let e = p.encode(Task::Soccer, &obs).unwrap_err().to_string();
+    assert!(e.contains("trained on") && e.contains("soccer-v3"), "{e}");
+    let e = p
+        .encode(Task::DrawerOpen, &obs[..38])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("38 values, expected 39"), "{e}");
+    let short = Latent::new(vec![0.0; 8]).unwrap();
+    let e = p
+        .act(&short, Task::DrawerOpen, &obs)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("D_z is 16"), "{e}");
+}
+
+#[test]
+fn latent_and_chunk_types_validate_their_contents() {
+    assert!(Latent::new(vec![]).is_err());
+    assert!(Latent::new(vec![0.0, f32::NAN])
+        .unwrap_err()
+        .to_string()
+        .contains("NaN"));
+    let c = ActionChunk::new(2, 4, (0..8).map(|i| i as f32 / 10.0).collect()).unwrap();
+    assert_eq!(c.action(1), &[0.4, 0.5, 0.6, 0.7]);
+    assert_eq!(c.actions().count(), 2);
+    let e = ActionChunk::new(2, 4, vec![0.0; 7])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("needs 8 values, got 7"), "{e}");
+    assert!(ActionChunk::new(1, 4, vec![0.0, 1.5, 0.0, 0.0]).is_err());
+    assert!(ActionChunk::new(1, 4, vec![0.0, f32::INFINITY, 0.0, 0.0]).is_err());
+    assert!(ActionChunk::new(0, 4, vec![]).is_err());
+}
+
+#[test]
+fn checkpoint_round_trip_gives_identical_actions() {
+    let obs = first_obs(Task::Soccer);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ckpt");
+    let mut p = SacPolicy::new(Task::Soccer, tiny_net(4), 11, &Device::Cpu).unwrap();
+    p.meta_mut().label = "test".into();
+    p.save(&path).unwrap();
+    // Saving again over an existing checkpoint replaces it atomically and leaves no temp folders.
+    p.save(&path).unwrap();
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+    let q = checkpoint::load_any(&path, &Device::Cpu).unwrap();
+    assert_eq!(q.meta(), p.meta());
+    let (zp, zq) = (
+        p.encode(Task::Soccer, &obs).unwrap(),
+        q.encode(Task::Soccer, &obs).unwrap(),
+    );
+    assert_eq!(zp, zq);
+    assert_eq!(
+        p.act(&zp, Task::Soccer, &obs).unwrap(),
+        q.act(&zq, Task::Soccer, &obs).unwrap()
+    );
+    let mut r1 = ChaCha8Rng::seed_from_u64(5);
+    let mut r2 = ChaCha8Rng::seed_from_u64(5);
+    assert_eq!(
+        p.propose(&zp, Task::Soccer, &obs, 3, &mut r1).unwrap(),
+        q.propose(&zq, Task::Soccer, &obs, 3, &mut r2).unwrap()
+    );
+}
+
+fn load_err(path: &Path) -> String {
+    match checkpoint::load_any(path, &Device::Cpu) {
+        Ok(_) => panic!("{} loaded", path.display()),
+        Err(e) => {
+            assert!(matches!(e, PolicyError::Checkpoint { .. }), "{e:?}");
+            e.to_string()
+        }
+    }
+}
+
+#[test]
+fn corrupt_or_mismatched_checkpoints_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good");
+    SacPolicy::new(Task::DrawerOpen, tiny_net(5), 1, &Device::Cpu)
+        .unwrap()
+        .save(&good)
+        .unwrap();
+
+    let e = load_err(&dir.path().join("absent"));
+    assert!(e.contains("not a checkpoint folder"), "{e}");
+
+    // Truncated weights.
+    let corrupt = dir.path().join("corrupt");
+    std::fs::create_dir(&corrupt).unwrap();
+    std::fs::copy(good.join("meta.json"), corrupt.join("meta.json")).unwrap();
+    let bytes = std::fs::read(good.join("weights.safetensors")).unwrap();
+    std::fs::write(
+        corrupt.join("weights.safetensors"),
+        &bytes[..bytes.len() / 2],
+    )
+    .unwrap();
+    let e = load_err(&corrupt);
+    assert!(e.contains("corrupt or unreadable safetensors"), "{e}");
+
+    // Metadata claiming a wider network than the weights hold.
+    let wide = dir.path().join("wide");
+    std::fs::create_dir(&wide).unwrap();
+    std::fs::copy(
+        good.join("weights.safetensors"),
+        wide.join("weights.safetensors"),
+    )
+    .unwrap();
+    let meta = std::fs::read_to_string(good.join("meta.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&meta).unwrap();
+    v["net"]["hidden"] = 32.into();
+    v["latent_dim"] = 32.into();
+    std::fs::write(wide.join("meta.json"), v.to_string()).unwrap();
+    let e = load_err(&wide);
+    assert!(
+        e.contains("actor.l1.w") && e.contains("[39, 16]") && e.contains("[39, 32]"),
+        "{e}"
+    );
+
+    // Metadata that is not policy metadata.
+    std::fs::write(wide.join("meta.json"), "{\"hello\": 1}").unwrap();
+    let e = load_err(&wide);
+    assert!(e.contains("not policy metadata"), "{e}");
+    std::fs::write(wide.join("meta.json"), "{not json").unwrap();
+    let e = load_err(&wide);
+    assert!(e.contains("invalid JSON"), "{e}");
+}
+
+fn tiny_sac(expert_episodes: usize) -> SacConfig {
+    SacConfig {
+        k: 5,
+        hidden: 16,
+        batch_size: 16,
+        warmup_decisions: 20,
+        buffer_capacity: 1000,
+        expert_episodes,
+        post_success_steps: 10,
+        seed: 9,
+        ..SacConfig::default()
+    }
+}
+
+#[test]
+fn sac_trains_end_to_end_saves_thresholds_and_resumes() {
+    dillo_policy::set_threads(Some(1));
+    let dir = tempfile::tempdir().unwrap();
+    let tc = TrainConfig {
+        out: dir.path().to_path_buf(),
+        total_env_steps: 600,
+        eval_every: 300,
+        eval_episodes: 1,
+        final_eval_episodes: 2,
+        thresholds: vec![0.0, 1.01],
+        resume_every: 300,
+        keep_eval_checkpoints: true,
+        command: "test".into(),
+        progress: false,
+        ..TrainConfig::default()
+    };
+    let mut t = SacTrainer::new(Task::DrawerOpen, tiny_sac(1), &Device::Cpu).unwrap();
+    let before = t
+        .policy()
+        .encode(Task::DrawerOpen, &first_obs(Task::DrawerOpen))
+        .unwrap();
+    let st = t.train(&tc).unwrap();
+    assert_eq!(st.episodes, 2);
+    let after = t
+        .policy()
+        .encode(Task::DrawerOpen, &first_obs(Task::DrawerOpen))
+        .unwrap();
+    assert_ne!(before, after, "training changed nothing");
+    assert!(
+        t.buffer_lens().0 >= 120 && t.buffer_lens().1 > 0,
+        "{:?}",
+        t.buffer_lens()
+    );
+
+    let fin = checkpoint::read_meta(&dir.path().join("final")).unwrap();
+    assert_eq!(fin.label, "final");
+    assert!(
+        fin.train_env_steps >= 600 && fin.train_updates > 0,
+        "{fin:?}"
+    );
+    assert_eq!(fin.expert_seeding.as_ref().unwrap().episodes, 1);
+    assert_eq!(fin.command, "test");
+    // Threshold 0.0 is reached at the first evaluation, 1.01 never.
+    let th = checkpoint::read_meta(&dir.path().join("threshold-0.00")).unwrap();
+    assert_eq!(th.train_env_steps, 300.max(th.train_env_steps));
+    assert!(th.train_env_steps < 600);
+    assert!(!dir.path().join("threshold-1.01").exists());
+    let evals = std::fs::read_to_string(dir.path().join("evals.jsonl")).unwrap();
+    assert_eq!(evals.lines().count(), 2);
+    assert_eq!(
+        std::fs::read_dir(dir.path().join("evals")).unwrap().count(),
+        2
+    );
+
+    // Resume: a new trainer continues from resume/ instead of starting over.
+    let tc2 = TrainConfig {
+        total_env_steps: 900,
+        ..tc
+    };
+    let mut t2 = SacTrainer::new(Task::DrawerOpen, tiny_sac(1), &Device::Cpu).unwrap();
+    t2.train(&tc2).unwrap();
+    let fin2 = checkpoint::read_meta(&dir.path().join("final")).unwrap();
+    assert!(
+        fin2.train_env_steps >= 900 && fin2.train_env_steps < 1400,
+        "{fin2:?}"
+    );
+    assert!(fin2.train_updates > fin.train_updates);
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("evals.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        3
+    );
+
+    // A resume state for another configuration is refused.
+    let mut other = SacTrainer::new(
+        Task::DrawerOpen,
+        SacConfig {
+            k: 4,
+            ..tiny_sac(0)
+        },
+        &Device::Cpu,
+    )
+    .unwrap();
+    let e = other
+        .train(&TrainConfig {
+            total_env_steps: 1000,
+            ..tc2
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("resume state is for drawer-open-v3 with k=5"),
+        "{e}"
+    );
+}
+
+#[test]
+fn pure_sac_uses_no_expert_data() {
+    dillo_policy::set_threads(Some(1));
+    let mut t = SacTrainer::new(Task::Soccer, tiny_sac(0), &Device::Cpu).unwrap();
+    let mut env = MetaWorldEnv::new(Task::Soccer).unwrap();
+    assert_eq!(
+        t.seed_with_expert(&mut env, &TaskVariant::mt1_all(Task::Soccer, 42))
+            .unwrap(),
+        0
+    );
+    assert_eq!(t.buffer_lens(), (0, 0));
+    let dir = tempfile::tempdir().unwrap();
+    let tc = TrainConfig {
+        out: dir.path().to_path_buf(),
+        total_env_steps: 300,
+        eval_every: 1000,
+        final_eval_episodes: 1,
+        progress: false,
+        ..TrainConfig::default()
+    };
+    t.train(&tc).unwrap();
+    let fin = checkpoint::read_meta(&dir.path().join("final")).unwrap();
+    assert!(fin.expert_seeding.is_none());
+    assert_eq!(fin.tasks, vec![Task::Soccer]);
+}
+
+#[test]
+fn expert_seeding_fills_the_expert_buffer_with_successful_episodes() {
+    dillo_policy::set_threads(Some(1));
+    let mut t = SacTrainer::new(
+        Task::DrawerOpen,
+        SacConfig {
+            expert_action_noise: 0.05,
+            ..tiny_sac(2)
+        },
+        &Device::Cpu,
+    )
+    .unwrap();
+    let mut env = MetaWorldEnv::new(Task::DrawerOpen).unwrap();
+    let ok = t
+        .seed_with_expert(&mut env, &TaskVariant::mt1_all(Task::DrawerOpen, 42))
+        .unwrap();
+    assert_eq!(
+        ok, 2,
+        "the scripted drawer expert succeeds under small noise"
+    );
+    let (agent, expert) = t.buffer_lens();
+    assert_eq!(agent, 0);
+    assert!(expert > 2 && expert < 200, "{expert}");
+    // A BC warm start on that buffer reduces the imitation error.
+    let first = t.bc_warm_start(1).unwrap();
+    let last = t.bc_warm_start(200).unwrap();
+    assert!(last < first, "{first} -> {last}");
+}
