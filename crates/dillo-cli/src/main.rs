@@ -2,6 +2,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+mod cmd_data;
 mod cmd_eval;
 mod cmd_lm;
 mod cmd_policy;
@@ -19,6 +20,12 @@ struct Cli {
 enum Command {
     /// MetaWorld simulators: parity with Python MetaWorld, scripted rollouts, speed.
     Sim(cmd_sim::SimArgs),
+    /// Roll out policy checkpoints x observation noise and record decision steps as a dataset.
+    Collect(cmd_data::CollectArgs),
+    /// Annotate a dataset with a privileged teacher (geometric or OpenAI-compatible).
+    Annotate(cmd_data::AnnotateArgs),
+    /// Inspect or split a dataset.
+    Data(cmd_data::DataArgs),
     /// Evaluation metrics: parse descriptions into slots, fidelity.
     Eval(cmd_eval::EvalArgs),
     /// Policies with readable latents: train chunked SAC / ACT, evaluate checkpoints.
@@ -42,6 +49,9 @@ fn main() -> std::process::ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Sim(args) => cmd_sim::run(args),
+        Command::Collect(args) => cmd_data::run_collect(args),
+        Command::Annotate(args) => cmd_data::run_annotate(args),
+        Command::Data(args) => cmd_data::run_data(args),
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),

@@ -317,12 +317,20 @@ pub fn collect(
         return Err(CollectError::Config(format!(
             "{} was collected with another configuration ({}); use a new --out folder",
             out.display(),
-            writer.info().config.get("collect").map_or("none".into(), |c| c.to_string())
+            writer
+                .info()
+                .config
+                .get("collect")
+                .map_or("none".into(), |c| c.to_string())
         )));
     }
     let done = writer.done_units();
     let units = cfg.units();
-    let todo: Vec<Unit> = units.iter().copied().filter(|u| !done.contains(&u.index)).collect();
+    let todo: Vec<Unit> = units
+        .iter()
+        .copied()
+        .filter(|u| !done.contains(&u.index))
+        .collect();
     let report = Mutex::new(CollectReport {
         units_total: units.len(),
         units_skipped: units.len() - todo.len(),
@@ -347,7 +355,9 @@ pub fn collect(
                             return Ok(());
                         }
                         let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                        let Some(unit) = todo.get(i) else { return Ok(()) };
+                        let Some(unit) = todo.get(i) else {
+                            return Ok(());
+                        };
                         if loaded[unit.policy].is_none() {
                             loaded[unit.policy] =
                                 Some(checkpoint::load_any(&cfg.policies[unit.policy], &device)?);
@@ -371,7 +381,10 @@ pub fn collect(
                             rows.extend(cfg.sampling.select(ep, cfg.seed ^ episode_id));
                         }
                         let n_rows = rows.len();
-                        writer.lock().expect("lock").write_shard(unit.index, &rows)?;
+                        writer
+                            .lock()
+                            .expect("lock")
+                            .write_shard(unit.index, &rows)?;
                         let mut r = report.lock().expect("lock");
                         r.units_written += 1;
                         r.episodes += unit.episodes;

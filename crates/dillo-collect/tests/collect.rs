@@ -51,7 +51,10 @@ fn collection_writes_a_valid_dataset_and_resumes_identically() {
     // Untrained policies fail: each episode contributes a window of 4 chunks.
     assert_eq!(rows.len(), 12 * 4);
     let r = &rows[0];
-    assert_eq!((r.latent.len(), r.chunk.len(), r.states.len()), (16, 40, 11));
+    assert_eq!(
+        (r.latent.len(), r.chunk.len(), r.states.len()),
+        (16, 40, 11)
+    );
     assert_eq!(r.obs_t.len(), 39);
     // obs_tk of a decision is obs_t of the next one in the same episode.
     for w in rows.windows(2) {
@@ -67,7 +70,10 @@ fn collection_writes_a_valid_dataset_and_resumes_identically() {
     // A run stopped after 3 units (as if killed), then resumed, gives the same data.
     let resumed = tmp.path().join("resumed");
     let partial = collect(&cfg, &resumed, |p| p.done < 3).unwrap();
-    assert!(partial.units_written >= 3 && partial.units_written < 8, "{partial:?}");
+    assert!(
+        partial.units_written >= 3 && partial.units_written < 8,
+        "{partial:?}"
+    );
     assert!(Dataset::open(&resumed).unwrap().stats().unwrap().is_none());
     let report = collect(&cfg, &resumed, |_| true).unwrap();
     assert_eq!(report.units_skipped, partial.units_written);
@@ -107,7 +113,9 @@ fn policies_of_different_shapes_or_tasks_are_refused() {
     assert!(err.contains("one dataset needs one shape"), "{err}");
     let mut cfg = config(vec![a]);
     cfg.task = Task::Soccer;
-    let err = collect(&cfg, &tmp.path().join("o2"), |_| true).unwrap_err().to_string();
+    let err = collect(&cfg, &tmp.path().join("o2"), |_| true)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("was not trained on soccer-v3"), "{err}");
     let mut cfg = config(vec![tmp.path().join("missing")]);
     cfg.obs_noise = vec![f64::NAN];

@@ -3,7 +3,8 @@
 //! `y = x W^T + (dropout(x) A^T B^T) * alpha / r`, with `W` (out, in) frozen, `A` (r, in) initialised
 //! uniformly in ±1/sqrt(in) (PEFT's kaiming-uniform with a = sqrt(5)), `B` (out, r) zero-initialised.
 
-use candle_core::{Tensor, Var};
+use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+use candle_core::{DType, Module, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -88,17 +89,39 @@ pub struct Linear {
     pub weight: Tensor,
     /// Optional adapter.
     pub lora: Option<LoraAdapter>,
+    /// Optional quantized copy of `weight`, used for inference (inputs outside autograd, f32).
+    pub quantized: Option<QMatMul>,
 }
 
 impl Linear {
     /// A linear layer without adapter.
     pub fn new(weight: Tensor) -> Self {
-        Linear { weight, lora: None }
+        Linear {
+            weight,
+            lora: None,
+            quantized: None,
+        }
+    }
+
+    /// Keeps a quantized copy of the base weight (e.g. Q8_0) for inference.
+    pub fn quantize(&mut self, dtype: GgmlDType) -> Result<()> {
+        let q = QTensor::quantize(&self.weight.to_dtype(DType::F32)?, dtype)?;
+        self.quantized = Some(QMatMul::from_qtensor(q)?);
+        Ok(())
+    }
+
+    /// The base projection `x W^T`, through the quantized copy when there is one and `x` is an f32 tensor
+    /// outside autograd.
+    pub fn base_forward(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.quantized {
+            Some(q) if !x.track_op() && x.dtype() == DType::F32 => quantized_linear(q, x),
+            _ => frozen_linear(x, &self.weight),
+        }
     }
 
     /// `x`: (..., in) -> (..., out). Dropout of the adapter input only when `train` is true.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = frozen_linear(x, &self.weight)?;
+        let y = self.base_forward(x)?;
         let Some(l) = &self.lora else {
             return Ok(y);
         };
@@ -137,9 +160,27 @@ impl Linear {
         if let Some(l) = self.lora.take() {
             let delta = (l.b.as_tensor().matmul(l.a.as_tensor())? * l.scale)?;
             self.weight = (&self.weight + delta)?.detach();
+            if let Some(q) = &self.quantized {
+                let dtype = match q {
+                    QMatMul::QTensor(t) => t.dtype(),
+                    _ => GgmlDType::F32,
+                };
+                self.quantize(dtype)?;
+            }
         }
         Ok(())
     }
+}
+
+/// `x W^T` through a quantized matrix; `x`: (..., in) f32 -> (..., out).
+pub fn quantized_linear(q: &QMatMul, x: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let inp = *dims.last().expect("rank >= 1");
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let y = q.forward(&x.reshape((rows, inp))?.contiguous()?)?;
+    let mut out = dims;
+    *out.last_mut().unwrap() = y.dim(1)?;
+    Ok(y.reshape(out)?)
 }
 
 /// Builds a seeded RNG for adapter initialisation.

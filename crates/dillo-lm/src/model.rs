@@ -7,12 +7,13 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{DType, Device, Tensor, Var, D};
 
 use crate::cache::{KvCache, PromptCache};
 use crate::config::GemmaConfig;
 use crate::error::{LmError, Result};
-use crate::lora::{Linear, LoraConfig};
+use crate::lora::{quantized_linear, Linear, LoraConfig};
 use crate::ops::{
     frozen_linear, gelu_tanh, masked_cross_entropy, rms_norm, rope, rope_tables, softcap, softmax,
 };
@@ -128,6 +129,8 @@ pub struct Backbone {
     pub(crate) training: bool,
     pub(crate) lora_cfg: Option<LoraConfig>,
     pub(crate) info: ModelInfo,
+    /// Quantized copy of the tied head for full-vocabulary inference logits.
+    pub(crate) head_q: Option<QMatMul>,
 }
 
 impl Backbone {
@@ -204,6 +207,7 @@ impl Backbone {
             training: false,
             lora_cfg: None,
             info: ModelInfo::default(),
+            head_q: None,
         };
         // a tokenizer larger than the embedding (added tokens saved with it): append zero-mean rows
         let n_tok = bb.tokenizer.vocab_size();
@@ -278,6 +282,41 @@ impl Backbone {
         };
         self.extra = Some(Var::from_tensor(&all)?);
         Ok(())
+    }
+
+    /// Adds quantized copies (e.g. `GgmlDType::Q8_0`) of every projection and of the tied head, used by
+    /// inference passes (f32 inputs outside autograd: decoding, scoring). Training passes keep using the f32
+    /// weights. Memory grows by the quantized size (Q8_0: ~1.06 bytes per weight).
+    pub fn quantize_for_inference(&mut self, dtype: GgmlDType) -> Result<()> {
+        if self.dtype != DType::F32 {
+            return Err(LmError::Invalid(
+                "quantized inference needs an f32 model".into(),
+            ));
+        }
+        for layer in self.layers.iter_mut() {
+            for t in crate::lora::ALL_TARGETS {
+                if let Some(l) = layer.linear_mut(t) {
+                    l.quantize(dtype)?;
+                }
+            }
+        }
+        self.head_q = Some(QMatMul::from_qtensor(QTensor::quantize(
+            &self.embed,
+            dtype,
+        )?)?);
+        Ok(())
+    }
+
+    /// Drops the quantized copies made by [`Backbone::quantize_for_inference`].
+    pub fn drop_quantized(&mut self) {
+        for layer in self.layers.iter_mut() {
+            for t in crate::lora::ALL_TARGETS {
+                if let Some(l) = layer.linear_mut(t) {
+                    l.quantized = None;
+                }
+            }
+        }
+        self.head_q = None;
     }
 
     /// The frozen base embedding (V, H), also the tied output head.
@@ -551,7 +590,12 @@ impl Backbone {
                 }
             },
             None => {
-                let base = frozen_linear(hidden, &self.embed)?;
+                let base = match &self.head_q {
+                    Some(q) if !hidden.track_op() && hidden.dtype() == DType::F32 => {
+                        quantized_linear(q, hidden)?
+                    }
+                    _ => frozen_linear(hidden, &self.embed)?,
+                };
                 match &self.extra {
                     Some(e) => {
                         let ex = hidden.broadcast_matmul(&e.as_tensor().t()?)?;

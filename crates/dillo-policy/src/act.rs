@@ -1,19 +1,648 @@
-//! ACT-style imitation policy (placeholder; see the crate report).
+//! An ACT-style imitation policy (state-based, multi-task, no CVAE).
+//!
+//! The 39-value observation is split into 5 tokens (hand + gripper, object pose, previous hand +
+//! gripper, previous object pose, goal), each projected to the embedding width; a task-embedding token
+//! is prepended and a learned position embedding added. A pre-LayerNorm transformer encoder turns these
+//! 6 tokens into a memory; its mean over tokens is the latent z_t (D_z = `embed`, 64). A decoder of
+//! `chunk` (20) learned queries self-attends and cross-attends to the memory; each query's output goes
+//! to a Gaussian-mixture head (5 modes, diagonal) over the 4 action values of that step. Trained by
+//! maximum likelihood on scripted-expert demonstrations (executed with action noise, labelled with the
+//! clean expert action, successful episodes only) of all three tasks.
+//!
+//! `propose` samples, per step, a mode from the mixture weights and a value from its Gaussian
+//! (clamped to `[-1, 1]`); `act` takes the mean of the most likely mode at every step.
 use std::path::Path;
+use std::time::Instant;
 
-use candle_core::Device;
+use candle_core::{DType, Device, Tensor, D};
+use dillo_sim::experts::ScriptedExpert;
+use dillo_sim::metaworld::{ACTION_DIM, OBS_DIM};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
+use crate::checkpoint;
 use crate::error::{PolicyError, Result};
+use crate::eval::{self, EvalConfig};
+use crate::nn::{randn, Adam, Dense, ParamSet};
+use crate::types::{validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT};
+use crate::Policy;
 
-/// The multi-task ACT policy.
-pub struct ActPolicy;
+/// Observation slices that become tokens.
+const TOKENS: [(usize, usize); 5] = [(0, 4), (4, 11), (18, 22), (22, 29), (36, 39)];
+
+/// Network shape of an ACT policy (stored in the checkpoint's `net`). Defaults in brackets.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActNet {
+    /// Embedding width; D_z [64].
+    pub embed: usize,
+    /// Attention heads [4].
+    pub heads: usize,
+    /// Encoder layers [2].
+    pub enc_layers: usize,
+    /// Decoder layers [2].
+    pub dec_layers: usize,
+    /// Feed-forward width [256].
+    pub ff: usize,
+    /// Chunk length k [20].
+    pub chunk: usize,
+    /// Mixture modes [5].
+    pub modes: usize,
+    /// Tasks, in task-embedding order [soccer, sweep-into, drawer-open].
+    pub tasks: Vec<Task>,
+}
+
+impl Default for ActNet {
+    fn default() -> Self {
+        Self {
+            embed: 64,
+            heads: 4,
+            enc_layers: 2,
+            dec_layers: 2,
+            ff: 256,
+            chunk: 20,
+            modes: 5,
+            tasks: Task::ALL.to_vec(),
+        }
+    }
+}
+
+struct LayerNorm {
+    g: candle_core::Var,
+    b: candle_core::Var,
+}
+
+impl LayerNorm {
+    fn new(ps: &mut ParamSet, name: &str, d: usize, dev: &Device) -> Result<Self> {
+        Ok(Self {
+            g: ps.add(&format!("{name}.g"), Tensor::ones((1, 1, d), DType::F32, dev)?)?,
+            b: ps.add(&format!("{name}.b"), Tensor::zeros((1, 1, d), DType::F32, dev)?)?,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mu = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mu)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let xn = xc.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+        Ok(xn.broadcast_mul(self.g.as_tensor())?.broadcast_add(self.b.as_tensor())?)
+    }
+}
+
+struct Attention {
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    o: Dense,
+    heads: usize,
+}
+
+impl Attention {
+    fn new(ps: &mut ParamSet, name: &str, d: usize, heads: usize, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+        Ok(Self {
+            q: Dense::new(ps, &format!("{name}.q"), d, d, 1.0, rng, dev)?,
+            k: Dense::new(ps, &format!("{name}.k"), d, d, 1.0, rng, dev)?,
+            v: Dense::new(ps, &format!("{name}.v"), d, d, 1.0, rng, dev)?,
+            o: Dense::new(ps, &format!("{name}.o"), d, d, 1.0, rng, dev)?,
+            heads,
+        })
+    }
+    /// `x: [B, Tq, d]` attends to `m: [B, Tk, d]`.
+    fn forward(&self, x: &Tensor, m: &Tensor) -> Result<Tensor> {
+        let (b, tq, d) = x.dims3()?;
+        let tk = m.dims3()?.1;
+        let dh = d / self.heads;
+        let split = |t: Tensor, n: usize| -> Result<Tensor> {
+            Ok(t.reshape((b, n, self.heads, dh))?.transpose(1, 2)?.contiguous()?)
+        };
+        let q = split(self.q.forward3(x)?, tq)?;
+        let k = split(self.k.forward3(m)?, tk)?;
+        let v = split(self.v.forward3(m)?, tk)?;
+        let att = (q.matmul(&k.t()?.contiguous()?)? / (dh as f64).sqrt())?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let y = att.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, tq, d))?;
+        self.o.forward3(&y)
+    }
+}
+
+struct Block {
+    ln1: LayerNorm,
+    self_att: Attention,
+    cross: Option<(LayerNorm, Attention)>,
+    ln2: LayerNorm,
+    ff1: Dense,
+    ff2: Dense,
+}
+
+impl Block {
+    fn new(ps: &mut ParamSet, name: &str, net: &ActNet, cross: bool, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+        let d = net.embed;
+        Ok(Self {
+            ln1: LayerNorm::new(ps, &format!("{name}.ln1"), d, dev)?,
+            self_att: Attention::new(ps, &format!("{name}.self"), d, net.heads, rng, dev)?,
+            cross: if cross {
+                Some((
+                    LayerNorm::new(ps, &format!("{name}.lnc"), d, dev)?,
+                    Attention::new(ps, &format!("{name}.cross"), d, net.heads, rng, dev)?,
+                ))
+            } else {
+                None
+            },
+            ln2: LayerNorm::new(ps, &format!("{name}.ln2"), d, dev)?,
+            ff1: Dense::new(ps, &format!("{name}.ff1"), d, net.ff, 1.0, rng, dev)?,
+            ff2: Dense::new(ps, &format!("{name}.ff2"), net.ff, d, 1.0, rng, dev)?,
+        })
+    }
+    fn forward(&self, x: &Tensor, memory: Option<&Tensor>) -> Result<Tensor> {
+        let h = self.ln1.forward(x)?;
+        let mut x = (x + self.self_att.forward(&h, &h)?)?;
+        if let (Some((ln, att)), Some(m)) = (&self.cross, memory) {
+            x = (&x + att.forward(&ln.forward(&x)?, m)?)?;
+        }
+        let h = self.ff1.forward3(&self.ln2.forward(&x)?)?.gelu()?;
+        Ok((&x + self.ff2.forward3(&h)?)?)
+    }
+}
+
+/// Mixture parameters for a batch: logits `[B, T, M]`, means and log-stds `[B, T, M, A]`.
+struct Mixture {
+    logits: Tensor,
+    mean: Tensor,
+    log_std: Tensor,
+}
+
+struct ActModel {
+    tok: Vec<Dense>,
+    task_emb: candle_core::Var,
+    pos: candle_core::Var,
+    enc: Vec<Block>,
+    enc_ln: LayerNorm,
+    queries: candle_core::Var,
+    dec: Vec<Block>,
+    dec_ln: LayerNorm,
+    head: Dense,
+}
+
+impl ActModel {
+    fn new(ps: &mut ParamSet, net: &ActNet, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+        let d = net.embed;
+        let mut small = |n: usize, rng: &mut dyn RngCore| -> Vec<f32> { (0..n).map(|_| 0.02 * randn(rng)).collect() };
+        let tok = TOKENS
+            .iter()
+            .enumerate()
+            .map(|(i, (a, b))| Dense::new(ps, &format!("tok{i}"), b - a, d, 1.0, rng, dev))
+            .collect::<Result<Vec<_>>>()?;
+        let task_emb = ps.add("task_emb", Tensor::from_vec(small(net.tasks.len() * d, rng), (net.tasks.len(), d), dev)?)?;
+        let n_tok = TOKENS.len() + 1;
+        let pos = ps.add("pos", Tensor::from_vec(small(n_tok * d, rng), (1, n_tok, d), dev)?)?;
+        let enc = (0..net.enc_layers)
+            .map(|i| Block::new(ps, &format!("enc{i}"), net, false, rng, dev))
+            .collect::<Result<Vec<_>>>()?;
+        let enc_ln = LayerNorm::new(ps, "enc_ln", d, dev)?;
+        let queries = ps.add("queries", Tensor::from_vec(small(net.chunk * d, rng), (1, net.chunk, d), dev)?)?;
+        let dec = (0..net.dec_layers)
+            .map(|i| Block::new(ps, &format!("dec{i}"), net, true, rng, dev))
+            .collect::<Result<Vec<_>>>()?;
+        let dec_ln = LayerNorm::new(ps, "dec_ln", d, dev)?;
+        let head = Dense::new(ps, "head", d, net.modes * (1 + 2 * ACTION_DIM), 0.5, rng, dev)?;
+        Ok(Self {
+            tok,
+            task_emb,
+            pos,
+            enc,
+            enc_ln,
+            queries,
+            dec,
+            dec_ln,
+            head,
+        })
+    }
+
+    /// Encoder memory `[B, 6, d]` for observations `[B, 39]` and task indices `[B]` (u32).
+    fn encode(&self, obs: &Tensor, task_idx: &Tensor) -> Result<Tensor> {
+        let mut toks = vec![self.task_emb.as_tensor().index_select(task_idx, 0)?.unsqueeze(1)?];
+        for (i, (a, b)) in TOKENS.iter().enumerate() {
+            toks.push(self.tok[i].forward(&obs.narrow(1, *a, b - a)?)?.unsqueeze(1)?);
+        }
+        let mut x = Tensor::cat(&toks, 1)?.broadcast_add(self.pos.as_tensor())?;
+        for blk in &self.enc {
+            x = blk.forward(&x, None)?;
+        }
+        self.enc_ln.forward(&x)
+    }
+
+    fn decode(&self, memory: &Tensor, net: &ActNet) -> Result<Mixture> {
+        let b = memory.dims3()?.0;
+        let mut x = self.queries.as_tensor().broadcast_as((b, net.chunk, net.embed))?.contiguous()?;
+        for blk in &self.dec {
+            x = blk.forward(&x, Some(memory))?;
+        }
+        let h = self.head.forward3(&self.dec_ln.forward(&x)?)?; // [B, T, M*(1+2A)]
+        let m = net.modes;
+        let logits = h.narrow(2, 0, m)?;
+        let mean = h.narrow(2, m, m * ACTION_DIM)?.reshape((b, net.chunk, m, ACTION_DIM))?;
+        let log_std = h
+            .narrow(2, m + m * ACTION_DIM, m * ACTION_DIM)?
+            .reshape((b, net.chunk, m, ACTION_DIM))?
+            .clamp(-7.0f32, 2.0f32)?;
+        Ok(Mixture { logits, mean, log_std })
+    }
+}
+
+/// A trained ACT policy.
+pub struct ActPolicy {
+    net: ActNet,
+    ps: ParamSet,
+    model: ActModel,
+    meta: PolicyMeta,
+    dev: Device,
+}
 
 impl ActPolicy {
-    /// Load a checkpoint.
-    pub fn load(dir: &Path, _dev: &Device) -> Result<Box<dyn crate::Policy>> {
-        Err(PolicyError::ckpt(
-            dir,
-            "ACT policies are not implemented yet",
-        ))
+    /// A freshly initialised policy.
+    pub fn new(net: ActNet, seed: u64, dev: &Device) -> Result<Self> {
+        if net.embed == 0 || net.heads == 0 || net.embed % net.heads != 0 || net.chunk == 0 || net.modes == 0 || net.tasks.is_empty() {
+            return Err(PolicyError::InvalidConfig(format!("invalid ACT network: {net:?}")));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut ps = ParamSet::default();
+        let model = ActModel::new(&mut ps, &net, &mut rng, dev)?;
+        let meta = PolicyMeta {
+            format: FORMAT.to_string(),
+            algo: Algo::Act,
+            tasks: net.tasks.clone(),
+            obs_dim: OBS_DIM,
+            action_dim: ACTION_DIM,
+            k: net.chunk,
+            latent_dim: net.embed,
+            train_env_steps: 0,
+            train_updates: 0,
+            train_wall_s: 0.0,
+            measured_success: None,
+            expert_seeding: None,
+            command: String::new(),
+            label: "init".into(),
+            net: serde_json::to_value(&net)?,
+        };
+        Ok(Self {
+            net,
+            ps,
+            model,
+            meta,
+            dev: dev.clone(),
+        })
+    }
+
+    /// Load a checkpoint folder, validating every tensor's shape.
+    pub fn load(dir: &Path, dev: &Device) -> Result<Box<dyn Policy>> {
+        Ok(Box::new(Self::load_act(dir, dev)?))
+    }
+
+    /// [`ActPolicy::load`] with the concrete type.
+    pub fn load_act(dir: &Path, dev: &Device) -> Result<Self> {
+        let (tensors, meta_json) = checkpoint::load_folder(dir, dev)?;
+        let meta = checkpoint::parse_meta(dir, &meta_json)?;
+        if meta.algo != Algo::Act {
+            return Err(PolicyError::ckpt(dir, format!("holds a {} policy, not act", meta.algo)));
+        }
+        let net: ActNet = serde_json::from_value(meta.net.clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("meta.json 'net' is not an ACT network: {e}")))?;
+        let mut p = Self::new(net, 0, dev)?;
+        p.ps.load_from(&tensors, "", &dir.join(checkpoint::WEIGHTS))?;
+        p.meta = meta;
+        Ok(p)
+    }
+
+    fn task_index(&self, task: Task) -> Result<u32> {
+        self.net
+            .tasks
+            .iter()
+            .position(|&t| t == task)
+            .map(|i| i as u32)
+            .ok_or_else(|| PolicyError::InvalidInput(format!("this ACT policy was not trained on {task}")))
+    }
+
+    fn memory(&self, task: Task, obs: &[f64]) -> Result<Tensor> {
+        validate_obs(obs, OBS_DIM)?;
+        let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        let o = Tensor::from_vec(o, (1, OBS_DIM), &self.dev)?;
+        let ti = Tensor::new(&[self.task_index(task)?], &self.dev)?;
+        self.model.encode(&o, &ti)
+    }
+
+    /// Mixture parameters for one observation: (weights [T][M], means [T][M][A], stds [T][M][A]).
+    #[allow(clippy::type_complexity)]
+    fn mixture(&self, task: Task, obs: &[f64]) -> Result<(Vec<Vec<f32>>, Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> {
+        let mix = self.model.decode(&self.memory(task, obs)?, &self.net)?;
+        let w = candle_nn::ops::softmax(&mix.logits, D::Minus1)?.squeeze(0)?.to_vec2::<f32>()?;
+        let mean = mix.mean.squeeze(0)?.to_vec3::<f32>()?;
+        let sd = mix.log_std.exp()?.squeeze(0)?.to_vec3::<f32>()?;
+        Ok((w, mean, sd))
+    }
+
+    /// Negative log-likelihood of target chunks `[B, T, A]` under the mixture, masked by `[B, T]`.
+    fn nll(&self, obs: &Tensor, task_idx: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let mix = self.model.decode(&self.model.encode(obs, task_idx)?, &self.net)?;
+        let x = target.unsqueeze(2)?; // [B, T, 1, A]
+        let z = x.broadcast_sub(&mix.mean)?.broadcast_div(&mix.log_std.exp()?)?;
+        let comp = ((z.sqr()? * -0.5)? - &mix.log_std)?.sum(D::Minus1)?; // [B, T, M] (constant dropped)
+        let logw = candle_nn::ops::log_softmax(&mix.logits, D::Minus1)?;
+        let s = (comp + logw)?;
+        let mx = s.max_keepdim(D::Minus1)?.detach();
+        let lse = (s.broadcast_sub(&mx)?.exp()?.sum_keepdim(D::Minus1)?.log()? + &mx)?.squeeze(D::Minus1)?;
+        let ll = (lse * mask)?.sum_all()?;
+        Ok((ll.neg()? / mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
+    }
+}
+
+impl Policy for ActPolicy {
+    fn meta(&self) -> &PolicyMeta {
+        &self.meta
+    }
+
+    fn meta_mut(&mut self) -> &mut PolicyMeta {
+        &mut self.meta
+    }
+
+    fn encode(&self, task: Task, obs: &[f64]) -> Result<Latent> {
+        let z = self.memory(task, obs)?.mean(1)?;
+        Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    fn propose(&self, latent: &Latent, task: Task, obs: &[f64], n: usize, rng: &mut dyn RngCore) -> Result<Vec<ActionChunk>> {
+        latent.expect_dim(self.net.embed)?;
+        let (w, mean, sd) = self.mixture(task, obs)?;
+        (0..n)
+            .map(|_| {
+                let mut v = Vec::with_capacity(self.net.chunk * ACTION_DIM);
+                for t in 0..self.net.chunk {
+                    let u: f32 = rng.gen();
+                    let mut acc = 0.0;
+                    let mut m = w[t].len() - 1;
+                    for (i, wi) in w[t].iter().enumerate() {
+                        acc += wi;
+                        if u < acc {
+                            m = i;
+                            break;
+                        }
+                    }
+                    for a in 0..ACTION_DIM {
+                        v.push((mean[t][m][a] + sd[t][m][a] * randn(rng)).clamp(-1.0, 1.0));
+                    }
+                }
+                ActionChunk::new(self.net.chunk, ACTION_DIM, v)
+            })
+            .collect()
+    }
+
+    fn act(&self, latent: &Latent, task: Task, obs: &[f64]) -> Result<ActionChunk> {
+        latent.expect_dim(self.net.embed)?;
+        let (w, mean, _) = self.mixture(task, obs)?;
+        let mut v = Vec::with_capacity(self.net.chunk * ACTION_DIM);
+        for t in 0..self.net.chunk {
+            let m = (0..w[t].len()).fold(0, |b, i| if w[t][i] > w[t][b] { i } else { b });
+            v.extend(mean[t][m].iter().map(|x| x.clamp(-1.0, 1.0)));
+        }
+        ActionChunk::new(self.net.chunk, ACTION_DIM, v)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        checkpoint::save_folder(dir, &self.ps.tensors(""), &serde_json::to_value(&self.meta)?)
+    }
+}
+
+/// Demonstrations: per sample an observation, a task index, a target chunk and its mask.
+#[derive(Default)]
+pub struct Demos {
+    obs: Vec<f32>,
+    task: Vec<u32>,
+    target: Vec<f32>,
+    mask: Vec<f32>,
+    /// Episodes kept (successful ones).
+    pub episodes: usize,
+    /// Episodes run.
+    pub attempted: usize,
+}
+
+impl Demos {
+    /// Samples held.
+    pub fn len(&self) -> usize {
+        self.task.len()
+    }
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.task.is_empty()
+    }
+}
+
+/// ACT training settings (defaults in brackets).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActConfig {
+    /// Network [`ActNet::default`].
+    pub net: ActNet,
+    /// Demonstration episodes attempted per task [30].
+    pub demos_per_task: usize,
+    /// Std of the Gaussian noise on the executed expert actions [0.1].
+    pub action_noise: f64,
+    /// Gradient updates [3000].
+    pub updates: usize,
+    /// Batch size [64].
+    pub batch_size: usize,
+    /// Adam learning rate [1e-3].
+    pub lr: f64,
+    /// Seed [0].
+    pub seed: u64,
+}
+
+impl Default for ActConfig {
+    fn default() -> Self {
+        Self {
+            net: ActNet::default(),
+            demos_per_task: 30,
+            action_noise: 0.1,
+            updates: 3000,
+            batch_size: 64,
+            lr: 1e-3,
+            seed: 0,
+        }
+    }
+}
+
+/// Roll out the scripted experts with noisy execution on training variants (MT1 seed
+/// `variant_seed`) and keep the successful episodes, labelled with the clean expert actions.
+pub fn collect_demos(cfg: &ActConfig, variant_seed: u32) -> Result<Demos> {
+    let mut d = Demos::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde30);
+    let k = cfg.net.chunk;
+    for (ti, &task) in cfg.net.tasks.iter().enumerate() {
+        let mut env = MetaWorldEnv::new(task)?;
+        let variants = TaskVariant::mt1_all(task, variant_seed);
+        let expert = ScriptedExpert::new(task);
+        for e in 0..cfg.demos_per_task {
+            d.attempted += 1;
+            let mut obs = env.reset(&variants[e % variants.len()])?;
+            let (mut seen, mut labels) = (Vec::new(), Vec::new());
+            let mut success_at = None;
+            for step in 0..dillo_sim::metaworld::MAX_PATH_LENGTH {
+                let clean: Vec<f32> = expert.act(&obs).iter().map(|a| a.clamp(-1.0, 1.0)).collect();
+                let noisy: Vec<f32> = clean
+                    .iter()
+                    .map(|a| (a + cfg.action_noise as f32 * randn(&mut rng)).clamp(-1.0, 1.0))
+                    .collect();
+                seen.push(obs.clone());
+                labels.push(clean);
+                let s = env.step(&noisy)?;
+                obs = s.obs;
+                if s.success && success_at.is_none() {
+                    success_at = Some(step);
+                }
+                if success_at.is_some_and(|t| step >= t + k) || s.truncated {
+                    break;
+                }
+            }
+            if success_at.is_none() {
+                continue;
+            }
+            d.episodes += 1;
+            for t in 0..seen.len() {
+                d.obs.extend(seen[t].iter().map(|&x| x as f32));
+                d.task.push(ti as u32);
+                for j in 0..k {
+                    match labels.get(t + j) {
+                        Some(a) => {
+                            d.target.extend_from_slice(a);
+                            d.mask.push(1.0);
+                        }
+                        None => {
+                            d.target.extend_from_slice(&[0.0; ACTION_DIM]);
+                            d.mask.push(0.0);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok(d)
+}
+
+/// Trains an [`ActPolicy`] on demonstrations.
+pub struct ActTrainer {
+    cfg: ActConfig,
+    policy: ActPolicy,
+    opt: Adam,
+    rng: ChaCha8Rng,
+    updates: u64,
+}
+
+impl ActTrainer {
+    /// A fresh trainer.
+    pub fn new(cfg: ActConfig, dev: &Device) -> Result<Self> {
+        let policy = ActPolicy::new(cfg.net.clone(), cfg.seed, dev)?;
+        let opt = Adam::new(&policy.ps, cfg.lr)?;
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1)),
+            cfg,
+            policy,
+            opt,
+            updates: 0,
+        })
+    }
+
+    /// The current policy.
+    pub fn policy(&self) -> &ActPolicy {
+        &self.policy
+    }
+
+    /// One gradient step on a random batch; returns the loss (mean NLL per masked step).
+    pub fn step(&mut self, demos: &Demos) -> Result<f32> {
+        if demos.is_empty() {
+            return Err(PolicyError::InvalidInput("no demonstrations to train on".into()));
+        }
+        let (b, k) = (self.cfg.batch_size.min(demos.len()).max(1), self.cfg.net.chunk);
+        let (mut o, mut ti, mut tg, mut mk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..b {
+            let i = self.rng.gen_range(0..demos.len());
+            o.extend_from_slice(&demos.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            ti.push(demos.task[i]);
+            tg.extend_from_slice(&demos.target[i * k * ACTION_DIM..(i + 1) * k * ACTION_DIM]);
+            mk.extend_from_slice(&demos.mask[i * k..(i + 1) * k]);
+        }
+        let dev = self.policy.dev.clone();
+        let loss = self.policy.nll(
+            &Tensor::from_vec(o, (b, OBS_DIM), &dev)?,
+            &Tensor::from_vec(ti, b, &dev)?,
+            &Tensor::from_vec(tg, (b, k, ACTION_DIM), &dev)?,
+            &Tensor::from_vec(mk, (b, k), &dev)?,
+        )?;
+        let l = loss.to_scalar::<f32>()?;
+        self.opt.backward_step(&self.policy.ps, &loss)?;
+        self.updates += 1;
+        Ok(l)
+    }
+
+    /// Full run: collect demos, train with a progress bar, evaluate every task on held-out variants,
+    /// save `final` (and `threshold-X.XX` for the mean success). Returns per-task success.
+    pub fn train(&mut self, tc: &crate::sac::TrainConfig) -> Result<Vec<(Task, SuccessStats)>> {
+        let t0 = Instant::now();
+        let demos = collect_demos(&self.cfg, tc.train_variant_seed)?;
+        eprintln!(
+            "ACT demos: {}/{} successful episodes, {} samples",
+            demos.episodes,
+            demos.attempted,
+            demos.len()
+        );
+        let pb = if tc.progress {
+            indicatif::ProgressBar::new(self.cfg.updates as u64)
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        let mut recent = 0.0;
+        for u in 0..self.cfg.updates {
+            let l = self.step(&demos)?;
+            recent = if u == 0 { l } else { 0.98 * recent + 0.02 * l };
+            pb.inc(1);
+            if u % 50 == 0 {
+                pb.set_message(format!("nll {recent:.3}"));
+            }
+            if pb.is_hidden() && u % 500 == 0 {
+                eprintln!("update {u}: nll {recent:.3}");
+            }
+        }
+        pb.finish_and_clear();
+        let mut out = Vec::new();
+        for &task in &self.cfg.net.tasks {
+            let st = eval::evaluate_task(
+                &self.policy,
+                task,
+                &EvalConfig {
+                    episodes: tc.final_eval_episodes,
+                    variant_seed: tc.eval_variant_seed,
+                    ..EvalConfig::default()
+                },
+            )?;
+            eprintln!("ACT {task}: {st}");
+            out.push((task, st));
+        }
+        let m = &mut self.policy.meta;
+        m.train_updates = self.updates;
+        m.train_wall_s = t0.elapsed().as_secs_f64();
+        m.train_env_steps = (demos.len()) as u64;
+        m.expert_seeding = Some(ExpertSeeding {
+            episodes: demos.episodes,
+            action_noise: self.cfg.action_noise,
+            batch_fraction: 1.0,
+            bc_warm_start: false,
+        });
+        m.command = tc.command.clone();
+        m.label = "final".into();
+        let (s, n): (usize, usize) = out.iter().fold((0, 0), |(s, n), (_, st)| (s + st.successes, n + st.episodes));
+        m.measured_success = Some(eval::success_stats(s, n, 0.0, tc.eval_variant_seed));
+        self.policy.save(&tc.out.join("final"))?;
+        std::fs::write(
+            tc.out.join("per_task_success.json"),
+            serde_json::to_string_pretty(&out.iter().map(|(t, s)| (t.name(), *s)).collect::<Vec<_>>())?,
+        )
+        .map_err(|e| PolicyError::io(tc.out.join("per_task_success.json"), e))?;
+        Ok(out)
     }
 }

@@ -1,0 +1,386 @@
+//! `dillo collect`, `dillo annotate` and `dillo data inspect|split`: the distillation dataset.
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use dillo_collect::{collect, CollectConfig};
+use dillo_data::annotations::{annotation_dir, load_annotations};
+use dillo_data::{AnnotationStatus, Dataset, SamplingMode, SplitBy, SplitConfig, Splits};
+use dillo_sim::Task;
+use dillo_teacher::{
+    annotate_dataset, GeometricTeacher, OpenAiConfig, OpenAiTeacher, Teacher, VerdictRule,
+};
+
+fn bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(len as u64).with_message(what.to_string());
+    b.set_style(
+        indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} [{elapsed} < {eta}]")
+            .expect("valid template"),
+    );
+    b
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum Sampling {
+    /// Successful episodes: every chunk up to 2 past success; failed ones: a random window of 10.
+    Authors,
+    /// Every decision step.
+    KeepAll,
+}
+
+/// `dillo collect`: roll out checkpoints x noise levels and record decision steps.
+#[derive(Args)]
+pub struct CollectArgs {
+    /// Policy checkpoint folders, comma-separated (the competency spectrum).
+    #[arg(long, value_delimiter = ',', required = true)]
+    policy: Vec<PathBuf>,
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// Episodes per (checkpoint, noise level).
+    #[arg(long)]
+    episodes: usize,
+    /// Observation-noise standard deviations, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    obs_noise: Vec<f64>,
+    /// Output dataset folder (resumed if it exists with the same configuration).
+    #[arg(long)]
+    out: PathBuf,
+    /// MT1 seed of the task variants (42: training variants).
+    #[arg(long, default_value_t = 42)]
+    variant_seed: u32,
+    /// Seed of noise, chunk sampling and sampling windows.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Which decision steps to keep.
+    #[arg(long, value_enum, default_value_t = Sampling::Authors)]
+    sampling: Sampling,
+    /// Episodes per shard (the unit of resumption).
+    #[arg(long, default_value_t = 10)]
+    episodes_per_shard: usize,
+    /// Execute the policy's deterministic chunk instead of a sample.
+    #[arg(long)]
+    deterministic: bool,
+    /// Worker threads.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+}
+
+pub fn run_collect(a: CollectArgs) -> Result<()> {
+    dillo_policy::set_threads(Some(1));
+    let mut cfg = CollectConfig::new(a.task, a.policy, a.episodes);
+    cfg.obs_noise = a.obs_noise;
+    cfg.variant_seed = a.variant_seed;
+    cfg.seed = a.seed;
+    cfg.sampling = match a.sampling {
+        Sampling::Authors => SamplingMode::default(),
+        Sampling::KeepAll => SamplingMode::KeepAll,
+    };
+    cfg.episodes_per_shard = a.episodes_per_shard;
+    cfg.stochastic = !a.deterministic;
+    cfg.workers = a.workers;
+    let units = cfg.units().len();
+    let pb = bar(units, "collect");
+    let start = Instant::now();
+    let report = collect(&cfg, &a.out, |p| {
+        pb.set_position(p.done as u64);
+        true
+    })?;
+    pb.finish_and_clear();
+    println!(
+        "collected {} episodes ({} successful) into {} new shards ({} resumed), {} tuples in {:.1} s",
+        report.episodes,
+        report.successes,
+        report.units_written,
+        report.units_skipped,
+        report.tuples,
+        start.elapsed().as_secs_f64()
+    );
+    inspect(&a.out)
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TeacherKind {
+    /// Deterministic geometric teacher from the privileged states (offline).
+    Geometric,
+    /// Any OpenAI-compatible chat-completions server.
+    Openai,
+}
+
+/// `dillo annotate`: write a description and a verdict for every decision step.
+#[derive(Args)]
+pub struct AnnotateArgs {
+    /// Dataset folder.
+    #[arg(long)]
+    data: PathBuf,
+    /// Which teacher.
+    #[arg(long, value_enum, default_value_t = TeacherKind::Geometric)]
+    teacher: TeacherKind,
+    /// Name of the annotation set (folder under annotations/). Default: the teacher's kind.
+    #[arg(long)]
+    name: Option<String>,
+    /// Verdict rule of the geometric teacher: progress (the paper) or episode-outcome (the authors' code).
+    #[arg(long, default_value = "progress")]
+    verdict: String,
+    /// Seed of the geometric teacher's phrasing.
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+    /// OpenAI-compatible base URL (up to /v1).
+    #[arg(long, default_value = "http://127.0.0.1:8080/v1")]
+    base_url: String,
+    /// Model name for the server.
+    #[arg(long, default_value = "default")]
+    model: String,
+    /// Environment variable holding the API key.
+    #[arg(long, default_value = "OPENAI_API_KEY")]
+    api_key_env: String,
+    /// Requests in flight.
+    #[arg(long, default_value_t = 4)]
+    concurrency: usize,
+    /// Request timeout in seconds.
+    #[arg(long, default_value_t = 60)]
+    timeout_s: u64,
+}
+
+pub fn run_annotate(a: AnnotateArgs) -> Result<()> {
+    let ds = Dataset::open(&a.data)?;
+    let teacher: Box<dyn Teacher> = match a.teacher {
+        TeacherKind::Geometric => Box::new(GeometricTeacher::new(
+            a.verdict.parse::<VerdictRule>()?,
+            a.seed,
+        )),
+        TeacherKind::Openai => Box::new(OpenAiTeacher::new(OpenAiConfig {
+            base_url: a.base_url,
+            model: a.model,
+            api_key_env: a.api_key_env,
+            concurrency: a.concurrency,
+            timeout: Duration::from_secs(a.timeout_s),
+            cache_dir: dillo_sim::assets::cache_root().join("teacher"),
+            ..OpenAiConfig::default()
+        })?),
+    };
+    let name = a.name.unwrap_or_else(|| match a.teacher {
+        TeacherKind::Geometric => "geometric".into(),
+        TeacherKind::Openai => "openai".into(),
+    });
+    let pb = bar(ds.info().shards.len(), "annotate");
+    let start = Instant::now();
+    let report = annotate_dataset(&ds, teacher.as_ref(), &name, |done, _| {
+        pb.set_position(done as u64)
+    })?;
+    pb.finish_and_clear();
+    println!(
+        "annotated {} shards ({} already done) with {}: {} ok ({} positive), {} failed, {:.1} s -> {}",
+        report.shards_done,
+        report.shards_skipped,
+        teacher.id(),
+        report.ok,
+        report.positive,
+        report.failed,
+        start.elapsed().as_secs_f64(),
+        annotation_dir(&ds, &name).display()
+    );
+    if report.failed > 0 {
+        eprintln!("warning: {} decision steps have failed annotations (status 'failed'); rerun to retry them after deleting their shards", report.failed);
+    }
+    Ok(())
+}
+
+/// `dillo data ...`
+#[derive(Args)]
+pub struct DataArgs {
+    #[command(subcommand)]
+    command: DataCommand,
+}
+
+#[derive(Subcommand)]
+enum DataCommand {
+    /// Summarise a dataset: episodes, tuples, success share and label balance per checkpoint.
+    Inspect {
+        /// Dataset folder.
+        dir: PathBuf,
+    },
+    /// Write meta/splits.json: held-out task variants (or episodes) for evaluation.
+    Split {
+        /// Dataset folder.
+        dir: PathBuf,
+        /// Split by variant (held-out placements) or by episode.
+        #[arg(long, default_value = "variant")]
+        by: String,
+        /// Test fraction.
+        #[arg(long, default_value_t = 0.1)]
+        test_fraction: f64,
+        /// Shuffle seed.
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+    },
+}
+
+pub fn run_data(a: DataArgs) -> Result<()> {
+    match a.command {
+        DataCommand::Inspect { dir } => inspect(&dir),
+        DataCommand::Split {
+            dir,
+            by,
+            test_fraction,
+            seed,
+        } => {
+            let ds = Dataset::open(&dir)?;
+            let by = match by.as_str() {
+                "variant" => SplitBy::Variant,
+                "episode" => SplitBy::Episode,
+                other => bail!("--by must be variant or episode, not '{other}'"),
+            };
+            let rows = ds.read_all()?;
+            let splits = Splits::make(
+                &rows,
+                SplitConfig {
+                    by,
+                    test_fraction,
+                    seed,
+                },
+            )?;
+            let test_rows = rows
+                .iter()
+                .filter(|r| splits.test_episodes.contains(&r.episode_id))
+                .count();
+            let path = dir.join("meta/splits.json");
+            dillo_data::dataset::write_atomic(
+                &path,
+                serde_json::to_string_pretty(&splits)?.as_bytes(),
+            )?;
+            println!(
+                "test: {} episodes, {} variants, {test_rows} tuples; train: {} tuples -> {}",
+                splits.test_episodes.len(),
+                splits.test_variants.len(),
+                rows.len() - test_rows,
+                path.display()
+            );
+            Ok(())
+        }
+    }
+}
+
+#[derive(Default)]
+struct Tally {
+    episodes: std::collections::BTreeSet<u64>,
+    success_episodes: std::collections::BTreeSet<u64>,
+    tuples: usize,
+    labelled: BTreeMap<String, (usize, usize)>,
+}
+
+/// Print the summary of a dataset.
+pub fn inspect(dir: &std::path::Path) -> Result<()> {
+    let ds = Dataset::open(dir)?;
+    let rows = ds.read_all().context("reading the shards")?;
+    let info = ds.info();
+    let success_eps: std::collections::BTreeSet<u64> = rows
+        .iter()
+        .filter(|r| r.episode_success)
+        .map(|r| r.episode_id)
+        .collect();
+    println!("dataset {}", dir.display());
+    println!(
+        "  episodes {}  tuples {}  shards {}  D_z {}  k {}  action_dim {}",
+        info.total_episodes,
+        info.total_tuples,
+        info.shards.len(),
+        info.dims.latent,
+        info.dims.chunk_len,
+        info.dims.action_dim
+    );
+    println!(
+        "  successful episodes {} ({:.1} %), tuples from successful episodes {:.1} %",
+        success_eps.len(),
+        100.0 * success_eps.len() as f64 / info.total_episodes.max(1) as f64,
+        100.0 * rows.iter().filter(|r| r.episode_success).count() as f64 / rows.len().max(1) as f64
+    );
+    // Annotation sets present.
+    let mut sets = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(dir.join("annotations")) {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            match load_annotations(&ds, &name) {
+                Ok(map) => sets.push((name, map)),
+                Err(e) => println!("  annotations '{name}': {e}"),
+            }
+        }
+    }
+    let mut by_policy: BTreeMap<(String, String), Tally> = BTreeMap::new();
+    for r in &rows {
+        let t = by_policy
+            .entry((r.policy_id.clone(), format!("{}", r.obs_noise)))
+            .or_default();
+        t.episodes.insert(r.episode_id);
+        if r.episode_success {
+            t.success_episodes.insert(r.episode_id);
+        }
+        t.tuples += 1;
+        for (name, map) in &sets {
+            if let Some(a) = map.get(&(r.episode_id, r.decision_index)) {
+                if a.status == AnnotationStatus::Ok {
+                    let e = t.labelled.entry(name.clone()).or_default();
+                    e.0 += a.verdict.is_positive() as usize;
+                    e.1 += 1;
+                }
+            }
+        }
+    }
+    println!(
+        "  {:<32} {:>6} {:>9} {:>7} {:>8}  positive share by annotation set",
+        "checkpoint", "noise", "episodes", "success", "tuples"
+    );
+    for ((policy, noise), t) in &by_policy {
+        let labels: Vec<String> = t
+            .labelled
+            .iter()
+            .map(|(n, (p, total))| {
+                format!(
+                    "{n} {:.1} % of {total}",
+                    100.0 * *p as f64 / (*total).max(1) as f64
+                )
+            })
+            .collect();
+        println!(
+            "  {:<32} {:>6} {:>9} {:>6.1}% {:>8}  {}",
+            policy,
+            noise,
+            t.episodes.len(),
+            100.0 * t.success_episodes.len() as f64 / t.episodes.len().max(1) as f64,
+            t.tuples,
+            labels.join(", ")
+        );
+    }
+    for (name, map) in &sets {
+        let failed = map
+            .values()
+            .filter(|a| a.status == AnnotationStatus::Failed)
+            .count();
+        let pos = map
+            .values()
+            .filter(|a| a.status == AnnotationStatus::Ok && a.verdict.is_positive())
+            .count();
+        println!(
+            "  annotations '{name}': {} rows, {pos} positive, {} negative, {failed} failed",
+            map.len(),
+            map.len() - pos - failed
+        );
+    }
+    if let Some(stats) = ds.stats()? {
+        let mean_abs = |v: &[f64]| v.iter().map(|x| x.abs()).sum::<f64>() / v.len().max(1) as f64;
+        println!(
+            "  stats: latent mean|.| {:.3} std {:.3}; chunk mean|.| {:.3} std {:.3}",
+            mean_abs(&stats.latent.mean),
+            mean_abs(&stats.latent.std),
+            mean_abs(&stats.chunk.mean),
+            mean_abs(&stats.chunk.std)
+        );
+    } else {
+        println!(
+            "  stats: not written yet (collection unfinished: rerun `dillo collect` to resume)"
+        );
+    }
+    Ok(())
+}
