@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use dillo_lm::bench::{run_bench, BenchConfig};
+use dillo_lm::candle_core::quantized::GgmlDType;
 use dillo_lm::generate::generate_from_ids;
 use dillo_lm::serve::{serve_blocking, ServeConfig};
 use dillo_lm::{
@@ -22,8 +23,19 @@ pub struct LmArgs {
     /// CPU threads for the kernels (default: $DILLO_THREADS, else 2).
     #[arg(long, global = true)]
     threads: Option<usize>,
+    /// Weights used by inference passes: f32 (dequantized), or an extra Q8_0 copy for faster decoding.
+    #[arg(long, global = true, value_enum, default_value_t = Quant::F32)]
+    quant: Quant,
     #[command(subcommand)]
     command: LmCommand,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Quant {
+    /// f32 weights only.
+    F32,
+    /// Q8_0 copies of the projections and the head for inference (training stays f32).
+    Q8,
 }
 
 #[derive(Subcommand)]
@@ -96,10 +108,14 @@ enum LmCommand {
     },
 }
 
-fn load(model: &Option<PathBuf>) -> Result<Backbone> {
+fn load(model: &Option<PathBuf>, quant: Quant) -> Result<Backbone> {
     let path = model.clone().unwrap_or_else(default_model_path);
-    load_backbone(&path, &LoadOptions::default())
-        .with_context(|| format!("loading the model from {}", path.display()))
+    let mut bb = load_backbone(&path, &LoadOptions::default())
+        .with_context(|| format!("loading the model from {}", path.display()))?;
+    if quant == Quant::Q8 {
+        bb.quantize_for_inference(GgmlDType::Q8_0)?;
+    }
+    Ok(bb)
 }
 
 fn cpu_name() -> String {
@@ -123,7 +139,7 @@ pub fn run(args: LmArgs) -> Result<()> {
         LmCommand::Ppl { text_file } => {
             let text = std::fs::read_to_string(&text_file)
                 .with_context(|| format!("reading {}", text_file.display()))?;
-            let bb = load(&args.model)?;
+            let bb = load(&args.model, args.quant)?;
             let ids = bb.tokenizer().encode(text.trim_end(), true);
             let (n, ppl) = bb.perplexity(&ids, 256)?;
             println!("tokens={n} ppl={ppl:.3}");
@@ -139,7 +155,7 @@ pub fn run(args: LmArgs) -> Result<()> {
             n,
             seed,
         } => {
-            let bb = load(&args.model)?;
+            let bb = load(&args.model, args.quant)?;
             let text = if chat {
                 apply_chat_template(&[ChatMessage::new("user", &prompt)], true)?
             } else {
@@ -177,14 +193,15 @@ pub fn run(args: LmArgs) -> Result<()> {
             train_len,
         } => {
             let t0 = Instant::now();
-            let bb = load(&args.model)?;
+            let bb = load(&args.model, args.quant)?;
             println!(
-                "machine: {} ({} logical CPUs); threads: {threads}; dtype {:?}; model {}",
+                "machine: {} ({} logical CPUs); threads: {threads}; dtype {:?}; inference weights {}; model {}",
                 cpu_name(),
                 std::thread::available_parallelism()
                     .map(|n| n.get())
                     .unwrap_or(0),
                 bb.dtype(),
+                if args.quant == Quant::Q8 { "Q8_0" } else { "f32" },
                 bb.info().source
             );
             println!("load: {:.2} s", t0.elapsed().as_secs_f64());
@@ -206,7 +223,7 @@ pub fn run(args: LmArgs) -> Result<()> {
             max_concurrency,
             max_queue,
         } => {
-            let bb = load(&args.model)?;
+            let bb = load(&args.model, args.quant)?;
             let model_id = model_id.unwrap_or_else(|| bb.info().name.clone());
             let cfg = ServeConfig {
                 addr,

@@ -3,6 +3,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
+use dillo_policy::act::{ActConfig, ActTrainer};
 use dillo_policy::checkpoint;
 use dillo_policy::eval::{self, EvalConfig};
 use dillo_policy::sac::{SacConfig, SacTrainer, TrainConfig};
@@ -36,7 +37,7 @@ enum PolicyCommand {
         /// Output folder (checkpoints threshold-*, final, evals/, resume/, evals.jsonl).
         #[arg(long, default_value = "runs/policy")]
         out: PathBuf,
-        /// Env steps to train for.
+        /// Env steps to train for (SAC) / gradient updates (ACT).
         #[arg(long, default_value_t = 300_000)]
         steps: u64,
         /// Seed of initialisation, exploration and sampling.
@@ -87,6 +88,9 @@ enum PolicyCommand {
         /// Write the resume state every this many env steps.
         #[arg(long, default_value_t = 25_000)]
         resume_every: u64,
+        /// ACT: scripted-expert demonstration episodes attempted per task (successful ones kept).
+        #[arg(long, default_value_t = 30)]
+        act_demos: usize,
         /// CPU threads (default: env DILLO_THREADS or 2).
         #[arg(long)]
         threads: Option<usize>,
@@ -151,6 +155,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             final_eval_episodes,
             thresholds,
             resume_every,
+            act_demos,
             threads,
             no_progress,
         } => {
@@ -192,7 +197,33 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                     let st = trainer.train(&tc)?;
                     println!("final {task}: {st}");
                 }
-                AlgoArg::Act => bail!("--algo act is not implemented yet"),
+                AlgoArg::Act => {
+                    // ACT is multi-task: --task is ignored beyond being required by the CLI; it
+                    // trains on all three tasks. --steps counts gradient updates here.
+                    let cfg = ActConfig {
+                        demos_per_task: act_demos,
+                        action_noise: expert_action_noise,
+                        updates: steps as usize,
+                        seed,
+                        ..ActConfig::default()
+                    };
+                    let tc = TrainConfig {
+                        out,
+                        final_eval_episodes,
+                        command,
+                        progress: !no_progress,
+                        ..TrainConfig::default()
+                    };
+                    eprintln!(
+                        "training ACT on all tasks (after {task}): {} updates, {n} threads -> {}",
+                        cfg.updates,
+                        tc.out.display()
+                    );
+                    let mut trainer = ActTrainer::new(cfg, &dev)?;
+                    for (t, st) in trainer.train(&tc)? {
+                        println!("ACT {t}: {st}");
+                    }
+                }
             }
             Ok(())
         }

@@ -36,3 +36,7 @@ pub use load::{default_model_path, load_backbone, load_default, set_threads, Loa
 pub use lora::LoraConfig;
 pub use model::{Backbone, ModelInfo, VocabSubset};
 pub use tokenizer::Tokenizer;
+
+/// The candle crates this crate is built on (use these to build tensors of the same version).
+pub use candle_core;
+pub use candle_nn;

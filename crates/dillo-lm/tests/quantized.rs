@@ -3,7 +3,7 @@
 mod common;
 
 use candle_core::quantized::GgmlDType;
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Var};
 use common::{ids, max_diff};
 use dillo_lm::GemmaConfig;
 
@@ -26,11 +26,23 @@ fn q8_inference_is_close_and_training_stays_f32() {
     let x = f.embed_ids(&ids(7, 2, 263, 300)).unwrap();
     let hf = f.forward_embeds(&x, None).unwrap();
     let hq = q.forward_embeds(&x, None).unwrap();
-    let rel = max_diff(&hf, &hq) / hf.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() as f64;
+    let rel = max_diff(&hf, &hq)
+        / hf.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
     assert!(rel > 0.0 && rel < 0.1, "relative error {rel}");
     let lf = f.logits(&hf, None).unwrap();
     let lq = q.logits(&hf, None).unwrap();
-    let rel = max_diff(&lf, &lq) / lf.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() as f64;
+    let rel = max_diff(&lf, &lq)
+        / lf.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
     assert!(rel > 0.0 && rel < 0.05, "head relative error {rel}");
     // inputs inside autograd use the f32 weights: identical outputs and a gradient
     let v = Var::from_tensor(&x).unwrap();
@@ -42,5 +54,4 @@ fn q8_inference_is_close_and_training_stays_f32() {
     // f64 models refuse quantization
     let mut d = dillo_lm::hf::random_backbone(&cfg(), 41, DType::F64, &Device::Cpu).unwrap();
     assert!(d.quantize_for_inference(GgmlDType::Q8_0).is_err());
-    let _ = Tensor::zeros(1, DType::F32, &Device::Cpu);
 }

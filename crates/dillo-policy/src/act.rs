@@ -26,7 +26,9 @@ use crate::checkpoint;
 use crate::error::{PolicyError, Result};
 use crate::eval::{self, EvalConfig};
 use crate::nn::{randn, Adam, Dense, ParamSet};
-use crate::types::{validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT};
+use crate::types::{
+    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT,
+};
 use crate::Policy;
 
 /// Observation slices that become tokens.
@@ -76,8 +78,14 @@ struct LayerNorm {
 impl LayerNorm {
     fn new(ps: &mut ParamSet, name: &str, d: usize, dev: &Device) -> Result<Self> {
         Ok(Self {
-            g: ps.add(&format!("{name}.g"), Tensor::ones((1, 1, d), DType::F32, dev)?)?,
-            b: ps.add(&format!("{name}.b"), Tensor::zeros((1, 1, d), DType::F32, dev)?)?,
+            g: ps.add(
+                &format!("{name}.g"),
+                Tensor::ones((1, 1, d), DType::F32, dev)?,
+            )?,
+            b: ps.add(
+                &format!("{name}.b"),
+                Tensor::zeros((1, 1, d), DType::F32, dev)?,
+            )?,
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -85,7 +93,9 @@ impl LayerNorm {
         let xc = x.broadcast_sub(&mu)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
         let xn = xc.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        Ok(xn.broadcast_mul(self.g.as_tensor())?.broadcast_add(self.b.as_tensor())?)
+        Ok(xn
+            .broadcast_mul(self.g.as_tensor())?
+            .broadcast_add(self.b.as_tensor())?)
     }
 }
 
@@ -98,7 +108,14 @@ struct Attention {
 }
 
 impl Attention {
-    fn new(ps: &mut ParamSet, name: &str, d: usize, heads: usize, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+    fn new(
+        ps: &mut ParamSet,
+        name: &str,
+        d: usize,
+        heads: usize,
+        rng: &mut dyn RngCore,
+        dev: &Device,
+    ) -> Result<Self> {
         Ok(Self {
             q: Dense::new(ps, &format!("{name}.q"), d, d, 1.0, rng, dev)?,
             k: Dense::new(ps, &format!("{name}.k"), d, d, 1.0, rng, dev)?,
@@ -113,14 +130,20 @@ impl Attention {
         let tk = m.dims3()?.1;
         let dh = d / self.heads;
         let split = |t: Tensor, n: usize| -> Result<Tensor> {
-            Ok(t.reshape((b, n, self.heads, dh))?.transpose(1, 2)?.contiguous()?)
+            Ok(t.reshape((b, n, self.heads, dh))?
+                .transpose(1, 2)?
+                .contiguous()?)
         };
         let q = split(self.q.forward3(x)?, tq)?;
         let k = split(self.k.forward3(m)?, tk)?;
         let v = split(self.v.forward3(m)?, tk)?;
         let att = (q.matmul(&k.t()?.contiguous()?)? / (dh as f64).sqrt())?;
         let att = candle_nn::ops::softmax(&att, D::Minus1)?;
-        let y = att.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, tq, d))?;
+        let y = att
+            .matmul(&v)?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((b, tq, d))?;
         self.o.forward3(&y)
     }
 }
@@ -135,7 +158,14 @@ struct Block {
 }
 
 impl Block {
-    fn new(ps: &mut ParamSet, name: &str, net: &ActNet, cross: bool, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
+    fn new(
+        ps: &mut ParamSet,
+        name: &str,
+        net: &ActNet,
+        cross: bool,
+        rng: &mut dyn RngCore,
+        dev: &Device,
+    ) -> Result<Self> {
         let d = net.embed;
         Ok(Self {
             ln1: LayerNorm::new(ps, &format!("{name}.ln1"), d, dev)?,
@@ -186,25 +216,44 @@ struct ActModel {
 impl ActModel {
     fn new(ps: &mut ParamSet, net: &ActNet, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
         let d = net.embed;
-        let mut small = |n: usize, rng: &mut dyn RngCore| -> Vec<f32> { (0..n).map(|_| 0.02 * randn(rng)).collect() };
+        let small = |n: usize, rng: &mut dyn RngCore| -> Vec<f32> {
+            (0..n).map(|_| 0.02 * randn(rng)).collect()
+        };
         let tok = TOKENS
             .iter()
             .enumerate()
             .map(|(i, (a, b))| Dense::new(ps, &format!("tok{i}"), b - a, d, 1.0, rng, dev))
             .collect::<Result<Vec<_>>>()?;
-        let task_emb = ps.add("task_emb", Tensor::from_vec(small(net.tasks.len() * d, rng), (net.tasks.len(), d), dev)?)?;
+        let task_emb = ps.add(
+            "task_emb",
+            Tensor::from_vec(small(net.tasks.len() * d, rng), (net.tasks.len(), d), dev)?,
+        )?;
         let n_tok = TOKENS.len() + 1;
-        let pos = ps.add("pos", Tensor::from_vec(small(n_tok * d, rng), (1, n_tok, d), dev)?)?;
+        let pos = ps.add(
+            "pos",
+            Tensor::from_vec(small(n_tok * d, rng), (1, n_tok, d), dev)?,
+        )?;
         let enc = (0..net.enc_layers)
             .map(|i| Block::new(ps, &format!("enc{i}"), net, false, rng, dev))
             .collect::<Result<Vec<_>>>()?;
         let enc_ln = LayerNorm::new(ps, "enc_ln", d, dev)?;
-        let queries = ps.add("queries", Tensor::from_vec(small(net.chunk * d, rng), (1, net.chunk, d), dev)?)?;
+        let queries = ps.add(
+            "queries",
+            Tensor::from_vec(small(net.chunk * d, rng), (1, net.chunk, d), dev)?,
+        )?;
         let dec = (0..net.dec_layers)
             .map(|i| Block::new(ps, &format!("dec{i}"), net, true, rng, dev))
             .collect::<Result<Vec<_>>>()?;
         let dec_ln = LayerNorm::new(ps, "dec_ln", d, dev)?;
-        let head = Dense::new(ps, "head", d, net.modes * (1 + 2 * ACTION_DIM), 0.5, rng, dev)?;
+        let head = Dense::new(
+            ps,
+            "head",
+            d,
+            net.modes * (1 + 2 * ACTION_DIM),
+            0.5,
+            rng,
+            dev,
+        )?;
         Ok(Self {
             tok,
             task_emb,
@@ -220,9 +269,17 @@ impl ActModel {
 
     /// Encoder memory `[B, 6, d]` for observations `[B, 39]` and task indices `[B]` (u32).
     fn encode(&self, obs: &Tensor, task_idx: &Tensor) -> Result<Tensor> {
-        let mut toks = vec![self.task_emb.as_tensor().index_select(task_idx, 0)?.unsqueeze(1)?];
+        let mut toks = vec![self
+            .task_emb
+            .as_tensor()
+            .index_select(task_idx, 0)?
+            .unsqueeze(1)?];
         for (i, (a, b)) in TOKENS.iter().enumerate() {
-            toks.push(self.tok[i].forward(&obs.narrow(1, *a, b - a)?)?.unsqueeze(1)?);
+            toks.push(
+                self.tok[i]
+                    .forward(&obs.narrow(1, *a, b - a)?)?
+                    .unsqueeze(1)?,
+            );
         }
         let mut x = Tensor::cat(&toks, 1)?.broadcast_add(self.pos.as_tensor())?;
         for blk in &self.enc {
@@ -233,19 +290,29 @@ impl ActModel {
 
     fn decode(&self, memory: &Tensor, net: &ActNet) -> Result<Mixture> {
         let b = memory.dims3()?.0;
-        let mut x = self.queries.as_tensor().broadcast_as((b, net.chunk, net.embed))?.contiguous()?;
+        let mut x = self
+            .queries
+            .as_tensor()
+            .broadcast_as((b, net.chunk, net.embed))?
+            .contiguous()?;
         for blk in &self.dec {
             x = blk.forward(&x, Some(memory))?;
         }
         let h = self.head.forward3(&self.dec_ln.forward(&x)?)?; // [B, T, M*(1+2A)]
         let m = net.modes;
         let logits = h.narrow(2, 0, m)?;
-        let mean = h.narrow(2, m, m * ACTION_DIM)?.reshape((b, net.chunk, m, ACTION_DIM))?;
+        let mean = h
+            .narrow(2, m, m * ACTION_DIM)?
+            .reshape((b, net.chunk, m, ACTION_DIM))?;
         let log_std = h
             .narrow(2, m + m * ACTION_DIM, m * ACTION_DIM)?
             .reshape((b, net.chunk, m, ACTION_DIM))?
             .clamp(-7.0f32, 2.0f32)?;
-        Ok(Mixture { logits, mean, log_std })
+        Ok(Mixture {
+            logits,
+            mean,
+            log_std,
+        })
     }
 }
 
@@ -261,8 +328,16 @@ pub struct ActPolicy {
 impl ActPolicy {
     /// A freshly initialised policy.
     pub fn new(net: ActNet, seed: u64, dev: &Device) -> Result<Self> {
-        if net.embed == 0 || net.heads == 0 || net.embed % net.heads != 0 || net.chunk == 0 || net.modes == 0 || net.tasks.is_empty() {
-            return Err(PolicyError::InvalidConfig(format!("invalid ACT network: {net:?}")));
+        if net.embed == 0
+            || net.heads == 0
+            || net.embed % net.heads != 0
+            || net.chunk == 0
+            || net.modes == 0
+            || net.tasks.is_empty()
+        {
+            return Err(PolicyError::InvalidConfig(format!(
+                "invalid ACT network: {net:?}"
+            )));
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut ps = ParamSet::default();
@@ -303,10 +378,14 @@ impl ActPolicy {
         let (tensors, meta_json) = checkpoint::load_folder(dir, dev)?;
         let meta = checkpoint::parse_meta(dir, &meta_json)?;
         if meta.algo != Algo::Act {
-            return Err(PolicyError::ckpt(dir, format!("holds a {} policy, not act", meta.algo)));
+            return Err(PolicyError::ckpt(
+                dir,
+                format!("holds a {} policy, not act", meta.algo),
+            ));
         }
-        let net: ActNet = serde_json::from_value(meta.net.clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("meta.json 'net' is not an ACT network: {e}")))?;
+        let net: ActNet = serde_json::from_value(meta.net.clone()).map_err(|e| {
+            PolicyError::ckpt(dir, format!("meta.json 'net' is not an ACT network: {e}"))
+        })?;
         let mut p = Self::new(net, 0, dev)?;
         p.ps.load_from(&tensors, "", &dir.join(checkpoint::WEIGHTS))?;
         p.meta = meta;
@@ -319,7 +398,9 @@ impl ActPolicy {
             .iter()
             .position(|&t| t == task)
             .map(|i| i as u32)
-            .ok_or_else(|| PolicyError::InvalidInput(format!("this ACT policy was not trained on {task}")))
+            .ok_or_else(|| {
+                PolicyError::InvalidInput(format!("this ACT policy was not trained on {task}"))
+            })
     }
 
     fn memory(&self, task: Task, obs: &[f64]) -> Result<Tensor> {
@@ -332,24 +413,41 @@ impl ActPolicy {
 
     /// Mixture parameters for one observation: (weights [T][M], means [T][M][A], stds [T][M][A]).
     #[allow(clippy::type_complexity)]
-    fn mixture(&self, task: Task, obs: &[f64]) -> Result<(Vec<Vec<f32>>, Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> {
+    fn mixture(
+        &self,
+        task: Task,
+        obs: &[f64],
+    ) -> Result<(Vec<Vec<f32>>, Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> {
         let mix = self.model.decode(&self.memory(task, obs)?, &self.net)?;
-        let w = candle_nn::ops::softmax(&mix.logits, D::Minus1)?.squeeze(0)?.to_vec2::<f32>()?;
+        let w = candle_nn::ops::softmax(&mix.logits, D::Minus1)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
         let mean = mix.mean.squeeze(0)?.to_vec3::<f32>()?;
         let sd = mix.log_std.exp()?.squeeze(0)?.to_vec3::<f32>()?;
         Ok((w, mean, sd))
     }
 
     /// Negative log-likelihood of target chunks `[B, T, A]` under the mixture, masked by `[B, T]`.
-    fn nll(&self, obs: &Tensor, task_idx: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let mix = self.model.decode(&self.model.encode(obs, task_idx)?, &self.net)?;
+    fn nll(
+        &self,
+        obs: &Tensor,
+        task_idx: &Tensor,
+        target: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor> {
+        let mix = self
+            .model
+            .decode(&self.model.encode(obs, task_idx)?, &self.net)?;
         let x = target.unsqueeze(2)?; // [B, T, 1, A]
-        let z = x.broadcast_sub(&mix.mean)?.broadcast_div(&mix.log_std.exp()?)?;
+        let z = x
+            .broadcast_sub(&mix.mean)?
+            .broadcast_div(&mix.log_std.exp()?)?;
         let comp = ((z.sqr()? * -0.5)? - &mix.log_std)?.sum(D::Minus1)?; // [B, T, M] (constant dropped)
         let logw = candle_nn::ops::log_softmax(&mix.logits, D::Minus1)?;
         let s = (comp + logw)?;
         let mx = s.max_keepdim(D::Minus1)?.detach();
-        let lse = (s.broadcast_sub(&mx)?.exp()?.sum_keepdim(D::Minus1)?.log()? + &mx)?.squeeze(D::Minus1)?;
+        let lse = (s.broadcast_sub(&mx)?.exp()?.sum_keepdim(D::Minus1)?.log()? + &mx)?
+            .squeeze(D::Minus1)?;
         let ll = (lse * mask)?.sum_all()?;
         Ok((ll.neg()? / mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
     }
@@ -369,7 +467,14 @@ impl Policy for ActPolicy {
         Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
     }
 
-    fn propose(&self, latent: &Latent, task: Task, obs: &[f64], n: usize, rng: &mut dyn RngCore) -> Result<Vec<ActionChunk>> {
+    fn propose(
+        &self,
+        latent: &Latent,
+        task: Task,
+        obs: &[f64],
+        n: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>> {
         latent.expect_dim(self.net.embed)?;
         let (w, mean, sd) = self.mixture(task, obs)?;
         (0..n)
@@ -407,7 +512,11 @@ impl Policy for ActPolicy {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        checkpoint::save_folder(dir, &self.ps.tensors(""), &serde_json::to_value(&self.meta)?)
+        checkpoint::save_folder(
+            dir,
+            &self.ps.tensors(""),
+            &serde_json::to_value(&self.meta)?,
+        )
     }
 }
 
@@ -484,7 +593,11 @@ pub fn collect_demos(cfg: &ActConfig, variant_seed: u32) -> Result<Demos> {
             let (mut seen, mut labels) = (Vec::new(), Vec::new());
             let mut success_at = None;
             for step in 0..dillo_sim::metaworld::MAX_PATH_LENGTH {
-                let clean: Vec<f32> = expert.act(&obs).iter().map(|a| a.clamp(-1.0, 1.0)).collect();
+                let clean: Vec<f32> = expert
+                    .act(&obs)
+                    .iter()
+                    .map(|a| a.clamp(-1.0, 1.0))
+                    .collect();
                 let noisy: Vec<f32> = clean
                     .iter()
                     .map(|a| (a + cfg.action_noise as f32 * randn(&mut rng)).clamp(-1.0, 1.0))
@@ -504,8 +617,8 @@ pub fn collect_demos(cfg: &ActConfig, variant_seed: u32) -> Result<Demos> {
                 continue;
             }
             d.episodes += 1;
-            for t in 0..seen.len() {
-                d.obs.extend(seen[t].iter().map(|&x| x as f32));
+            for (t, o) in seen.iter().enumerate() {
+                d.obs.extend(o.iter().map(|&x| x as f32));
                 d.task.push(ti as u32);
                 for j in 0..k {
                     match labels.get(t + j) {
@@ -556,9 +669,14 @@ impl ActTrainer {
     /// One gradient step on a random batch; returns the loss (mean NLL per masked step).
     pub fn step(&mut self, demos: &Demos) -> Result<f32> {
         if demos.is_empty() {
-            return Err(PolicyError::InvalidInput("no demonstrations to train on".into()));
+            return Err(PolicyError::InvalidInput(
+                "no demonstrations to train on".into(),
+            ));
         }
-        let (b, k) = (self.cfg.batch_size.min(demos.len()).max(1), self.cfg.net.chunk);
+        let (b, k) = (
+            self.cfg.batch_size.min(demos.len()).max(1),
+            self.cfg.net.chunk,
+        );
         let (mut o, mut ti, mut tg, mut mk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..b {
             let i = self.rng.gen_range(0..demos.len());
@@ -635,12 +753,16 @@ impl ActTrainer {
         });
         m.command = tc.command.clone();
         m.label = "final".into();
-        let (s, n): (usize, usize) = out.iter().fold((0, 0), |(s, n), (_, st)| (s + st.successes, n + st.episodes));
+        let (s, n): (usize, usize) = out.iter().fold((0, 0), |(s, n), (_, st)| {
+            (s + st.successes, n + st.episodes)
+        });
         m.measured_success = Some(eval::success_stats(s, n, 0.0, tc.eval_variant_seed));
         self.policy.save(&tc.out.join("final"))?;
         std::fs::write(
             tc.out.join("per_task_success.json"),
-            serde_json::to_string_pretty(&out.iter().map(|(t, s)| (t.name(), *s)).collect::<Vec<_>>())?,
+            serde_json::to_string_pretty(
+                &out.iter().map(|(t, s)| (t.name(), *s)).collect::<Vec<_>>(),
+            )?,
         )
         .map_err(|e| PolicyError::io(tc.out.join("per_task_success.json"), e))?;
         Ok(out)

@@ -349,3 +349,62 @@ fn expert_seeding_fills_the_expert_buffer_with_successful_episodes() {
     let last = t.bc_warm_start(200).unwrap();
     assert!(last < first, "{first} -> {last}");
 }
+
+#[test]
+fn act_overfits_a_few_demos_and_round_trips() {
+    use dillo_policy::act::{collect_demos, ActConfig, ActNet, ActPolicy, ActTrainer};
+    dillo_policy::set_threads(Some(1));
+    let cfg = ActConfig {
+        net: ActNet {
+            embed: 16,
+            heads: 2,
+            enc_layers: 1,
+            dec_layers: 1,
+            ff: 32,
+            chunk: 4,
+            modes: 2,
+            tasks: vec![Task::DrawerOpen, Task::Soccer],
+        },
+        demos_per_task: 1,
+        action_noise: 0.05,
+        batch_size: 32,
+        lr: 3e-3,
+        ..ActConfig::default()
+    };
+    let demos = collect_demos(&cfg, 42).unwrap();
+    assert!(
+        demos.episodes >= 1 && !demos.is_empty(),
+        "{} episodes",
+        demos.episodes
+    );
+    let mut t = ActTrainer::new(cfg, &Device::Cpu).unwrap();
+    let first: f32 = (0..5).map(|_| t.step(&demos).unwrap()).sum::<f32>() / 5.0;
+    for _ in 0..150 {
+        t.step(&demos).unwrap();
+    }
+    let last: f32 = (0..5).map(|_| t.step(&demos).unwrap()).sum::<f32>() / 5.0;
+    assert!(last < first - 1.0, "NLL did not fall: {first} -> {last}");
+
+    let obs = first_obs(Task::Soccer);
+    let p = t.policy();
+    let z = p.encode(Task::Soccer, &obs).unwrap();
+    assert_eq!(z.dim(), 16);
+    assert_eq!(z, p.encode(Task::Soccer, &obs).unwrap());
+    assert_ne!(
+        z,
+        p.encode(Task::DrawerOpen, &obs).unwrap(),
+        "the task embedding changes the latent"
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let chunks = p.propose(&z, Task::Soccer, &obs, 4, &mut rng).unwrap();
+    assert!(chunks.iter().all(|c| c.shape() == [4, 4]));
+    assert_ne!(chunks[0], chunks[1]);
+    assert!(p.encode(Task::SweepInto, &obs).is_err());
+    let dir = tempfile::tempdir().unwrap();
+    p.save(&dir.path().join("act")).unwrap();
+    let q = ActPolicy::load_act(&dir.path().join("act"), &Device::Cpu).unwrap();
+    assert_eq!(
+        q.act(&z, Task::Soccer, &obs).unwrap(),
+        p.act(&z, Task::Soccer, &obs).unwrap()
+    );
+}

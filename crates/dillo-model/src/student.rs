@@ -1,0 +1,728 @@
+//! The student: building input sequences, training losses, and batched inference.
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use dillo_lm::{
+    apply_chat_template, generate, Backbone, ChatMessage, GenerationConfig, PromptCache,
+    VocabSubset,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Fusion, Placement, StudentConfig, VerdictMode};
+use crate::example::Example;
+use crate::normalize::Normalizer;
+use crate::projector::{Projector, VerdictHead};
+use crate::{ModelError, Result};
+
+/// The verdict tokens added to the vocabulary (the authors' names).
+pub const VERDICT_TOKENS: [&str; 2] = ["<success>", "<failure>"];
+
+/// The task prompt: a short instruction, chat-templated (the paper's `[TASK PROMPT]`).
+pub fn task_prompt_text(task: &str) -> String {
+    let what = match task {
+        "drawer-open-v3" => "open the drawer",
+        "soccer-v3" => "push the ball into the goal",
+        "sweep-into-v3" => "sweep the puck into the hole",
+        other => other,
+    };
+    format!(
+        "Task: {what}. Describe what the robot's next action chunk will do and whether it helps."
+    )
+}
+
+/// One candidate's outcome.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Prediction {
+    /// True = Positive.
+    pub positive: bool,
+    /// Probability of Positive.
+    pub p_positive: f64,
+    /// The predicted description, when asked for.
+    pub description: Option<String>,
+}
+
+/// Which candidates get a description.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DescribeWhich {
+    /// Verdicts only (fastest).
+    None,
+    /// Every candidate.
+    All,
+}
+
+/// Inference options.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalOptions {
+    /// Descriptions to generate.
+    pub describe: DescribeWhich,
+    /// Positive when `p_positive >= threshold`. Default 0.5.
+    pub threshold: f64,
+    /// Decoding settings (greedy, repetition penalty 1.15, no-repeat-ngram 4 by default).
+    pub generation: GenerationConfig,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            describe: DescribeWhich::None,
+            threshold: 0.5,
+            generation: GenerationConfig {
+                max_new_tokens: 64,
+                repetition_penalty: 1.15,
+                no_repeat_ngram_size: 4,
+                ..GenerationConfig::default()
+            },
+        }
+    }
+}
+
+/// A tokenised training example.
+pub(crate) struct Encoded {
+    pub latent: Vec<f32>,
+    pub chunk: Vec<f32>,
+    /// Target tokens after the prefix (verdict/description/EOS in the mode's order).
+    pub targets: Vec<u32>,
+    /// Index in `targets` of the verdict token, if the mode has one.
+    pub verdict_at: Option<usize>,
+    pub positive: bool,
+    pub task: String,
+}
+
+/// Loss terms of a batch.
+pub struct LossParts {
+    pub total: Tensor,
+    pub description: f64,
+    pub verdict: f64,
+    /// Tokens that carried description loss.
+    pub tokens: usize,
+}
+
+/// The DILLO student.
+pub struct Student {
+    pub(crate) cfg: StudentConfig,
+    pub(crate) backbone: Backbone,
+    pub(crate) proj_z: Projector,
+    pub(crate) proj_a: Projector,
+    pub(crate) head: Option<VerdictHead>,
+    pub(crate) norm: Normalizer,
+    /// `[<success>, <failure>]`.
+    pub(crate) verdict_ids: [u32; 2],
+    pub(crate) vocab_ids: Vec<u32>,
+    vocab: Option<VocabSubset>,
+    prompts: Mutex<HashMap<String, (Vec<u32>, Option<PromptCache>)>>,
+    device: Device,
+}
+
+impl Student {
+    /// A fresh student over `backbone` (LoRA attached, verdict tokens added). `vocab_ids` is the
+    /// restricted output vocabulary (ignored when `cfg.restricted_vocab` is false): every token the
+    /// descriptions use; the verdict tokens and EOS are added.
+    pub fn new(
+        mut backbone: Backbone,
+        cfg: StudentConfig,
+        norm: Normalizer,
+        vocab_ids: Vec<u32>,
+    ) -> Result<Self> {
+        let device = backbone.device().clone();
+        if backbone.dtype() != DType::F32 {
+            return Err(ModelError::Config(
+                "the student trains an f32 backbone".into(),
+            ));
+        }
+        let ids = backbone.add_special_tokens(&VERDICT_TOKENS)?;
+        let verdict_ids = [ids[0], ids[1]];
+        backbone.attach_lora(&dillo_lm::LoraConfig {
+            r: cfg.lora_r,
+            alpha: cfg.lora_alpha,
+            dropout: cfg.lora_dropout,
+            target_modules: cfg.lora_targets.clone(),
+            seed: cfg.seed,
+        })?;
+        let h = backbone.hidden_size();
+        let proj_z = Projector::new(cfg.projector, norm.latent_dim(), h, cfg.seed ^ 1, &device)?;
+        let proj_a = Projector::new(cfg.projector, norm.chunk_dim(), h, cfg.seed ^ 2, &device)?;
+        let head = (cfg.verdict == VerdictMode::Head)
+            .then(|| VerdictHead::new(h, cfg.seed ^ 3, &device))
+            .transpose()?;
+        let mut s = Self {
+            cfg,
+            backbone,
+            proj_z,
+            proj_a,
+            head,
+            norm,
+            verdict_ids,
+            vocab_ids: Vec::new(),
+            vocab: None,
+            prompts: Mutex::new(HashMap::new()),
+            device,
+        };
+        s.set_vocab(vocab_ids)?;
+        Ok(s)
+    }
+
+    pub(crate) fn set_vocab(&mut self, mut ids: Vec<u32>) -> Result<()> {
+        let tok = self.backbone.tokenizer();
+        ids.extend(self.verdict_ids);
+        ids.push(tok.eos_id());
+        if let Some(eot) = tok.token_id("<end_of_turn>") {
+            ids.push(eot);
+        }
+        ids.sort_unstable();
+        ids.dedup();
+        self.vocab = if self.cfg.restricted_vocab {
+            Some(self.backbone.vocab_subset(&ids)?)
+        } else {
+            None
+        };
+        self.vocab_ids = ids;
+        Ok(())
+    }
+
+    /// The tokens of a set of descriptions (for the restricted vocabulary).
+    pub fn description_vocab(
+        backbone: &Backbone,
+        descriptions: impl Iterator<Item = String>,
+    ) -> Vec<u32> {
+        let tok = backbone.tokenizer();
+        let mut ids: Vec<u32> = descriptions.flat_map(|d| tok.encode(&d, false)).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &StudentConfig {
+        &self.cfg
+    }
+
+    /// The backbone.
+    pub fn backbone(&self) -> &Backbone {
+        &self.backbone
+    }
+
+    /// Input normalisation (D_z and chunk size come from it).
+    pub fn normalizer(&self) -> &Normalizer {
+        &self.norm
+    }
+
+    /// Training mode (LoRA dropout on).
+    pub fn set_training(&mut self, on: bool) {
+        self.backbone.set_training(on);
+    }
+
+    /// Projector (and head) variables.
+    pub fn projector_vars(&self) -> Vec<Var> {
+        let mut v = self.proj_z.vars();
+        v.extend(self.proj_a.vars());
+        v
+    }
+
+    /// Verdict head variables (empty unless the mode is `head`).
+    pub fn head_vars(&self) -> Vec<Var> {
+        self.head.as_ref().map(|h| h.vars()).unwrap_or_default()
+    }
+
+    /// LoRA variables plus the added verdict-token embedding rows.
+    pub fn backbone_vars(&self) -> Vec<Var> {
+        self.backbone.trainable_vars()
+    }
+
+    fn prompt_ids(&self, task: &str) -> Result<Vec<u32>> {
+        let text = apply_chat_template(&[ChatMessage::new("user", &task_prompt_text(task))], true)?;
+        Ok(self.backbone.tokenizer().encode(&text, false))
+    }
+
+    /// The task prompt's ids and (prompt-first) its KV cache, computed once per task.
+    fn prompt(&self, task: &str) -> Result<(Vec<u32>, Option<PromptCache>)> {
+        if let Some(p) = self.prompts.lock().expect("prompt lock").get(task) {
+            return Ok(p.clone());
+        }
+        let ids = self.prompt_ids(task)?;
+        let cache = match self.cfg.placement {
+            Placement::PromptFirst => Some(
+                self.backbone
+                    .prompt_cache(&self.backbone.embed_ids(&ids)?)?
+                    .0,
+            ),
+            Placement::PrefixFirst => None,
+        };
+        let entry = (ids, cache);
+        self.prompts
+            .lock()
+            .expect("prompt lock")
+            .insert(task.to_string(), entry.clone());
+        Ok(entry)
+    }
+
+    /// Forget cached prompts (after training changes the adapters).
+    pub fn clear_prompt_cache(&self) {
+        self.prompts.lock().expect("prompt lock").clear();
+    }
+
+    /// Soft prefix of n (latent, chunk) pairs, already normalised: (n, P, H), P = 1 (sum) or 2 (concat).
+    fn prefix(&self, latents: &[Vec<f32>], chunks: &[Vec<f32>]) -> Result<Tensor> {
+        let n = chunks.len();
+        let dz = self.norm.latent_dim();
+        let da = self.norm.chunk_dim();
+        let z = Tensor::from_vec(latents.concat(), (latents.len(), dz), &self.device)?;
+        let a = Tensor::from_vec(chunks.concat(), (n, da), &self.device)?;
+        let pz = self.proj_z.forward(&z)?;
+        let pz = if latents.len() == 1 && n > 1 {
+            pz.broadcast_as((n, pz.dim(1)?))?.contiguous()?
+        } else {
+            pz
+        };
+        let pa = self.proj_a.forward(&a)?;
+        Ok(match self.cfg.fusion {
+            Fusion::Sum => (pz + pa)?.unsqueeze(1)?,
+            Fusion::Concat => Tensor::stack(&[&pz, &pa], 1)?,
+        })
+    }
+
+    /// Tokenise an example for this student's verdict mode.
+    pub(crate) fn encode(&self, e: &Example) -> Result<Encoded> {
+        let tok = self.backbone.tokenizer();
+        let mut desc = tok.encode(&e.description, false);
+        desc.truncate(self.cfg.max_description_tokens);
+        let v = if e.positive {
+            self.verdict_ids[0]
+        } else {
+            self.verdict_ids[1]
+        };
+        let eos = tok.eos_id();
+        let (targets, verdict_at) = match self.cfg.verdict {
+            VerdictMode::TokenFirst => ([vec![v], desc, vec![eos]].concat(), Some(0)),
+            VerdictMode::AfterDescription => {
+                let at = desc.len();
+                ([desc, vec![v, eos]].concat(), Some(at))
+            }
+            VerdictMode::Head => ([desc, vec![eos]].concat(), None),
+        };
+        Ok(Encoded {
+            latent: self.norm.latent(&e.latent)?,
+            chunk: self.norm.chunk(&e.chunk)?,
+            targets,
+            verdict_at,
+            positive: e.positive,
+            task: e.task.clone(),
+        })
+    }
+
+    /// Encode many examples.
+    pub(crate) fn encode_all(&self, examples: &[Example]) -> Result<Vec<Encoded>> {
+        examples.iter().map(|e| self.encode(e)).collect()
+    }
+
+    fn subset_position(&self, id: u32) -> Result<u32> {
+        match &self.vocab {
+            Some(v) => v.position(id).map(|p| p as u32).ok_or_else(|| {
+                ModelError::Invalid(format!("token {id} is outside the restricted vocabulary"))
+            }),
+            None => Ok(id),
+        }
+    }
+
+    /// Loss of a batch (all examples of one task). `desc_weight` and `verdict_weight` weigh the two
+    /// terms (stage 1-2: verdict weight 0; "verdict only": description weight 0).
+    pub(crate) fn loss(
+        &self,
+        batch: &[&Encoded],
+        desc_weight: f64,
+        verdict_weight: f64,
+    ) -> Result<LossParts> {
+        let task = &batch[0].task;
+        if batch.iter().any(|e| &e.task != task) {
+            return Err(ModelError::Invalid("a batch must hold one task".into()));
+        }
+        let b = batch.len();
+        let prompt_ids = self.prompt_ids(task)?;
+        let tp = prompt_ids.len();
+        let prefix = self.prefix(
+            &batch.iter().map(|e| e.latent.clone()).collect::<Vec<_>>(),
+            &batch.iter().map(|e| e.chunk.clone()).collect::<Vec<_>>(),
+        )?;
+        let p = prefix.dim(1)?;
+        let l = batch.iter().map(|e| e.targets.len()).max().unwrap_or(1);
+        let eos = self.backbone.tokenizer().eos_id();
+        // Inputs after the prefix: the targets shifted right (teacher forcing), padded with EOS.
+        let mut inputs = Vec::with_capacity(b * (l - 1));
+        let mut targets = Vec::with_capacity(b * l);
+        let mut desc_mask = Vec::with_capacity(b * l);
+        for e in batch {
+            for j in 0..l {
+                let t = e.targets.get(j).copied();
+                if j + 1 < l {
+                    inputs.push(t.unwrap_or(eos));
+                }
+                targets.push(self.subset_position(t.unwrap_or(eos))?);
+                let is_desc = t.is_some() && Some(j) != e.verdict_at;
+                desc_mask.push(if is_desc { 1f32 } else { 0f32 });
+            }
+        }
+        let prompt = self.backbone.embed_ids(&prompt_ids)?.broadcast_as((
+            b,
+            tp,
+            self.backbone.hidden_size(),
+        ))?;
+        let mut parts: Vec<Tensor> = match self.cfg.placement {
+            Placement::PromptFirst => vec![prompt.contiguous()?, prefix.clone()],
+            Placement::PrefixFirst => vec![prefix.clone(), prompt.contiguous()?],
+        };
+        if l > 1 {
+            let ids = Tensor::from_vec(inputs, (b, l - 1), &self.device)?;
+            parts.push(self.backbone.embed_tokens(&ids)?);
+        }
+        let x = Tensor::cat(&parts, 1)?;
+        let hidden = self.backbone.forward_embeds(&x, None)?;
+        let start = tp + p - 1;
+        let h = hidden.narrow(1, start, l)?;
+        let logits = self.backbone.logits(&h, self.vocab.as_ref())?;
+        let v = logits.dim(D::Minus1)?;
+        let flat = logits.reshape((b * l, v))?;
+        let tg = Tensor::from_vec(targets, b * l, &self.device)?;
+        let mask = Tensor::from_vec(desc_mask.clone(), b * l, &self.device)?;
+        let tokens = desc_mask.iter().filter(|&&m| m > 0.0).count();
+        let desc_loss = dillo_lm::ops::masked_cross_entropy(&flat, &tg, &mask)?;
+        let verdict_loss = if verdict_weight > 0.0 {
+            Some(self.verdict_loss(batch, &prefix, &flat, l)?)
+        } else {
+            None
+        };
+        let d = desc_loss.to_scalar::<f32>()? as f64;
+        let mut total = (desc_loss * desc_weight)?;
+        let mut vl = 0.0;
+        if let Some(vloss) = verdict_loss {
+            vl = vloss.to_scalar::<f32>()? as f64;
+            total = (total + (vloss * verdict_weight)?)?;
+        }
+        Ok(LossParts {
+            total,
+            description: d,
+            verdict: vl,
+            tokens,
+        })
+    }
+
+    /// Binary cross-entropy of the verdict: 2-way softmax over the verdict tokens' logits at the verdict
+    /// position, or the head's logit.
+    fn verdict_loss(
+        &self,
+        batch: &[&Encoded],
+        prefix: &Tensor,
+        flat_logits: &Tensor,
+        l: usize,
+    ) -> Result<Tensor> {
+        let labels: Vec<f32> = batch
+            .iter()
+            .map(|e| if e.positive { 1.0 } else { 0.0 })
+            .collect();
+        let y = Tensor::from_vec(labels, batch.len(), &self.device)?;
+        let logit = match &self.head {
+            Some(head) => head.forward(prefix)?,
+            None => {
+                let rows: Vec<u32> = batch
+                    .iter()
+                    .enumerate()
+                    .map(|(i, e)| (i * l + e.verdict_at.expect("mode has a verdict token")) as u32)
+                    .collect();
+                let picked =
+                    flat_logits.index_select(&Tensor::new(rows.as_slice(), &self.device)?, 0)?;
+                let cols = [
+                    self.subset_position(self.verdict_ids[0])?,
+                    self.subset_position(self.verdict_ids[1])?,
+                ];
+                let two = picked.index_select(&Tensor::new(&cols, &self.device)?, 1)?;
+                // logit of Positive in the 2-way softmax = l_success - l_failure
+                (two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?
+            }
+        };
+        // BCE with logits: softplus(x) - y x, stable form max(x,0) - x y + log(1 + exp(-|x|))
+        let relu = logit.relu()?;
+        let loss =
+            ((relu - (&logit * &y)?)? + logit.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?;
+        Ok(loss.mean_all()?)
+    }
+
+    fn check_inputs(
+        &self,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+    ) -> Result<(Vec<f32>, Vec<Vec<f32>>)> {
+        if chunks.is_empty() {
+            return Err(ModelError::Invalid(
+                "no candidate chunks to evaluate".into(),
+            ));
+        }
+        let z = self.norm.latent(latent)?;
+        let a = chunks
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                self.norm
+                    .chunk(c)
+                    .map_err(|e| ModelError::Invalid(format!("candidate {i}: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok((z, a))
+    }
+
+    /// Evaluate N candidate chunks for one latent in one batched pass: verdicts with probabilities, and
+    /// descriptions when asked.
+    pub fn evaluate(
+        &self,
+        task: &str,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+        opts: &EvalOptions,
+    ) -> Result<Vec<Prediction>> {
+        let (z, a) = self.check_inputs(latent, chunks)?;
+        let n = a.len();
+        let prefix = self.prefix(&[z], &a)?;
+        let (prompt_ids, cache) = self.prompt(task)?;
+        let p_pos: Vec<f64> = match (&self.head, self.cfg.verdict) {
+            (Some(head), _) => candle_nn::ops::sigmoid(&head.forward(&prefix)?)?
+                .to_vec1::<f32>()?
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            (None, VerdictMode::TokenFirst) => {
+                let last = self.hidden_after_prompt(&prompt_ids, cache.as_ref(), &prefix)?;
+                self.verdict_probabilities(&last)?
+            }
+            (None, _) => Vec::new(), // after-description: read after decoding
+        };
+        let need_desc = opts.describe == DescribeWhich::All
+            || self.cfg.verdict == VerdictMode::AfterDescription;
+        let descriptions: Vec<Option<(String, Vec<u32>)>> = if need_desc {
+            self.describe_batch(task, &prompt_ids, cache.as_ref(), &prefix, &p_pos, opts)?
+                .into_iter()
+                .map(Some)
+                .collect()
+        } else {
+            vec![None; n]
+        };
+        let p_pos = if self.cfg.verdict == VerdictMode::AfterDescription && self.head.is_none() {
+            self.verdict_after_descriptions(&prompt_ids, cache.as_ref(), &prefix, &descriptions)?
+        } else {
+            p_pos
+        };
+        Ok(p_pos
+            .into_iter()
+            .zip(descriptions)
+            .map(|(p, d)| Prediction {
+                positive: p >= opts.threshold,
+                p_positive: p,
+                description: if opts.describe == DescribeWhich::All {
+                    d.map(|(t, _)| t)
+                } else {
+                    None
+                },
+            })
+            .collect())
+    }
+
+    /// Hidden state of the last prefix position for each candidate: (n, H).
+    fn hidden_after_prompt(
+        &self,
+        prompt_ids: &[u32],
+        cache: Option<&PromptCache>,
+        prefix: &Tensor,
+    ) -> Result<Tensor> {
+        let n = prefix.dim(0)?;
+        let h = match (self.cfg.placement, cache) {
+            (Placement::PromptFirst, Some(c)) => self.backbone.forward_after_prompt(c, prefix)?.0,
+            _ => {
+                let prompt = self.backbone.embed_ids(prompt_ids)?;
+                let prompt = prompt
+                    .broadcast_as((n, prompt.dim(1)?, prompt.dim(2)?))?
+                    .contiguous()?;
+                let x = match self.cfg.placement {
+                    Placement::PromptFirst => Tensor::cat(&[&prompt, prefix], 1)?,
+                    Placement::PrefixFirst => Tensor::cat(&[prefix, &prompt], 1)?,
+                };
+                self.backbone.forward_embeds(&x, None)?
+            }
+        };
+        let t = h.dim(1)?;
+        Ok(h.narrow(1, t - 1, 1)?.squeeze(1)?)
+    }
+
+    /// p(Positive) from hidden states (n, H): 2-way softmax over the verdict tokens.
+    fn verdict_probabilities(&self, hidden: &Tensor) -> Result<Vec<f64>> {
+        let sub = self.backbone.vocab_subset(&self.verdict_ids)?;
+        let two = self
+            .backbone
+            .logits(hidden, Some(&sub))?
+            .to_dtype(DType::F32)?;
+        let diff = (two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?;
+        Ok(candle_nn::ops::sigmoid(&diff)?
+            .to_vec1::<f32>()?
+            .into_iter()
+            .map(f64::from)
+            .collect())
+    }
+
+    /// Greedy descriptions for every candidate. Token-first: the chosen verdict token is fed first.
+    fn describe_batch(
+        &self,
+        task: &str,
+        prompt_ids: &[u32],
+        cache: Option<&PromptCache>,
+        prefix: &Tensor,
+        p_pos: &[f64],
+        opts: &EvalOptions,
+    ) -> Result<Vec<(String, Vec<u32>)>> {
+        let n = prefix.dim(0)?;
+        let start = if self.cfg.verdict == VerdictMode::TokenFirst {
+            let ids: Vec<u32> = p_pos
+                .iter()
+                .map(|&p| {
+                    if p >= opts.threshold {
+                        self.verdict_ids[0]
+                    } else {
+                        self.verdict_ids[1]
+                    }
+                })
+                .collect();
+            let v = self
+                .backbone
+                .embed_tokens(&Tensor::from_vec(ids, (n, 1), &self.device)?)?;
+            Tensor::cat(&[prefix, &v], 1)?
+        } else {
+            prefix.clone()
+        };
+        let owned;
+        let cache = match (self.cfg.placement, cache) {
+            (Placement::PromptFirst, Some(c)) => c,
+            _ => {
+                // Prefix-first (or no cache): run [prefix, prompt] per candidate from an empty cache.
+                let _ = task;
+                return self.describe_prefix_first(prompt_ids, &start, opts);
+            }
+        };
+        let mut gen = opts.generation.clone();
+        gen.max_new_tokens = gen.max_new_tokens.min(self.cfg.max_description_tokens + 1);
+        gen.stop_tokens.extend(self.verdict_ids);
+        let histories = vec![Vec::new(); n];
+        let out = generate(
+            &self.backbone,
+            cache,
+            &start,
+            &histories,
+            self.vocab.as_ref(),
+            &gen,
+        )?;
+        owned = out.tokens;
+        Ok(owned
+            .into_iter()
+            .map(|ids| (self.decode_description(&ids), ids))
+            .collect())
+    }
+
+    fn describe_prefix_first(
+        &self,
+        prompt_ids: &[u32],
+        start: &Tensor,
+        opts: &EvalOptions,
+    ) -> Result<Vec<(String, Vec<u32>)>> {
+        // [prefix (+verdict), prompt] has the prompt after the prefix: build an empty prompt cache and
+        // hand the whole sequence to the decoder as its start.
+        let n = start.dim(0)?;
+        let prompt = self.backbone.embed_ids(prompt_ids)?;
+        let prompt = prompt
+            .broadcast_as((n, prompt.dim(1)?, prompt.dim(2)?))?
+            .contiguous()?;
+        let p = self.prefix_len();
+        let (pre, verdict) = (
+            start.narrow(1, 0, p)?,
+            start.narrow(1, p, start.dim(1)? - p)?,
+        );
+        let seq = Tensor::cat(&[&pre, &prompt, &verdict], 1)?;
+        let empty = PromptCache::new(dillo_lm::KvCache::new());
+        let mut gen = opts.generation.clone();
+        gen.max_new_tokens = gen.max_new_tokens.min(self.cfg.max_description_tokens + 1);
+        gen.stop_tokens.extend(self.verdict_ids);
+        let out = generate(
+            &self.backbone,
+            &empty,
+            &seq,
+            &vec![Vec::new(); n],
+            self.vocab.as_ref(),
+            &gen,
+        )?;
+        Ok(out
+            .tokens
+            .into_iter()
+            .map(|ids| (self.decode_description(&ids), ids))
+            .collect())
+    }
+
+    fn prefix_len(&self) -> usize {
+        match self.cfg.fusion {
+            Fusion::Sum => 1,
+            Fusion::Concat => 2,
+        }
+    }
+
+    fn decode_description(&self, ids: &[u32]) -> String {
+        let tok = self.backbone.tokenizer();
+        let kept: Vec<u32> = ids
+            .iter()
+            .copied()
+            .take_while(|i| !self.verdict_ids.contains(i) && *i != tok.eos_id())
+            .collect();
+        tok.decode(&kept, true).trim().to_string()
+    }
+
+    /// After-description mode: p(Positive) at the position after each candidate's description.
+    fn verdict_after_descriptions(
+        &self,
+        prompt_ids: &[u32],
+        cache: Option<&PromptCache>,
+        prefix: &Tensor,
+        descriptions: &[Option<(String, Vec<u32>)>],
+    ) -> Result<Vec<f64>> {
+        let mut out = Vec::with_capacity(descriptions.len());
+        for (i, d) in descriptions.iter().enumerate() {
+            let ids: Vec<u32> = d
+                .as_ref()
+                .map(|(_, ids)| {
+                    ids.iter()
+                        .copied()
+                        .take_while(|t| {
+                            !self.verdict_ids.contains(t)
+                                && *t != self.backbone.tokenizer().eos_id()
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            let pre = prefix.narrow(0, i, 1)?;
+            let x = if ids.is_empty() {
+                pre
+            } else {
+                Tensor::cat(&[&pre, &self.backbone.embed_ids(&ids)?], 1)?
+            };
+            let last = self.hidden_after_prompt(prompt_ids, cache, &x)?;
+            out.extend(self.verdict_probabilities(&last)?);
+        }
+        Ok(out)
+    }
+
+    /// The description of one candidate (e.g. the one the steering loop selected).
+    pub fn describe(
+        &self,
+        task: &str,
+        latent: &[f32],
+        chunk: &[f32],
+        opts: &EvalOptions,
+    ) -> Result<Prediction> {
+        let mut o = opts.clone();
+        o.describe = DescribeWhich::All;
+        Ok(self
+            .evaluate(task, latent, &[chunk.to_vec()], &o)?
+            .swap_remove(0))
+    }
+}

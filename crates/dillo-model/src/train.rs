@@ -1,0 +1,312 @@
+//! The 3-stage curriculum: projector alignment, description distillation, verdict optimisation.
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::backprop::GradStore;
+use candle_core::Var;
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{TrainConfig, VerdictMode};
+use crate::example::Example;
+use crate::student::{Encoded, EvalOptions, Student};
+use crate::{ModelError, Result};
+
+/// One line of the JSONL training log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogEntry {
+    pub stage: u8,
+    pub epoch: usize,
+    pub step: usize,
+    pub steps_in_stage: usize,
+    pub loss: f64,
+    pub desc_loss: f64,
+    pub verdict_loss: f64,
+    pub lr: f64,
+    pub tokens_per_s: f64,
+    pub elapsed_s: f64,
+    /// Set on validation lines.
+    pub val_desc_loss: Option<f64>,
+    pub val_verdict_accuracy: Option<f64>,
+}
+
+/// Where a run is, for resuming.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Stage in progress (1-3), 4 when done.
+    pub stage: u8,
+    /// Optimiser steps already taken in that stage.
+    pub step: usize,
+}
+
+/// Summary per stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageReport {
+    pub stage: u8,
+    pub steps: usize,
+    pub wall_s: f64,
+    pub tokens: usize,
+    pub tokens_per_s: f64,
+    pub final_loss: f64,
+}
+
+/// Learning rate at `step` of `total`: linear warm-up over `warmup` steps, then cosine to zero.
+pub fn lr_at(peak: f64, step: usize, total: usize, warmup_ratio: f64) -> f64 {
+    let warmup = ((total as f64) * warmup_ratio).ceil() as usize;
+    if step < warmup {
+        return peak * (step + 1) as f64 / warmup as f64;
+    }
+    let progress = (step - warmup) as f64 / (total - warmup).max(1) as f64;
+    peak * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
+}
+
+fn add_grads(acc: &mut Option<GradStore>, grads: GradStore, vars: &[Var]) -> Result<()> {
+    match acc {
+        None => *acc = Some(grads),
+        Some(a) => {
+            for v in vars {
+                if let Some(g) = grads.get(v.as_tensor()) {
+                    let sum = match a.get(v.as_tensor()) {
+                        Some(prev) => (prev + g)?,
+                        None => g.clone(),
+                    };
+                    a.insert(v.as_tensor(), sum);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Batches of one task each, shuffled.
+fn batches<'a>(data: &'a [Encoded], size: usize, rng: &mut ChaCha8Rng) -> Vec<Vec<&'a Encoded>> {
+    let mut by_task: std::collections::BTreeMap<&str, Vec<&Encoded>> = Default::default();
+    for e in data {
+        by_task.entry(e.task.as_str()).or_default().push(e);
+    }
+    let mut out = Vec::new();
+    for (_, mut v) in by_task {
+        v.shuffle(rng);
+        out.extend(v.chunks(size).map(|c| c.to_vec()));
+    }
+    out.shuffle(rng);
+    out
+}
+
+/// Validation: mean description loss and verdict accuracy.
+pub fn validate(student: &Student, val: &[Example], cfg: &TrainConfig) -> Result<(f64, f64)> {
+    if val.is_empty() {
+        return Ok((f64::NAN, f64::NAN));
+    }
+    let enc = student.encode_all(val)?;
+    let mut loss_sum = 0.0;
+    let mut n = 0usize;
+    for chunk in enc.chunks(cfg.batch_size.max(1)) {
+        // one task per batch
+        let refs: Vec<&Encoded> = chunk.iter().filter(|e| e.task == chunk[0].task).collect();
+        let parts = student.loss(&refs, 1.0, 0.0)?;
+        loss_sum += parts.description * refs.len() as f64;
+        n += refs.len();
+    }
+    let opts = EvalOptions::default();
+    let mut correct = 0usize;
+    for e in val {
+        let p = student.evaluate(&e.task, &e.latent, std::slice::from_ref(&e.chunk), &opts)?;
+        correct += (p[0].positive == e.positive) as usize;
+    }
+    Ok((
+        loss_sum / n.max(1) as f64,
+        correct as f64 / val.len() as f64,
+    ))
+}
+
+/// Run the curriculum. `checkpoint` is called with the student and the state to save (every
+/// `cfg.checkpoint_every` steps and after each stage); `log` receives every log line. `resume` skips
+/// what an earlier run finished. Returns a report per stage that ran.
+pub fn train(
+    student: &mut Student,
+    train: &[Example],
+    val: &[Example],
+    cfg: &TrainConfig,
+    resume: Option<TrainState>,
+    mut checkpoint: impl FnMut(&Student, TrainState) -> Result<()>,
+    mut log: impl FnMut(&LogEntry),
+) -> Result<Vec<StageReport>> {
+    cfg.validate()?;
+    if train.is_empty() {
+        return Err(ModelError::Invalid("no training examples".into()));
+    }
+    let enc = student.encode_all(train)?;
+    let start = Instant::now();
+    let mut reports = Vec::new();
+    let resume = resume.unwrap_or(TrainState { stage: 1, step: 0 });
+    for (stage, sc) in [(1u8, &cfg.stage1), (2, &cfg.stage2), (3, &cfg.stage3)] {
+        if stage < resume.stage || sc.epochs <= 0.0 {
+            continue;
+        }
+        let (desc_w, verdict_w) = match stage {
+            1 | 2 => (1.0, 0.0),
+            _ => (cfg.desc_weight, cfg.verdict_weight),
+        };
+        let mut vars = student.projector_vars();
+        if stage >= 2 {
+            vars.extend(student.backbone_vars());
+        }
+        if stage == 3 {
+            vars.extend(student.head_vars());
+        }
+        let mut opt = AdamW::new(
+            vars.clone(),
+            ParamsAdamW {
+                lr: sc.lr,
+                weight_decay: cfg.weight_decay,
+                ..ParamsAdamW::default()
+            },
+        )?;
+        let per_epoch = enc.len().div_ceil(cfg.batch_size);
+        let total = ((per_epoch as f64) * sc.epochs).ceil().max(1.0) as usize;
+        let first_step = if stage == resume.stage {
+            resume.step
+        } else {
+            0
+        };
+        let stage_start = Instant::now();
+        let mut tokens = 0usize;
+        let mut step = 0usize;
+        let mut last_loss = f64::NAN;
+        let mut epoch = 0usize;
+        let micro = cfg.batch_size / cfg.grad_accumulation;
+        student.set_training(true);
+        'epochs: loop {
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(cfg.seed ^ ((stage as u64) << 32) ^ epoch as u64);
+            for batch in batches(&enc, cfg.batch_size, &mut rng) {
+                if step >= total {
+                    break 'epochs;
+                }
+                if step < first_step {
+                    step += 1;
+                    continue;
+                }
+                let lr = lr_at(sc.lr, step, total, cfg.warmup_ratio);
+                opt.set_learning_rate(lr);
+                let t0 = Instant::now();
+                let mut acc: Option<GradStore> = None;
+                let (mut loss_sum, mut d_sum, mut v_sum, mut n_tok) = (0.0, 0.0, 0.0, 0usize);
+                let n_micro = batch.len().div_ceil(micro.max(1));
+                for mb in batch.chunks(micro.max(1)) {
+                    let parts = student.loss(mb, desc_w, verdict_w)?;
+                    let scaled = (parts.total.clone() / n_micro as f64)?;
+                    let grads = scaled.backward()?;
+                    add_grads(&mut acc, grads, &vars)?;
+                    loss_sum += parts.total.to_scalar::<f32>()? as f64 / n_micro as f64;
+                    d_sum += parts.description / n_micro as f64;
+                    v_sum += parts.verdict / n_micro as f64;
+                    n_tok += parts.tokens;
+                }
+                if let Some(g) = acc {
+                    opt.step(&g)?;
+                }
+                tokens += n_tok;
+                last_loss = loss_sum;
+                step += 1;
+                log(&LogEntry {
+                    stage,
+                    epoch,
+                    step,
+                    steps_in_stage: total,
+                    loss: loss_sum,
+                    desc_loss: d_sum,
+                    verdict_loss: v_sum,
+                    lr,
+                    tokens_per_s: n_tok as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+                    elapsed_s: start.elapsed().as_secs_f64(),
+                    val_desc_loss: None,
+                    val_verdict_accuracy: None,
+                });
+                if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < total {
+                    student.set_training(false);
+                    student.clear_prompt_cache();
+                    checkpoint(student, TrainState { stage, step })?;
+                    student.set_training(true);
+                }
+            }
+            epoch += 1;
+            // validation at each epoch end
+            student.set_training(false);
+            student.clear_prompt_cache();
+            let vset: Vec<Example> = val
+                .iter()
+                .take(if cfg.max_val_examples == 0 {
+                    usize::MAX
+                } else {
+                    cfg.max_val_examples
+                })
+                .cloned()
+                .collect();
+            let (vl, va) = validate(student, &vset, cfg)?;
+            log(&LogEntry {
+                stage,
+                epoch,
+                step,
+                steps_in_stage: total,
+                loss: last_loss,
+                desc_loss: f64::NAN,
+                verdict_loss: f64::NAN,
+                lr: 0.0,
+                tokens_per_s: 0.0,
+                elapsed_s: start.elapsed().as_secs_f64(),
+                val_desc_loss: Some(vl),
+                val_verdict_accuracy: (stage == 3
+                    || student.config().verdict == VerdictMode::TokenFirst)
+                    .then_some(va),
+            });
+            student.set_training(true);
+            if step >= total {
+                break;
+            }
+        }
+        student.set_training(false);
+        student.clear_prompt_cache();
+        let wall = stage_start.elapsed().as_secs_f64();
+        checkpoint(
+            student,
+            TrainState {
+                stage: stage + 1,
+                step: 0,
+            },
+        )?;
+        reports.push(StageReport {
+            stage,
+            steps: step - first_step,
+            wall_s: wall,
+            tokens,
+            tokens_per_s: tokens as f64 / wall.max(1e-9),
+            final_loss: last_loss,
+        });
+    }
+    Ok(reports)
+}
+
+/// Write `bytes` atomically (temp file + rename).
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(|e| ModelError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_warms_up_then_decays_to_zero() {
+        let lrs: Vec<f64> = (0..100).map(|s| lr_at(1.0, s, 100, 0.1)).collect();
+        assert!((lrs[0] - 0.1).abs() < 1e-12);
+        assert!((lrs[9] - 1.0).abs() < 1e-12);
+        assert!(lrs[10] <= 1.0 && lrs[50] < lrs[20] && lrs[99] < 0.01);
+    }
+}
