@@ -6,6 +6,8 @@ export DILLO_CACHE ?= $(CURDIR)/.cache/dillo
 export MUJOCO_DYNAMIC_LINK_DIR ?= $(DILLO_CACHE)/mujoco-3.17.0/lib
 # Threads for candle and rayon; CI sets 1 (the pool collapses when cores are shared).
 export DILLO_THREADS ?= 2
+# Python with pyarrow (made by the set-up) for the dataset interoperability test.
+export DILLO_PYTHON ?= $(DILLO_CACHE)/pyvenv/bin/python
 
 FIXTURE ?= ../shared/fixtures/metaworld-parity/metaworld317_scripted_10ep.txt.xz
 TASKS := drawer-open-v3 soccer-v3 sweep-into-v3

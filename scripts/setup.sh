@@ -84,9 +84,21 @@ setup_metaworld() {
   info "MetaWorld 3.1.1 assets ready in $dir/metaworld/assets"
 }
 
+# A Python venv with pyarrow, so the tests check that the field's tools read our datasets.
+setup_pytools() {
+  local dir="$cache/pyvenv" stamp="$cache/pyvenv/.ok-pyarrow-26.0.1"
+  [[ -f "$stamp" ]] && return 0
+  info "creating $dir with pyarrow (for the dataset interoperability test)"
+  rm -rf "$dir"
+  "$PYTHON" -m venv "$dir" || die "python3 -m venv failed (install python3-venv)"
+  "$dir/bin/python" -m pip install --quiet --disable-pip-version-check pyarrow==26.0.1 \
+    || die "pip could not install pyarrow==26.0.1 (is the package registry reachable?)"
+  touch "$stamp"
+}
+
 what="${1:-sim}"
 case "$what" in
   sim) setup_mujoco; setup_metaworld ;;
-  all) setup_mujoco; setup_metaworld; [[ -x "$repo_root/scripts/setup-models.sh" ]] && "$repo_root/scripts/setup-models.sh" ;;
+  all) setup_mujoco; setup_metaworld; setup_pytools; "$repo_root/scripts/setup-models.sh" ;;
   *) die "unknown set-up target '$what' (use: sim | all)" ;;
 esac

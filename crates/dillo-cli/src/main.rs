@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod cmd_data;
 mod cmd_eval;
 mod cmd_lm;
+mod cmd_model;
 mod cmd_policy;
 mod cmd_sim;
 
@@ -26,6 +27,10 @@ enum Command {
     Annotate(cmd_data::AnnotateArgs),
     /// Inspect or split a dataset.
     Data(cmd_data::DataArgs),
+    /// Train the DILLO student (3-stage curriculum) from a TOML configuration.
+    Train(cmd_model::TrainArgs),
+    /// Verdicts and descriptions of a trained student on a dataset split.
+    Predict(cmd_model::PredictArgs),
     /// Evaluation metrics: parse descriptions into slots, fidelity.
     Eval(cmd_eval::EvalArgs),
     /// Policies with readable latents: train chunked SAC / ACT, evaluate checkpoints.
@@ -52,6 +57,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Collect(args) => cmd_data::run_collect(args),
         Command::Annotate(args) => cmd_data::run_annotate(args),
         Command::Data(args) => cmd_data::run_data(args),
+        Command::Train(args) => cmd_model::run_train(args),
+        Command::Predict(args) => cmd_model::run_predict(args),
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),

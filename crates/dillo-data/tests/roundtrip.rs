@@ -238,3 +238,34 @@ fn annotations_round_trip_and_incomplete_sets_are_reported() {
     assert_eq!(all.len(), 4);
     assert_eq!(all[&(1, 1)].verdict, Verdict::Negative);
 }
+
+/// pyarrow (the field's tool; pandas and LeRobot read through it) opens the shards. `make test` points
+/// DILLO_PYTHON at the set-up's venv; without it the test says so and checks nothing.
+#[test]
+fn pyarrow_reads_the_dataset() {
+    let Some(python) = std::env::var_os("DILLO_PYTHON").filter(|p| std::path::Path::new(p).exists()) else {
+        eprintln!("DILLO_PYTHON is not set to a Python with pyarrow (run through `make test`): skipped");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    w.write_shard(0, &episode(0, 3, true)).unwrap();
+    w.write_shard(1, &episode(1, 2, false)).unwrap();
+    w.finish().unwrap();
+    let script = "import sys, pyarrow.dataset as ds\n\
+        t = ds.dataset(sys.argv[1] + '/data', format='parquet').to_table()\n\
+        assert t.num_rows == 5, t.num_rows\n\
+        lat = t.column('latent').combine_chunks()\n\
+        assert lat.type.list_size == 8, lat.type\n\
+        row = t.slice(0, 1).to_pylist()[0]\n\
+        assert row['task'] == 'drawer-open-v3' and len(row['chunk']) == 20 and len(row['state_hand']) == 18\n\
+        print('pyarrow ok', t.num_rows, 'rows', len(t.schema), 'columns')\n";
+    let out = std::process::Command::new(python)
+        .arg("-c")
+        .arg(script)
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("pyarrow ok 5 rows 26 columns"));
+}

@@ -1,5 +1,4 @@
 //! The 3-stage curriculum: projector alignment, description distillation, verdict optimisation.
-use std::path::Path;
 use std::time::Instant;
 
 use candle_core::backprop::GradStore;
@@ -289,13 +288,6 @@ pub fn train(
         });
     }
     Ok(reports)
-}
-
-/// Write `bytes` atomically (temp file + rename).
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| ModelError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
 }
 
 #[cfg(test)]

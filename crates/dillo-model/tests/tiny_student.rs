@@ -64,14 +64,38 @@ fn overfit(mode: VerdictMode) {
     let ex = examples();
     let mut s = student(mode, &ex);
     let mut log = Vec::new();
-    let reports = train(&mut s, &ex, &[], &quick(60.0), None, |_, _| Ok(()), |l| log.push(l.clone())).unwrap();
+    let reports = train(
+        &mut s,
+        &ex,
+        &[],
+        &quick(60.0),
+        None,
+        |_, _| Ok(()),
+        |l| log.push(l.clone()),
+    )
+    .unwrap();
     assert_eq!(reports.len(), 3);
-    let s2: Vec<_> = log.iter().filter(|l| l.stage == 2 && l.val_desc_loss.is_none()).collect();
+    let s2: Vec<_> = log
+        .iter()
+        .filter(|l| l.stage == 2 && l.val_desc_loss.is_none())
+        .collect();
     let (first, last) = (s2.first().unwrap().desc_loss, s2.last().unwrap().desc_loss);
-    assert!(last < first * 0.5, "{mode:?}: description loss {first} -> {last}");
+    assert!(
+        last < first * 0.5,
+        "{mode:?}: description loss {first} -> {last}"
+    );
     let preds: Vec<_> = ex
         .iter()
-        .map(|e| s.evaluate(&e.task, &e.latent, std::slice::from_ref(&e.chunk), &EvalOptions::default()).unwrap().remove(0))
+        .map(|e| {
+            s.evaluate(
+                &e.task,
+                &e.latent,
+                std::slice::from_ref(&e.chunk),
+                &EvalOptions::default(),
+            )
+            .unwrap()
+            .remove(0)
+        })
         .collect();
     for (p, e) in preds.iter().zip(&ex) {
         assert_eq!(p.positive, e.positive, "{mode:?}: p = {}", p.p_positive);
@@ -93,28 +117,50 @@ fn save_then_load_gives_identical_predictions_and_bad_inputs_are_refused() {
     let ex = examples();
     let mut s = student(VerdictMode::TokenFirst, &ex);
     train(&mut s, &ex, &[], &quick(10.0), None, |_, _| Ok(()), |_| {}).unwrap();
-    let opts = EvalOptions { describe: DescribeWhich::All, ..EvalOptions::default() };
+    let opts = EvalOptions {
+        describe: DescribeWhich::All,
+        ..EvalOptions::default()
+    };
     let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
-    let before = s.evaluate("soccer-v3", &ex[0].latent, &chunks, &opts).unwrap();
+    let before = s
+        .evaluate("soccer-v3", &ex[0].latent, &chunks, &opts)
+        .unwrap();
     assert_eq!(before.len(), 4);
     assert!(before.iter().all(|p| p.description.is_some()));
 
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("student");
     s.save(&path, serde_json::json!({"test": true})).unwrap();
-    for f in ["config.json", "weights.safetensors", "normalizer.json", "lora/adapter_config.json", "lora/adapter_model.safetensors"] {
+    for f in [
+        "config.json",
+        "weights.safetensors",
+        "normalizer.json",
+        "lora/adapter_config.json",
+        "lora/adapter_model.safetensors",
+    ] {
         assert!(path.join(f).is_file(), "{f} missing");
     }
     let loaded = Student::load(&path, backbone()).unwrap();
-    let after = loaded.evaluate("soccer-v3", &ex[0].latent, &chunks, &opts).unwrap();
+    let after = loaded
+        .evaluate("soccer-v3", &ex[0].latent, &chunks, &opts)
+        .unwrap();
     assert_eq!(before, after);
 
     // Wrong dimensions and non-finite values name the problem.
-    let e = s.evaluate("soccer-v3", &ex[0].latent[..5], &chunks, &opts).unwrap_err().to_string();
-    assert!(e.contains("latent has 5 values") && e.contains("trained on 6"), "{e}");
+    let e = s
+        .evaluate("soccer-v3", &ex[0].latent[..5], &chunks, &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("latent has 5 values") && e.contains("trained on 6"),
+        "{e}"
+    );
     let mut bad = chunks.clone();
     bad[2][1] = f32::NAN;
-    let e = s.evaluate("soccer-v3", &ex[0].latent, &bad, &opts).unwrap_err().to_string();
+    let e = s
+        .evaluate("soccer-v3", &ex[0].latent, &bad, &opts)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("candidate 2") && e.contains("NaN"), "{e}");
     assert!(s.evaluate("soccer-v3", &ex[0].latent, &[], &opts).is_err());
 
@@ -136,10 +182,22 @@ fn batched_verdicts_equal_one_by_one_verdicts() {
     let mut s = student(VerdictMode::TokenFirst, &ex);
     train(&mut s, &ex, &[], &quick(5.0), None, |_, _| Ok(()), |_| {}).unwrap();
     let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
-    let batched = s.evaluate("soccer-v3", &ex[1].latent, &chunks, &EvalOptions::default()).unwrap();
+    let batched = s
+        .evaluate("soccer-v3", &ex[1].latent, &chunks, &EvalOptions::default())
+        .unwrap();
     for (i, c) in chunks.iter().enumerate() {
-        let one = s.evaluate("soccer-v3", &ex[1].latent, std::slice::from_ref(c), &EvalOptions::default()).unwrap();
-        assert!((one[0].p_positive - batched[i].p_positive).abs() < 1e-5, "{i}");
+        let one = s
+            .evaluate(
+                "soccer-v3",
+                &ex[1].latent,
+                std::slice::from_ref(c),
+                &EvalOptions::default(),
+            )
+            .unwrap();
+        assert!(
+            (one[0].p_positive - batched[i].p_positive).abs() < 1e-5,
+            "{i}"
+        );
     }
 }
 
@@ -151,7 +209,9 @@ fn mlp_critic_learns_separable_verdicts() {
         let s = if positive { 1.0 } else { -1.0 };
         ex.push(Example {
             task: "soccer-v3".into(),
-            latent: (0..6).map(|j| s * 0.5 + ((i * 5 + j) as f32 * 0.7).sin() * 0.3).collect(),
+            latent: (0..6)
+                .map(|j| s * 0.5 + ((i * 5 + j) as f32 * 0.7).sin() * 0.3)
+                .collect(),
             chunk: (0..8).map(|j| ((i + j) as f32).cos() * 0.2).collect(),
             description: String::new(),
             positive,
@@ -159,9 +219,21 @@ fn mlp_critic_learns_separable_verdicts() {
             decision_index: 0,
         });
     }
-    let (critic, loss) = MlpCritic::train(&ex, &CriticConfig { epochs: 30, batch_size: 16, ..CriticConfig::default() }).unwrap();
+    let (critic, loss) = MlpCritic::train(
+        &ex,
+        &CriticConfig {
+            epochs: 30,
+            batch_size: 16,
+            ..CriticConfig::default()
+        },
+    )
+    .unwrap();
     assert!(loss < 0.3, "{loss}");
     let p = critic.predict(&ex).unwrap();
-    let acc = p.iter().zip(&ex).filter(|(p, e)| (**p >= 0.5) == e.positive).count();
+    let acc = p
+        .iter()
+        .zip(&ex)
+        .filter(|(p, e)| (**p >= 0.5) == e.positive)
+        .count();
     assert!(acc >= 60, "{acc}/64");
 }

@@ -1,0 +1,212 @@
+//! `dillo train --config FILE` and `dillo predict`: the DILLO student.
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dillo_data::{Dataset, Split};
+use dillo_lm::{load_backbone, load_default, LoadOptions};
+use dillo_model::example::load_examples;
+use dillo_model::student::{DescribeWhich, EvalOptions};
+use dillo_model::train::{train, TrainState};
+use dillo_model::{Normalizer, Student, TrainConfig};
+
+/// `dillo train`: the 3-stage curriculum from a TOML configuration.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// TOML configuration (every field is optional; see dillo_model::config for the defaults).
+    #[arg(long)]
+    config: PathBuf,
+}
+
+fn backbone(path: &str) -> Result<dillo_lm::Backbone> {
+    let opts = LoadOptions::default();
+    Ok(if path.is_empty() {
+        load_default(&opts).context("loading the default backbone (run `make setup`)")?
+    } else {
+        load_backbone(std::path::Path::new(path), &opts)?
+    })
+}
+
+pub fn run_train(a: TrainArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&a.config)
+        .with_context(|| format!("reading {}", a.config.display()))?;
+    let cfg = TrainConfig::from_toml(&text)?;
+    if cfg.data.is_empty() {
+        bail!("the configuration needs `data = \"DATASET_DIR\"`");
+    }
+    let threads = if cfg.threads == 0 {
+        dillo_lm::load::threads_from_env(2)
+    } else {
+        cfg.threads
+    };
+    dillo_lm::set_threads(threads);
+    let ds = Dataset::open(std::path::Path::new(&cfg.data))?;
+    let mut train_ex = load_examples(&ds, &cfg.annotations, Split::Train)?;
+    if cfg.max_train_examples > 0 {
+        train_ex.truncate(cfg.max_train_examples);
+    }
+    let val_ex = load_examples(&ds, &cfg.annotations, Split::Test).unwrap_or_default();
+    let out = PathBuf::from(&cfg.out);
+    std::fs::create_dir_all(&out)?;
+    let ckpt = out.join("checkpoint");
+    let state_path = out.join("train_state.json");
+    let (mut student, resume) = if ckpt.join("config.json").is_file() && state_path.is_file() {
+        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
+        eprintln!(
+            "resuming from {} (stage {}, step {})",
+            ckpt.display(),
+            state.stage,
+            state.step
+        );
+        (
+            Student::load(&ckpt, backbone(&cfg.student.backbone)?)?,
+            Some(state),
+        )
+    } else {
+        let bb = backbone(&cfg.student.backbone)?;
+        let vocab = Student::description_vocab(&bb, train_ex.iter().map(|e| e.description.clone()));
+        let norm = Normalizer::fit(&train_ex)?;
+        (Student::new(bb, cfg.student.clone(), norm, vocab)?, None)
+    };
+    let mut log_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(out.join("train_log.jsonl"))?;
+    let provenance = serde_json::json!({
+        "data": cfg.data, "annotations": cfg.annotations, "train_examples": train_ex.len(),
+        "val_examples": val_ex.len(), "config": cfg,
+    });
+    let start = Instant::now();
+    let pb = indicatif::ProgressBar::new(0);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(
+            "stage {msg} {bar:30} {pos}/{len} [{elapsed} < {eta}]",
+        )
+        .expect("template"),
+    );
+    let reports = train(
+        &mut student,
+        &train_ex,
+        &val_ex,
+        &cfg,
+        resume,
+        |s, state| {
+            s.save(&ckpt, provenance.clone())?;
+            std::fs::write(&state_path, serde_json::to_string(&state).expect("state")).map_err(
+                |e| dillo_model::ModelError::Io {
+                    path: state_path.clone(),
+                    source: e,
+                },
+            )
+        },
+        |entry| {
+            let _ = writeln!(
+                log_file,
+                "{}",
+                serde_json::to_string(entry).expect("log line")
+            );
+            pb.set_length(entry.steps_in_stage as u64);
+            pb.set_position(entry.step as u64);
+            pb.set_message(format!(
+                "{} loss {:.3} ({:.0} tok/s)",
+                entry.stage, entry.loss, entry.tokens_per_s
+            ));
+            if let Some(acc) = entry.val_verdict_accuracy {
+                pb.println(format!(
+                    "stage {} epoch {}: val desc loss {:.3}, verdict accuracy {:.3}",
+                    entry.stage,
+                    entry.epoch,
+                    entry.val_desc_loss.unwrap_or(f64::NAN),
+                    acc
+                ));
+            }
+        },
+    )?;
+    pb.finish_and_clear();
+    let final_dir = out.join("student");
+    student.save(&final_dir, serde_json::json!({"provenance": provenance, "stages": reports, "wall_s": start.elapsed().as_secs_f64()}))?;
+    for r in &reports {
+        println!(
+            "stage {}: {} steps, {:.1} s, {:.0} tokens/s, final loss {:.4}",
+            r.stage, r.steps, r.wall_s, r.tokens_per_s, r.final_loss
+        );
+    }
+    println!("student saved to {}", final_dir.display());
+    Ok(())
+}
+
+/// `dillo predict`: verdicts (and descriptions) of a trained student on a dataset split.
+#[derive(Args)]
+pub struct PredictArgs {
+    /// Student checkpoint folder.
+    #[arg(long)]
+    student: PathBuf,
+    /// Dataset folder.
+    #[arg(long)]
+    data: PathBuf,
+    /// Split: train or test.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Annotation set the verdicts are compared with.
+    #[arg(long, default_value = "geometric")]
+    annotations: String,
+    /// Also generate descriptions.
+    #[arg(long)]
+    describe: bool,
+    /// At most this many examples (0 = all).
+    #[arg(long, default_value_t = 0)]
+    limit: usize,
+    /// Output JSONL file (one prediction a line), written atomically.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run_predict(a: PredictArgs) -> Result<()> {
+    dillo_lm::set_threads(dillo_lm::load::threads_from_env(2));
+    let meta = Student::read_meta(&a.student)?;
+    let student = Student::load(&a.student, backbone(&meta.student.backbone)?)?;
+    let ds = Dataset::open(&a.data)?;
+    let split: Split = a.split.parse()?;
+    let mut ex = load_examples(&ds, &a.annotations, split)?;
+    if a.limit > 0 {
+        ex.truncate(a.limit);
+    }
+    let opts = EvalOptions {
+        describe: if a.describe {
+            DescribeWhich::All
+        } else {
+            DescribeWhich::None
+        },
+        ..EvalOptions::default()
+    };
+    let tmp = a.out.with_extension("tmp");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+    let mut correct = 0;
+    for e in &ex {
+        let p = student
+            .evaluate(&e.task, &e.latent, std::slice::from_ref(&e.chunk), &opts)?
+            .remove(0);
+        correct += (p.positive == e.positive) as usize;
+        writeln!(
+            f,
+            "{}",
+            serde_json::json!({
+                "episode_id": e.episode_id, "decision_index": e.decision_index, "p_positive": p.p_positive,
+                "positive": p.positive, "description": p.description, "teacher_positive": e.positive,
+                "teacher_description": e.description,
+            })
+        )?;
+    }
+    f.flush()?;
+    drop(f);
+    std::fs::rename(&tmp, &a.out)?;
+    println!(
+        "{} predictions, verdict accuracy {:.3} -> {}",
+        ex.len(),
+        correct as f64 / ex.len().max(1) as f64,
+        a.out.display()
+    );
+    Ok(())
+}
