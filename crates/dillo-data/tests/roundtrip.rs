@@ -243,8 +243,12 @@ fn annotations_round_trip_and_incomplete_sets_are_reported() {
 /// DILLO_PYTHON at the set-up's venv; without it the test says so and checks nothing.
 #[test]
 fn pyarrow_reads_the_dataset() {
-    let Some(python) = std::env::var_os("DILLO_PYTHON").filter(|p| std::path::Path::new(p).exists()) else {
-        eprintln!("DILLO_PYTHON is not set to a Python with pyarrow (run through `make test`): skipped");
+    let Some(python) =
+        std::env::var_os("DILLO_PYTHON").filter(|p| std::path::Path::new(p).exists())
+    else {
+        eprintln!(
+            "DILLO_PYTHON is not set to a Python with pyarrow (run through `make test`): skipped"
+        );
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -266,6 +270,10 @@ fn pyarrow_reads_the_dataset() {
         .arg(dir.path())
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stdout).contains("pyarrow ok 5 rows 26 columns"));
 }

@@ -130,8 +130,15 @@ impl GeometricTeacher {
         ChaCha8Rng::seed_from_u64(key)
     }
 
-    /// The description of a chunk.
-    pub fn describe(&self, step: &DecisionStep, info: &TaskInfo, m: &ChunkMotion) -> String {
+    /// The description of a chunk; the misbehaviour remark appears only with a Negative verdict, so the
+    /// text never contradicts the label.
+    pub fn describe(
+        &self,
+        step: &DecisionStep,
+        info: &TaskInfo,
+        m: &ChunkMotion,
+        verdict: Verdict,
+    ) -> String {
         let mut rng = self.rng_for(step);
         let t = self.thresholds;
         let obj = info.object;
@@ -301,7 +308,7 @@ impl GeometricTeacher {
         }
 
         // 4) misbehaviour
-        if reach == -1 && progress <= 0 && !m.success_end {
+        if verdict == Verdict::Negative && reach == -1 && progress <= 0 && !m.success_end {
             sentences.push(
                 pick(
                     &mut rng,
@@ -373,9 +380,10 @@ impl Teacher for GeometricTeacher {
     fn annotate(&self, step: &DecisionStep) -> Result<TeacherOutput, TeacherError> {
         let info = TaskInfo::for_task(&step.task)?;
         let m = ChunkMotion::of(step, info.success_radius);
+        let verdict = self.judge(step, &m);
         Ok(TeacherOutput {
-            description: self.describe(step, &info, &m),
-            verdict: self.judge(step, &m),
+            description: self.describe(step, &info, &m, verdict),
+            verdict,
             attempts: 1,
         })
     }
