@@ -210,3 +210,52 @@ pub fn run_predict(a: PredictArgs) -> Result<()> {
     );
     Ok(())
 }
+
+/// `dillo critic`: the MLP-critic ablation (latent + chunk -> verdict, no language).
+#[derive(Args)]
+pub struct CriticArgs {
+    /// Dataset folder (with meta/splits.json).
+    #[arg(long)]
+    data: PathBuf,
+    /// Annotation set whose verdicts are the labels.
+    #[arg(long, default_value = "geometric")]
+    annotations: String,
+    /// Epochs.
+    #[arg(long, default_value_t = 20)]
+    epochs: usize,
+}
+
+pub fn run_critic(a: CriticArgs) -> Result<()> {
+    dillo_lm::set_threads(dillo_lm::load::threads_from_env(2));
+    let ds = Dataset::open(&a.data)?;
+    let train_ex = load_examples(&ds, &a.annotations, Split::Train)?;
+    let test_ex = load_examples(&ds, &a.annotations, Split::Test)?;
+    let start = Instant::now();
+    let cfg = dillo_model::critic::CriticConfig {
+        epochs: a.epochs,
+        ..Default::default()
+    };
+    let (critic, loss) = dillo_model::critic::MlpCritic::train(&train_ex, &cfg)?;
+    let p = critic.predict(&test_ex)?;
+    let (mut tp, mut tn, mut fp, mut fneg) = (0usize, 0usize, 0usize, 0usize);
+    for (p, e) in p.iter().zip(&test_ex) {
+        match (*p >= 0.5, e.positive) {
+            (true, true) => tp += 1,
+            (false, false) => tn += 1,
+            (true, false) => fp += 1,
+            (false, true) => fneg += 1,
+        }
+    }
+    let n = test_ex.len().max(1) as f64;
+    let tpr = tp as f64 / (tp + fneg).max(1) as f64;
+    let tnr = tn as f64 / (tn + fp).max(1) as f64;
+    println!(
+        "mlp critic: {} train / {} test examples, final train loss {loss:.4}, test accuracy {:.3}, balanced accuracy {:.3} (TPR {tpr:.3}, TNR {tnr:.3}), {:.1} s",
+        train_ex.len(),
+        test_ex.len(),
+        (tp + tn) as f64 / n,
+        (tpr + tnr) / 2.0,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

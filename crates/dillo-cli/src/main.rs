@@ -31,6 +31,8 @@ enum Command {
     Train(cmd_model::TrainArgs),
     /// Verdicts and descriptions of a trained student on a dataset split.
     Predict(cmd_model::PredictArgs),
+    /// The MLP-critic ablation: latent + chunk -> verdict, trained and tested on a dataset split.
+    Critic(cmd_model::CriticArgs),
     /// Evaluation metrics: parse descriptions into slots, fidelity.
     Eval(cmd_eval::EvalArgs),
     /// Policies with readable latents: train chunked SAC / ACT, evaluate checkpoints.
@@ -59,6 +61,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Data(args) => cmd_data::run_data(args),
         Command::Train(args) => cmd_model::run_train(args),
         Command::Predict(args) => cmd_model::run_predict(args),
+        Command::Critic(args) => cmd_model::run_critic(args),
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),
