@@ -316,6 +316,13 @@ impl Student {
         examples.iter().map(|e| self.encode(e)).collect()
     }
 
+    fn vocab_position(&self, id: u32) -> Option<u32> {
+        match &self.vocab {
+            Some(v) => v.position(id).map(|p| p as u32),
+            None => Some(id),
+        }
+    }
+
     fn subset_position(&self, id: u32) -> Result<u32> {
         match &self.vocab {
             Some(v) => v.position(id).map(|p| p as u32).ok_or_else(|| {
@@ -351,14 +358,21 @@ impl Student {
         let mut inputs = Vec::with_capacity(b * (l - 1));
         let mut targets = Vec::with_capacity(b * l);
         let mut desc_mask = Vec::with_capacity(b * l);
+        let eos_position = self.subset_position(eos)?;
         for e in batch {
             for j in 0..l {
                 let t = e.targets.get(j).copied();
                 if j + 1 < l {
                     inputs.push(t.unwrap_or(eos));
                 }
-                targets.push(self.subset_position(t.unwrap_or(eos))?);
-                let is_desc = t.is_some() && Some(j) != e.verdict_at;
+                // A token outside the restricted vocabulary (e.g. a validation word never seen in
+                // training) cannot be scored: it is fed as input but carries no loss.
+                let position = match t {
+                    Some(id) => self.vocab_position(id),
+                    None => None,
+                };
+                targets.push(position.unwrap_or(eos_position));
+                let is_desc = position.is_some() && Some(j) != e.verdict_at;
                 desc_mask.push(if is_desc { 1f32 } else { 0f32 });
             }
         }

@@ -237,3 +237,13 @@ fn mlp_critic_learns_separable_verdicts() {
         .count();
     assert!(acc >= 60, "{acc}/64");
 }
+
+#[test]
+fn words_outside_the_training_vocabulary_carry_no_loss_instead_of_failing() {
+    let ex = examples();
+    let s = student(VerdictMode::TokenFirst, &ex[..2]);
+    let mut unseen = ex[3].clone();
+    unseen.description = "zebra quartz".into();
+    let (loss, acc) = dillo_model::train::validate(&s, &[unseen], &quick(1.0)).unwrap();
+    assert!(loss.is_finite() && (0.0..=1.0).contains(&acc), "{loss} {acc}");
+}
