@@ -111,9 +111,12 @@ pub struct Student {
     pub(crate) verdict_ids: [u32; 2],
     pub(crate) vocab_ids: Vec<u32>,
     vocab: Option<VocabSubset>,
-    prompts: Mutex<HashMap<String, (Vec<u32>, Option<PromptCache>)>>,
+    prompts: Mutex<HashMap<String, TaskPrompt>>,
     device: Device,
 }
+
+/// A task prompt's token ids and, with prompt-first placement, its KV cache.
+type TaskPrompt = (Vec<u32>, Option<PromptCache>);
 
 impl Student {
     /// A fresh student over `backbone` (LoRA attached, verdict tokens added). `vocab_ids` is the
@@ -511,7 +514,7 @@ impl Student {
         let need_desc = opts.describe == DescribeWhich::All
             || self.cfg.verdict == VerdictMode::AfterDescription;
         let descriptions: Vec<Option<(String, Vec<u32>)>> = if need_desc {
-            self.describe_batch(task, &prompt_ids, cache.as_ref(), &prefix, &p_pos, opts)?
+            self.describe_batch(&prompt_ids, cache.as_ref(), &prefix, &p_pos, opts)?
                 .into_iter()
                 .map(Some)
                 .collect()
@@ -582,7 +585,6 @@ impl Student {
     /// Greedy descriptions for every candidate. Token-first: the chosen verdict token is fed first.
     fn describe_batch(
         &self,
-        task: &str,
         prompt_ids: &[u32],
         cache: Option<&PromptCache>,
         prefix: &Tensor,
@@ -608,14 +610,10 @@ impl Student {
         } else {
             prefix.clone()
         };
-        let owned;
         let cache = match (self.cfg.placement, cache) {
             (Placement::PromptFirst, Some(c)) => c,
-            _ => {
-                // Prefix-first (or no cache): run [prefix, prompt] per candidate from an empty cache.
-                let _ = task;
-                return self.describe_prefix_first(prompt_ids, &start, opts);
-            }
+            // Prefix-first (or no cache): run [prefix, prompt] per candidate from an empty cache.
+            _ => return self.describe_prefix_first(prompt_ids, &start, opts),
         };
         let mut gen = opts.generation.clone();
         gen.max_new_tokens = gen.max_new_tokens.min(self.cfg.max_description_tokens + 1);
@@ -629,8 +627,8 @@ impl Student {
             self.vocab.as_ref(),
             &gen,
         )?;
-        owned = out.tokens;
-        Ok(owned
+        Ok(out
+            .tokens
             .into_iter()
             .map(|ids| (self.decode_description(&ids), ids))
             .collect())

@@ -245,5 +245,8 @@ fn words_outside_the_training_vocabulary_carry_no_loss_instead_of_failing() {
     let mut unseen = ex[3].clone();
     unseen.description = "zebra quartz".into();
     let (loss, acc) = dillo_model::train::validate(&s, &[unseen], &quick(1.0)).unwrap();
-    assert!(loss.is_finite() && (0.0..=1.0).contains(&acc), "{loss} {acc}");
+    assert!(
+        loss.is_finite() && (0.0..=1.0).contains(&acc),
+        "{loss} {acc}"
+    );
 }
