@@ -275,4 +275,13 @@ mod tests {
             .to_string();
         assert!(e.contains("later"), "{e}");
     }
+
+    #[test]
+    fn the_shipped_example_config_parses() {
+        let cfg =
+            TrainConfig::from_toml(include_str!("../../../configs/student-drawer.toml")).unwrap();
+        assert_eq!(cfg.student.verdict, VerdictMode::TokenFirst);
+        assert_eq!(cfg.stage1.lr, 1e-3);
+        assert_eq!(cfg.checkpoint_every, 50);
+    }
 }
