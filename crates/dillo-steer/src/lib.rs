@@ -1,0 +1,267 @@
+//! # dillo-steer
+//!
+//! The describe-then-act loop: per decision, encode the observation once, draw N candidate chunks,
+//! judge all N in one batched call, execute by a selection rule, resample up to R rounds, and fall
+//! back when no candidate is accepted or the deadline would be missed. The loop never stalls: it
+//! always returns a chunk to execute.
+use std::time::{Duration, Instant};
+
+use dillo_model::student::EvalOptions;
+use dillo_model::{Prediction, Student};
+use dillo_policy::{ActionChunk, Policy, PolicyError};
+use dillo_sim::Task;
+use rand::RngCore;
+use serde::{Deserialize, Serialize};
+
+/// Errors of the steering loop (the policy or the judge failed outright).
+#[derive(Debug, thiserror::Error)]
+pub enum SteerError {
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error("judge: {0}")]
+    Judge(String),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// Anything that gives verdicts for N candidates in one call: the DILLO student, the MLP critic, a test
+/// double.
+pub trait Judge {
+    /// One prediction per chunk (flattened `k x action_dim`), in order.
+    fn judge(
+        &self,
+        task: Task,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+    ) -> Result<Vec<Prediction>, SteerError>;
+}
+
+impl Judge for Student {
+    fn judge(
+        &self,
+        task: Task,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+    ) -> Result<Vec<Prediction>, SteerError> {
+        self.evaluate(task.name(), latent, chunks, &EvalOptions::default())
+            .map_err(|e| SteerError::Judge(e.to_string()))
+    }
+}
+
+/// Which accepted candidate is executed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// The first Positive (the paper).
+    FirstPositive,
+    /// The Positive with the highest p_positive.
+    MaxPPositive,
+}
+
+/// What runs when no candidate is accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fallback {
+    /// A candidate of the first proposal (the paper).
+    FirstCandidate,
+    /// The last refused candidate (the authors' code).
+    LastRefused,
+    /// The candidate with the highest p_positive over all rounds.
+    HighestP,
+}
+
+/// Steering settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SteerConfig {
+    /// Candidates per round. Default 5 (the paper).
+    pub n: usize,
+    /// Rounds of resampling. Default 1.
+    pub rounds: usize,
+    /// Selection rule. Default first-positive.
+    pub selection: Selection,
+    /// Fallback rule. Default first-candidate.
+    pub fallback: Fallback,
+    /// Positive when p_positive >= threshold. Default 0.5.
+    pub threshold: f64,
+    /// Time budget per decision; a round that would exceed it is not started. Default none.
+    pub deadline: Option<Duration>,
+}
+
+impl Default for SteerConfig {
+    fn default() -> Self {
+        Self {
+            n: 5,
+            rounds: 1,
+            selection: Selection::FirstPositive,
+            fallback: Fallback::FirstCandidate,
+            threshold: 0.5,
+            deadline: None,
+        }
+    }
+}
+
+/// One judged candidate, for the decision record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CandidateRecord {
+    pub round: usize,
+    pub chunk: Vec<f32>,
+    pub p_positive: f64,
+    pub positive: bool,
+}
+
+/// Everything about one decision.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Decision {
+    /// Index into `candidates` of the executed chunk.
+    pub chosen: usize,
+    /// No candidate was accepted: the fallback rule chose.
+    pub fallback: bool,
+    /// A round was skipped because the deadline would have been missed.
+    pub deadline_missed: bool,
+    /// Refused candidates.
+    pub refused: usize,
+    pub rounds: usize,
+    pub candidates: Vec<CandidateRecord>,
+    pub policy_ms: f64,
+    pub judge_ms: f64,
+}
+
+impl Decision {
+    /// The chunk to execute.
+    pub fn chunk(&self) -> &[f32] {
+        &self.candidates[self.chosen].chunk
+    }
+}
+
+/// The steering loop's decision rule.
+#[derive(Debug, Clone, Default)]
+pub struct Steerer {
+    pub config: SteerConfig,
+}
+
+impl Steerer {
+    /// A steerer with `config` (checked).
+    pub fn new(config: SteerConfig) -> Result<Self, SteerError> {
+        if config.n == 0 || config.rounds == 0 {
+            return Err(SteerError::Config("n and rounds must be at least 1".into()));
+        }
+        if !(0.0..=1.0).contains(&config.threshold) {
+            return Err(SteerError::Config(format!(
+                "threshold {} is outside [0, 1]",
+                config.threshold
+            )));
+        }
+        Ok(Self { config })
+    }
+
+    /// Decide which chunk to execute for observation `obs` (the policy's view of it).
+    pub fn decide(
+        &self,
+        policy: &dyn Policy,
+        judge: &dyn Judge,
+        task: Task,
+        obs: &[f64],
+        rng: &mut dyn RngCore,
+    ) -> Result<Decision, SteerError> {
+        let c = &self.config;
+        let start = Instant::now();
+        let t0 = Instant::now();
+        let z = policy.encode(task, obs)?;
+        let mut policy_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut judge_ms = 0.0;
+        let mut candidates: Vec<CandidateRecord> = Vec::new();
+        let mut deadline_missed = false;
+        let mut last_round = Duration::ZERO;
+        let mut rounds = 0;
+        for round in 0..c.rounds {
+            if let Some(d) = c.deadline {
+                if round > 0 && start.elapsed() + last_round > d {
+                    deadline_missed = true;
+                    break;
+                }
+            }
+            let r0 = Instant::now();
+            let t = Instant::now();
+            let chunks: Vec<Vec<f32>> = policy
+                .propose(&z, task, obs, c.n, rng)?
+                .into_iter()
+                .map(ActionChunk::into_vec)
+                .collect();
+            policy_ms += t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
+            let preds = judge.judge(task, z.as_slice(), &chunks)?;
+            judge_ms += t.elapsed().as_secs_f64() * 1e3;
+            if preds.len() != chunks.len() {
+                return Err(SteerError::Judge(format!(
+                    "{} predictions for {} candidates",
+                    preds.len(),
+                    chunks.len()
+                )));
+            }
+            let base = candidates.len();
+            for (chunk, p) in chunks.into_iter().zip(preds) {
+                candidates.push(CandidateRecord {
+                    round,
+                    chunk,
+                    p_positive: p.p_positive,
+                    positive: p.p_positive >= c.threshold,
+                });
+            }
+            rounds += 1;
+            last_round = r0.elapsed();
+            let this_round = base..candidates.len();
+            let accepted = match c.selection {
+                Selection::FirstPositive => this_round.clone().find(|&i| candidates[i].positive),
+                Selection::MaxPPositive => this_round
+                    .clone()
+                    .filter(|&i| candidates[i].positive)
+                    .max_by(|&a, &b| {
+                        candidates[a]
+                            .p_positive
+                            .total_cmp(&candidates[b].p_positive)
+                    }),
+            };
+            if let Some(i) = accepted {
+                let refused = candidates[..i].iter().filter(|x| !x.positive).count();
+                return Ok(Decision {
+                    chosen: i,
+                    fallback: false,
+                    deadline_missed,
+                    refused,
+                    rounds,
+                    candidates,
+                    policy_ms,
+                    judge_ms,
+                });
+            }
+            if let Some(d) = c.deadline {
+                if start.elapsed() > d {
+                    deadline_missed = round + 1 < c.rounds;
+                    break;
+                }
+            }
+        }
+        let chosen = match c.fallback {
+            Fallback::FirstCandidate => 0,
+            Fallback::LastRefused => candidates.len() - 1,
+            Fallback::HighestP => (0..candidates.len())
+                .max_by(|&a, &b| {
+                    candidates[a]
+                        .p_positive
+                        .total_cmp(&candidates[b].p_positive)
+                })
+                .expect("at least one round ran"),
+        };
+        let refused = candidates.len();
+        Ok(Decision {
+            chosen,
+            fallback: true,
+            deadline_missed,
+            refused,
+            rounds,
+            candidates,
+            policy_ms,
+            judge_ms,
+        })
+    }
+}
