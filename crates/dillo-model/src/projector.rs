@@ -117,22 +117,32 @@ impl Projector {
 
     /// Load values saved by [`Projector::tensors`] (shapes are checked).
     pub fn load(&self, prefix: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        for (n, v) in &self.params {
-            let key = format!("{prefix}.{n}");
-            let t = tensors
-                .get(&key)
-                .ok_or_else(|| ModelError::Invalid(format!("missing tensor {key}")))?;
-            if t.dims() != v.dims() {
-                return Err(ModelError::Invalid(format!(
-                    "tensor {key} has shape {:?}, expected {:?}",
-                    t.dims(),
-                    v.dims()
-                )));
-            }
-            v.set(&t.to_dtype(DType::F32)?.to_device(v.device())?)?;
-        }
-        Ok(())
+        let named: Vec<(&str, &Var)> = self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
+        load_named(&named, prefix, tensors)
     }
+}
+
+/// Set each `prefix.name` variable from `tensors`, checking presence and shape.
+fn load_named(
+    named: &[(&str, &Var)],
+    prefix: &str,
+    tensors: &HashMap<String, Tensor>,
+) -> Result<()> {
+    for (n, v) in named {
+        let key = format!("{prefix}.{n}");
+        let t = tensors
+            .get(&key)
+            .ok_or_else(|| ModelError::Invalid(format!("missing tensor {key}")))?;
+        if t.dims() != v.dims() {
+            return Err(ModelError::Invalid(format!(
+                "tensor {key} has shape {:?}, expected {:?}",
+                t.dims(),
+                v.dims()
+            )));
+        }
+        v.set(&t.to_dtype(DType::F32)?.to_device(v.device())?)?;
+    }
+    Ok(())
 }
 
 /// The verdict head: LayerNorm(H) + Linear(H, 1) on the mean of the prefix tokens.
@@ -191,20 +201,6 @@ impl VerdictHead {
 
     /// Load values saved by [`VerdictHead::tensors`].
     pub fn load(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        for (n, v) in self.named() {
-            let key = format!("head.{n}");
-            let t = tensors
-                .get(&key)
-                .ok_or_else(|| ModelError::Invalid(format!("missing tensor {key}")))?;
-            if t.dims() != v.dims() {
-                return Err(ModelError::Invalid(format!(
-                    "tensor {key} has shape {:?}, expected {:?}",
-                    t.dims(),
-                    v.dims()
-                )));
-            }
-            v.set(t)?;
-        }
-        Ok(())
+        load_named(&self.named(), "head", tensors)
     }
 }
