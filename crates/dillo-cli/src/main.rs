@@ -8,6 +8,7 @@ mod cmd_lm;
 mod cmd_model;
 mod cmd_policy;
 mod cmd_sim;
+mod cmd_steer;
 
 /// dillo: describe-then-act steering for robot policies.
 #[derive(Parser)]
@@ -33,6 +34,8 @@ enum Command {
     Predict(cmd_model::PredictArgs),
     /// The MLP-critic ablation: latent + chunk -> verdict, trained and tested on a dataset split.
     Critic(cmd_model::CriticArgs),
+    /// Steering: paired base vs steered evaluation.
+    Steer(cmd_steer::SteerArgs),
     /// Evaluation metrics: parse descriptions into slots, fidelity.
     Eval(cmd_eval::EvalArgs),
     /// Policies with readable latents: train chunked SAC / ACT, evaluate checkpoints.
@@ -62,6 +65,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => cmd_model::run_train(args),
         Command::Predict(args) => cmd_model::run_predict(args),
         Command::Critic(args) => cmd_model::run_critic(args),
+        Command::Steer(args) => cmd_steer::run(args),
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),

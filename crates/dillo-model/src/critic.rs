@@ -141,14 +141,31 @@ impl MlpCritic {
         Ok((critic, last))
     }
 
-    /// p(Positive) of each (latent, chunk) pair.
-    pub fn predict(&self, examples: &[Example]) -> Result<Vec<f64>> {
-        let refs: Vec<&Example> = examples.iter().collect();
-        let x = self.inputs(&refs)?;
-        Ok(candle_nn::ops::sigmoid(&self.forward(&x)?)?
+    /// p(Positive) of N chunks for one latent (the steering call).
+    pub fn p_positive(&self, latent: &[f32], chunks: &[Vec<f32>]) -> Result<Vec<f64>> {
+        let z = self.norm.latent(latent)?;
+        let mut rows = Vec::with_capacity(chunks.len() * (z.len() + self.norm.chunk_dim()));
+        for c in chunks {
+            rows.extend_from_slice(&z);
+            rows.extend(self.norm.chunk(c)?);
+        }
+        let d = self.norm.latent_dim() + self.norm.chunk_dim();
+        let x = Tensor::from_vec(rows, (chunks.len(), d), &self.device)?;
+        self.probabilities(&x)
+    }
+
+    fn probabilities(&self, x: &Tensor) -> Result<Vec<f64>> {
+        Ok(candle_nn::ops::sigmoid(&self.forward(x)?)?
             .to_vec1::<f32>()?
             .into_iter()
             .map(f64::from)
             .collect())
+    }
+
+    /// p(Positive) of each (latent, chunk) pair.
+    pub fn predict(&self, examples: &[Example]) -> Result<Vec<f64>> {
+        let refs: Vec<&Example> = examples.iter().collect();
+        let x = self.inputs(&refs)?;
+        self.probabilities(&x)
     }
 }

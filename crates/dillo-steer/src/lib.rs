@@ -4,6 +4,8 @@
 //! judge all N in one batched call, execute by a selection rule, resample up to R rounds, and fall
 //! back when no candidate is accepted or the deadline would be missed. The loop never stalls: it
 //! always returns a chunk to execute.
+pub mod eval;
+
 use std::time::{Duration, Instant};
 
 use dillo_model::student::EvalOptions;
@@ -34,6 +36,26 @@ pub trait Judge {
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError>;
+}
+
+impl Judge for dillo_model::critic::MlpCritic {
+    fn judge(
+        &self,
+        _task: Task,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+    ) -> Result<Vec<Prediction>, SteerError> {
+        let p = self
+            .p_positive(latent, chunks)
+            .map_err(|e| SteerError::Judge(e.to_string()))?;
+        Ok(p.into_iter()
+            .map(|p| Prediction {
+                positive: p >= 0.5,
+                p_positive: p,
+                description: None,
+            })
+            .collect())
+    }
 }
 
 impl Judge for Student {

@@ -1,0 +1,176 @@
+//! `dillo steer eval`: paired base vs steered episodes on held-out task variants.
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use clap::{Args, Subcommand};
+use dillo_data::{Dataset, Split};
+use dillo_model::example::load_examples;
+use dillo_policy::{checkpoint, Device};
+use dillo_sim::{Task, TaskVariant};
+use dillo_steer::eval::paired_eval;
+use dillo_steer::{Fallback, Judge, Selection, SteerConfig, Steerer};
+
+#[derive(Args)]
+pub struct SteerArgs {
+    #[command(subcommand)]
+    command: SteerCommand,
+}
+
+#[derive(Subcommand)]
+enum SteerCommand {
+    /// Run base and steered episodes on the same variants and seeds; print a table, write JSON.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// Policy checkpoint.
+    #[arg(long)]
+    policy: PathBuf,
+    /// Student checkpoint (the DILLO judge).
+    #[arg(long, conflicts_with = "critic_data")]
+    student: Option<PathBuf>,
+    /// Instead of a student: train the MLP critic ablation on this dataset's train split and use it.
+    #[arg(long)]
+    critic_data: Option<PathBuf>,
+    /// Paired episodes.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Seed of the policy's sampling (episode i uses seed + i in both arms).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// MT1 seed of the held-out variants (42 is the training list).
+    #[arg(long, default_value_t = 1042)]
+    variant_seed: u32,
+    /// Candidates per round.
+    #[arg(long, default_value_t = 5)]
+    n: usize,
+    /// Rounds.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
+    /// Selection rule: first-positive or max-p-positive.
+    #[arg(long, default_value = "first-positive")]
+    selection: String,
+    /// Fallback: first-candidate, last-refused or highest-p.
+    #[arg(long, default_value = "first-candidate")]
+    fallback: String,
+    /// Deadline per decision in milliseconds.
+    #[arg(long)]
+    deadline_ms: Option<u64>,
+    /// JSON report path.
+    #[arg(long, default_value = "runs/steer-eval.json")]
+    out: PathBuf,
+}
+
+pub fn run(a: SteerArgs) -> Result<()> {
+    let SteerCommand::Eval(a) = a.command;
+    dillo_policy::set_threads(Some(1));
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let selection = match a.selection.as_str() {
+        "first-positive" => Selection::FirstPositive,
+        "max-p-positive" => Selection::MaxPPositive,
+        s => bail!("unknown selection '{s}'"),
+    };
+    let fallback = match a.fallback.as_str() {
+        "first-candidate" => Fallback::FirstCandidate,
+        "last-refused" => Fallback::LastRefused,
+        "highest-p" => Fallback::HighestP,
+        s => bail!("unknown fallback '{s}'"),
+    };
+    let steerer = Steerer::new(SteerConfig {
+        n: a.n,
+        rounds: a.rounds,
+        selection,
+        fallback,
+        deadline: a.deadline_ms.map(Duration::from_millis),
+        ..SteerConfig::default()
+    })?;
+    let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
+    let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
+        (Some(s), None) => {
+            let meta = dillo_model::Student::read_meta(s)?;
+            let bb = if meta.student.backbone.is_empty() {
+                dillo_lm::load_default(&dillo_lm::LoadOptions::default())?
+            } else {
+                dillo_lm::load_backbone(
+                    std::path::Path::new(&meta.student.backbone),
+                    &dillo_lm::LoadOptions::default(),
+                )?
+            };
+            (
+                Box::new(dillo_model::Student::load(s, bb)?),
+                format!("student {}", s.display()),
+            )
+        }
+        (None, Some(d)) => {
+            let ds = Dataset::open(d)?;
+            let ex = load_examples(&ds, "geometric", Split::Train)?;
+            let t = Instant::now();
+            let (critic, _) = dillo_model::critic::MlpCritic::train(&ex, &Default::default())?;
+            eprintln!(
+                "trained the MLP critic on {} examples in {:.1} s",
+                ex.len(),
+                t.elapsed().as_secs_f64()
+            );
+            (Box::new(critic), format!("mlp critic on {}", d.display()))
+        }
+        _ => bail!("give --student S or --critic-data DIR"),
+    };
+    let variants: Vec<TaskVariant> = TaskVariant::mt1_all(a.task, a.variant_seed)
+        .into_iter()
+        .cycle()
+        .take(a.episodes)
+        .collect();
+    let pb = indicatif::ProgressBar::new(a.episodes as u64);
+    let start = Instant::now();
+    let r = paired_eval(
+        policy.as_ref(),
+        judge.as_ref(),
+        &steerer,
+        a.task,
+        &variants,
+        a.seed,
+        |i| pb.set_position(i as u64),
+    )?;
+    pb.finish_and_clear();
+    let pct = |x: f64| 100.0 * x;
+    println!(
+        "| {} | base | steered ({judge_name}, N={}, R={}) |",
+        a.task, a.n, a.rounds
+    );
+    println!("|---|---|---|");
+    println!(
+        "| success | {:.1} % [{:.1}, {:.1}] | {:.1} % [{:.1}, {:.1}] |",
+        pct(r.base.rate),
+        pct(r.base.wilson_lo),
+        pct(r.base.wilson_hi),
+        pct(r.steered.rate),
+        pct(r.steered.wilson_lo),
+        pct(r.steered.wilson_hi)
+    );
+    println!(
+        "| mean episode steps | {:.1} | {:.1} |",
+        r.base.mean_steps, r.steered.mean_steps
+    );
+    println!(
+        "paired: {} episodes, steered-only {} / base-only {}, McNemar exact p = {:.3}; {} decisions, {:.2} refusals/decision, {} fallbacks, {} deadline misses; latency per decision: policy p50 {:.2} ms p95 {:.2} ms, judge p50 {:.2} ms p95 {:.2} ms; {:.1} s",
+        a.episodes, r.steered_only, r.base_only, r.mcnemar_p, r.decisions, r.refusals_per_decision, r.fallbacks, r.deadline_misses,
+        r.policy_ms.p50, r.policy_ms.p95, r.judge_ms.p50, r.judge_ms.p95, start.elapsed().as_secs_f64()
+    );
+    if let Some(dir) = a.out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let tmp = a.out.with_extension("tmp");
+    std::fs::write(
+        &tmp,
+        serde_json::to_string_pretty(&serde_json::json!({"judge": judge_name, "report": r}))?,
+    )?;
+    std::fs::rename(&tmp, &a.out)?;
+    Ok(())
+}

@@ -1,0 +1,185 @@
+//! Paired closed-loop evaluation: base and steered policy on the same task variants and seeds.
+use dillo_policy::eval::wilson_interval;
+use dillo_policy::Policy;
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::{Judge, SteerError, Steerer};
+
+/// One arm of the comparison.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ArmReport {
+    pub successes: usize,
+    pub episodes: usize,
+    pub rate: f64,
+    pub wilson_lo: f64,
+    pub wilson_hi: f64,
+    /// Mean environment steps per episode (episodes stop at the first success).
+    pub mean_steps: f64,
+}
+
+/// Latency percentiles in milliseconds.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Latency {
+    pub p50: f64,
+    pub p95: f64,
+}
+
+/// The paired comparison.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PairedReport {
+    pub task: String,
+    pub base: ArmReport,
+    pub steered: ArmReport,
+    /// Episodes only the steered arm solved / only the base arm solved.
+    pub steered_only: usize,
+    pub base_only: usize,
+    /// Exact two-sided McNemar p-value on the discordant pairs.
+    pub mcnemar_p: f64,
+    pub decisions: usize,
+    pub refusals_per_decision: f64,
+    pub fallbacks: usize,
+    pub deadline_misses: usize,
+    pub policy_ms: Latency,
+    pub judge_ms: Latency,
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Exact two-sided binomial test of `b` vs `c` discordant pairs (p = 0.5).
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    let k = b.min(c);
+    // P(X <= k) for X ~ Bin(n, 1/2), computed in logs
+    let ln_choose = |n: usize, k: usize| -> f64 {
+        (1..=k)
+            .map(|i| ((n - k + i) as f64).ln() - (i as f64).ln())
+            .sum()
+    };
+    let tail: f64 = (0..=k)
+        .map(|i| (ln_choose(n, i) - n as f64 * std::f64::consts::LN_2).exp())
+        .sum();
+    (2.0 * tail).min(1.0)
+}
+
+fn arm(successes: usize, episodes: usize, steps: usize) -> ArmReport {
+    let (lo, hi) = wilson_interval(successes, episodes);
+    ArmReport {
+        successes,
+        episodes,
+        rate: successes as f64 / episodes.max(1) as f64,
+        wilson_lo: lo,
+        wilson_hi: hi,
+        mean_steps: steps as f64 / episodes.max(1) as f64,
+    }
+}
+
+/// Run `variants.len()` paired episodes. Episode `i` of both arms uses variant `i` and the policy seed
+/// `seed + i`; the base arm executes the policy's first proposal, the steered arm the steerer's choice.
+pub fn paired_eval(
+    policy: &dyn Policy,
+    judge: &dyn Judge,
+    steerer: &Steerer,
+    task: Task,
+    variants: &[TaskVariant],
+    seed: u64,
+    mut on_episode: impl FnMut(usize),
+) -> Result<PairedReport, SteerError> {
+    let mut env = MetaWorldEnv::new(task).map_err(|e| SteerError::Config(e.to_string()))?;
+    let max_steps = env.spec().max_episode_steps;
+    let mut report = PairedReport {
+        task: task.name().into(),
+        ..PairedReport::default()
+    };
+    let (mut base_s, mut steer_s, mut base_steps, mut steer_steps) = (0, 0, 0, 0);
+    let (mut refused, mut policy_ms, mut judge_ms) = (0usize, Vec::new(), Vec::new());
+    let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
+    for (i, v) in variants.iter().enumerate() {
+        let mut outcome = [false; 2];
+        for steered in [false, true] {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(i as u64));
+            let mut obs = env.reset(v).map_err(sim)?;
+            let mut t = 0;
+            'episode: while t < max_steps {
+                let chunk: Vec<f32> = if steered {
+                    let d = steerer.decide(policy, judge, task, &obs, &mut rng)?;
+                    report.decisions += 1;
+                    refused += d.refused;
+                    report.fallbacks += d.fallback as usize;
+                    report.deadline_misses += d.deadline_missed as usize;
+                    policy_ms.push(d.policy_ms);
+                    judge_ms.push(d.judge_ms);
+                    d.chunk().to_vec()
+                } else {
+                    let z = policy.encode(task, &obs)?;
+                    policy
+                        .propose(&z, task, &obs, 1, &mut rng)?
+                        .swap_remove(0)
+                        .into_vec()
+                };
+                for a in chunk.chunks(policy.action_dim()) {
+                    let s = env.step(a).map_err(sim)?;
+                    t += 1;
+                    obs = s.obs;
+                    if s.success {
+                        outcome[steered as usize] = true;
+                        break 'episode;
+                    }
+                    if s.truncated {
+                        break 'episode;
+                    }
+                }
+            }
+            if steered {
+                steer_steps += t;
+            } else {
+                base_steps += t;
+            }
+        }
+        base_s += outcome[0] as usize;
+        steer_s += outcome[1] as usize;
+        report.steered_only += (outcome[1] && !outcome[0]) as usize;
+        report.base_only += (outcome[0] && !outcome[1]) as usize;
+        on_episode(i + 1);
+    }
+    let n = variants.len();
+    report.base = arm(base_s, n, base_steps);
+    report.steered = arm(steer_s, n, steer_steps);
+    report.mcnemar_p = mcnemar_exact(report.steered_only, report.base_only);
+    report.refusals_per_decision = refused as f64 / report.decisions.max(1) as f64;
+    report.policy_ms = Latency {
+        p50: percentile(&mut policy_ms.clone(), 0.5),
+        p95: percentile(&mut policy_ms, 0.95),
+    };
+    report.judge_ms = Latency {
+        p50: percentile(&mut judge_ms.clone(), 0.5),
+        p95: percentile(&mut judge_ms, 0.95),
+    };
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mcnemar_exact_matches_known_values() {
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        // 10 vs 0 discordant: 2 * 0.5^10
+        assert!((mcnemar_exact(10, 0) - 2.0 / 1024.0).abs() < 1e-12);
+        // symmetric
+        assert_eq!(mcnemar_exact(3, 7), mcnemar_exact(7, 3));
+        assert!((mcnemar_exact(5, 5) - 1.0).abs() < 1e-12);
+    }
+}
