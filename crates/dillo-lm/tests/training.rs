@@ -5,7 +5,7 @@ mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::Optimizer;
-use common::{check_var_grad, ids, max_diff, tiny};
+use common::{check_var_grad, ids, max_diff, seeded, tiny};
 use dillo_lm::LoraConfig;
 
 fn batch(bb: &dillo_lm::Backbone, seqs: &[Vec<u32>]) -> (Tensor, Tensor, Tensor) {
@@ -23,8 +23,7 @@ fn gradient_of_soft_prefix_through_the_decoder() {
     let bb = tiny(DType::F64, 11);
     let h = bb.hidden_size();
     // soft prefix of 2 rows + 6 text tokens (window 4: sliding and global layers both used)
-    let prefix =
-        Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, h), &Device::Cpu).unwrap()).unwrap();
+    let prefix = Var::from_tensor(&seeded(&[1, 2, h], 1.0, 3, DType::F64)).unwrap();
     let toks = ids(7, 4, 263, 300);
     let text = bb.embed_ids(&toks[..6]).unwrap();
     let tg: Vec<u32> = [vec![0u32, 0], toks[1..].to_vec()].concat();
@@ -48,9 +47,15 @@ fn gradient_of_lora_and_added_rows_with_restricted_vocab() {
         ..Default::default()
     })
     .unwrap();
-    // B starts at zero: give every B a random value so that gradients wrt A are non-zero too
+    // B starts at zero: give every B a value so that gradients wrt A are non-zero too. Seeded: candle's
+    // `Tensor::randn` draws from an unseeded generator, which made this check flaky.
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(5);
     for v in bb.lora_vars().iter().skip(1).step_by(2) {
-        v.set(&(Tensor::randn(0f64, 0.3, v.shape(), &Device::Cpu).unwrap()))
+        let n = v.elem_count();
+        let vals: Vec<f64> = (0..n)
+            .map(|_| 0.3 * (rand::Rng::gen_range(&mut rng, -1.0..1.0f64)))
+            .collect();
+        v.set(&Tensor::from_vec(vals, v.shape(), &Device::Cpu).unwrap())
             .unwrap();
     }
     let seqs = vec![
@@ -155,8 +160,7 @@ fn peft_save_load_and_merge_preserve_logits() {
     };
     bb.attach_lora(&cfg).unwrap();
     for v in bb.lora_vars().iter().skip(1).step_by(2) {
-        v.set(&Tensor::randn(0f32, 0.5, v.shape(), &Device::Cpu).unwrap())
-            .unwrap();
+        v.set(&seeded(v.dims(), 0.5, 4, DType::F32)).unwrap();
     }
     let x = bb.embed_ids(&ids(6, 3, 263, 300)).unwrap();
     let want = bb

@@ -85,3 +85,22 @@ pub fn check_var_grad(var: &candle_core::Var, loss: &dyn Fn() -> Tensor, k: usiz
         "finite-difference mismatch {max_err} (max |g| {max_g})"
     );
 }
+
+/// Seeded uniform values in [-scale, scale] (candle's `Tensor::randn` is unseeded: tests that must be
+/// reproducible use this).
+pub fn seeded(shape: &[usize], scale: f64, seed: u64, dtype: DType) -> Tensor {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
+    let n: usize = shape.iter().product();
+    let v: Vec<f64> = (0..n)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            scale * ((x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0)
+        })
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
+}
