@@ -615,14 +615,25 @@ impl Student {
             // Prefix-first (or no cache): run [prefix, prompt] per candidate from an empty cache.
             _ => return self.describe_prefix_first(prompt_ids, &start, opts),
         };
+        self.decode_after(cache, &start, opts)
+    }
+
+    /// Greedy decoding of n sequences whose first positions are `start`, after `cache`; returns each
+    /// description and its token ids (decoding stops at EOS or a verdict token).
+    fn decode_after(
+        &self,
+        cache: &PromptCache,
+        start: &Tensor,
+        opts: &EvalOptions,
+    ) -> Result<Vec<(String, Vec<u32>)>> {
         let mut gen = opts.generation.clone();
         gen.max_new_tokens = gen.max_new_tokens.min(self.cfg.max_description_tokens + 1);
         gen.stop_tokens.extend(self.verdict_ids);
-        let histories = vec![Vec::new(); n];
+        let histories = vec![Vec::new(); start.dim(0)?];
         let out = generate(
             &self.backbone,
             cache,
-            &start,
+            start,
             &histories,
             self.vocab.as_ref(),
             &gen,
@@ -654,22 +665,7 @@ impl Student {
         );
         let seq = Tensor::cat(&[&pre, &prompt, &verdict], 1)?;
         let empty = PromptCache::new(dillo_lm::KvCache::new());
-        let mut gen = opts.generation.clone();
-        gen.max_new_tokens = gen.max_new_tokens.min(self.cfg.max_description_tokens + 1);
-        gen.stop_tokens.extend(self.verdict_ids);
-        let out = generate(
-            &self.backbone,
-            &empty,
-            &seq,
-            &vec![Vec::new(); n],
-            self.vocab.as_ref(),
-            &gen,
-        )?;
-        Ok(out
-            .tokens
-            .into_iter()
-            .map(|ids| (self.decode_description(&ids), ids))
-            .collect())
+        self.decode_after(&empty, &seq, opts)
     }
 
     fn prefix_len(&self) -> usize {
