@@ -89,17 +89,7 @@ impl Default for StudentConfig {
             lora_r: 16,
             lora_alpha: 32.0,
             lora_dropout: 0.05,
-            lora_targets: [
-                "q_proj",
-                "k_proj",
-                "v_proj",
-                "o_proj",
-                "gate_proj",
-                "up_proj",
-                "down_proj",
-            ]
-            .map(String::from)
-            .to_vec(),
+            lora_targets: dillo_lm::lora::ALL_TARGETS.map(String::from).to_vec(),
             max_description_tokens: 64,
             restricted_vocab: true,
             seed: 42,

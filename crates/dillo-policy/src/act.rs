@@ -27,7 +27,7 @@ use crate::error::{PolicyError, Result};
 use crate::eval::{self, EvalConfig};
 use crate::nn::{randn, Adam, Dense, ParamSet};
 use crate::types::{
-    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT,
+    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
 
@@ -342,23 +342,12 @@ impl ActPolicy {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut ps = ParamSet::default();
         let model = ActModel::new(&mut ps, &net, &mut rng, dev)?;
-        let meta = PolicyMeta {
-            format: FORMAT.to_string(),
-            algo: Algo::Act,
-            tasks: net.tasks.clone(),
-            obs_dim: OBS_DIM,
-            action_dim: ACTION_DIM,
-            k: net.chunk,
-            latent_dim: net.embed,
-            train_env_steps: 0,
-            train_updates: 0,
-            train_wall_s: 0.0,
-            measured_success: None,
-            expert_seeding: None,
-            command: String::new(),
-            label: "init".into(),
-            net: serde_json::to_value(&net)?,
-        };
+        let meta = PolicyMeta::untrained(
+            Algo::Act,
+            net.tasks.clone(),
+            (OBS_DIM, ACTION_DIM, net.chunk, net.embed),
+            serde_json::to_value(&net)?,
+        );
         Ok(Self {
             net,
             ps,

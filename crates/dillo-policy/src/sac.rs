@@ -40,7 +40,7 @@ use crate::eval::{self, EvalConfig};
 use crate::nn::{randn, randn_vec, Adam, Dense, ParamSet};
 use crate::replay::ReplayBuffer;
 use crate::types::{
-    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats, FORMAT,
+    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
 
@@ -192,23 +192,12 @@ impl SacPolicy {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut ps = ParamSet::default();
         let actor = Actor::new(&mut ps, &net, &mut rng, dev)?;
-        let meta = PolicyMeta {
-            format: FORMAT.to_string(),
-            algo: Algo::Sac,
-            tasks: vec![task],
-            obs_dim: net.obs_dim,
-            action_dim: net.action_dim,
-            k: net.k,
-            latent_dim: net.hidden,
-            train_env_steps: 0,
-            train_updates: 0,
-            train_wall_s: 0.0,
-            measured_success: None,
-            expert_seeding: None,
-            command: String::new(),
-            label: "init".into(),
-            net: serde_json::to_value(&net)?,
-        };
+        let meta = PolicyMeta::untrained(
+            Algo::Sac,
+            vec![task],
+            (net.obs_dim, net.action_dim, net.k, net.hidden),
+            serde_json::to_value(&net)?,
+        );
         Ok(Self {
             net,
             ps,

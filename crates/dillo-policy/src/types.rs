@@ -256,3 +256,32 @@ pub struct PolicyMeta {
 
 /// Current checkpoint format tag.
 pub const FORMAT: &str = "dillo-policy/1";
+
+impl PolicyMeta {
+    /// The metadata of a freshly initialised, untrained policy (label `init`, no training counts).
+    pub fn untrained(
+        algo: Algo,
+        tasks: Vec<Task>,
+        shape: (usize, usize, usize, usize),
+        net: serde_json::Value,
+    ) -> Self {
+        let (obs_dim, action_dim, k, latent_dim) = shape;
+        Self {
+            format: FORMAT.to_string(),
+            algo,
+            tasks,
+            obs_dim,
+            action_dim,
+            k,
+            latent_dim,
+            train_env_steps: 0,
+            train_updates: 0,
+            train_wall_s: 0.0,
+            measured_success: None,
+            expert_seeding: None,
+            command: String::new(),
+            label: "init".into(),
+            net,
+        }
+    }
+}
