@@ -14,6 +14,9 @@
 //!   annotations/<teacher>/shard-00000.parquet ...   descriptions and verdicts
 //! ```
 //!
+//! Predictions of any method are a separate table ([`predictions`]): one row per decision step and
+//! method, written by `dillo predict` and the baselines, read by `dillo eval report`.
+//!
 //! Every file is written to a temporary name and renamed into place, so a killed run never leaves a
 //! partial shard; `info.json` is rewritten after each shard, so it always describes complete shards.
 //! Read it back with [`Dataset::open`] (validates schema, dimensions, finiteness and counts) or with
@@ -22,6 +25,7 @@
 pub mod annotations;
 pub mod dataset;
 pub mod error;
+pub mod predictions;
 pub mod record;
 pub mod sampling;
 pub mod split;
@@ -31,6 +35,7 @@ mod table;
 pub use annotations::{Annotation, AnnotationStatus, Verdict};
 pub use dataset::{Dataset, DatasetInfo, DatasetWriter, Dims, ShardInfo};
 pub use error::DataError;
+pub use predictions::{read_predictions, write_predictions, PredictionRow};
 pub use record::{ChunkStates, DecisionStep};
 pub use sampling::SamplingMode;
 pub use split::{Split, SplitBy, SplitConfig, Splits};
