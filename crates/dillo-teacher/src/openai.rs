@@ -1,17 +1,15 @@
 //! A teacher behind any OpenAI-compatible `/v1/chat/completions` server, prompted with the schema of
 //! the paper's appendix and the privileged states of the chunk.
 //!
-//! Every answer is cached on disk, keyed by the SHA-256 of the request (and the attempt number), so a
-//! rerun never pays twice. Failing requests are retried with exponential backoff; an answer without a
-//! description or a verdict line counts as a failure and is retried too.
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
+//! Requests go through [`dillo_openai::ChatClient`]: every answer is cached on disk, keyed by the SHA-256
+//! of the request (and the attempt number), so a rerun never pays twice. Failing requests are retried
+//! with exponential backoff; an answer without a description or a verdict line counts as a failure and
+//! is retried too.
+use std::path::PathBuf;
 use std::time::Duration;
 
 use dillo_data::{ChunkStates, DecisionStep, Verdict};
-use serde_json::{json, Value};
-use sha2::{Digest, Sha256};
+use dillo_openai::{parallel_map, ChatClient, ClientConfig, ClientError};
 
 use crate::task_info::TaskInfo;
 use crate::{Teacher, TeacherError, TeacherOutput};
@@ -65,10 +63,7 @@ impl Default for OpenAiConfig {
 /// The OpenAI-compatible teacher.
 pub struct OpenAiTeacher {
     config: OpenAiConfig,
-    agent: ureq::Agent,
-    api_key: Option<String>,
-    requests: AtomicUsize,
-    cache_hits: AtomicUsize,
+    client: ChatClient,
 }
 
 fn fmt_vec(v: &[f64]) -> String {
@@ -185,150 +180,31 @@ pub fn parse_answer(text: &str) -> Result<(String, Verdict), String> {
     }
 }
 
-enum Failure {
-    /// Worth retrying (network, 429, 5xx, unusable answer).
-    Retry(String),
-    /// Not worth retrying (4xx other than 429: bad model name, bad key).
-    Fatal(String),
-}
-
 impl OpenAiTeacher {
     /// A teacher with the given settings (reads the API key from its variable now).
     pub fn new(config: OpenAiConfig) -> Result<Self, TeacherError> {
-        if !(config.base_url.starts_with("http://") || config.base_url.starts_with("https://")) {
-            return Err(TeacherError::Config(format!(
-                "base URL '{}' must start with http:// or https://",
-                config.base_url
-            )));
-        }
-        if config.attempts == 0 || config.concurrency == 0 {
+        if config.concurrency == 0 {
             return Err(TeacherError::Config(
                 "attempts and concurrency must be at least 1".into(),
             ));
         }
-        let api_key = std::env::var(&config.api_key_env)
-            .ok()
-            .filter(|k| !k.is_empty());
-        let agent: ureq::Agent = ureq::Agent::config_builder()
-            .timeout_global(Some(config.timeout))
-            .http_status_as_error(false)
-            .build()
-            .into();
-        Ok(Self {
-            config,
-            agent,
-            api_key,
-            requests: AtomicUsize::new(0),
-            cache_hits: AtomicUsize::new(0),
+        let client = ChatClient::new(ClientConfig {
+            base_url: config.base_url.clone(),
+            model: config.model.clone(),
+            api_key_env: config.api_key_env.clone(),
+            timeout: config.timeout,
+            attempts: config.attempts,
+            backoff: config.backoff,
+            cache_dir: Some(config.cache_dir.clone()),
         })
+        .map_err(|e| TeacherError::Config(e.to_string()))?;
+        Ok(Self { config, client })
     }
 
     /// Requests sent to the server and answers served from the cache so far.
     pub fn counters(&self) -> (usize, usize) {
-        (
-            self.requests.load(Ordering::Relaxed),
-            self.cache_hits.load(Ordering::Relaxed),
-        )
+        self.client.counters()
     }
-
-    fn request_body(&self, prompt: &str) -> Value {
-        json!({
-            "model": self.config.model,
-            "messages": [{"role": "user", "content": prompt}],
-            "temperature": self.config.temperature,
-            "max_tokens": self.config.max_tokens,
-        })
-    }
-
-    fn cache_path(&self, body: &Value, attempt: u32) -> PathBuf {
-        let mut h = Sha256::new();
-        h.update(body.to_string().as_bytes());
-        h.update(self.config.base_url.as_bytes());
-        h.update(attempt.to_le_bytes());
-        let key = format!("{:x}", h.finalize());
-        self.config
-            .cache_dir
-            .join(&key[..2])
-            .join(format!("{key}.json"))
-    }
-
-    fn send(&self, body: &Value) -> Result<String, Failure> {
-        let url = format!(
-            "{}/chat/completions",
-            self.config.base_url.trim_end_matches('/')
-        );
-        let mut req = self
-            .agent
-            .post(&url)
-            .header("Content-Type", "application/json");
-        if let Some(key) = &self.api_key {
-            req = req.header("Authorization", format!("Bearer {key}"));
-        }
-        self.requests.fetch_add(1, Ordering::Relaxed);
-        let mut resp = req
-            .send_json(body)
-            .map_err(|e| Failure::Retry(format!("request failed: {e}")))?;
-        let status = resp.status().as_u16();
-        let text = resp
-            .body_mut()
-            .read_to_string()
-            .map_err(|e| Failure::Retry(format!("reading the answer: {e}")))?;
-        if status == 429 || status >= 500 {
-            return Err(Failure::Retry(format!(
-                "HTTP {status}: {}",
-                truncate(&text)
-            )));
-        }
-        if status >= 400 {
-            return Err(Failure::Fatal(format!(
-                "HTTP {status}: {}",
-                truncate(&text)
-            )));
-        }
-        let v: Value = serde_json::from_str(&text).map_err(|e| {
-            Failure::Retry(format!("answer is not JSON ({e}): {}", truncate(&text)))
-        })?;
-        v["choices"][0]["message"]["content"]
-            .as_str()
-            .map(str::to_string)
-            .ok_or_else(|| {
-                Failure::Retry(format!(
-                    "no choices[0].message.content in {}",
-                    truncate(&text)
-                ))
-            })
-    }
-
-    fn cached(&self, body: &Value, attempt: u32) -> Option<String> {
-        let text = std::fs::read_to_string(self.cache_path(body, attempt)).ok()?;
-        let content = serde_json::from_str::<Value>(&text).ok()?["content"]
-            .as_str()?
-            .to_string();
-        self.cache_hits.fetch_add(1, Ordering::Relaxed);
-        Some(content)
-    }
-
-    fn cached_or_send(&self, body: &Value, attempt: u32) -> Result<String, Failure> {
-        if let Some(content) = self.cached(body, attempt) {
-            return Ok(content);
-        }
-        let content = self.send(body)?;
-        write_cache(&self.cache_path(body, attempt), &content).map_err(Failure::Fatal)?;
-        Ok(content)
-    }
-}
-
-fn truncate(s: &str) -> String {
-    s.chars().take(300).collect()
-}
-
-fn write_cache(path: &Path, content: &str) -> Result<(), String> {
-    let dir = path.parent().expect("cache path has a folder");
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    let body = json!({ "content": content }).to_string();
-    std::fs::write(&tmp, body).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 impl Teacher for OpenAiTeacher {
@@ -338,72 +214,30 @@ impl Teacher for OpenAiTeacher {
 
     fn annotate(&self, step: &DecisionStep) -> Result<TeacherOutput, TeacherError> {
         let info = TaskInfo::for_task(&step.task)?;
-        let body = self.request_body(&build_prompt(step, &info, self.config.observations));
-        // A usable answer cached by an earlier run, whichever attempt produced it, is never paid again.
-        for attempt in 0..self.config.attempts {
-            if let Some(content) = self.cached(&body, attempt) {
-                if let Ok((description, verdict)) = parse_answer(&content) {
-                    return Ok(TeacherOutput {
-                        description,
-                        verdict,
-                        attempts: attempt + 1,
-                    });
-                }
-            }
+        let body = self.client.user_request(
+            &build_prompt(step, &info, self.config.observations),
+            self.config.temperature,
+            self.config.max_tokens,
+        );
+        match self.client.complete(&body, parse_answer) {
+            Ok(c) => Ok(TeacherOutput {
+                description: c.value.0,
+                verdict: c.value.1,
+                attempts: c.attempts,
+            }),
+            Err(ClientError::Fatal { url, message }) => Err(TeacherError::Server { url, message }),
+            Err(ClientError::BadAnswer {
+                attempts, message, ..
+            })
+            | Err(ClientError::Unreachable {
+                attempts, message, ..
+            }) => Err(TeacherError::BadAnswer { attempts, message }),
+            Err(e) => Err(TeacherError::Config(e.to_string())),
         }
-        let mut last_error = String::new();
-        for attempt in 0..self.config.attempts {
-            if attempt > 0 {
-                std::thread::sleep(self.config.backoff * 2u32.pow(attempt - 1));
-            }
-            match self.cached_or_send(&body, attempt) {
-                Ok(content) => match parse_answer(&content) {
-                    Ok((description, verdict)) => {
-                        return Ok(TeacherOutput {
-                            description,
-                            verdict,
-                            attempts: attempt + 1,
-                        })
-                    }
-                    Err(e) => last_error = format!("{e} in answer '{}'", truncate(&content)),
-                },
-                Err(Failure::Retry(e)) => last_error = e,
-                Err(Failure::Fatal(e)) => {
-                    return Err(TeacherError::Server {
-                        url: self.config.base_url.clone(),
-                        message: e,
-                    })
-                }
-            }
-        }
-        Err(TeacherError::BadAnswer {
-            attempts: self.config.attempts,
-            message: last_error,
-        })
     }
 
     fn annotate_many(&self, steps: &[DecisionStep]) -> Vec<Result<TeacherOutput, TeacherError>> {
-        let next = AtomicUsize::new(0);
-        let results: Mutex<Vec<Option<Result<TeacherOutput, TeacherError>>>> =
-            Mutex::new((0..steps.len()).map(|_| None).collect());
-        std::thread::scope(|scope| {
-            for _ in 0..self.config.concurrency.min(steps.len().max(1)) {
-                scope.spawn(|| loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= steps.len() {
-                        break;
-                    }
-                    let r = self.annotate(&steps[i]);
-                    results.lock().expect("no panics while holding the lock")[i] = Some(r);
-                });
-            }
-        });
-        results
-            .into_inner()
-            .expect("threads joined")
-            .into_iter()
-            .map(|r| r.expect("every index was processed"))
-            .collect()
+        parallel_map(steps, self.config.concurrency, |s| self.annotate(s), |_| {})
     }
 }
 
