@@ -61,6 +61,10 @@ pub struct EvalOptions {
     pub threshold: f64,
     /// Decoding settings (greedy, repetition penalty 1.15, no-repeat-ngram 4 by default).
     pub generation: GenerationConfig,
+    /// Reuse the task prompt's KV cache across candidates and calls (prompt-first placement). Default
+    /// true; false runs the whole prompt for every candidate of every call (for latency comparisons;
+    /// the results agree up to float noise).
+    pub prompt_cache: bool,
 }
 
 impl Default for EvalOptions {
@@ -74,6 +78,7 @@ impl Default for EvalOptions {
                 no_repeat_ngram_size: 4,
                 ..GenerationConfig::default()
             },
+            prompt_cache: true,
         }
     }
 }
@@ -258,6 +263,19 @@ impl Student {
             .expect("prompt lock")
             .insert(task.to_string(), entry.clone());
         Ok(entry)
+    }
+
+    /// The task prompt's ids and, when `opts.prompt_cache` is on, its KV cache.
+    fn prompt_for(
+        &self,
+        task: &str,
+        opts: &EvalOptions,
+    ) -> Result<(Vec<u32>, Option<PromptCache>)> {
+        if opts.prompt_cache {
+            self.prompt(task)
+        } else {
+            Ok((self.prompt_ids(task)?, None))
+        }
     }
 
     /// Forget cached prompts (after training changes the adapters).
@@ -497,8 +515,9 @@ impl Student {
     ) -> Result<Vec<Prediction>> {
         let (z, a) = self.check_inputs(latent, chunks)?;
         let n = a.len();
-        let prefix = self.prefix(&[z], &a)?;
-        let (prompt_ids, cache) = self.prompt(task)?;
+        // Inference only: no autograd graph through the projectors' variables.
+        let prefix = self.prefix(&[z], &a)?.detach();
+        let (prompt_ids, cache) = self.prompt_for(task, opts)?;
         let p_pos: Vec<f64> = match (&self.head, self.cfg.verdict) {
             (Some(head), _) => candle_nn::ops::sigmoid(&head.forward(&prefix)?)?
                 .to_vec1::<f32>()?
@@ -514,7 +533,8 @@ impl Student {
         let need_desc = opts.describe == DescribeWhich::All
             || self.cfg.verdict == VerdictMode::AfterDescription;
         let descriptions: Vec<Option<(String, Vec<u32>)>> = if need_desc {
-            self.describe_batch(&prompt_ids, cache.as_ref(), &prefix, &p_pos, opts)?
+            let verdicts: Vec<bool> = p_pos.iter().map(|&p| p >= opts.threshold).collect();
+            self.describe_batch(&prompt_ids, cache.as_ref(), &prefix, &verdicts, opts)?
                 .into_iter()
                 .map(Some)
                 .collect()
@@ -538,6 +558,35 @@ impl Student {
                     None
                 },
             })
+            .collect())
+    }
+
+    /// Descriptions of candidates whose verdicts are already known (e.g. the one the steering loop
+    /// selected), in one batched decoding. With token-first verdicts, `positive[i]` picks the verdict
+    /// token fed before candidate i's description (as in [`Student::evaluate`]); the other modes ignore
+    /// it. No verdict is recomputed.
+    pub fn describe_candidates(
+        &self,
+        task: &str,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+        positive: &[bool],
+        opts: &EvalOptions,
+    ) -> Result<Vec<String>> {
+        let (z, a) = self.check_inputs(latent, chunks)?;
+        if positive.len() != a.len() {
+            return Err(ModelError::Invalid(format!(
+                "{} verdicts for {} candidates",
+                positive.len(),
+                a.len()
+            )));
+        }
+        let prefix = self.prefix(&[z], &a)?.detach();
+        let (prompt_ids, cache) = self.prompt_for(task, opts)?;
+        Ok(self
+            .describe_batch(&prompt_ids, cache.as_ref(), &prefix, positive, opts)?
+            .into_iter()
+            .map(|(t, _)| t)
             .collect())
     }
 
@@ -588,15 +637,15 @@ impl Student {
         prompt_ids: &[u32],
         cache: Option<&PromptCache>,
         prefix: &Tensor,
-        p_pos: &[f64],
+        verdicts: &[bool],
         opts: &EvalOptions,
     ) -> Result<Vec<(String, Vec<u32>)>> {
         let n = prefix.dim(0)?;
         let start = if self.cfg.verdict == VerdictMode::TokenFirst {
-            let ids: Vec<u32> = p_pos
+            let ids: Vec<u32> = verdicts
                 .iter()
-                .map(|&p| {
-                    if p >= opts.threshold {
+                .map(|&positive| {
+                    if positive {
                         self.verdict_ids[0]
                     } else {
                         self.verdict_ids[1]
@@ -612,8 +661,8 @@ impl Student {
         };
         let cache = match (self.cfg.placement, cache) {
             (Placement::PromptFirst, Some(c)) => c,
-            // Prefix-first (or no cache): run [prefix, prompt] per candidate from an empty cache.
-            _ => return self.describe_prefix_first(prompt_ids, &start, opts),
+            // Prefix-first (or no cache): run the whole sequence per candidate from an empty cache.
+            _ => return self.describe_uncached(prompt_ids, &start, opts),
         };
         self.decode_after(cache, &start, opts)
     }
@@ -645,25 +694,31 @@ impl Student {
             .collect())
     }
 
-    fn describe_prefix_first(
+    fn describe_uncached(
         &self,
         prompt_ids: &[u32],
         start: &Tensor,
         opts: &EvalOptions,
     ) -> Result<Vec<(String, Vec<u32>)>> {
-        // [prefix (+verdict), prompt] has the prompt after the prefix: build an empty prompt cache and
-        // hand the whole sequence to the decoder as its start.
+        // No shared prompt cache: hand the whole sequence, prompt included, to the decoder as its start
+        // over an empty cache. Prefix-first: [prefix, prompt, verdict]; prompt-first: [prompt, prefix,
+        // verdict].
         let n = start.dim(0)?;
         let prompt = self.backbone.embed_ids(prompt_ids)?;
         let prompt = prompt
             .broadcast_as((n, prompt.dim(1)?, prompt.dim(2)?))?
             .contiguous()?;
-        let p = self.prefix_len();
-        let (pre, verdict) = (
-            start.narrow(1, 0, p)?,
-            start.narrow(1, p, start.dim(1)? - p)?,
-        );
-        let seq = Tensor::cat(&[&pre, &prompt, &verdict], 1)?;
+        let seq = match self.cfg.placement {
+            Placement::PromptFirst => Tensor::cat(&[&prompt, start], 1)?,
+            Placement::PrefixFirst => {
+                let p = self.prefix_len();
+                let (pre, verdict) = (
+                    start.narrow(1, 0, p)?,
+                    start.narrow(1, p, start.dim(1)? - p)?,
+                );
+                Tensor::cat(&[&pre, &prompt, &verdict], 1)?
+            }
+        };
         let empty = PromptCache::new(dillo_lm::KvCache::new());
         self.decode_after(&empty, &seq, opts)
     }

@@ -6,7 +6,21 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::{Judge, SteerError, Steerer};
+use crate::records::DecisionRecord;
+use crate::{Describe, Judge, SteerError, Steerer};
+
+/// Sees the evaluation as it runs: every steered decision and every finished episode pair.
+pub trait EvalObserver {
+    /// A steered decision was made (e.g. write it to a [`crate::records::RecordWriter`]).
+    fn decision(&mut self, _record: &DecisionRecord) -> Result<(), SteerError> {
+        Ok(())
+    }
+    /// `done` episode pairs are finished.
+    fn episode_done(&mut self, _done: usize) {}
+}
+
+/// Observes nothing.
+impl EvalObserver for () {}
 
 /// One arm of the comparison.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -27,6 +41,20 @@ pub struct Latency {
     pub p95: f64,
 }
 
+impl Latency {
+    /// p50 and p95 of `samples` (None when empty).
+    pub fn of(samples: &[f64]) -> Option<Self> {
+        if samples.is_empty() {
+            return None;
+        }
+        let mut v = samples.to_vec();
+        Some(Latency {
+            p50: percentile(&mut v, 0.5),
+            p95: percentile(&mut v, 0.95),
+        })
+    }
+}
+
 /// The paired comparison.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PairedReport {
@@ -44,6 +72,80 @@ pub struct PairedReport {
     pub deadline_misses: usize,
     pub policy_ms: Latency,
     pub judge_ms: Latency,
+    /// Which candidates were described.
+    #[serde(default)]
+    pub describe: Describe,
+    /// Descriptions made (0 when the judge has none, e.g. the MLP critic).
+    #[serde(default)]
+    pub descriptions: usize,
+    /// Time per decision spent describing (None when nothing was described).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub describe_ms: Option<Latency>,
+}
+
+impl PairedReport {
+    /// A markdown summary: the success table, then the decision and latency figures.
+    pub fn to_markdown(&self, judge: &str, n: usize, rounds: usize) -> String {
+        let pct = |x: f64| 100.0 * x;
+        let mut s = String::new();
+        s.push_str(&format!(
+            "| {} | base | steered ({judge}, N={n}, R={rounds}) |\n|---|---|---|\n",
+            self.task
+        ));
+        s.push_str(&format!(
+            "| success | {:.1} % [{:.1}, {:.1}] | {:.1} % [{:.1}, {:.1}] |\n",
+            pct(self.base.rate),
+            pct(self.base.wilson_lo),
+            pct(self.base.wilson_hi),
+            pct(self.steered.rate),
+            pct(self.steered.wilson_lo),
+            pct(self.steered.wilson_hi)
+        ));
+        s.push_str(&format!(
+            "| mean episode steps | {:.1} | {:.1} |\n\n",
+            self.base.mean_steps, self.steered.mean_steps
+        ));
+        s.push_str("| | value |\n|---|---|\n");
+        let rows = [
+            ("paired episodes", self.base.episodes.to_string()),
+            (
+                "steered-only / base-only",
+                format!("{} / {}", self.steered_only, self.base_only),
+            ),
+            ("McNemar exact p", format!("{:.3}", self.mcnemar_p)),
+            ("decisions", self.decisions.to_string()),
+            (
+                "refusals per decision",
+                format!("{:.2}", self.refusals_per_decision),
+            ),
+            ("fallbacks", self.fallbacks.to_string()),
+            ("deadline misses", self.deadline_misses.to_string()),
+            (
+                "policy ms p50 / p95",
+                format!("{:.2} / {:.2}", self.policy_ms.p50, self.policy_ms.p95),
+            ),
+            (
+                "judge (verdicts) ms p50 / p95",
+                format!("{:.2} / {:.2}", self.judge_ms.p50, self.judge_ms.p95),
+            ),
+        ];
+        for (k, v) in rows {
+            s.push_str(&format!("| {k} | {v} |\n"));
+        }
+        let desc = match (&self.describe, &self.describe_ms) {
+            (Describe::None, _) => "not asked".to_string(),
+            (_, Some(l)) => format!(
+                "{} made; {:.2} / {:.2} ms p50 / p95 per decision",
+                self.descriptions, l.p50, l.p95
+            ),
+            (_, None) => "none: this judge has no descriptions".to_string(),
+        };
+        s.push_str(&format!(
+            "| descriptions ({}) | {desc} |\n",
+            self.describe.name()
+        ));
+        s
+    }
 }
 
 fn percentile(v: &mut [f64], q: f64) -> f64 {
@@ -86,7 +188,8 @@ fn arm(successes: usize, episodes: usize, steps: usize) -> ArmReport {
 }
 
 /// Run `variants.len()` paired episodes. Episode `i` of both arms uses variant `i` and the policy seed
-/// `seed + i`; the base arm executes the policy's first proposal, the steered arm the steerer's choice.
+/// `seed + i`; the base arm executes the policy's first proposal, the steered arm the steerer's choice
+/// (every steered decision goes to `observer`).
 pub fn paired_eval(
     policy: &dyn Policy,
     judge: &dyn Judge,
@@ -94,7 +197,7 @@ pub fn paired_eval(
     task: Task,
     variants: &[TaskVariant],
     seed: u64,
-    mut on_episode: impl FnMut(usize),
+    observer: &mut dyn EvalObserver,
 ) -> Result<PairedReport, SteerError> {
     let mut env = MetaWorldEnv::new(task).map_err(|e| SteerError::Config(e.to_string()))?;
     let max_steps = env.spec().max_episode_steps;
@@ -104,6 +207,8 @@ pub fn paired_eval(
     };
     let (mut base_s, mut steer_s, mut base_steps, mut steer_steps) = (0, 0, 0, 0);
     let (mut refused, mut policy_ms, mut judge_ms) = (0usize, Vec::new(), Vec::new());
+    let mut describe_ms = Vec::new();
+    report.describe = steerer.config.describe;
     let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
     for (i, v) in variants.iter().enumerate() {
         let mut outcome = [false; 2];
@@ -120,7 +225,22 @@ pub fn paired_eval(
                     report.deadline_misses += d.deadline_missed as usize;
                     policy_ms.push(d.policy_ms);
                     judge_ms.push(d.judge_ms);
-                    d.chunk().to_vec()
+                    if let Some(ms) = d.describe_ms {
+                        describe_ms.push(ms);
+                    }
+                    report.descriptions += d
+                        .candidates
+                        .iter()
+                        .filter(|c| c.description.is_some())
+                        .count();
+                    let chunk = d.chunk().to_vec();
+                    observer.decision(&DecisionRecord {
+                        episode: i,
+                        arm: "steered".into(),
+                        step: t,
+                        decision: d,
+                    })?;
+                    chunk
                 } else {
                     let z = policy.encode(task, &obs)?;
                     policy
@@ -151,7 +271,7 @@ pub fn paired_eval(
         steer_s += outcome[1] as usize;
         report.steered_only += (outcome[1] && !outcome[0]) as usize;
         report.base_only += (outcome[0] && !outcome[1]) as usize;
-        on_episode(i + 1);
+        observer.episode_done(i + 1);
     }
     let n = variants.len();
     report.base = arm(base_s, n, base_steps);
@@ -166,6 +286,7 @@ pub fn paired_eval(
         p50: percentile(&mut judge_ms.clone(), 0.5),
         p95: percentile(&mut judge_ms, 0.95),
     };
+    report.describe_ms = Latency::of(&describe_ms);
     Ok(report)
 }
 

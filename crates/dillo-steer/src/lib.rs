@@ -3,8 +3,11 @@
 //! The describe-then-act loop: per decision, encode the observation once, draw N candidate chunks,
 //! judge all N in one batched call, execute by a selection rule, resample up to R rounds, and fall
 //! back when no candidate is accepted or the deadline would be missed. The loop never stalls: it
-//! always returns a chunk to execute.
+//! always returns a chunk to execute. After the decision, the executed candidate (or every candidate)
+//! can be described in words ([`Describe`]), timed apart from the verdicts.
+pub mod bench;
 pub mod eval;
+pub mod records;
 
 use std::time::{Duration, Instant};
 
@@ -24,10 +27,30 @@ pub enum SteerError {
     Judge(String),
     #[error("{0}")]
     Config(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: line {line}: {message}")]
+    Record {
+        path: std::path::PathBuf,
+        line: usize,
+        message: String,
+    },
+}
+
+impl SteerError {
+    pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        SteerError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
 }
 
 /// Anything that gives verdicts for N candidates in one call: the DILLO student, the MLP critic, a test
-/// double.
+/// double. A judge may also describe candidates in words (the student does, the MLP critic does not).
 pub trait Judge {
     /// One prediction per chunk (flattened `k x action_dim`), in order.
     fn judge(
@@ -36,6 +59,23 @@ pub trait Judge {
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError>;
+
+    /// Whether [`Judge::describe`] gives descriptions. Default false.
+    fn describes(&self) -> bool {
+        false
+    }
+
+    /// Descriptions of `chunks` (one batched call), whose verdicts are `positive`; `Ok(None)` when this
+    /// judge has no descriptions (the default).
+    fn describe(
+        &self,
+        _task: Task,
+        _latent: &[f32],
+        _chunks: &[Vec<f32>],
+        _positive: &[bool],
+    ) -> Result<Option<Vec<String>>, SteerError> {
+        Ok(None)
+    }
 }
 
 impl Judge for dillo_model::critic::MlpCritic {
@@ -67,6 +107,66 @@ impl Judge for Student {
     ) -> Result<Vec<Prediction>, SteerError> {
         self.evaluate(task.name(), latent, chunks, &EvalOptions::default())
             .map_err(|e| SteerError::Judge(e.to_string()))
+    }
+
+    fn describes(&self) -> bool {
+        true
+    }
+
+    fn describe(
+        &self,
+        task: Task,
+        latent: &[f32],
+        chunks: &[Vec<f32>],
+        positive: &[bool],
+    ) -> Result<Option<Vec<String>>, SteerError> {
+        self.describe_candidates(
+            task.name(),
+            latent,
+            chunks,
+            positive,
+            &EvalOptions::default(),
+        )
+        .map(Some)
+        .map_err(|e| SteerError::Judge(e.to_string()))
+    }
+}
+
+/// Which candidates of a decision are described after it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Describe {
+    /// No descriptions (verdicts only). The default.
+    #[default]
+    None,
+    /// The executed candidate.
+    Chosen,
+    /// Every judged candidate of every round (one batched call).
+    All,
+}
+
+impl Describe {
+    /// The command-line name (`none`, `chosen`, `all`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Describe::None => "none",
+            Describe::Chosen => "chosen",
+            Describe::All => "all",
+        }
+    }
+}
+
+impl std::str::FromStr for Describe {
+    type Err = SteerError;
+    fn from_str(s: &str) -> Result<Self, SteerError> {
+        match s {
+            "none" => Ok(Describe::None),
+            "chosen" => Ok(Describe::Chosen),
+            "all" => Ok(Describe::All),
+            _ => Err(SteerError::Config(format!(
+                "unknown describe setting '{s}' (none, chosen or all)"
+            ))),
+        }
     }
 }
 
@@ -106,7 +206,11 @@ pub struct SteerConfig {
     /// Positive when p_positive >= threshold. Default 0.5.
     pub threshold: f64,
     /// Time budget per decision; a round that would exceed it is not started. Default none.
+    /// Descriptions are made after the decision and do not count against it.
     pub deadline: Option<Duration>,
+    /// Candidates described after the decision. Default none.
+    #[serde(default)]
+    pub describe: Describe,
 }
 
 impl Default for SteerConfig {
@@ -118,6 +222,7 @@ impl Default for SteerConfig {
             fallback: Fallback::FirstCandidate,
             threshold: 0.5,
             deadline: None,
+            describe: Describe::None,
         }
     }
 }
@@ -125,10 +230,17 @@ impl Default for SteerConfig {
 /// One judged candidate, for the decision record.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CandidateRecord {
+    /// Resampling round (0-based).
     pub round: usize,
+    /// The flattened chunk (`k x action_dim`).
     pub chunk: Vec<f32>,
+    /// The judge's probability of Positive.
     pub p_positive: f64,
+    /// `p_positive >= threshold`.
     pub positive: bool,
+    /// The judge's description, when one was made.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
 }
 
 /// Everything about one decision.
@@ -144,8 +256,13 @@ pub struct Decision {
     pub refused: usize,
     pub rounds: usize,
     pub candidates: Vec<CandidateRecord>,
+    /// Time in the policy (encode + proposals).
     pub policy_ms: f64,
+    /// Time in the judge's verdicts.
     pub judge_ms: f64,
+    /// Time spent describing after the decision (None when nothing was described).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub describe_ms: Option<f64>,
 }
 
 impl Decision {
@@ -176,7 +293,8 @@ impl Steerer {
         Ok(Self { config })
     }
 
-    /// Decide which chunk to execute for observation `obs` (the policy's view of it).
+    /// Decide which chunk to execute for observation `obs` (the policy's view of it), then describe
+    /// the candidates [`SteerConfig::describe`] asks for (when the judge describes).
     pub fn decide(
         &self,
         policy: &dyn Policy,
@@ -185,6 +303,45 @@ impl Steerer {
         obs: &[f64],
         rng: &mut dyn RngCore,
     ) -> Result<Decision, SteerError> {
+        let (mut d, z) = self.decide_verdicts(policy, judge, task, obs, rng)?;
+        let which: Vec<usize> = match self.config.describe {
+            Describe::None => Vec::new(),
+            Describe::Chosen => vec![d.chosen],
+            Describe::All => (0..d.candidates.len()).collect(),
+        };
+        if !which.is_empty() && judge.describes() {
+            let t = Instant::now();
+            let chunks: Vec<Vec<f32>> = which
+                .iter()
+                .map(|&i| d.candidates[i].chunk.clone())
+                .collect();
+            let positive: Vec<bool> = which.iter().map(|&i| d.candidates[i].positive).collect();
+            if let Some(texts) = judge.describe(task, &z, &chunks, &positive)? {
+                if texts.len() != which.len() {
+                    return Err(SteerError::Judge(format!(
+                        "{} descriptions for {} candidates",
+                        texts.len(),
+                        which.len()
+                    )));
+                }
+                for (&i, text) in which.iter().zip(texts) {
+                    d.candidates[i].description = Some(text);
+                }
+                d.describe_ms = Some(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        Ok(d)
+    }
+
+    /// The decision rule alone; also returns the latent.
+    fn decide_verdicts(
+        &self,
+        policy: &dyn Policy,
+        judge: &dyn Judge,
+        task: Task,
+        obs: &[f64],
+        rng: &mut dyn RngCore,
+    ) -> Result<(Decision, Vec<f32>), SteerError> {
         let c = &self.config;
         let start = Instant::now();
         let t0 = Instant::now();
@@ -227,6 +384,7 @@ impl Steerer {
                     chunk,
                     p_positive: p.p_positive,
                     positive: p.p_positive >= c.threshold,
+                    description: None,
                 });
             }
             rounds += 1;
@@ -245,16 +403,20 @@ impl Steerer {
             };
             if let Some(i) = accepted {
                 let refused = candidates[..i].iter().filter(|x| !x.positive).count();
-                return Ok(Decision {
-                    chosen: i,
-                    fallback: false,
-                    deadline_missed,
-                    refused,
-                    rounds,
-                    candidates,
-                    policy_ms,
-                    judge_ms,
-                });
+                return Ok((
+                    Decision {
+                        chosen: i,
+                        fallback: false,
+                        deadline_missed,
+                        refused,
+                        rounds,
+                        candidates,
+                        policy_ms,
+                        judge_ms,
+                        describe_ms: None,
+                    },
+                    z.into_vec(),
+                ));
             }
             if let Some(d) = c.deadline {
                 if start.elapsed() > d {
@@ -275,15 +437,19 @@ impl Steerer {
                 .expect("at least one round ran"),
         };
         let refused = candidates.len();
-        Ok(Decision {
-            chosen,
-            fallback: true,
-            deadline_missed,
-            refused,
-            rounds,
-            candidates,
-            policy_ms,
-            judge_ms,
-        })
+        Ok((
+            Decision {
+                chosen,
+                fallback: true,
+                deadline_missed,
+                refused,
+                rounds,
+                candidates,
+                policy_ms,
+                judge_ms,
+                describe_ms: None,
+            },
+            z.into_vec(),
+        ))
     }
 }

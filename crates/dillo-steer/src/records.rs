@@ -1,0 +1,189 @@
+//! Decision records: one JSON line per steering decision, written to a temporary file and renamed into
+//! place when complete, so a reader never sees a half-written file.
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Decision, SteerError};
+
+/// One decision of one episode, with where it happened.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionRecord {
+    /// Episode index (0-based; both arms of a pair share it).
+    pub episode: usize,
+    /// The arm that made the decision (`steered`; the base arm executes its first proposal and makes no
+    /// judged decisions).
+    pub arm: String,
+    /// Environment step at which the decision was made.
+    pub step: usize,
+    /// The decision: candidates (round, chunk, p_positive, positive, description), chosen index,
+    /// fallback, deadline, latencies.
+    #[serde(flatten)]
+    pub decision: Decision,
+}
+
+/// Writes [`DecisionRecord`]s as JSONL to `<path>.tmp.<pid>`; [`RecordWriter::finish`] renames it to
+/// `path`. Dropped without `finish`, the temporary file is removed and `path` is left untouched.
+pub struct RecordWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    out: Option<BufWriter<File>>,
+    written: usize,
+}
+
+impl RecordWriter {
+    /// Opens the temporary file next to `path` (parent folders are created).
+    pub fn create(path: &Path) -> Result<Self, SteerError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| SteerError::io(dir, e))?;
+        }
+        let name = path
+            .file_name()
+            .ok_or_else(|| SteerError::Config(format!("{} is not a file path", path.display())))?;
+        let mut tmp_name = name.to_os_string();
+        tmp_name.push(format!(".tmp.{}", std::process::id()));
+        let tmp = path.with_file_name(tmp_name);
+        let f = File::create(&tmp).map_err(|e| SteerError::io(&tmp, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            out: Some(BufWriter::new(f)),
+            written: 0,
+        })
+    }
+
+    /// Appends one record.
+    pub fn write(&mut self, r: &DecisionRecord) -> Result<(), SteerError> {
+        let out = self.out.as_mut().expect("open until finish");
+        serde_json::to_writer(&mut *out, r).map_err(|e| SteerError::io(&self.tmp, e.into()))?;
+        out.write_all(b"\n")
+            .map_err(|e| SteerError::io(&self.tmp, e))?;
+        self.written += 1;
+        Ok(())
+    }
+
+    /// Records written so far.
+    pub fn written(&self) -> usize {
+        self.written
+    }
+
+    /// Flushes, syncs and renames the file into place; returns the number of records.
+    pub fn finish(mut self) -> Result<usize, SteerError> {
+        let out = self.out.take().expect("open until finish");
+        let f = out
+            .into_inner()
+            .map_err(|e| SteerError::io(&self.tmp, e.into_error()))?;
+        f.sync_all().map_err(|e| SteerError::io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| SteerError::io(&self.path, e))?;
+        Ok(self.written)
+    }
+}
+
+impl Drop for RecordWriter {
+    fn drop(&mut self) {
+        if self.out.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Reads a JSONL file written by [`RecordWriter`]; a malformed line is an error naming it.
+pub fn read_records(path: &Path) -> Result<Vec<DecisionRecord>, SteerError> {
+    let f = File::open(path).map_err(|e| SteerError::io(path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| SteerError::io(path, e))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        out.push(serde_json::from_str(&line).map_err(|e| SteerError::Record {
+            path: path.to_path_buf(),
+            line: i + 1,
+            message: e.to_string(),
+        })?);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::CandidateRecord;
+
+    fn record(episode: usize, description: Option<&str>) -> DecisionRecord {
+        DecisionRecord {
+            episode,
+            arm: "steered".into(),
+            step: 5 * episode,
+            decision: Decision {
+                chosen: 1,
+                fallback: false,
+                deadline_missed: false,
+                refused: 1,
+                rounds: 1,
+                candidates: vec![
+                    CandidateRecord {
+                        round: 0,
+                        chunk: vec![0.25, -1.0],
+                        p_positive: 0.125,
+                        positive: false,
+                        description: None,
+                    },
+                    CandidateRecord {
+                        round: 0,
+                        chunk: vec![0.5, 1.0],
+                        p_positive: 0.75,
+                        positive: true,
+                        description: description.map(String::from),
+                    },
+                ],
+                policy_ms: 0.5,
+                judge_ms: 1.5,
+                describe_ms: description.map(|_| 2.0),
+            },
+        }
+    }
+
+    #[test]
+    fn records_round_trip_and_appear_only_when_finished() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/records.jsonl");
+        let mut w = RecordWriter::create(&path).unwrap();
+        let recs = vec![record(0, None), record(1, Some("the arm moves left"))];
+        for r in &recs {
+            w.write(r).unwrap();
+        }
+        assert!(!path.exists(), "the file appears only when finished");
+        assert_eq!(w.finish().unwrap(), 2);
+        assert_eq!(read_records(&path).unwrap(), recs);
+        // no temporary file is left behind
+        let names: Vec<_> = std::fs::read_dir(path.parent().unwrap())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 1, "{names:?}");
+        // the flattened layout: decision fields at the top level
+        let first = std::fs::read_to_string(&path).unwrap();
+        let v: serde_json::Value = serde_json::from_str(first.lines().next().unwrap()).unwrap();
+        for k in ["episode", "arm", "step", "candidates", "chosen", "fallback"] {
+            assert!(v.get(k).is_some(), "{k} missing");
+        }
+        assert!(v["candidates"][1].get("description").is_none());
+    }
+
+    #[test]
+    fn an_unfinished_writer_leaves_nothing_and_bad_lines_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.jsonl");
+        {
+            let mut w = RecordWriter::create(&path).unwrap();
+            w.write(&record(0, None)).unwrap();
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        std::fs::write(&path, "{\"episode\": 0}\n").unwrap();
+        let e = read_records(&path).unwrap_err().to_string();
+        assert!(e.contains("line 1"), "{e}");
+    }
+}
