@@ -2,7 +2,9 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+mod cmd_bench;
 mod cmd_data;
+mod cmd_demo;
 mod cmd_eval;
 mod cmd_lm;
 mod cmd_model;
@@ -20,6 +22,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: describe-then-act end to end on one task with the shipped checkpoints.
+    Demo(cmd_demo::DemoArgs),
+    /// Pack a policy and a student checkpoint for the demo (f16, checksummed, with provenance).
+    Ship(cmd_demo::ShipArgs),
     /// MetaWorld simulators: parity with Python MetaWorld, scripted rollouts, speed.
     Sim(cmd_sim::SimArgs),
     /// Roll out policy checkpoints x observation noise and record decision steps as a dataset.
@@ -42,6 +48,8 @@ enum Command {
     Policy(cmd_policy::PolicyArgs),
     /// Language-model backbone: perplexity, generation, speed, OpenAI-compatible server.
     Lm(cmd_lm::LmArgs),
+    /// Latency benchmarks: `bench steer` (one steering decision with the student judge).
+    Bench(cmd_bench::BenchArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -58,6 +66,8 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Demo(args) => cmd_demo::run_demo_cmd(args),
+        Command::Ship(args) => cmd_demo::run_ship(args),
         Command::Sim(args) => cmd_sim::run(args),
         Command::Collect(args) => cmd_data::run_collect(args),
         Command::Annotate(args) => cmd_data::run_annotate(args),
@@ -69,5 +79,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),
+        Command::Bench(args) => cmd_bench::run(args),
     }
 }

@@ -1,0 +1,325 @@
+//! `dillo demo` (the main job) and `dillo ship` (pack checkpoints for it).
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dillo_pipeline::demo::{run_demo, DemoConfig, DemoReport, Progress};
+use dillo_pipeline::manifest::{ship, Provenance, ShipRequest};
+use dillo_sim::Task;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// `dillo demo`: describe-then-act end to end on one task with the shipped checkpoints.
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Task.
+    #[arg(long, default_value = "drawer-open-v3")]
+    task: Task,
+    /// Shipped checkpoints (default shipped/<task>).
+    #[arg(long)]
+    shipped: Option<PathBuf>,
+    /// Run folder (default runs/demo/<task>); a second run reuses what is still valid.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Episodes rolled out for the fresh held-out evaluation set.
+    #[arg(long, default_value_t = 8)]
+    eval_episodes: usize,
+    /// Evaluation steps that also get a description.
+    #[arg(long, default_value_t = 24)]
+    described: usize,
+    /// Paired base vs steered episodes.
+    #[arg(long, default_value_t = 20)]
+    steer_episodes: usize,
+    /// Candidates per decision.
+    #[arg(long, default_value_t = 5)]
+    n: usize,
+    /// Resampling rounds.
+    #[arg(long, default_value_t = 2)]
+    rounds: usize,
+    /// Seed of the policy's sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// indicatif bars for the demo's stages.
+struct Bars {
+    bar: Option<ProgressBar>,
+    started: Instant,
+    stage: &'static str,
+}
+
+impl Progress for Bars {
+    fn start(&mut self, stage: &'static str, total: u64) {
+        let bar = if total > 0 {
+            ProgressBar::new(total).with_style(
+                ProgressStyle::with_template(
+                    "{prefix:>9} [{bar:30}] {pos}/{len} {elapsed} (eta {eta})",
+                )
+                .expect("valid template")
+                .progress_chars("=> "),
+            )
+        } else {
+            ProgressBar::new_spinner()
+        };
+        bar.set_prefix(stage);
+        self.bar = Some(bar);
+        self.started = Instant::now();
+        self.stage = stage;
+    }
+
+    fn advance(&mut self, done: u64) {
+        if let Some(b) = &self.bar {
+            b.set_position(done);
+        }
+    }
+
+    fn finish(&mut self, summary: &str) {
+        if let Some(b) = self.bar.take() {
+            b.finish_and_clear();
+        }
+        eprintln!(
+            "{:>9} {:6.1} s  {summary}",
+            self.stage,
+            self.started.elapsed().as_secs_f64()
+        );
+    }
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1} %", 100.0 * x)
+}
+
+fn opt_pct(x: Option<f64>) -> String {
+    x.map(pct).unwrap_or_else(|| "n/a".into())
+}
+
+fn print_report(r: &DemoReport, wall_s: f64) {
+    let s = &r.steering;
+    println!();
+    println!(
+        "## dillo demo: {} ({} paired episodes on held-out variants, N={}, R={})",
+        r.task, s.base.episodes, r.steer_config.n, r.steer_config.rounds
+    );
+    println!();
+    println!("| metric | value |");
+    println!("|---|---|");
+    println!(
+        "| base success | {} [{}, {}] ({}/{}) |",
+        pct(s.base.rate),
+        pct(s.base.wilson_lo),
+        pct(s.base.wilson_hi),
+        s.base.successes,
+        s.base.episodes
+    );
+    println!(
+        "| steered success | {} [{}, {}] ({}/{}) |",
+        pct(s.steered.rate),
+        pct(s.steered.wilson_lo),
+        pct(s.steered.wilson_hi),
+        s.steered.successes,
+        s.steered.episodes
+    );
+    println!(
+        "| paired test | steered-only {} / base-only {}, exact McNemar p = {:.3} |",
+        s.steered_only, s.base_only, s.mcnemar_p
+    );
+    println!(
+        "| verdict accuracy (vs teacher) | {} (balanced {}; majority class {}) over {} steps |",
+        pct(r.verdict_acc),
+        pct(r.verdict_balanced_acc),
+        pct(r.teacher_positive_share.max(1.0 - r.teacher_positive_share)),
+        r.eval_steps
+    );
+    println!(
+        "| T2O (improved / reference parser) | {} / {} over {} descriptions |",
+        opt_pct(r.t2o),
+        opt_pct(r.t2o_reference),
+        r.described_steps
+    );
+    println!("| T2T (vs teacher text) | {} |", opt_pct(r.t2t));
+    println!(
+        "| latency per decision (p50 / p95) | policy {:.1} / {:.1} ms, student verdicts {:.1} / {:.1} ms |",
+        s.policy_ms.p50, s.policy_ms.p95, s.judge_ms.p50, s.judge_ms.p95
+    );
+    println!(
+        "| student, one candidate | verdict {:.1} ms, verdict + description {:.0} ms |",
+        r.verdict_ms_mean, r.describe_ms_mean
+    );
+    println!(
+        "| steering | {} decisions, {:.2} refusals/decision, {} fallbacks, {} deadline misses |",
+        s.decisions, s.refusals_per_decision, s.fallbacks, s.deadline_misses
+    );
+    println!();
+    for (i, x) in r.examples.iter().enumerate() {
+        println!(
+            "example {} (episode {}, decision {}):\n  student: [{} p={:.2}] {}\n  teacher: [{}] {}\n  T2O of the student's description vs the simulator: {}",
+            i + 1,
+            x.episode_id,
+            x.decision_index,
+            if x.positive { "Positive" } else { "Negative" },
+            x.p_positive,
+            x.description,
+            if x.teacher_positive { "Positive" } else { "Negative" },
+            x.teacher_description,
+            opt_pct(x.t2o)
+        );
+    }
+    println!();
+    let times: Vec<String> = r
+        .stages
+        .iter()
+        .map(|t| {
+            format!(
+                "{} {:.1} s{}",
+                t.stage,
+                t.seconds,
+                if t.cached { " (cached)" } else { "" }
+            )
+        })
+        .collect();
+    println!("time: {} ; total {:.1} s", times.join(", "), wall_s);
+    let line = serde_json::json!({
+        "task": r.task, "episodes": s.base.episodes, "base_sr": s.base.rate,
+        "steered_sr": s.steered.rate, "verdict_acc": r.verdict_acc, "t2o": r.t2o,
+        "decision_ms_p50": s.policy_ms.p50 + s.judge_ms.p50, "wall_s": wall_s,
+    });
+    println!("DEMO_RESULT {line}");
+}
+
+pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
+    let start = Instant::now();
+    let threads = dillo_lm::load::threads_from_env(2);
+    dillo_lm::set_threads(threads);
+    dillo_policy::set_threads(Some(1));
+    let mut cfg = DemoConfig::new(a.task);
+    if let Some(s) = a.shipped {
+        cfg.shipped = s;
+    }
+    if let Some(r) = a.run_dir {
+        cfg.run_dir = r;
+    }
+    cfg.eval_episodes = a.eval_episodes;
+    cfg.described = a.described;
+    cfg.steer_episodes = a.steer_episodes;
+    cfg.seed = a.seed;
+    cfg.steer.n = a.n;
+    cfg.steer.rounds = a.rounds;
+    if !cfg
+        .shipped
+        .join(dillo_pipeline::manifest::MANIFEST_FILE)
+        .is_file()
+    {
+        bail!(
+            "{} has no shipped checkpoints (MANIFEST.json) for {}: give --shipped DIR, or pack your own with `dillo ship`",
+            cfg.shipped.display(),
+            a.task
+        );
+    }
+    eprintln!(
+        "dillo demo: {} with {} ({} threads), artifacts in {}",
+        a.task,
+        cfg.shipped.display(),
+        threads,
+        cfg.run_dir.display()
+    );
+    let mut bars = Bars {
+        bar: None,
+        started: Instant::now(),
+        stage: "",
+    };
+    let report = run_demo(&cfg, &mut bars)?;
+    print_report(&report, start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// `dillo ship`: pack a policy and a student checkpoint (f16, checksummed, with provenance).
+#[derive(Args)]
+pub struct ShipArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// Policy checkpoint folder.
+    #[arg(long)]
+    policy: PathBuf,
+    /// Student checkpoint folder.
+    #[arg(long)]
+    student: PathBuf,
+    /// The command that trained the student (recorded in the manifest).
+    #[arg(long)]
+    student_command: String,
+    /// Output folder (default shipped/<task>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
+}
+
+pub fn run_ship(a: ShipArgs) -> Result<()> {
+    let pmeta = dillo_policy::checkpoint::read_meta(&a.policy)?;
+    let pjson: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(a.policy.join("meta.json")).context("reading the policy meta")?,
+    )?;
+    let smeta = dillo_model::Student::read_meta(&a.student)?;
+    let sjson = &smeta.provenance;
+    let commit = git_commit();
+    let req = ShipRequest {
+        task: a.task.name().into(),
+        policy_dir: a.policy.clone(),
+        student_dir: a.student.clone(),
+        policy: Provenance {
+            command: pjson["command"].as_str().unwrap_or_default().into(),
+            commit: commit.clone(),
+            data: format!(
+                "online RL on {} ({} env steps{})",
+                a.task,
+                pmeta.train_env_steps,
+                if pjson.get("expert_seeding").is_some_and(|v| !v.is_null()) {
+                    ", replay seeded with scripted-expert episodes"
+                } else {
+                    ""
+                }
+            ),
+            wall_s: pmeta.train_wall_s,
+            source: a.policy.display().to_string(),
+        },
+        student: Provenance {
+            command: a.student_command.clone(),
+            commit,
+            data: format!(
+                "{} (annotations {}, {} train examples)",
+                sjson["provenance"]["data"].as_str().unwrap_or_default(),
+                sjson["provenance"]["annotations"]
+                    .as_str()
+                    .unwrap_or_default(),
+                sjson["provenance"]["train_examples"]
+            ),
+            wall_s: sjson["wall_s"].as_f64().unwrap_or(f64::NAN),
+            source: a.student.display().to_string(),
+        },
+    };
+    let out = a
+        .out
+        .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
+    let m = ship(&req, &out)?;
+    let bytes: u64 = m
+        .files
+        .keys()
+        .filter_map(|f| std::fs::metadata(out.join(f)).ok())
+        .map(|m| m.len())
+        .sum();
+    println!(
+        "shipped {} files ({:.1} MB, f16) to {}",
+        m.files.len(),
+        bytes as f64 / 1e6,
+        out.display()
+    );
+    Ok(())
+}

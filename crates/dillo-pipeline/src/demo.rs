@@ -1,0 +1,519 @@
+//! The main job: describe-then-act on one MetaWorld task, end to end, on the embedded defaults.
+//!
+//! Stages (each cached in the run folder; a second run reuses what is still valid):
+//! 1. `verify`: the shipped policy and student are checked against their manifest;
+//! 2. `load`: policy, Gemma-3 backbone, student (their shapes must agree);
+//! 3. `collect`: a fresh evaluation set from held-out task variants (MT1 seed 1042 by default;
+//!    training data uses 42), rolled out by the shipped policy;
+//! 4. `annotate`: the geometric teacher describes and judges every decision step from privileged
+//!    states;
+//! 5. `predict`: the student's verdict for every step and its description for a sample of them;
+//!    scored as verdict accuracy (vs the teacher) and T2O (parsed description vs the true transition);
+//! 6. `steer`: paired base vs steered episodes on held-out variants.
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dillo_collect::{collect, CollectConfig};
+use dillo_data::{ChunkStates, Dataset, DecisionStep, PredictionRow};
+use dillo_eval::{
+    f_extract, g_parse, ExtractInput, FidelityAccumulator, ParseMode, Slots, TaskKind,
+};
+use dillo_model::student::{DescribeWhich, EvalOptions};
+use dillo_model::Student;
+use dillo_policy::{checkpoint, Device, Policy};
+use dillo_sim::{Task, TaskVariant};
+use dillo_steer::eval::{paired_eval, PairedReport};
+use dillo_steer::{Fallback, Selection, SteerConfig, Steerer};
+use dillo_teacher::{annotate_dataset, GeometricTeacher, VerdictRule};
+use serde::{Deserialize, Serialize};
+
+use crate::manifest::{verify, Manifest};
+use crate::{PipelineError, Result};
+
+/// Annotation set written into the evaluation dataset.
+const TEACHER_SET: &str = "geometric";
+
+/// Settings of the demo. Every field has a documented default in [`DemoConfig::new`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoConfig {
+    /// The task. Default drawer-open-v3.
+    pub task: Task,
+    /// Shipped checkpoints folder (with `MANIFEST.json`). Default `shipped/<task>`.
+    pub shipped: PathBuf,
+    /// Run folder for every artifact. Default `runs/demo/<task>`.
+    pub run_dir: PathBuf,
+    /// Episodes rolled out for the fresh evaluation set. Default 8.
+    pub eval_episodes: usize,
+    /// Decision steps of the evaluation set that also get a description (evenly spread). Default 24.
+    pub described: usize,
+    /// Paired base vs steered episodes. Default 20.
+    pub steer_episodes: usize,
+    /// MT1 seed of the held-out variants (the training data uses 42). Default 1042.
+    pub variant_seed: u32,
+    /// Seed of the policy's sampling. Default 0.
+    pub seed: u64,
+    /// Steering settings. Default: N = 5, R = 2, first-positive, highest-p fallback.
+    pub steer: SteerConfig,
+}
+
+impl DemoConfig {
+    /// The defaults above for `task`.
+    pub fn new(task: Task) -> Self {
+        Self {
+            task,
+            shipped: PathBuf::from("shipped").join(task.name()),
+            run_dir: PathBuf::from("runs/demo").join(task.name()),
+            eval_episodes: 8,
+            described: 24,
+            steer_episodes: 20,
+            variant_seed: 1042,
+            seed: 0,
+            steer: SteerConfig {
+                n: 5,
+                rounds: 2,
+                selection: Selection::FirstPositive,
+                fallback: Fallback::HighestP,
+                ..SteerConfig::default()
+            },
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.eval_episodes == 0 || self.steer_episodes == 0 {
+            return Err(PipelineError::Config(
+                "evaluation and steering episodes must be at least 1".into(),
+            ));
+        }
+        Steerer::new(self.steer.clone()).map_err(|e| PipelineError::Config(e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// What the demo reports to its caller while it runs.
+pub trait Progress {
+    /// A stage starts; `total` units of work (0 when unknown).
+    fn start(&mut self, stage: &'static str, total: u64);
+    /// `done` units of the current stage are finished.
+    fn advance(&mut self, done: u64);
+    /// The current stage ended; `summary` is one line for the log.
+    fn finish(&mut self, summary: &str);
+}
+
+/// A [`Progress`] that ignores everything.
+pub struct Silent;
+
+impl Progress for Silent {
+    fn start(&mut self, _: &'static str, _: u64) {}
+    fn advance(&mut self, _: u64) {}
+    fn finish(&mut self, _: &str) {}
+}
+
+/// One scored prediction, for the printed examples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExamplePrediction {
+    pub episode_id: u64,
+    pub decision_index: u32,
+    pub description: String,
+    pub p_positive: f64,
+    pub positive: bool,
+    pub teacher_description: String,
+    pub teacher_positive: bool,
+    /// Share of the slots the description mentions that agree with the true transition.
+    pub t2o: Option<f64>,
+}
+
+/// Wall time of one stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageTime {
+    pub stage: String,
+    pub seconds: f64,
+    /// True when the stage's artifact was reused from an earlier run.
+    pub cached: bool,
+}
+
+/// Everything the demo measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoReport {
+    pub task: String,
+    pub manifest: Manifest,
+    /// Decision steps in the evaluation set, and how many got a description.
+    pub eval_steps: usize,
+    pub described_steps: usize,
+    /// Verdict accuracy and balanced accuracy against the geometric teacher.
+    pub verdict_acc: f64,
+    pub verdict_balanced_acc: f64,
+    /// Teacher's positive share on the evaluation set (the majority baseline is max(p, 1 - p)).
+    pub teacher_positive_share: f64,
+    /// T2O with the improved parser (and the paper's reference parser).
+    pub t2o: Option<f64>,
+    pub t2o_reference: Option<f64>,
+    /// T2T: parsed prediction vs parsed teacher text (improved parser).
+    pub t2t: Option<f64>,
+    /// Mean milliseconds per student verdict call (one candidate) and per description.
+    pub verdict_ms_mean: f64,
+    pub describe_ms_mean: f64,
+    pub steering: PairedReport,
+    pub steer_config: SteerConfig,
+    pub examples: Vec<ExamplePrediction>,
+    pub stages: Vec<StageTime>,
+    pub wall_s: f64,
+}
+
+/// A JSON artifact with the key of the inputs that made it: reused only when the key matches.
+#[derive(Serialize, Deserialize)]
+struct Cached<T> {
+    /// What the artifact was made from.
+    key: serde_json::Value,
+    value: T,
+}
+
+fn read_cached<T: for<'de> Deserialize<'de>>(path: &Path, key: &serde_json::Value) -> Option<T> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let c: Cached<T> = serde_json::from_str(&text).ok()?;
+    (&c.key == key).then_some(c.value)
+}
+
+fn write_cached<T: Serialize>(path: &Path, key: &serde_json::Value, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(&Cached {
+        key: key.clone(),
+        value,
+    })
+    .expect("serialisable");
+    dillo_data::dataset::write_atomic(path, text.as_bytes())
+        .map_err(|e| PipelineError::artifact(path, e))
+}
+
+/// The true transition of a decision step as `f_extract` inputs (before, after).
+pub fn transition(step: &DecisionStep) -> (ExtractInput, ExtractInput) {
+    let kind = match step.task.as_str() {
+        "drawer-open-v3" => TaskKind::DrawerOpen,
+        _ => TaskKind::ObjectToGoal,
+    };
+    let s = &step.states;
+    let at = |j: usize| ExtractInput {
+        hand: ChunkStates::at3(&s.hand, j),
+        gripper: s.gripper[j],
+        object: ChunkStates::at3(&s.object_pos, j),
+        goal: step.goal,
+        task_kind: kind,
+    };
+    (at(0), at(s.len() - 1))
+}
+
+struct Timer<'a> {
+    stages: &'a mut Vec<StageTime>,
+}
+
+impl Timer<'_> {
+    fn run<T>(&mut self, stage: &str, f: impl FnOnce() -> Result<(T, bool)>) -> Result<T> {
+        let t = Instant::now();
+        let (v, cached) = f()?;
+        self.stages.push(StageTime {
+            stage: stage.into(),
+            seconds: t.elapsed().as_secs_f64(),
+            cached,
+        });
+        Ok(v)
+    }
+}
+
+/// Forwards finished episode pairs to a [`Progress`].
+struct EpisodeProgress<'a>(&'a mut dyn Progress);
+
+impl dillo_steer::eval::EvalObserver for EpisodeProgress<'_> {
+    fn episode_done(&mut self, done: usize) {
+        self.0.advance(done as u64);
+    }
+}
+
+/// Load the student for `policy`, refusing a shape mismatch with a clear message.
+pub fn load_student(dir: &Path, policy: &dyn Policy) -> Result<Student> {
+    let meta = Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
+    let chunk_dim = policy.k() * policy.action_dim();
+    if meta.latent_dim != policy.latent_dim() || meta.chunk_dim != chunk_dim {
+        return Err(PipelineError::artifact(
+            dir,
+            format!(
+                "student expects D_z={} and chunks of {} values, the policy gives D_z={} and k x action_dim = {}",
+                meta.latent_dim, meta.chunk_dim, policy.latent_dim(), chunk_dim
+            ),
+        ));
+    }
+    let opts = dillo_lm::LoadOptions::default();
+    let backbone = if meta.student.backbone.is_empty() {
+        dillo_lm::load_default(&opts)
+    } else {
+        dillo_lm::load_backbone(Path::new(&meta.student.backbone), &opts)
+    }
+    .map_err(|e| PipelineError::stage("load", format!("backbone: {e} (run `make setup`)")))?;
+    Student::load(dir, backbone).map_err(|e| PipelineError::artifact(dir, e))
+}
+
+/// Run the demo.
+pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoReport> {
+    cfg.validate()?;
+    let start = Instant::now();
+    let mut stages = Vec::new();
+    let mut timer = Timer {
+        stages: &mut stages,
+    };
+    std::fs::create_dir_all(&cfg.run_dir).map_err(|e| PipelineError::io(&cfg.run_dir, e))?;
+
+    progress.start("verify", 0);
+    let manifest = timer.run("verify", || Ok((verify(&cfg.shipped)?, false)))?;
+    if manifest.task != cfg.task.name() {
+        return Err(PipelineError::artifact(
+            &cfg.shipped,
+            format!("shipped for {}, not {}", manifest.task, cfg.task),
+        ));
+    }
+    progress.finish(&format!("{} files verified", manifest.files.len()));
+    let policy_dir = cfg.shipped.join("policy");
+    let student_dir = cfg.shipped.join("student");
+    // Every cached artifact depends on exactly these shipped bytes.
+    let shipped_key = serde_json::to_value(&manifest.files).expect("serialisable");
+
+    progress.start("load", 0);
+    let (policy, student) = timer.run("load", || {
+        let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
+            .map_err(|e| PipelineError::artifact(&policy_dir, e))?;
+        let student = load_student(&student_dir, policy.as_ref())?;
+        Ok(((policy, student), false))
+    })?;
+    progress.finish("policy, backbone and student loaded");
+
+    // --- collect + annotate: a fresh held-out evaluation set -----------------------------
+    let data_dir = cfg.run_dir.join("eval-data");
+    let mut ccfg = CollectConfig::new(cfg.task, vec![policy_dir.clone()], cfg.eval_episodes);
+    ccfg.variant_seed = cfg.variant_seed;
+    ccfg.seed = cfg.seed;
+    ccfg.episodes_per_shard = 2;
+    let units = ccfg.units().len() as u64;
+    progress.start("collect", units);
+    let dataset = timer.run("collect", || {
+        let report = collect(&ccfg, &data_dir, |p| {
+            // The callback runs on the collector's workers: progress is printed by the caller.
+            let _ = p;
+            true
+        })
+        .map_err(|e| PipelineError::stage("collect", e))?;
+        let ds = Dataset::open(&data_dir).map_err(|e| PipelineError::stage("collect", e))?;
+        Ok((ds, report.units_skipped == report.units_total))
+    })?;
+    progress.finish(&format!(
+        "{} decision steps from {} held-out episodes",
+        dataset.info().total_tuples,
+        cfg.eval_episodes
+    ));
+
+    let shards = dataset.info().shards.len() as u64;
+    progress.start("annotate", shards);
+    timer.run("annotate", || {
+        let teacher = GeometricTeacher::new(VerdictRule::Progress, 42);
+        let r = annotate_dataset(&dataset, &teacher, TEACHER_SET, |d, _| {
+            progress.advance(d as u64)
+        })
+        .map_err(|e| PipelineError::stage("annotate", e))?;
+        Ok(((), r.shards_done == 0))
+    })?;
+    progress.finish("geometric teacher: descriptions and verdicts");
+
+    // --- predict: verdicts for every step, descriptions for a sample ------------------------
+    let rows = dataset
+        .read_all()
+        .map_err(|e| PipelineError::stage("predict", e))?;
+    let examples =
+        dillo_model::example::load_examples(&dataset, TEACHER_SET, dillo_data::Split::Train)
+            .map_err(|e| PipelineError::stage("predict", e))?;
+    if examples.is_empty() {
+        return Err(PipelineError::stage(
+            "predict",
+            "the evaluation set has no annotated steps",
+        ));
+    }
+    let described: std::collections::BTreeSet<usize> = (0..cfg.described.min(examples.len()))
+        .map(|i| i * examples.len() / cfg.described.min(examples.len()))
+        .collect();
+    let pred_path = cfg.run_dir.join("predictions.json");
+    let pred_key = serde_json::json!({
+        "shipped": shipped_key, "dataset": dataset.info().total_tuples, "described": cfg.described,
+        "collect": ccfg,
+    });
+    progress.start("predict", examples.len() as u64);
+    let (preds, verdict_ms, describe_ms): (Vec<PredictionRow>, f64, f64) =
+        timer.run("predict", || {
+            if let Some(v) = read_cached(&pred_path, &pred_key) {
+                return Ok((v, true));
+            }
+            let (mut out, mut v_ms, mut d_ms) = (Vec::with_capacity(examples.len()), 0.0, 0.0);
+            for (i, e) in examples.iter().enumerate() {
+                let describe = described.contains(&i);
+                let opts = EvalOptions {
+                    describe: if describe {
+                        DescribeWhich::All
+                    } else {
+                        DescribeWhich::None
+                    },
+                    ..EvalOptions::default()
+                };
+                let t = Instant::now();
+                let p = student
+                    .evaluate(&e.task, &e.latent, std::slice::from_ref(&e.chunk), &opts)
+                    .map_err(|err| PipelineError::stage("predict", err))?
+                    .remove(0);
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                if describe {
+                    d_ms += ms;
+                } else {
+                    v_ms += ms;
+                }
+                out.push(PredictionRow {
+                    episode_id: e.episode_id,
+                    decision_index: e.decision_index,
+                    method: "dillo".into(),
+                    positive: Some(p.positive),
+                    p_positive: Some(p.p_positive),
+                    description: p.description,
+                });
+                progress.advance(i as u64 + 1);
+            }
+            let n_desc = described.len().max(1) as f64;
+            let n_verd = (examples.len() - described.len()).max(1) as f64;
+            let v = (out, v_ms / n_verd, d_ms / n_desc);
+            write_cached(&pred_path, &pred_key, &v)?;
+            Ok((v, false))
+        })?;
+    let rows_by_key: std::collections::HashMap<(u64, u32), &DecisionStep> = rows
+        .iter()
+        .map(|r| ((r.episode_id, r.decision_index), r))
+        .collect();
+    let (mut t2o, mut t2o_ref, mut t2t) = (
+        FidelityAccumulator::t2o(),
+        FidelityAccumulator::t2o(),
+        FidelityAccumulator::t2t(),
+    );
+    let (mut tp, mut tn, mut fp, mut fneg) = (0usize, 0usize, 0usize, 0usize);
+    let mut scored = Vec::new();
+    for (e, p) in examples.iter().zip(&preds) {
+        let positive = p.positive.unwrap_or(false);
+        match (positive, e.positive) {
+            (true, true) => tp += 1,
+            (false, false) => tn += 1,
+            (true, false) => fp += 1,
+            (false, true) => fneg += 1,
+        }
+        let Some(desc) = &p.description else { continue };
+        let step = rows_by_key[&(e.episode_id, e.decision_index)];
+        let (before, after) = transition(step);
+        let truth = f_extract(&before, &after);
+        let parsed = g_parse(desc, ParseMode::Improved);
+        let score = t2o.add(&parsed, &truth);
+        t2o_ref.add(&g_parse(desc, ParseMode::Reference), &truth);
+        let teacher: Slots = g_parse(&e.description, ParseMode::Improved);
+        t2t.add(&parsed, &teacher);
+        scored.push(ExamplePrediction {
+            episode_id: e.episode_id,
+            decision_index: e.decision_index,
+            description: desc.clone(),
+            p_positive: p.p_positive.unwrap_or(f64::NAN),
+            positive,
+            teacher_description: e.description.clone(),
+            teacher_positive: e.positive,
+            t2o: score,
+        });
+    }
+    let n = examples.len() as f64;
+    let tpr = tp as f64 / (tp + fneg).max(1) as f64;
+    let tnr = tn as f64 / (tn + fp).max(1) as f64;
+    let verdict_acc = (tp + tn) as f64 / n;
+    progress.finish(&format!(
+        "{} verdicts, {} descriptions; verdict accuracy {:.1} %",
+        examples.len(),
+        described.len(),
+        100.0 * verdict_acc
+    ));
+
+    // --- steer: paired base vs steered episodes ---------------------------------------------
+    let steer_path = cfg.run_dir.join("steering.json");
+    let steer_key = serde_json::json!({
+        "shipped": shipped_key, "episodes": cfg.steer_episodes, "variant_seed": cfg.variant_seed,
+        "seed": cfg.seed, "steer": cfg.steer,
+    });
+    progress.start("steer", cfg.steer_episodes as u64);
+    let steering: PairedReport = timer.run("steer", || {
+        if let Some(v) = read_cached(&steer_path, &steer_key) {
+            return Ok((v, true));
+        }
+        let steerer =
+            Steerer::new(cfg.steer.clone()).map_err(|e| PipelineError::Config(e.to_string()))?;
+        // Held-out variants not used by the evaluation set's episodes.
+        let variants: Vec<TaskVariant> = TaskVariant::mt1_all(cfg.task, cfg.variant_seed)
+            .into_iter()
+            .cycle()
+            .skip(cfg.eval_episodes)
+            .take(cfg.steer_episodes)
+            .collect();
+        let r = paired_eval(
+            policy.as_ref(),
+            &student,
+            &steerer,
+            cfg.task,
+            &variants,
+            cfg.seed,
+            &mut EpisodeProgress(&mut *progress),
+        )
+        .map_err(|e| PipelineError::stage("steer", e))?;
+        write_cached(&steer_path, &steer_key, &r)?;
+        Ok((r, false))
+    })?;
+    progress.finish(&format!(
+        "base {}/{} vs steered {}/{}",
+        steering.base.successes,
+        steering.base.episodes,
+        steering.steered.successes,
+        steering.steered.episodes
+    ));
+
+    // Three examples: a correct and an incorrect verdict when there are both.
+    let mut examples_out: Vec<ExamplePrediction> = Vec::new();
+    for want_correct in [true, false, true] {
+        if let Some(x) = scored.iter().find(|x| {
+            (x.positive == x.teacher_positive) == want_correct && !examples_out.contains(x)
+        }) {
+            examples_out.push(x.clone());
+        }
+    }
+    for x in &scored {
+        if examples_out.len() >= 3 {
+            break;
+        }
+        if !examples_out.contains(x) {
+            examples_out.push(x.clone());
+        }
+    }
+    let positives = examples.iter().filter(|e| e.positive).count() as f64;
+    let report = DemoReport {
+        task: cfg.task.name().into(),
+        manifest,
+        eval_steps: examples.len(),
+        described_steps: described.len(),
+        verdict_acc,
+        verdict_balanced_acc: (tpr + tnr) / 2.0,
+        teacher_positive_share: positives / n,
+        t2o: t2o.overall(),
+        t2o_reference: t2o_ref.overall(),
+        t2t: t2t.overall(),
+        verdict_ms_mean: verdict_ms,
+        describe_ms_mean: describe_ms,
+        steering,
+        steer_config: cfg.steer.clone(),
+        examples: examples_out,
+        stages,
+        wall_s: start.elapsed().as_secs_f64(),
+    };
+    let out = cfg.run_dir.join("demo-report.json");
+    let text = serde_json::to_string_pretty(&report).expect("serialisable");
+    dillo_data::dataset::write_atomic(&out, text.as_bytes())
+        .map_err(|e| PipelineError::artifact(&out, e))?;
+    Ok(report)
+}

@@ -1,0 +1,57 @@
+//! # dillo-pipeline
+//!
+//! The stages of the other crates wired end to end:
+//! - [`manifest`]: shipped checkpoints (a policy and a student per task, f16, every file
+//!   checksummed, provenance recorded) and their verification before loading;
+//! - [`demo`]: the main job, describe-then-act on one task: a fresh held-out evaluation set, the
+//!   student's verdicts and descriptions scored against the geometric teacher and the simulator's
+//!   true transitions, then paired base vs steered episodes.
+pub mod demo;
+pub mod manifest;
+
+use std::path::{Path, PathBuf};
+
+/// Errors of the pipeline: a stage failed, or an artifact is missing or corrupt.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{path}: {message}")]
+    Artifact { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{stage}: {message}")]
+    Stage {
+        stage: &'static str,
+        message: String,
+    },
+    #[error("{0}")]
+    Config(String),
+}
+
+impl PipelineError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn artifact(path: &Path, message: impl std::fmt::Display) -> Self {
+        Self::Artifact {
+            path: path.to_path_buf(),
+            message: message.to_string(),
+        }
+    }
+
+    pub(crate) fn stage(stage: &'static str, message: impl std::fmt::Display) -> Self {
+        Self::Stage {
+            stage,
+            message: message.to_string(),
+        }
+    }
+}
+
+/// Result with [`PipelineError`].
+pub type Result<T, E = PipelineError> = std::result::Result<T, E>;

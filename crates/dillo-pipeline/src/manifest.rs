@@ -1,0 +1,306 @@
+//! Shipped checkpoints: a policy and a student for one task, stored in half precision next to a
+//! `MANIFEST.json` that records every file's SHA-256 and where each checkpoint came from (the
+//! command, the commit, the data, the wall time). [`verify`] re-hashes every file before anything
+//! is loaded, so a truncated or edited checkpoint is refused with the name of the file.
+//!
+//! Layout of a shipped folder:
+//! ```text
+//! shipped/<task>/
+//!   MANIFEST.json
+//!   policy/   meta.json, weights.safetensors              (dillo-policy checkpoint, f16)
+//!   student/  config.json, normalizer.json, weights.safetensors, lora/...   (dillo-model, f16)
+//! ```
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::{PipelineError, Result};
+
+/// Format tag of [`Manifest`].
+pub const MANIFEST_FORMAT: &str = "dillo-shipped/1";
+/// File name of the manifest inside a shipped folder.
+pub const MANIFEST_FILE: &str = "MANIFEST.json";
+
+/// Where a shipped checkpoint came from.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// The command that produced the original checkpoint.
+    pub command: String,
+    /// Git commit of the tree that ran it.
+    pub commit: String,
+    /// The data it was trained on (dataset folder and id, or the environment for RL).
+    pub data: String,
+    /// Wall time of the training run, seconds.
+    pub wall_s: f64,
+    /// Path of the original (full-precision) checkpoint.
+    pub source: String,
+}
+
+/// The contents of `MANIFEST.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Always [`MANIFEST_FORMAT`].
+    pub format: String,
+    /// Task name, e.g. `drawer-open-v3`.
+    pub task: String,
+    /// Floating-point type of the stored weights (`f16`).
+    pub dtype: String,
+    /// SHA-256 (hex) of every file, by path relative to the folder.
+    pub files: BTreeMap<String, String>,
+    /// Provenance of `policy/`.
+    pub policy: Provenance,
+    /// Provenance of `student/`.
+    pub student: Provenance,
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let mut f = std::fs::File::open(path).map_err(|e| PipelineError::io(path, e))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| PipelineError::io(path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(format!("{:x}", h.finalize()))
+}
+
+/// Every file under `root`, as sorted relative paths with `/` separators.
+fn list_files(root: &Path) -> Result<Vec<String>> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<()> {
+        let entries = std::fs::read_dir(dir).map_err(|e| PipelineError::io(dir, e))?;
+        for entry in entries {
+            let p = entry.map_err(|e| PipelineError::io(dir, e))?.path();
+            if p.is_dir() {
+                walk(root, &p, out)?;
+            } else {
+                let rel = p.strip_prefix(root).expect("below root");
+                out.push(rel.to_string_lossy().replace('\\', "/"));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(root, root, &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// Copy `src` to `dst` file by file, rewriting every `.safetensors` file with its floating-point
+/// tensors cast to `dtype` (integer tensors are kept).
+fn copy_converted(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
+    for rel in list_files(src)? {
+        let from = src.join(&rel);
+        let to = dst.join(&rel);
+        if let Some(dir) = to.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| PipelineError::io(dir, e))?;
+        }
+        if rel.ends_with(".safetensors") {
+            let tensors = candle_core::safetensors::load(&from, &Device::Cpu).map_err(|e| {
+                PipelineError::artifact(&from, format!("unreadable safetensors: {e}"))
+            })?;
+            let mut cast = std::collections::HashMap::new();
+            for (name, t) in tensors {
+                let t = if t.dtype().is_float() {
+                    t.to_dtype(dtype)
+                        .map_err(|e| PipelineError::artifact(&from, e))?
+                } else {
+                    t
+                };
+                cast.insert(name, t);
+            }
+            candle_core::safetensors::save(&cast, &to)
+                .map_err(|e| PipelineError::artifact(&to, e))?;
+        } else {
+            std::fs::copy(&from, &to).map_err(|e| PipelineError::io(&from, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// What [`ship`] packs.
+#[derive(Debug, Clone)]
+pub struct ShipRequest {
+    pub task: String,
+    pub policy_dir: PathBuf,
+    pub student_dir: PathBuf,
+    pub policy: Provenance,
+    pub student: Provenance,
+}
+
+/// Pack a policy and a student checkpoint into `out` (replaced atomically): weights in f16, the
+/// manifest with checksums and provenance. Training-only files (`train_log.jsonl`, resume state)
+/// are not shipped.
+pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
+    for (what, dir) in [("policy", &req.policy_dir), ("student", &req.student_dir)] {
+        if !dir.is_dir() {
+            return Err(PipelineError::artifact(
+                dir,
+                format!("the {what} checkpoint folder does not exist"),
+            ));
+        }
+    }
+    let tmp = out.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
+    }
+    copy_converted(&req.policy_dir, &tmp.join("policy"), DType::F16)?;
+    copy_converted(&req.student_dir, &tmp.join("student"), DType::F16)?;
+    for junk in ["student/train_log.jsonl", "policy/resume.json"] {
+        let p = tmp.join(junk);
+        if p.exists() {
+            std::fs::remove_file(&p).map_err(|e| PipelineError::io(&p, e))?;
+        }
+    }
+    let mut files = BTreeMap::new();
+    for rel in list_files(&tmp)? {
+        files.insert(rel.clone(), sha256_file(&tmp.join(&rel))?);
+    }
+    let manifest = Manifest {
+        format: MANIFEST_FORMAT.into(),
+        task: req.task.clone(),
+        dtype: "f16".into(),
+        files,
+        policy: req.policy.clone(),
+        student: req.student.clone(),
+    };
+    let text = serde_json::to_string_pretty(&manifest).expect("serialisable manifest");
+    let mp = tmp.join(MANIFEST_FILE);
+    std::fs::write(&mp, text).map_err(|e| PipelineError::io(&mp, e))?;
+    if out.exists() {
+        std::fs::remove_dir_all(out).map_err(|e| PipelineError::io(out, e))?;
+    }
+    std::fs::rename(&tmp, out).map_err(|e| PipelineError::io(out, e))?;
+    Ok(manifest)
+}
+
+/// Read `dir/MANIFEST.json` and check every listed file's SHA-256; files that are present but not
+/// listed are refused too (nothing unverified is loaded).
+pub fn verify(dir: &Path) -> Result<Manifest> {
+    let mp = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&mp).map_err(|e| PipelineError::io(&mp, e))?;
+    let m: Manifest = serde_json::from_str(&text)
+        .map_err(|e| PipelineError::artifact(&mp, format!("not a shipped manifest: {e}")))?;
+    if m.format != MANIFEST_FORMAT {
+        return Err(PipelineError::artifact(
+            &mp,
+            format!("format '{}', expected '{MANIFEST_FORMAT}'", m.format),
+        ));
+    }
+    for rel in list_files(dir)? {
+        if rel != MANIFEST_FILE && !m.files.contains_key(&rel) {
+            return Err(PipelineError::artifact(
+                &dir.join(&rel),
+                "not listed in MANIFEST.json (refusing unverified files)",
+            ));
+        }
+    }
+    for (rel, want) in &m.files {
+        let p = dir.join(rel);
+        if !p.is_file() {
+            return Err(PipelineError::artifact(
+                &p,
+                "listed in MANIFEST.json but missing",
+            ));
+        }
+        let got = sha256_file(&p)?;
+        if &got != want {
+            return Err(PipelineError::artifact(
+                &p,
+                format!("checksum mismatch: sha256 {got}, MANIFEST.json says {want}"),
+            ));
+        }
+    }
+    Ok(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Tensor;
+
+    fn fake_checkpoint(dir: &Path) {
+        std::fs::create_dir_all(dir.join("lora")).unwrap();
+        std::fs::write(dir.join("meta.json"), "{}").unwrap();
+        let t = Tensor::new(&[1.0f32, 2.5, -3.0], &Device::Cpu).unwrap();
+        let ids = Tensor::new(&[7u32, 9], &Device::Cpu).unwrap();
+        let map = std::collections::HashMap::from([("w".to_string(), t), ("ids".to_string(), ids)]);
+        candle_core::safetensors::save(&map, dir.join("lora/adapter_model.safetensors")).unwrap();
+        std::fs::write(dir.join("train_log.jsonl"), "{}\n").unwrap();
+    }
+
+    fn request(root: &Path) -> ShipRequest {
+        fake_checkpoint(&root.join("p"));
+        fake_checkpoint(&root.join("s"));
+        ShipRequest {
+            task: "drawer-open-v3".into(),
+            policy_dir: root.join("p"),
+            student_dir: root.join("s"),
+            policy: Provenance::default(),
+            student: Provenance {
+                command: "dillo train --config x.toml".into(),
+                ..Provenance::default()
+            },
+        }
+    }
+
+    #[test]
+    fn ship_casts_floats_to_f16_and_verifies() {
+        let root = tempfile::tempdir().unwrap();
+        let out = root.path().join("shipped");
+        let m = ship(&request(root.path()), &out).unwrap();
+        assert!(m
+            .files
+            .contains_key("student/lora/adapter_model.safetensors"));
+        assert!(!m.files.contains_key("student/train_log.jsonl"));
+        let t = candle_core::safetensors::load(
+            out.join("policy/lora/adapter_model.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert_eq!(t["w"].dtype(), DType::F16);
+        assert_eq!(t["ids"].dtype(), DType::U32);
+        assert_eq!(
+            t["w"]
+                .to_dtype(DType::F32)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+            vec![1.0, 2.5, -3.0]
+        );
+        assert_eq!(verify(&out).unwrap(), m);
+    }
+
+    #[test]
+    fn verify_names_the_tampered_missing_or_unlisted_file() {
+        let root = tempfile::tempdir().unwrap();
+        let out = root.path().join("shipped");
+        ship(&request(root.path()), &out).unwrap();
+        std::fs::write(out.join("student/meta.json"), "{\"x\":1}").unwrap();
+        let e = verify(&out).unwrap_err().to_string();
+        assert!(
+            e.contains("student/meta.json") && e.contains("checksum mismatch"),
+            "{e}"
+        );
+
+        ship(&request(root.path()), &out).unwrap();
+        std::fs::remove_file(out.join("policy/meta.json")).unwrap();
+        let e = verify(&out).unwrap_err().to_string();
+        assert!(
+            e.contains("policy/meta.json") && e.contains("missing"),
+            "{e}"
+        );
+
+        ship(&request(root.path()), &out).unwrap();
+        std::fs::write(out.join("policy/extra.bin"), "x").unwrap();
+        let e = verify(&out).unwrap_err().to_string();
+        assert!(e.contains("extra.bin") && e.contains("not listed"), "{e}");
+    }
+}
