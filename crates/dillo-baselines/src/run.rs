@@ -7,6 +7,7 @@
 //! `OUT/<method>.run.json` records the settings, and a rerun with other settings is refused.
 //! `OUT/<method>.parquet` (the shared predictions schema, descriptions only) is written atomically at
 //! the end of each run, and `OUT/<method>.prompt.txt` shows the first prompt.
+use std::collections::hash_map::Entry;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -401,9 +402,7 @@ pub fn run_method(
     let mut generated = 0;
     for (i, ex) in examples.iter().enumerate() {
         let key = (ex.episode_id, ex.decision_index);
-        if done.contains_key(&key) {
-            resumed += 1;
-        } else {
+        if let Entry::Vacant(slot) = done.entry(key) {
             let prompt = prompt_for(data, ex, method, cfg.seed)?;
             if i == 0 {
                 write_atomic(
@@ -421,8 +420,10 @@ pub fn run_method(
             writeln!(file, "{line}")
                 .and_then(|_| file.flush())
                 .map_err(|e| BaselineError::io(&partial_path, e))?;
-            done.insert(key, description);
+            slot.insert(description);
             generated += 1;
+        } else {
+            resumed += 1;
         }
         on_progress(i + 1, total);
     }
