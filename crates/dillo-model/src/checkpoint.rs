@@ -11,7 +11,7 @@ use dillo_lm::Backbone;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::config::StudentConfig;
+use crate::config::{StudentConfig, VerdictMode};
 use crate::normalize::Normalizer;
 use crate::student::Student;
 use crate::{ModelError, Result};
@@ -155,7 +155,18 @@ impl Student {
     /// Load a checkpoint onto `backbone` (which must be the one it was trained on: hidden size,
     /// vocabulary and, for files, the SHA-256 are checked).
     pub fn load(dir: &Path, backbone: Backbone) -> Result<Self> {
-        let meta = Self::read_meta(dir)?;
+        Self::load_as(dir, backbone, None)
+    }
+
+    /// [`Student::load`], optionally switching the verdict mode: a checkpoint trained with one mode
+    /// (e.g. a stage-2 checkpoint) continues with another. The verdict head is loaded only when the
+    /// checkpoint has one; switching to `head` from another mode starts a freshly initialised head.
+    pub fn load_as(dir: &Path, backbone: Backbone, verdict: Option<VerdictMode>) -> Result<Self> {
+        let mut meta = Self::read_meta(dir)?;
+        let trained_with_head = meta.student.verdict == VerdictMode::Head;
+        if let Some(v) = verdict {
+            meta.student.verdict = v;
+        }
         let id = backbone_identity(&backbone)?;
         if (id.hidden_size, id.vocab_size) != (meta.backbone.hidden_size, meta.backbone.vocab_size)
         {
@@ -209,7 +220,7 @@ impl Student {
         s.proj_a
             .load("proj_a", &tensors)
             .map_err(|e| ck_err(&wp, e))?;
-        if let Some(h) = &s.head {
+        if let (Some(h), true) = (&s.head, trained_with_head) {
             h.load(&tensors).map_err(|e| ck_err(&wp, e))?;
         }
         if let (Some(var), Some(t)) = (

@@ -119,6 +119,11 @@ pub struct TrainConfig {
     pub annotations: String,
     /// Output folder (checkpoints, log).
     pub out: String,
+    /// Start from this student checkpoint instead of a fresh student (projectors, LoRA, normaliser,
+    /// vocabulary; its architecture wins over `[student]`, except the verdict mode, which is taken
+    /// from `[student]`). With `stage1` and `stage2` at 0 epochs this continues a stage-2
+    /// checkpoint into stage 3 with any verdict mode. Default empty (fresh student).
+    pub init_from: String,
     /// Stage 1: projector alignment (LM frozen).
     pub stage1: StageConfig,
     /// Stage 2: description distillation (LoRA + projectors).
@@ -156,6 +161,7 @@ impl Default for TrainConfig {
             data: String::new(),
             annotations: "geometric".into(),
             out: "runs/student".into(),
+            init_from: String::new(),
             stage1: StageConfig {
                 epochs: 3.0,
                 lr: 1e-3,

@@ -250,3 +250,81 @@ fn words_outside_the_training_vocabulary_carry_no_loss_instead_of_failing() {
         "{loss} {acc}"
     );
 }
+
+#[test]
+fn a_checkpoint_continues_with_another_verdict_mode_and_the_head_trains_without_the_llm() {
+    let ex = examples();
+    let mut s = student(VerdictMode::TokenFirst, &ex);
+    train(&mut s, &ex, &[], &quick(2.0), None, |_, _| Ok(()), |_| {}).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("stage2");
+    s.save(&path, serde_json::json!({})).unwrap();
+
+    let mut h = Student::load_as(&path, backbone(), Some(VerdictMode::Head)).unwrap();
+    assert_eq!(h.config().verdict, VerdictMode::Head);
+    assert!(
+        !h.head_vars().is_empty(),
+        "switching to head creates a head"
+    );
+    // "verdict only" stage 3: description weight 0, so the loss needs no LLM pass.
+    let cfg = TrainConfig {
+        stage1: StageConfig {
+            epochs: 0.0,
+            lr: 1e-2,
+        },
+        stage2: StageConfig {
+            epochs: 0.0,
+            lr: 1e-2,
+        },
+        desc_weight: 0.0,
+        ..quick(80.0)
+    };
+    let mut log = Vec::new();
+    train(
+        &mut h,
+        &ex,
+        &[],
+        &cfg,
+        None,
+        |_, _| Ok(()),
+        |l| log.push(l.clone()),
+    )
+    .unwrap();
+    let steps: Vec<_> = log.iter().filter(|l| l.val_desc_loss.is_none()).collect();
+    assert!(!steps.is_empty());
+    assert!(
+        steps
+            .iter()
+            .all(|l| l.stage == 3 && l.desc_loss == 0.0 && l.verdict_loss > 0.0),
+        "{steps:?}"
+    );
+    for e in &ex {
+        let p = h
+            .evaluate(
+                &e.task,
+                &e.latent,
+                std::slice::from_ref(&e.chunk),
+                &EvalOptions::default(),
+            )
+            .unwrap()
+            .remove(0);
+        assert_eq!(p.positive, e.positive, "p = {}", p.p_positive);
+    }
+    // The saved head round-trips.
+    let hp = dir.path().join("head");
+    h.save(&hp, serde_json::json!({})).unwrap();
+    let back = Student::load(&hp, backbone()).unwrap();
+    let a = h.evaluate(
+        &ex[0].task,
+        &ex[0].latent,
+        &[ex[0].chunk.clone()],
+        &EvalOptions::default(),
+    );
+    let b = back.evaluate(
+        &ex[0].task,
+        &ex[0].latent,
+        &[ex[0].chunk.clone()],
+        &EvalOptions::default(),
+    );
+    assert_eq!(a.unwrap()[0].p_positive, b.unwrap()[0].p_positive);
+}
