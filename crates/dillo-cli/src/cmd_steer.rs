@@ -8,8 +8,9 @@ use dillo_data::{Dataset, Split};
 use dillo_model::example::load_examples;
 use dillo_policy::{checkpoint, Device};
 use dillo_sim::{Task, TaskVariant};
-use dillo_steer::eval::paired_eval;
-use dillo_steer::{Fallback, Judge, Selection, SteerConfig, Steerer};
+use dillo_steer::eval::{paired_eval, EvalObserver};
+use dillo_steer::records::{DecisionRecord, RecordWriter};
+use dillo_steer::{Describe, Fallback, Judge, Selection, SteerConfig, SteerError, Steerer};
 
 #[derive(Args)]
 pub struct SteerArgs {
@@ -61,9 +62,34 @@ struct EvalArgs {
     /// Deadline per decision in milliseconds.
     #[arg(long)]
     deadline_ms: Option<u64>,
-    /// JSON report path.
+    /// Describe candidates after each decision: none, chosen (the executed one) or all (timed apart
+    /// from the verdicts; the MLP critic has no descriptions).
+    #[arg(long, default_value = "none")]
+    describe: Describe,
+    /// Write every steered decision as JSONL here (written to a temporary file, renamed when done).
+    #[arg(long)]
+    records: Option<PathBuf>,
+    /// JSON report path (a markdown table goes next to it, same path with .md).
     #[arg(long, default_value = "runs/steer-eval.json")]
     out: PathBuf,
+}
+
+/// Progress bar and decision records.
+struct Observer {
+    pb: indicatif::ProgressBar,
+    records: Option<RecordWriter>,
+}
+
+impl EvalObserver for Observer {
+    fn decision(&mut self, r: &DecisionRecord) -> Result<(), SteerError> {
+        match &mut self.records {
+            Some(w) => w.write(r),
+            None => Ok(()),
+        }
+    }
+    fn episode_done(&mut self, done: usize) {
+        self.pb.set_position(done as u64);
+    }
 }
 
 pub fn run(a: SteerArgs) -> Result<()> {
@@ -89,6 +115,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         selection,
         fallback,
         deadline: a.deadline_ms.map(Duration::from_millis),
+        describe: a.describe,
         ..SteerConfig::default()
     })?;
     let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
@@ -122,12 +149,21 @@ pub fn run(a: SteerArgs) -> Result<()> {
         }
         _ => bail!("give --student S or --critic-data DIR"),
     };
+    if a.describe != Describe::None && !judge.describes() {
+        eprintln!(
+            "note: the judge ({judge_name}) has no descriptions; --describe {} is ignored",
+            a.describe.name()
+        );
+    }
     let variants: Vec<TaskVariant> = TaskVariant::mt1_all(a.task, a.variant_seed)
         .into_iter()
         .cycle()
         .take(a.episodes)
         .collect();
-    let pb = indicatif::ProgressBar::new(a.episodes as u64);
+    let mut obs = Observer {
+        pb: indicatif::ProgressBar::new(a.episodes as u64),
+        records: a.records.as_deref().map(RecordWriter::create).transpose()?,
+    };
     let start = Instant::now();
     let r = paired_eval(
         policy.as_ref(),
@@ -136,41 +172,29 @@ pub fn run(a: SteerArgs) -> Result<()> {
         a.task,
         &variants,
         a.seed,
-        |i| pb.set_position(i as u64),
+        &mut obs,
     )?;
-    pb.finish_and_clear();
-    let pct = |x: f64| 100.0 * x;
-    println!(
-        "| {} | base | steered ({judge_name}, N={}, R={}) |",
-        a.task, a.n, a.rounds
-    );
-    println!("|---|---|---|");
-    println!(
-        "| success | {:.1} % [{:.1}, {:.1}] | {:.1} % [{:.1}, {:.1}] |",
-        pct(r.base.rate),
-        pct(r.base.wilson_lo),
-        pct(r.base.wilson_hi),
-        pct(r.steered.rate),
-        pct(r.steered.wilson_lo),
-        pct(r.steered.wilson_hi)
-    );
-    println!(
-        "| mean episode steps | {:.1} | {:.1} |",
-        r.base.mean_steps, r.steered.mean_steps
-    );
-    println!(
-        "paired: {} episodes, steered-only {} / base-only {}, McNemar exact p = {:.3}; {} decisions, {:.2} refusals/decision, {} fallbacks, {} deadline misses; latency per decision: policy p50 {:.2} ms p95 {:.2} ms, judge p50 {:.2} ms p95 {:.2} ms; {:.1} s",
-        a.episodes, r.steered_only, r.base_only, r.mcnemar_p, r.decisions, r.refusals_per_decision, r.fallbacks, r.deadline_misses,
-        r.policy_ms.p50, r.policy_ms.p95, r.judge_ms.p50, r.judge_ms.p95, start.elapsed().as_secs_f64()
-    );
-    if let Some(dir) = a.out.parent() {
+    obs.pb.finish_and_clear();
+    let table = r.to_markdown(&judge_name, a.n, a.rounds);
+    println!("{table}");
+    println!("{:.1} s", start.elapsed().as_secs_f64());
+    if let (Some(w), Some(path)) = (obs.records.take(), &a.records) {
+        let n = w.finish()?;
+        println!("{n} decision records -> {}", path.display());
+    }
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    let tmp = a.out.with_extension("tmp");
-    std::fs::write(
-        &tmp,
-        serde_json::to_string_pretty(&serde_json::json!({"judge": judge_name, "report": r}))?,
+    let write_atomic = |path: &std::path::Path, text: &str| -> Result<()> {
+        let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+        std::fs::write(&tmp, text)?;
+        std::fs::rename(&tmp, path)?;
+        Ok(())
+    };
+    write_atomic(
+        &a.out,
+        &serde_json::to_string_pretty(&serde_json::json!({"judge": judge_name, "report": r}))?,
     )?;
-    std::fs::rename(&tmp, &a.out)?;
+    write_atomic(&a.out.with_extension("md"), &table)?;
     Ok(())
 }
