@@ -64,6 +64,19 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
             Student::load(&ckpt, backbone(&cfg.student.backbone)?)?,
             Some(state),
         )
+    } else if !cfg.init_from.is_empty() {
+        let from = std::path::Path::new(&cfg.init_from);
+        let meta = Student::read_meta(from)?;
+        eprintln!(
+            "starting from {} (its architecture; verdict mode {:?})",
+            from.display(),
+            cfg.student.verdict
+        );
+        let bb = backbone(&meta.student.backbone)?;
+        (
+            Student::load_as(from, bb, Some(cfg.student.verdict))?,
+            None,
+        )
     } else {
         let bb = backbone(&cfg.student.backbone)?;
         let vocab = Student::description_vocab(&bb, train_ex.iter().map(|e| e.description.clone()));

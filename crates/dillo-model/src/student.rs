@@ -366,12 +366,23 @@ impl Student {
             return Err(ModelError::Invalid("a batch must hold one task".into()));
         }
         let b = batch.len();
-        let prompt_ids = self.prompt_ids(task)?;
-        let tp = prompt_ids.len();
         let prefix = self.prefix(
             &batch.iter().map(|e| e.latent.clone()).collect::<Vec<_>>(),
             &batch.iter().map(|e| e.chunk.clone()).collect::<Vec<_>>(),
         )?;
+        if desc_weight == 0.0 && self.head.is_some() {
+            // Verdict-only training of the head reads the projector output alone: no LLM pass.
+            let vloss = self.verdict_loss(batch, &prefix, None, 0)?;
+            let vl = vloss.to_scalar::<f32>()? as f64;
+            return Ok(LossParts {
+                total: (vloss * verdict_weight)?,
+                description: 0.0,
+                verdict: vl,
+                tokens: 0,
+            });
+        }
+        let prompt_ids = self.prompt_ids(task)?;
+        let tp = prompt_ids.len();
         let p = prefix.dim(1)?;
         let l = batch.iter().map(|e| e.targets.len()).max().unwrap_or(1);
         let eos = self.backbone.tokenizer().eos_id();
@@ -422,7 +433,7 @@ impl Student {
         let tokens = desc_mask.iter().filter(|&&m| m > 0.0).count();
         let desc_loss = dillo_lm::ops::masked_cross_entropy(&flat, &tg, &mask)?;
         let verdict_loss = if verdict_weight > 0.0 {
-            Some(self.verdict_loss(batch, &prefix, &flat, l)?)
+            Some(self.verdict_loss(batch, &prefix, Some(&flat), l)?)
         } else {
             None
         };
@@ -447,7 +458,7 @@ impl Student {
         &self,
         batch: &[&Encoded],
         prefix: &Tensor,
-        flat_logits: &Tensor,
+        flat_logits: Option<&Tensor>,
         l: usize,
     ) -> Result<Tensor> {
         let labels: Vec<f32> = batch
@@ -463,6 +474,9 @@ impl Student {
                     .enumerate()
                     .map(|(i, e)| (i * l + e.verdict_at.expect("mode has a verdict token")) as u32)
                     .collect();
+                let flat_logits = flat_logits.ok_or_else(|| {
+                    ModelError::Invalid("token verdicts need the LLM's logits".into())
+                })?;
                 let picked =
                     flat_logits.index_select(&Tensor::new(rows.as_slice(), &self.device)?, 0)?;
                 let cols = [
