@@ -39,6 +39,16 @@ pub struct DemoArgs {
     /// Seed of the policy's sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Run every stage with the project's own commands instead of the shipped checkpoints: train
+    /// the SAC policy, collect, annotate, split, train the student on a CPU budget, ship, then the demo.
+    #[arg(long)]
+    from_scratch: bool,
+    /// Environment steps of the from-scratch SAC run.
+    #[arg(long, default_value_t = 80_000)]
+    scratch_policy_steps: usize,
+    /// Training examples of the from-scratch student (each stage sees them once).
+    #[arg(long, default_value_t = 240)]
+    scratch_student_examples: usize,
 }
 
 /// indicatif bars for the demo's stages.
@@ -192,11 +202,21 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     dillo_lm::set_threads(threads);
     dillo_policy::set_threads(Some(1));
     let mut cfg = DemoConfig::new(a.task);
-    if let Some(s) = a.shipped {
+    if let Some(s) = a.shipped.clone() {
         cfg.shipped = s;
     }
-    if let Some(r) = a.run_dir {
+    if let Some(r) = a.run_dir.clone() {
         cfg.run_dir = r;
+    }
+    if a.from_scratch {
+        if a.shipped.is_some() {
+            bail!("--from-scratch makes its own checkpoints: leave out --shipped");
+        }
+        if a.run_dir.is_none() {
+            cfg.run_dir = PathBuf::from("runs/demo-scratch").join(a.task.name());
+        }
+        cfg.shipped = cfg.run_dir.join("shipped");
+        from_scratch(a.task, &cfg.run_dir, &cfg.shipped, &a)?;
     }
     cfg.eval_episodes = a.eval_episodes;
     cfg.described = a.described;
@@ -229,6 +249,135 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     };
     let report = run_demo(&cfg, &mut bars)?;
     print_report(&report, start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Run one of our own subcommands as a child process (so each stage is a command a user can rerun).
+fn dillo(args: &[String]) -> Result<()> {
+    let exe = std::env::current_exe().context("locating the dillo binary")?;
+    eprintln!("+ dillo {}", args.join(" "));
+    let status = std::process::Command::new(exe)
+        .args(args)
+        .status()
+        .context("starting a dillo subcommand")?;
+    if !status.success() {
+        bail!("`dillo {}` failed ({status})", args.join(" "));
+    }
+    Ok(())
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+/// Every stage of the demo's inputs, from nothing, with the project's own commands. Each command is
+/// resumable or skipped when its output is complete, so a killed run continues.
+fn from_scratch(
+    task: Task,
+    run: &std::path::Path,
+    shipped: &std::path::Path,
+    a: &DemoArgs,
+) -> Result<()> {
+    std::fs::create_dir_all(run)?;
+    let r = |p: &str| run.join(p).display().to_string();
+    let t0 = Instant::now();
+    // 1. policy: SAC over action chunks, checkpoints when success first crosses 0.2 / 0.5 / 0.8
+    if !run.join("policy/final/meta.json").is_file() {
+        dillo(&strings(&[
+            "policy",
+            "train",
+            "--algo",
+            "sac",
+            "--task",
+            task.name(),
+            "--out",
+            &r("policy"),
+            "--steps",
+            &a.scratch_policy_steps.to_string(),
+            "--batch",
+            "128",
+            "--threads",
+            "1",
+            "--expert-seed-episodes",
+            "25",
+            "--warmup",
+            "500",
+            "--eval-every",
+            "5000",
+            "--eval-episodes",
+            "20",
+            "--resume-every",
+            "10000",
+        ]))?;
+    }
+    let mut spectrum: Vec<PathBuf> = std::fs::read_dir(run.join("policy"))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("meta.json").is_file())
+        .collect();
+    spectrum.sort();
+    let list = spectrum
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    // 2. data: the spectrum x two noise levels, annotated by the geometric teacher, split by variant
+    // (collect resumes: finished shards are skipped)
+    dillo(&strings(&[
+        "collect",
+        "--policy",
+        &list,
+        "--task",
+        task.name(),
+        "--episodes",
+        "20",
+        "--obs-noise",
+        "0,0.05",
+        "--out",
+        &r("data"),
+    ]))?;
+    dillo(&strings(&["annotate", "--data", &r("data")]))?;
+    if !run.join("data/meta/splits.json").is_file() {
+        dillo(&strings(&["data", "split", &r("data")]))?;
+    }
+    // 3. student: the 3-stage curriculum on a CPU budget
+    let toml = format!(
+        "# written by `dillo demo --from-scratch`\ndata = \"{}\"\nout = \"{}\"\nbatch_size = 8\nmax_train_examples = {}\nmax_val_examples = 32\ncheckpoint_every = 10\nthreads = 0\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"token-first\"\nmax_description_tokens = 48\n\n[stage1]\nepochs = 0.34\nlr = 1e-3\n[stage2]\nepochs = 1.0\nlr = 2e-4\n[stage3]\nepochs = 1.0\nlr = 2e-4\n",
+        r("data"),
+        r("student"),
+        a.scratch_student_examples
+    );
+    let cfg_path = run.join("student.toml");
+    dillo_data::dataset::write_atomic(&cfg_path, toml.as_bytes())?;
+    if !run.join("student/student/config.json").is_file() {
+        dillo(&strings(&[
+            "train",
+            "--config",
+            &cfg_path.display().to_string(),
+        ]))?;
+    }
+    // 4. ship the spectrum's middle checkpoint (room for steering to help) with the student
+    let policy = spectrum
+        .iter()
+        .find(|p| p.ends_with("threshold-0.50"))
+        .or_else(|| spectrum.iter().find(|p| p.ends_with("final")))
+        .context("the SAC run wrote no checkpoint")?;
+    dillo(&strings(&[
+        "ship",
+        "--task",
+        task.name(),
+        "--policy",
+        &policy.display().to_string(),
+        "--student",
+        &r("student/student"),
+        "--student-command",
+        &format!("dillo train --config {}", cfg_path.display()),
+        "--out",
+        &shipped.display().to_string(),
+    ]))?;
+    eprintln!(
+        "from scratch: policy, data and student ready in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
