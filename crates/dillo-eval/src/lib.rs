@@ -5,15 +5,29 @@
 //!   traps included) and [`ParseMode::Improved`] (fixed).
 //! - [`extract`]: [`f_extract`], the same slots from privileged states.
 //! - [`fidelity`]: T2O / T2T accumulators, per slot and overall.
+//! - [`verdict`]: verdict metrics (accuracy, balanced accuracy, Negative-class precision / recall /
+//!   F1, rank ROC-AUC, calibration curve, ECE).
+//! - [`report`]: a dataset split's truth joined with any methods' predictions
+//!   ([`dillo_data::PredictionRow`]) and steering results ([`steering`]); [`report::write_report`]
+//!   writes `report.md` ([`markdown`]), `metrics.json` and SVG plots ([`plots`], [`report_plots`]).
 pub mod extract;
 pub mod fidelity;
+pub mod markdown;
 pub mod parse;
+pub mod plots;
+pub mod report;
+pub mod report_plots;
 pub mod slots;
+pub mod steering;
+pub mod verdict;
 
 pub use extract::{f_extract, f_extract_with, ExtractConfig, ExtractInput, TaskKind};
 pub use fidelity::{FidelityAccumulator, FidelityKind, FidelityReport, SlotCounts};
 pub use parse::{g_parse, ParseMode};
+pub use report::{write_report, ReportError, ReportMetrics, Truth};
 pub use slots::{
     ApproachLabel, GripperLabel, ObjectSlots, RobotSlots, SlotName, Slots, TargetLabel, XLabel,
     YLabel, ZLabel,
 };
+pub use steering::SteerSummary;
+pub use verdict::{VerdictMetrics, VerdictSample};
