@@ -12,7 +12,7 @@ export DILLO_PYTHON ?= $(DILLO_CACHE)/pyvenv/bin/python
 FIXTURE ?= ../shared/fixtures/metaworld-parity/metaworld317_scripted_10ep.txt.xz
 TASKS := drawer-open-v3 soccer-v3 sweep-into-v3
 
-.PHONY: setup build demo test lint fmt bench-sim
+.PHONY: setup build demo demo-scratch test lint fmt bench-sim
 
 ## setup: fetch MuJoCo 3.17.0, MetaWorld 3.1.1 assets and the Gemma-3 270M weights (idempotent)
 setup:
@@ -21,10 +21,14 @@ setup:
 build: setup
 	$(CARGO) build --release -p dillo-cli
 
-## demo: the main job (for now: parity with Python MetaWorld, then the scripted experts on 50 MT1 variants per task)
+## demo: the main job: describe-then-act on $(TASK) with the shipped policy and student (dillo demo --help)
+TASK ?= drawer-open-v3
 demo: build
-	@if [ -f "$(FIXTURE)" ]; then ./target/release/dillo sim parity --fixture "$(FIXTURE)"; fi
-	@for t in $(TASKS); do ./target/release/dillo sim rollout --task $$t --policy scripted --episodes 50 --seed 42; done
+	./target/release/dillo demo --task $(TASK) $(DEMO_ARGS)
+
+## demo-scratch: the same, every stage (policy, data, student) made here first (about an hour on 2 cores)
+demo-scratch: build
+	./target/release/dillo demo --task $(TASK) --from-scratch $(DEMO_ARGS)
 
 ## test: the whole test suite (what CI runs)
 test: setup
