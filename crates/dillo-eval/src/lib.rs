@@ -5,6 +5,8 @@
 //!   traps included) and [`ParseMode::Improved`] (fixed).
 //! - [`extract`]: [`f_extract`], the same slots from privileged states.
 //! - [`fidelity`]: T2O / T2T accumulators, per slot and overall.
+//! - [`judge`]: the LLM judge score (atomic facts of the reference, 1 / 0.5 / 0 support, mean fact
+//!   recall) through any OpenAI-compatible server; [`preference`]: the AI preference study.
 //! - [`verdict`]: verdict metrics (accuracy, balanced accuracy, Negative-class precision / recall /
 //!   F1, rank ROC-AUC, calibration curve, ECE).
 //! - [`report`]: a dataset split's truth joined with any methods' predictions
@@ -12,9 +14,11 @@
 //!   writes `report.md` ([`markdown`]), `metrics.json` and SVG plots ([`plots`], [`report_plots`]).
 pub mod extract;
 pub mod fidelity;
+pub mod judge;
 pub mod markdown;
 pub mod parse;
 pub mod plots;
+pub mod preference;
 pub mod report;
 pub mod report_plots;
 pub mod slots;
