@@ -179,12 +179,13 @@ pub fn train(
         let mut epoch = 0usize;
         let micro = cfg.batch_size / cfg.grad_accumulation;
         student.set_training(true);
-        'epochs: loop {
+        loop {
             let mut rng =
                 ChaCha8Rng::seed_from_u64(cfg.seed ^ ((stage as u64) << 32) ^ epoch as u64);
             for batch in batches(&enc, cfg.batch_size, &mut rng) {
                 if step >= total {
-                    break 'epochs;
+                    // A fractional last epoch ends here; it is still validated below.
+                    break;
                 }
                 if step < first_step {
                     step += 1;
@@ -237,15 +238,12 @@ pub fn train(
             // validation at each epoch end
             student.set_training(false);
             student.clear_prompt_cache();
-            let vset: Vec<Example> = val
-                .iter()
-                .take(if cfg.max_val_examples == 0 {
-                    usize::MAX
-                } else {
-                    cfg.max_val_examples
-                })
-                .cloned()
-                .collect();
+            // An evenly spread subset: the split is ordered by episode.
+            let stride = match cfg.max_val_examples {
+                0 => 1,
+                m => val.len().div_ceil(m).max(1),
+            };
+            let vset: Vec<Example> = val.iter().step_by(stride).cloned().collect();
             let (vl, va) = validate(student, &vset, cfg)?;
             log(&LogEntry {
                 stage,

@@ -328,3 +328,28 @@ fn a_checkpoint_continues_with_another_verdict_mode_and_the_head_trains_without_
     );
     assert_eq!(a.unwrap()[0].p_positive, b.unwrap()[0].p_positive);
 }
+
+#[test]
+fn a_fractional_epoch_is_still_validated_at_the_end_of_its_stage() {
+    let ex = examples();
+    let mut s = student(VerdictMode::TokenFirst, &ex);
+    let mut log = Vec::new();
+    train(
+        &mut s,
+        &ex,
+        &ex,
+        &quick(0.5),
+        None,
+        |_, _| Ok(()),
+        |l| log.push(l.clone()),
+    )
+    .unwrap();
+    for stage in 1..=3 {
+        let val: Vec<_> = log
+            .iter()
+            .filter(|l| l.stage == stage && l.val_desc_loss.is_some())
+            .collect();
+        assert_eq!(val.len(), 1, "stage {stage}: {log:?}");
+        assert!(val[0].val_desc_loss.unwrap().is_finite());
+    }
+}
