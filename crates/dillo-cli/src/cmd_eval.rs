@@ -1,17 +1,34 @@
-//! `dillo eval`: evaluation metrics (description parsing into slots; fidelity).
-use anyhow::Result;
-use clap::{Args, Subcommand, ValueEnum};
-use dillo_eval::{g_parse, ParseMode};
+//! `dillo eval`: evaluation (the report of a dataset split; description parsing into slots).
+//!
+//! `dillo eval --data DIR [--student S] [--predictions FILE ...] [--steer FILE.json ...]` is
+//! `dillo eval report ...`.
+use std::collections::BTreeMap;
+use std::path::PathBuf;
 
-/// Evaluation metrics: parse descriptions into slots, fidelity.
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use dillo_data::{read_predictions, Dataset, PredictionRow, Split};
+use dillo_eval::{g_parse, write_report, ParseMode, ReportMetrics, SteerSummary, Truth};
+
+use crate::cmd_model::{predict, PredictArgs};
+
+/// Evaluation: the report of a split (fidelity, verdicts, steering), description parsing.
 #[derive(Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct EvalArgs {
     #[command(subcommand)]
-    command: EvalCommand,
+    command: Option<EvalCommand>,
+    /// Without a subcommand: the arguments of `dillo eval report`.
+    #[command(flatten)]
+    report: ReportArgs,
 }
 
 #[derive(Subcommand)]
 enum EvalCommand {
+    /// The evaluation report of a dataset split: T2O / T2T fidelity per method (both g_parse
+    /// modes), verdict metrics against the teacher, steering; writes report.md, metrics.json and
+    /// SVG plots.
+    Report(ReportArgs),
     /// Parse a description into the T2O/T2T slots; prints one JSON line
     /// {"robot":{"x","y","z","gripper","approach"},"object":{"x","y","z","target"}}, null where unmentioned.
     Parse(ParseArgs),
@@ -42,13 +59,139 @@ impl From<ModeArg> for ParseMode {
     }
 }
 
+#[derive(Args)]
+struct ReportArgs {
+    /// Dataset folder (privileged states for f_extract, teacher annotations).
+    #[arg(long, required = true)]
+    data: Option<PathBuf>,
+    /// Split: test, train or all.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Annotation set with the teacher's descriptions and verdicts (`none`: no T2T, no verdicts).
+    #[arg(long, default_value = "geometric")]
+    annotations: String,
+    /// A predictions table (Parquet; its `method` column names the methods). Repeatable.
+    #[arg(long)]
+    predictions: Vec<PathBuf>,
+    /// Run this student checkpoint first (`dillo predict --describe`) and add its predictions
+    /// (written to OUT/predictions-dillo.parquet).
+    #[arg(long)]
+    student: Option<PathBuf>,
+    /// With --student: verdicts only, no descriptions (faster; no student fidelity).
+    #[arg(long)]
+    no_describe: bool,
+    /// With --student: at most this many decision steps (0 = all).
+    #[arg(long, default_value_t = 0)]
+    limit: usize,
+    /// A `dillo steer eval` result (JSON). Repeatable.
+    #[arg(long)]
+    steer: Vec<PathBuf>,
+    /// Output folder (default results/<task>/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn run_report(a: ReportArgs) -> Result<()> {
+    let data = a.data.context("--data DIR is required")?;
+    let split = match a.split.as_str() {
+        "all" => None,
+        s => Some(s.parse::<Split>()?),
+    };
+    let annotations = (a.annotations != "none").then_some(a.annotations.as_str());
+    if a.predictions.is_empty() && a.student.is_none() {
+        bail!("nothing to evaluate: pass --predictions FILE (repeatable) and/or --student DIR");
+    }
+    let ds = Dataset::open(&data)?;
+    let truth = Truth::load(&ds, split, annotations)?;
+    let out = a.out.unwrap_or_else(|| {
+        let tasks: std::collections::BTreeSet<&str> =
+            truth.rows.values().map(|r| r.task.as_str()).collect();
+        PathBuf::from("results").join(tasks.into_iter().collect::<Vec<_>>().join("+"))
+    });
+    let mut files = a.predictions.clone();
+    if let Some(student) = a.student {
+        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+        let path = out.join("predictions-dillo.parquet");
+        let (accuracy, n) = predict(&PredictArgs {
+            student,
+            data: data.clone(),
+            split: a.split.clone(),
+            annotations: annotations.unwrap_or("geometric").to_string(),
+            describe: !a.no_describe,
+            limit: a.limit,
+            out: path.clone(),
+        })?;
+        println!(
+            "student: {n} predictions, verdict accuracy {accuracy:.3} -> {}",
+            path.display()
+        );
+        files.push(path);
+    }
+    let mut rows: Vec<PredictionRow> = Vec::new();
+    let mut origin: BTreeMap<String, PathBuf> = BTreeMap::new();
+    for f in &files {
+        let table = read_predictions(f)?;
+        if table.is_empty() {
+            bail!("{}: the predictions table has no rows", f.display());
+        }
+        for m in table.iter().map(|r| &r.method) {
+            match origin.get(m) {
+                Some(prev) if prev != f => bail!(
+                    "method '{m}' is in both {} and {}: give each method once",
+                    prev.display(),
+                    f.display()
+                ),
+                Some(_) => {}
+                None => {
+                    origin.insert(m.clone(), f.clone());
+                }
+            }
+        }
+        rows.extend(table);
+    }
+    let steering = a
+        .steer
+        .iter()
+        .map(|p| SteerSummary::read(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut metrics = ReportMetrics::compute(&truth, &rows, steering)?;
+    let written = write_report(&out, &mut metrics)?;
+    for r in &metrics.methods {
+        let verdict = r.verdict.as_ref().map_or(String::new(), |v| {
+            format!(
+                ", verdict accuracy {} (balanced {}), ROC-AUC {}",
+                dillo_eval::markdown::num(v.accuracy),
+                dillo_eval::markdown::num(v.balanced_accuracy),
+                dillo_eval::markdown::num(v.roc_auc)
+            )
+        });
+        let fidelity = r.fidelity.as_ref().map_or(String::new(), |f| {
+            format!(
+                ", T2O {} / {} (reference / improved g_parse)",
+                dillo_eval::markdown::num(f.reference.t2o.mean_example),
+                dillo_eval::markdown::num(f.improved.t2o.mean_example)
+            )
+        });
+        println!("{}: {} rows{fidelity}{verdict}", r.method, r.rows);
+    }
+    println!(
+        "report -> {} ({} plots, metrics in {})",
+        written.markdown.display(),
+        written.plots.len(),
+        written.metrics.display()
+    );
+    Ok(())
+}
+
 /// Run `dillo eval ...`.
 pub fn run(args: EvalArgs) -> Result<()> {
     match args.command {
-        EvalCommand::Parse(p) => {
+        Some(EvalCommand::Parse(p)) => {
             let text = p.text.join(" ");
             println!("{}", g_parse(&text, p.mode.into()).to_json());
             Ok(())
         }
+        Some(EvalCommand::Report(r)) => run_report(r),
+        None => run_report(args.report),
     }
 }

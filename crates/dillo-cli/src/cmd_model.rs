@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use dillo_data::{Dataset, Split};
+use dillo_data::{write_predictions, Dataset, PredictionRow, Split};
 use dillo_lm::{load_backbone, load_default, LoadOptions};
 use dillo_model::example::load_examples;
 use dillo_model::student::{DescribeWhich, EvalOptions};
@@ -73,10 +73,7 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
             cfg.student.verdict
         );
         let bb = backbone(&meta.student.backbone)?;
-        (
-            Student::load_as(from, bb, Some(cfg.student.verdict))?,
-            None,
-        )
+        (Student::load_as(from, bb, Some(cfg.student.verdict))?, None)
     } else {
         let bb = backbone(&cfg.student.backbone)?;
         let vocab = Student::description_vocab(&bb, train_ex.iter().map(|e| e.description.clone()));
@@ -150,33 +147,45 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// `dillo predict`: verdicts (and descriptions) of a trained student on a dataset split.
+/// `dillo predict`: verdicts (and descriptions) of a trained student on a dataset split, written as
+/// a predictions table (Parquet, method `dillo`; see `dillo_data::predictions`).
 #[derive(Args)]
 pub struct PredictArgs {
     /// Student checkpoint folder.
     #[arg(long)]
-    student: PathBuf,
+    pub student: PathBuf,
     /// Dataset folder.
     #[arg(long)]
-    data: PathBuf,
+    pub data: PathBuf,
     /// Split: train or test.
     #[arg(long, default_value = "test")]
-    split: String,
-    /// Annotation set the verdicts are compared with.
+    pub split: String,
+    /// Annotation set the verdicts are compared with (and whose annotated rows are predicted).
     #[arg(long, default_value = "geometric")]
-    annotations: String,
+    pub annotations: String,
     /// Also generate descriptions.
     #[arg(long)]
-    describe: bool,
+    pub describe: bool,
     /// At most this many examples (0 = all).
     #[arg(long, default_value_t = 0)]
-    limit: usize,
-    /// Output JSONL file (one prediction a line), written atomically.
+    pub limit: usize,
+    /// Output predictions table (`.parquet`), written atomically.
     #[arg(long)]
-    out: PathBuf,
+    pub out: PathBuf,
 }
 
-pub fn run_predict(a: PredictArgs) -> Result<()> {
+/// Run the student over a split and write its predictions; returns the verdict accuracy against
+/// the teacher and the number of predictions.
+pub fn predict(a: &PredictArgs) -> Result<(f64, usize)> {
+    if a.out
+        .extension()
+        .is_some_and(|e| e == "jsonl" || e == "json")
+    {
+        bail!(
+            "{}: predictions are a Parquet table now; name the output FILE.parquet",
+            a.out.display()
+        );
+    }
     dillo_lm::set_threads(dillo_lm::load::threads_from_env(2));
     let meta = Student::read_meta(&a.student)?;
     let student = Student::load(&a.student, backbone(&meta.student.backbone)?)?;
@@ -186,6 +195,14 @@ pub fn run_predict(a: PredictArgs) -> Result<()> {
     if a.limit > 0 {
         ex.truncate(a.limit);
     }
+    if ex.is_empty() {
+        bail!(
+            "no annotated decision steps in the {} split of {} (annotations '{}')",
+            a.split,
+            a.data.display(),
+            a.annotations
+        );
+    }
     let opts = EvalOptions {
         describe: if a.describe {
             DescribeWhich::All
@@ -194,31 +211,43 @@ pub fn run_predict(a: PredictArgs) -> Result<()> {
         },
         ..EvalOptions::default()
     };
-    let tmp = a.out.with_extension("tmp");
-    let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+    let pb = indicatif::ProgressBar::new(ex.len() as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(
+            "predict {bar:30} {pos}/{len} [{elapsed} < {eta}] {msg}",
+        )
+        .expect("template"),
+    );
+    let mut rows = Vec::with_capacity(ex.len());
     let mut correct = 0;
     for e in &ex {
         let p = student
             .evaluate(&e.task, &e.latent, std::slice::from_ref(&e.chunk), &opts)?
             .remove(0);
         correct += (p.positive == e.positive) as usize;
-        writeln!(
-            f,
-            "{}",
-            serde_json::json!({
-                "episode_id": e.episode_id, "decision_index": e.decision_index, "p_positive": p.p_positive,
-                "positive": p.positive, "description": p.description, "teacher_positive": e.positive,
-                "teacher_description": e.description,
-            })
-        )?;
+        rows.push(PredictionRow {
+            episode_id: e.episode_id,
+            decision_index: e.decision_index,
+            method: "dillo".into(),
+            positive: Some(p.positive),
+            p_positive: Some(p.p_positive),
+            description: p.description,
+        });
+        pb.inc(1);
+        pb.set_message(format!(
+            "verdict accuracy {:.3}",
+            correct as f64 / rows.len() as f64
+        ));
     }
-    f.flush()?;
-    drop(f);
-    std::fs::rename(&tmp, &a.out)?;
+    pb.finish_and_clear();
+    write_predictions(&a.out, &rows)?;
+    Ok((correct as f64 / ex.len() as f64, ex.len()))
+}
+
+pub fn run_predict(a: PredictArgs) -> Result<()> {
+    let (accuracy, n) = predict(&a)?;
     println!(
-        "{} predictions, verdict accuracy {:.3} -> {}",
-        ex.len(),
-        correct as f64 / ex.len().max(1) as f64,
+        "{n} predictions, verdict accuracy {accuracy:.3} -> {}",
         a.out.display()
     );
     Ok(())

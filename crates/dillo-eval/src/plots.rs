@@ -16,6 +16,10 @@ pub struct PlotError {
 }
 
 const SIZE: (u32, u32) = (640, 480);
+/// Bar charts are wider: nine slot labels side by side.
+const WIDE: (u32, u32) = (860, 480);
+/// Bar charts leave room above 1 for the legend.
+const BAR_TOP: f64 = 1.3;
 const FONT: &str = "sans-serif";
 
 /// The colour of the `i`-th series.
@@ -33,7 +37,7 @@ fn colour(i: usize) -> RGBColor {
     PALETTE[i % PALETTE.len()]
 }
 
-fn draw<F>(plot: &'static str, f: F) -> Result<String, PlotError>
+fn draw<F>(plot: &'static str, size: (u32, u32), f: F) -> Result<String, PlotError>
 where
     F: FnOnce(
         &DrawingArea<SVGBackend<'_>, Shift>,
@@ -41,7 +45,7 @@ where
 {
     let mut out = String::new();
     {
-        let root = SVGBackend::with_string(&mut out, SIZE).into_drawing_area();
+        let root = SVGBackend::with_string(&mut out, size).into_drawing_area();
         let result = root
             .fill(&WHITE)
             .map_err(|e| Box::new(e) as Box<dyn std::error::Error>)
@@ -62,7 +66,7 @@ fn legend_line(c: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
 /// Reliability diagram: empirical positive rate against mean predicted `p_positive` per non-empty
 /// bin, one line per method, and the diagonal of perfect calibration.
 pub fn calibration_svg(series: &[(String, Vec<CalibrationBin>)]) -> Result<String, PlotError> {
-    draw("calibration curve", |root| {
+    draw("calibration curve", SIZE, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption("Verdict calibration", (FONT, 20))
             .margin(15)
@@ -71,6 +75,7 @@ pub fn calibration_svg(series: &[(String, Vec<CalibrationBin>)]) -> Result<Strin
             .build_cartesian_2d(0f64..1f64, 0f64..1f64)?;
         chart
             .configure_mesh()
+            .light_line_style(WHITE)
             .x_desc("mean predicted p(positive)")
             .y_desc("teacher positive rate")
             .draw()?;
@@ -105,7 +110,7 @@ pub fn calibration_svg(series: &[(String, Vec<CalibrationBin>)]) -> Result<Strin
 
 /// ROC curves, one per method, labelled with their AUC, and the chance diagonal.
 pub fn roc_svg(series: &[(String, Vec<RocPoint>, f64)]) -> Result<String, PlotError> {
-    draw("ROC curve", |root| {
+    draw("ROC curve", SIZE, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption("Verdict ROC (positive = teacher Positive)", (FONT, 20))
             .margin(15)
@@ -114,6 +119,7 @@ pub fn roc_svg(series: &[(String, Vec<RocPoint>, f64)]) -> Result<String, PlotEr
             .build_cartesian_2d(0f64..1f64, 0f64..1f64)?;
         chart
             .configure_mesh()
+            .light_line_style(WHITE)
             .x_desc("false positive rate")
             .y_desc("true positive rate")
             .draw()?;
@@ -148,14 +154,14 @@ pub fn grouped_bars_svg(
     labels: &[String],
     series: &[(String, Vec<Option<f64>>)],
 ) -> Result<String, PlotError> {
-    draw("bar chart", |root| {
+    draw("bar chart", WIDE, |root| {
         let groups = labels.len().max(1);
         let mut chart = ChartBuilder::on(root)
             .caption(title, (FONT, 20))
             .margin(15)
             .x_label_area_size(60)
             .y_label_area_size(50)
-            .build_cartesian_2d(0f64..groups as f64, 0f64..1.05f64)?;
+            .build_cartesian_2d(0f64..groups as f64, 0f64..BAR_TOP)?;
         let label_of = |x: &f64| -> String {
             let i = x.floor() as usize;
             if (x - x.floor() - 0.5).abs() < 1e-9 {
@@ -166,6 +172,7 @@ pub fn grouped_bars_svg(
         };
         chart
             .configure_mesh()
+            .light_line_style(WHITE)
             .disable_x_mesh()
             .x_labels(groups * 2 + 1)
             .x_label_formatter(&label_of)
@@ -229,14 +236,14 @@ pub fn interval_bars_svg(
         }
     }
     let labels: Vec<String> = groups.iter().map(|g| g.to_string()).collect();
-    draw("interval bar chart", |root| {
+    draw("interval bar chart", SIZE, |root| {
         let ng = groups.len().max(1);
         let mut chart = ChartBuilder::on(root)
             .caption(title, (FONT, 20))
             .margin(15)
             .x_label_area_size(60)
             .y_label_area_size(50)
-            .build_cartesian_2d(0f64..ng as f64, 0f64..1.05f64)?;
+            .build_cartesian_2d(0f64..ng as f64, 0f64..BAR_TOP)?;
         let label_of = |x: &f64| -> String {
             let i = x.floor() as usize;
             if (x - x.floor() - 0.5).abs() < 1e-9 {
@@ -247,6 +254,7 @@ pub fn interval_bars_svg(
         };
         chart
             .configure_mesh()
+            .light_line_style(WHITE)
             .disable_x_mesh()
             .x_labels(ng * 2 + 1)
             .x_label_formatter(&label_of)
