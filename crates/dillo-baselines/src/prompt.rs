@@ -209,7 +209,8 @@ Target position (xyz): {}
 }
 
 /// Cleans a generated continuation: keeps the text before a blank line or an echoed prompt section
-/// (`Example`, `Now produce`, `- Obs`), joins lines, trims. `None` when nothing is left.
+/// (`Example`, `Now produce`, `- Obs`), joins lines, trims spaces and enclosing quotes. `None` when
+/// nothing is left.
 pub fn clean_generation(text: &str) -> Option<String> {
     let mut kept = Vec::new();
     for line in text.trim_start().lines() {
@@ -229,7 +230,11 @@ pub fn clean_generation(text: &str) -> Option<String> {
         }
         kept.push(l.trim_start_matches("- Description:").trim());
     }
-    let s = kept.join(" ").trim().to_string();
+    let s = kept.join(" ");
+    let s = s
+        .trim()
+        .trim_matches(|c| c == '"' || c == '\u{201c}' || c == '\u{201d}');
+    let s = s.trim().to_string();
     (!s.is_empty()).then_some(s)
 }
 
@@ -324,5 +329,9 @@ mod tests {
             Some("Up.")
         );
         assert_eq!(clean_generation("\n\n  "), None);
+        assert_eq!(
+            clean_generation("\"The arm rises.\"").as_deref(),
+            Some("The arm rises.")
+        );
     }
 }

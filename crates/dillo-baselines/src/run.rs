@@ -25,8 +25,9 @@ use crate::prompt::{build_prompt, clean_generation, Demo, Method, PromptInput, T
 use crate::render::{last_instant, render_observation, ObservationText};
 use crate::BaselineError;
 
-/// Version of the prompts; part of a run's settings so a changed prompt never mixes with old outputs.
-pub const PROMPT_VERSION: u32 = 1;
+/// Version of the prompts and of the cleaning of generations; part of a run's settings so a change
+/// never mixes with old outputs.
+pub const PROMPT_VERSION: u32 = 2;
 
 /// One decision step as the baselines see it.
 #[derive(Debug, Clone, PartialEq)]

@@ -32,6 +32,12 @@ enum EvalCommand {
     /// Parse a description into the T2O/T2T slots; prints one JSON line
     /// {"robot":{"x","y","z","gripper","approach"},"object":{"x","y","z","target"}}, null where unmentioned.
     Parse(ParseArgs),
+    /// Text-observation Zero-Shot / Few-Shot / Few-Shot Captioning baselines on the Gemma backbone
+    /// (the appendix prompts); one predictions table per method.
+    Baselines(crate::cmd_eval_llm::BaselinesArgs),
+    /// LLM-judge fact recall of predictions against the teacher's descriptions, and the AI
+    /// preference study, through an OpenAI-compatible server.
+    Judge(crate::cmd_eval_llm::JudgeArgs),
 }
 
 #[derive(Args)]
@@ -192,6 +198,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
             Ok(())
         }
         Some(EvalCommand::Report(r)) => run_report(r),
+        Some(EvalCommand::Baselines(b)) => crate::cmd_eval_llm::run_baselines(b),
+        Some(EvalCommand::Judge(j)) => crate::cmd_eval_llm::run_judge(j),
         None => run_report(args.report),
     }
 }

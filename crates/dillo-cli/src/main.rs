@@ -6,6 +6,7 @@ mod cmd_bench;
 mod cmd_data;
 mod cmd_demo;
 mod cmd_eval;
+mod cmd_eval_llm;
 mod cmd_lm;
 mod cmd_model;
 mod cmd_policy;

@@ -23,7 +23,7 @@ use serde_json::Value;
 #[derive(Debug, thiserror::Error)]
 pub enum JudgeError {
     /// The judge server failed (unreachable after retries, or refused the request).
-    #[error("judge {0}")]
+    #[error(transparent)]
     Server(#[from] ClientError),
     /// Bad input (no items, too many candidates).
     #[error("{0}")]

@@ -296,7 +296,7 @@ pub fn run_preference(
                     None,
                     None,
                     Some(format!(
-                        "{e} in answer '{}'",
+                        "{e}: '{}'",
                         c.content.chars().take(300).collect::<String>()
                     )),
                 ),
