@@ -103,7 +103,10 @@ pub fn validate(student: &Student, val: &[Example], cfg: &TrainConfig) -> Result
     let enc = student.encode_all(val)?;
     let mut loss_sum = 0.0;
     let mut n = 0usize;
-    for chunk in enc.chunks(cfg.batch_size.max(1)) {
+    // The training micro-batch, at most 8: a verdict-only run may use large batches that never
+    // pass through the LLM, but the validation loss does.
+    let micro = (cfg.batch_size / cfg.grad_accumulation.max(1)).clamp(1, 8);
+    for chunk in enc.chunks(micro) {
         // one task per batch
         let refs: Vec<&Encoded> = chunk.iter().filter(|e| e.task == chunk[0].task).collect();
         let parts = student.loss(&refs, 1.0, 0.0)?;
