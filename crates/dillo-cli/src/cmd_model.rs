@@ -166,7 +166,7 @@ pub struct PredictArgs {
     /// Also generate descriptions.
     #[arg(long)]
     pub describe: bool,
-    /// At most this many examples (0 = all).
+    /// At most this many examples, evenly spread over the split (0 = all).
     #[arg(long, default_value_t = 0)]
     pub limit: usize,
     /// Output predictions table (`.parquet`), written atomically.
@@ -192,8 +192,12 @@ pub fn predict(a: &PredictArgs) -> Result<(f64, usize)> {
     let ds = Dataset::open(&a.data)?;
     let split: Split = a.split.parse()?;
     let mut ex = load_examples(&ds, &a.annotations, split)?;
-    if a.limit > 0 {
-        ex.truncate(a.limit);
+    if a.limit > 0 && ex.len() > a.limit {
+        // An evenly spread sample: the split is ordered by episode (and so by checkpoint).
+        let stride = ex.len() as f64 / a.limit as f64;
+        ex = (0..a.limit)
+            .map(|i| ex[(i as f64 * stride) as usize].clone())
+            .collect();
     }
     if ex.is_empty() {
         bail!(
