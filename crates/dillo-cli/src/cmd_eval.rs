@@ -125,6 +125,7 @@ fn run_report(a: ReportArgs) -> Result<()> {
             annotations: annotations.unwrap_or("geometric").to_string(),
             describe: !a.no_describe,
             limit: a.limit,
+            method: "dillo".into(),
             out: path.clone(),
         })?;
         println!(

@@ -169,6 +169,9 @@ pub struct PredictArgs {
     /// At most this many examples, evenly spread over the split (0 = all).
     #[arg(long, default_value_t = 0)]
     pub limit: usize,
+    /// Method name written in the table (the report's column), e.g. `dillo-head`.
+    #[arg(long, default_value = "dillo")]
+    pub method: String,
     /// Output predictions table (`.parquet`), written atomically.
     #[arg(long)]
     pub out: PathBuf,
@@ -232,7 +235,7 @@ pub fn predict(a: &PredictArgs) -> Result<(f64, usize)> {
         rows.push(PredictionRow {
             episode_id: e.episode_id,
             decision_index: e.decision_index,
-            method: "dillo".into(),
+            method: a.method.clone(),
             positive: Some(p.positive),
             p_positive: Some(p.p_positive),
             description: p.description,
