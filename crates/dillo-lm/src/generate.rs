@@ -129,7 +129,7 @@ pub fn generate(
         }
         let ids = Tensor::from_vec(next, (active.len(), 1), bb.device())?;
         let x = bb.embed_tokens(&ids)?;
-        let h = bb.forward_embeds(&x, Some(&mut cache))?;
+        let h = bb.forward_inference(&x, Some(&mut cache))?;
         last = h.squeeze(1)?;
     }
     Ok(GenerationOutput {

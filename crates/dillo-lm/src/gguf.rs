@@ -238,6 +238,46 @@ pub fn tokenizer_from_metadata(m: &HashMap<String, Value>) -> Result<Tokenizer> 
     )
 }
 
+/// Attaches exact int8 copies ([`crate::kernels::Int8Weight`]) of the projection weights of `bb`,
+/// decoded from the GGUF file it was loaded from; a copy is kept only when it reproduces the f32
+/// weight bit for bit. Returns (attached, skipped).
+pub fn attach_packed_weights(bb: &mut crate::Backbone, path: &Path) -> Result<(usize, usize)> {
+    let mut f = std::fs::File::open(path).map_err(|e| LmError::io(path, e))?;
+    let content = gguf_file::Content::read(&mut f)?;
+    let (mut attached, mut skipped) = (0, 0);
+    let names: Vec<String> = content.tensor_infos.keys().cloned().collect();
+    for name in names {
+        let Some(hf) = gguf_to_hf_name(&name) else {
+            continue;
+        };
+        let Some(rest) = hf.strip_prefix("model.layers.") else {
+            continue;
+        };
+        let parts: Vec<&str> = rest.split('.').collect();
+        let (Some(idx), Some(proj)) = (
+            parts.first().and_then(|i| i.parse::<usize>().ok()),
+            parts.len().checked_sub(2).map(|i| parts[i]),
+        ) else {
+            continue;
+        };
+        let Some(lin) = bb.layers.get_mut(idx).and_then(|l| l.linear_mut(proj)) else {
+            continue;
+        };
+        let (n, k) = lin.weight.dims2()?;
+        let q = content.tensor(&mut f, &name, &Device::Cpu)?;
+        let packed = crate::kernels::Int8Weight::from_gguf(q.dtype(), &q.data()?, n, k);
+        let w: Vec<f32> = lin.weight.flatten_all()?.to_vec1()?;
+        match packed {
+            Some(p) if p.reproduces(&w) => {
+                lin.packed = Some(std::sync::Arc::new(p));
+                attached += 1;
+            }
+            _ => skipped += 1,
+        }
+    }
+    Ok((attached, skipped))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,6 +19,7 @@ pub mod error;
 pub mod generate;
 pub mod gguf;
 pub mod hf;
+pub mod kernels;
 pub mod load;
 pub mod lora;
 pub mod model;

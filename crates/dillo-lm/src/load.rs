@@ -67,6 +67,14 @@ pub fn load_backbone(path: &Path, opts: &LoadOptions) -> Result<Backbone> {
         (m.config, m.tokenizer, m.tensors)
     };
     let mut bb = Backbone::from_tensors(cfg, tok, &tensors, &opts.device, opts.dtype)?;
+    if !path.is_dir()
+        && opts.device.is_cpu()
+        && opts.dtype == DType::F32
+        && crate::kernels::enabled()
+    {
+        // exact int8 copies of the quantized projections for the few-row inference kernel
+        crate::gguf::attach_packed_weights(&mut bb, path)?;
+    }
     let name = path
         .file_name()
         .map(|s| s.to_string_lossy().trim_end_matches(".gguf").to_string())

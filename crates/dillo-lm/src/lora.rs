@@ -9,7 +9,8 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{LmError, Result};
-use crate::ops::frozen_linear;
+use crate::kernels::Int8Weight;
+use crate::ops::frozen_linear_packed;
 
 /// Names of the projections LoRA can target (PEFT `target_modules`).
 pub const ALL_TARGETS: [&str; 7] = [
@@ -91,6 +92,8 @@ pub struct Linear {
     pub lora: Option<LoraAdapter>,
     /// Optional quantized copy of `weight`, used for inference (inputs outside autograd, f32).
     pub quantized: Option<QMatMul>,
+    /// Optional exact int8 copy of `weight` (from the GGUF blocks), used for inputs with few rows.
+    pub packed: Option<std::sync::Arc<Int8Weight>>,
 }
 
 impl Linear {
@@ -100,6 +103,7 @@ impl Linear {
             weight,
             lora: None,
             quantized: None,
+            packed: None,
         }
     }
 
@@ -115,7 +119,7 @@ impl Linear {
     pub fn base_forward(&self, x: &Tensor) -> Result<Tensor> {
         match &self.quantized {
             Some(q) if !x.track_op() && x.dtype() == DType::F32 => quantized_linear(q, x),
-            _ => frozen_linear(x, &self.weight),
+            _ => frozen_linear_packed(x, &self.weight, self.packed.as_ref()),
         }
     }
 
@@ -132,6 +136,19 @@ impl Linear {
         };
         let h = xd.broadcast_matmul(&l.a.as_tensor().t()?)?;
         let h = h.broadcast_matmul(&l.b.as_tensor().t()?)?;
+        Ok((y + (h * l.scale)?)?)
+    }
+
+    /// Inference forward outside autograd: the adapter's variables are detached, so nothing downstream
+    /// tracks a graph (and the few-row kernels apply to the adapter too). Same values as
+    /// `forward(x, false)` up to float rounding.
+    pub fn forward_no_grad(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.base_forward(x)?;
+        let Some(l) = &self.lora else {
+            return Ok(y);
+        };
+        let h = frozen_linear_packed(x, &l.a.as_tensor().detach(), None)?;
+        let h = frozen_linear_packed(&h, &l.b.as_tensor().detach(), None)?;
         Ok((y + (h * l.scale)?)?)
     }
 
@@ -160,6 +177,8 @@ impl Linear {
         if let Some(l) = self.lora.take() {
             let delta = (l.b.as_tensor().matmul(l.a.as_tensor())? * l.scale)?;
             self.weight = (&self.weight + delta)?.detach();
+            // the exact int8 copy no longer matches the merged weight
+            self.packed = None;
             if let Some(q) = &self.quantized {
                 let dtype = match q {
                     QMatMul::QTensor(t) => t.dtype(),
@@ -257,6 +276,7 @@ pub fn parse_peft_adapter_config(s: &str) -> Result<LoraConfig> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::frozen_linear;
     use crate::ops::tests::grad_check;
     use candle_core::Device;
 

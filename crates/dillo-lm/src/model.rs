@@ -381,6 +381,26 @@ impl Backbone {
     /// `cache.len()` and the new keys/values are appended to it (its batch must be b). Returns the final
     /// hidden states after the last norm: (b, t, H).
     pub fn forward_embeds(&self, embeds: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.forward_impl(embeds, cache, true)
+    }
+
+    /// [`Backbone::forward_embeds`] for inference: the input and the LoRA variables are detached, so no
+    /// autograd graph is built (no gradient flows back from the result). Same values up to float
+    /// rounding.
+    pub fn forward_inference(
+        &self,
+        embeds: &Tensor,
+        cache: Option<&mut KvCache>,
+    ) -> Result<Tensor> {
+        self.forward_impl(&embeds.detach(), cache, false)
+    }
+
+    fn forward_impl(
+        &self,
+        embeds: &Tensor,
+        cache: Option<&mut KvCache>,
+        grad: bool,
+    ) -> Result<Tensor> {
         let (b, t, h) = embeds.dims3()?;
         if h != self.cfg.hidden_size {
             return Err(LmError::Invalid(format!(
@@ -439,7 +459,7 @@ impl Backbone {
                 (&cos_g, &sin_g, mask_g.as_ref())
             };
             let kv = cache.as_deref_mut().map(|c| &mut c.layers[i]);
-            x = self.layer_forward(layer, &x, cos, sin, mask, kv, b, t)?;
+            x = self.layer_forward(layer, &x, cos, sin, mask, kv, b, t, grad)?;
         }
         if let Some(c) = cache {
             c.set_len(s, b);
@@ -487,9 +507,17 @@ impl Backbone {
         kv: Option<&mut Option<(Tensor, Tensor)>>,
         b: usize,
         t: usize,
+        grad: bool,
     ) -> Result<Tensor> {
         let eps = self.cfg.rms_norm_eps;
         let train = self.training;
+        let lin = |l: &Linear, x: &Tensor| -> Result<Tensor> {
+            if grad {
+                l.forward(x, train)
+            } else {
+                l.forward_no_grad(x)
+            }
+        };
         let (nh, nkv, hd) = (
             self.cfg.num_attention_heads,
             self.cfg.num_key_value_heads,
@@ -499,18 +527,9 @@ impl Backbone {
         // attention
         let hn = rms_norm(x, &layer.input_norm, eps)?;
         let a = &layer.attn;
-        let q =
-            a.q.forward(&hn, train)?
-                .reshape((b, t, nh, hd))?
-                .transpose(1, 2)?;
-        let k =
-            a.k.forward(&hn, train)?
-                .reshape((b, t, nkv, hd))?
-                .transpose(1, 2)?;
-        let v =
-            a.v.forward(&hn, train)?
-                .reshape((b, t, nkv, hd))?
-                .transpose(1, 2)?;
+        let q = lin(&a.q, &hn)?.reshape((b, t, nh, hd))?.transpose(1, 2)?;
+        let k = lin(&a.k, &hn)?.reshape((b, t, nkv, hd))?.transpose(1, 2)?;
+        let v = lin(&a.v, &hn)?.reshape((b, t, nkv, hd))?.transpose(1, 2)?;
         let q = rope(&rms_norm(&q, &a.q_norm, eps)?, cos, sin)?;
         let k = rope(&rms_norm(&k, &a.k_norm, eps)?, cos, sin)?;
         let v = v.contiguous()?;
@@ -544,14 +563,14 @@ impl Backbone {
             .reshape((b, nh, t, hd))?
             .transpose(1, 2)?
             .reshape((b, t, nh * hd))?;
-        let o = a.o.forward(&o, train)?;
+        let o = lin(&a.o, &o)?;
         let x = (x + rms_norm(&o, &layer.post_attn_norm, eps)?)?;
         // mlp
         let hn = rms_norm(&x, &layer.pre_ffn_norm, eps)?;
         let m = &layer.mlp;
-        let g = gelu_tanh(&m.gate.forward(&hn, train)?)?;
-        let u = m.up.forward(&hn, train)?;
-        let d = m.down.forward(&(g * u)?, train)?;
+        let g = gelu_tanh(&lin(&m.gate, &hn)?)?;
+        let u = lin(&m.up, &hn)?;
+        let d = lin(&m.down, &(g * u)?)?;
         Ok((x + rms_norm(&d, &layer.post_ffn_norm, eps)?)?)
     }
 
@@ -613,17 +632,18 @@ impl Backbone {
 
     /// Runs a shared prompt (batch 1), `embeds` (1, t, H), and keeps its keys and values for reuse across
     /// calls and batches (see [`PromptCache::expand`]). Returns the cache and the prompt's last hidden state
-    /// (1, H).
+    /// (1, H). Runs outside autograd ([`Backbone::forward_inference`]).
     pub fn prompt_cache(&self, embeds: &Tensor) -> Result<(PromptCache, Tensor)> {
         let mut c = KvCache::new();
-        let h = self.forward_embeds(embeds, Some(&mut c))?;
+        let h = self.forward_inference(embeds, Some(&mut c))?;
         let t = h.dim(1)?;
         let last = h.narrow(1, t - 1, 1)?.squeeze(1)?;
         Ok((PromptCache::new(c), last))
     }
 
     /// Runs `embeds` (n, t, H) for n sequences after a shared prompt. Returns the hidden states (n, t, H) and
-    /// the per-batch cache (prompt + these t positions) for further decoding.
+    /// the per-batch cache (prompt + these t positions) for further decoding. Runs outside autograd
+    /// ([`Backbone::forward_inference`]).
     pub fn forward_after_prompt(
         &self,
         prompt: &PromptCache,
@@ -631,7 +651,7 @@ impl Backbone {
     ) -> Result<(Tensor, KvCache)> {
         let n = embeds.dim(0)?;
         let mut c = prompt.expand(n)?;
-        let h = self.forward_embeds(embeds, Some(&mut c))?;
+        let h = self.forward_inference(embeds, Some(&mut c))?;
         Ok((h, c))
     }
 

@@ -4,7 +4,10 @@
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Storage, Tensor, D};
 
+use std::sync::Arc;
+
 use crate::error::Result;
+use crate::kernels::Int8Weight;
 
 /// Gemma RMS norm: `x / sqrt(mean(x^2) + eps) * scale`, where `scale = 1 + w` is precomputed by the caller.
 /// Computed in the input dtype with plain (differentiable) ops. `x`: (..., n), `scale`: (n).
@@ -72,23 +75,107 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
 /// the input gradient `g @ w`, so no (out, in) weight gradient is ever computed. Otherwise (inference,
 /// other devices) it is a plain matmul.
 pub fn frozen_linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    frozen_linear_packed(x, w, None)
+}
+
+/// [`frozen_linear`] with an optional exact int8 copy of `w` (see [`crate::kernels::Int8Weight`]), used
+/// for inputs with few rows.
+pub fn frozen_linear_packed(
+    x: &Tensor,
+    w: &Tensor,
+    packed: Option<&Arc<Int8Weight>>,
+) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let inp = *dims.last().expect("rank >= 1");
     let rows: usize = dims[..dims.len() - 1].iter().product();
     let x2 = x.reshape((rows, inp))?;
     let y = if x.track_op() && x.device().is_cpu() {
-        x2.contiguous()?.apply_op1(FrozenLinear { w: w.clone() })?
+        x2.contiguous()?.apply_op1(FrozenLinear {
+            w: w.clone(),
+            packed: packed.cloned(),
+        })?
     } else {
-        x2.matmul(&w.t()?)?
+        match small_rows_matmul(&x2, w, packed)? {
+            Some(y) => y,
+            None => x2.matmul(&w.t()?)?,
+        }
     };
     let mut out = dims;
     *out.last_mut().unwrap() = w.dim(0)?;
     Ok(y.reshape(out)?)
 }
 
+/// `x w^T` through [`crate::kernels::matmul_t_small`] when `x` (m, k) is an f32 CPU tensor with few
+/// rows and `w` a contiguous f32 CPU matrix; None otherwise (the caller uses gemm).
+fn small_rows_matmul(
+    x: &Tensor,
+    w: &Tensor,
+    packed: Option<&Arc<Int8Weight>>,
+) -> Result<Option<Tensor>> {
+    let (m, k) = x.dims2()?;
+    if !crate::kernels::enabled()
+        || !x.device().is_cpu()
+        || x.dtype() != DType::F32
+        || w.dtype() != DType::F32
+        || m > crate::kernels::SMALL_ROWS
+        || !w.is_contiguous()
+        || w.dim(1)? != k
+    {
+        return Ok(None);
+    }
+    let x = x.contiguous()?;
+    let (xs, xl) = x.storage_and_layout();
+    let Storage::Cpu(xs) = &*xs else {
+        return Ok(None);
+    };
+    let y = small_rows_cpu(xs, xl, m, k, w, packed)?;
+    Ok(
+        y.map(|y| Tensor::from_vec(y, (m, w.dims()[0]), &candle_core::Device::Cpu))
+            .transpose()?,
+    )
+}
+
+/// The kernel on CPU storages (x contiguous (m, k) at its layout's offset); None for other dtypes or
+/// devices.
+fn small_rows_cpu(
+    xs: &CpuStorage,
+    xl: &Layout,
+    m: usize,
+    k: usize,
+    w: &Tensor,
+    packed: Option<&Arc<Int8Weight>>,
+) -> candle_core::Result<Option<Vec<f32>>> {
+    if let (CpuStorage::F32(xv), Some(p)) = (xs, packed) {
+        if p.k == k {
+            let xo = xl.start_offset();
+            return Ok(Some(crate::kernels::matmul_t_int8(
+                &xv[xo..xo + m * k],
+                m,
+                p,
+            )));
+        }
+    }
+    let (ws, wl) = w.storage_and_layout();
+    let n = w.dims()[0];
+    Ok(match (xs, &*ws) {
+        (CpuStorage::F32(xv), Storage::Cpu(CpuStorage::F32(wv))) => {
+            let (xo, wo) = (xl.start_offset(), wl.start_offset());
+            Some(crate::kernels::matmul_t_small(
+                &xv[xo..xo + m * k],
+                m,
+                k,
+                &wv[wo..wo + n * k],
+                n,
+            ))
+        }
+        _ => None,
+    })
+}
+
 /// The custom op behind [`frozen_linear`].
 struct FrozenLinear {
     w: Tensor,
+    packed: Option<Arc<Int8Weight>>,
 }
 
 fn tensor_from_cpu(s: &CpuStorage, l: &Layout) -> candle_core::Result<Tensor> {
@@ -110,6 +197,17 @@ impl CustomOp1 for FrozenLinear {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         if !l.is_contiguous() {
             candle_core::bail!("frozen_linear: input must be contiguous");
+        }
+        let dims = l.shape().dims();
+        let (m, k) = (dims[0], dims[1]);
+        if m <= crate::kernels::SMALL_ROWS
+            && crate::kernels::enabled()
+            && self.w.is_contiguous()
+            && self.w.dims().get(1) == Some(&k)
+        {
+            if let Some(y) = small_rows_cpu(s, l, m, k, &self.w, self.packed.as_ref())? {
+                return Ok((CpuStorage::F32(y), (m, self.w.dims()[0]).into()));
+            }
         }
         let x = tensor_from_cpu(s, l)?;
         let y = x.matmul(&self.w.t()?)?;

@@ -623,7 +623,7 @@ impl Student {
                     Placement::PromptFirst => Tensor::cat(&[&prompt, prefix], 1)?,
                     Placement::PrefixFirst => Tensor::cat(&[prefix, &prompt], 1)?,
                 };
-                self.backbone.forward_embeds(&x, None)?
+                self.backbone.forward_inference(&x, None)?
             }
         };
         let t = h.dim(1)?;

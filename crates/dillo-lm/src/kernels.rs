@@ -1,0 +1,546 @@
+//! A CPU kernel for `x W^T` with few rows (decision-time verdicts, batched decoding).
+//!
+//! gemm packs the whole weight matrix into its micro-kernel layout on every call, which for a handful
+//! of rows costs several times the multiplication itself (measured: ~2/3 of a 5-candidate verdict pass
+//! on the 270M backbone). Here each weight row is read once, straight from memory, and multiplied with
+//! all input rows, which stay in L1; the output columns are split across the rayon threads.
+//! The results equal gemm's up to float rounding (another summation order).
+//!
+//! [`Int8Weight`] keeps a GGUF-quantized weight (Q8_0, Q5_0, Q4_K, Q6_K) as int8 values with one f32
+//! scale (and, for Q4_K, one offset) per block: `w = fma(q, scale, offset)` reproduces the dequantized
+//! f32 weight bit for bit (checked when it is built), at ~1.1-1.3 bytes per weight instead of 4. The
+//! few-row kernel is memory-bound, so reading it is ~3x faster than the f32 weight, with results equal
+//! to the f32 path up to summation order.
+
+use candle_core::quantized::GgmlDType;
+use rayon::prelude::*;
+
+/// Inputs with at most this many rows use [`matmul_t_small`] at inference.
+pub const SMALL_ROWS: usize = 16;
+
+/// Whether the few-row kernels are used: on unless `DILLO_FEW_ROW_KERNELS=0` (read once; for A/B
+/// measurements against plain gemm in one binary).
+pub fn enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("DILLO_FEW_ROW_KERNELS").map_or(true, |v| v != "0"))
+}
+
+/// `y = x w^T` for row-major f32 `x` (m, k) and `w` (n, k); returns row-major `y` (m, n).
+pub fn matmul_t_small(x: &[f32], m: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
+    assert_eq!(x.len(), m * k, "x is not (m, k)");
+    assert_eq!(w.len(), n * k, "w is not (n, k)");
+    // y^T (n, m): each output column's m values are contiguous, so threads write disjoint slices.
+    let mut yt = vec![0f32; n * m];
+    if m == 0 || n == 0 {
+        return yt;
+    }
+    let threads = candle_core::utils::get_num_threads().max(1);
+    // Work per thread in whole weight rows; small matrices stay on one thread.
+    let rows_per_task = if threads == 1 || n * k < 1 << 16 {
+        n
+    } else {
+        n.div_ceil(threads)
+    };
+    let kernel = pick_kernel();
+    if rows_per_task >= n {
+        kernel(x, m, k, w, &mut yt);
+    } else {
+        yt.par_chunks_mut(rows_per_task * m)
+            .zip(w.par_chunks(rows_per_task * k))
+            .for_each(|(out, wc)| kernel(x, m, k, wc, out));
+    }
+    let mut y = vec![0f32; m * n];
+    for (o, col) in yt.chunks_exact(m).enumerate() {
+        for (r, v) in col.iter().enumerate() {
+            y[r * n + o] = *v;
+        }
+    }
+    y
+}
+
+type Kernel = fn(&[f32], usize, usize, &[f32], &mut [f32]);
+
+/// An exact int8 + per-block scale (and offset) form of a quantized weight (n, k).
+#[derive(Debug, Clone)]
+pub struct Int8Weight {
+    /// Output rows.
+    pub n: usize,
+    /// Input width (a multiple of `block`).
+    pub k: usize,
+    /// Weights per scale: 16 or 32.
+    pub block: usize,
+    /// The integer values, row-major (n, k).
+    pub q: Vec<i8>,
+    /// One scale per block, row-major (n, k / block).
+    pub scale: Vec<f32>,
+    /// One offset per block (Q4_K's `-dmin * m`), or none (symmetric formats).
+    pub offset: Option<Vec<f32>>,
+}
+
+fn f16_at(b: &[u8], at: usize) -> f32 {
+    half::f16::from_le_bytes([b[at], b[at + 1]]).to_f32()
+}
+
+impl Int8Weight {
+    /// Decodes the raw GGUF blocks of a weight (n, k) of type `dtype`; None for other types or shapes.
+    /// The values follow candle's dequantization formulas; [`Int8Weight::reproduces`] checks them.
+    pub fn from_gguf(dtype: GgmlDType, data: &[u8], n: usize, k: usize) -> Option<Self> {
+        let total = n * k;
+        let (block, with_offset) = match dtype {
+            GgmlDType::Q8_0 | GgmlDType::Q5_0 => (32, false),
+            GgmlDType::Q4K => (32, true),
+            GgmlDType::Q6K => (16, false),
+            _ => return None,
+        };
+        let super_len = match dtype {
+            GgmlDType::Q8_0 | GgmlDType::Q5_0 => 32,
+            _ => 256,
+        };
+        if k % super_len != 0 || data.len() != total / super_len * dtype.type_size() {
+            return None;
+        }
+        let mut q = vec![0i8; total];
+        let mut scale = vec![0f32; total / block];
+        let mut offset = with_offset.then(|| vec![0f32; total / block]);
+        let bs = dtype.type_size();
+        for (bi, b) in data.chunks_exact(bs).enumerate() {
+            let base = bi * super_len;
+            let (qs, sc) = (&mut q[base..base + super_len], base / block);
+            match dtype {
+                GgmlDType::Q8_0 => {
+                    scale[sc] = f16_at(b, 0);
+                    for (j, v) in qs.iter_mut().enumerate() {
+                        *v = b[2 + j] as i8;
+                    }
+                }
+                GgmlDType::Q5_0 => {
+                    scale[sc] = f16_at(b, 0);
+                    let qh = u32::from_le_bytes([b[2], b[3], b[4], b[5]]);
+                    for j in 0..16 {
+                        let xh0 = (((qh >> j) << 4) & 0x10) as u8;
+                        let xh1 = ((qh >> (j + 12)) & 0x10) as u8;
+                        qs[j] = (((b[6 + j] & 0x0F) | xh0) as i32 - 16) as i8;
+                        qs[j + 16] = (((b[6 + j] >> 4) | xh1) as i32 - 16) as i8;
+                    }
+                }
+                GgmlDType::Q4K => {
+                    let (d, dmin) = (f16_at(b, 0), f16_at(b, 2));
+                    let scales = &b[4..16];
+                    let qb = &b[16..144];
+                    let scale_min = |j: usize| -> (u8, u8) {
+                        if j < 4 {
+                            (scales[j] & 63, scales[j + 4] & 63)
+                        } else {
+                            (
+                                (scales[j + 4] & 0xF) | ((scales[j - 4] >> 6) << 4),
+                                (scales[j + 4] >> 4) | ((scales[j] >> 6) << 4),
+                            )
+                        }
+                    };
+                    let off = offset.as_mut().expect("Q4_K has offsets");
+                    for (g, j) in (0..256).step_by(64).enumerate() {
+                        let qq = &qb[j / 2..j / 2 + 32];
+                        for half in 0..2 {
+                            let (s, m) = scale_min(2 * g + half);
+                            let sub = sc + 2 * g + half;
+                            scale[sub] = d * s as f32;
+                            off[sub] = -(dmin * m as f32);
+                            for (l, v) in qq.iter().enumerate() {
+                                let nib = if half == 0 { v & 0xF } else { v >> 4 };
+                                qs[j + 32 * half + l] = nib as i8;
+                            }
+                        }
+                    }
+                }
+                GgmlDType::Q6K => {
+                    let (ql, qh) = (&b[0..128], &b[128..192]);
+                    let scs = &b[192..208];
+                    let d = f16_at(b, 208);
+                    for n128 in (0..256).step_by(128) {
+                        let idx = n128 / 128;
+                        let (ql, qh, scs) = (&ql[64 * idx..], &qh[32 * idx..], &scs[8 * idx..]);
+                        for l in 0..32 {
+                            let is = l / 16;
+                            let vals = [
+                                ((ql[l] & 0xF) | ((qh[l] & 3) << 4)) as i8 - 32,
+                                ((ql[l + 32] & 0xF) | (((qh[l] >> 2) & 3) << 4)) as i8 - 32,
+                                ((ql[l] >> 4) | (((qh[l] >> 4) & 3) << 4)) as i8 - 32,
+                                ((ql[l + 32] >> 4) | (((qh[l] >> 6) & 3) << 4)) as i8 - 32,
+                            ];
+                            for (t, v) in vals.into_iter().enumerate() {
+                                let pos = n128 + l + 32 * t;
+                                qs[pos] = v;
+                                scale[sc + pos / 16] = d * (scs[is + 2 * t] as i8) as f32;
+                            }
+                        }
+                    }
+                }
+                _ => unreachable!(),
+            }
+        }
+        Some(Int8Weight {
+            n,
+            k,
+            block,
+            q,
+            scale,
+            offset,
+        })
+    }
+
+    /// Whether `fma(q, scale, offset)` equals every value of the row-major f32 weight `w`.
+    pub fn reproduces(&self, w: &[f32]) -> bool {
+        w.len() == self.n * self.k && w.iter().enumerate().all(|(i, &v)| self.value(i) == v)
+    }
+
+    fn value(&self, i: usize) -> f32 {
+        let b = i / self.block;
+        let off = self.offset.as_ref().map(|o| o[b]).unwrap_or(0.0);
+        (self.q[i] as f32).mul_add(self.scale[b], off)
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.q.len() + 4 * self.scale.len() + self.offset.as_ref().map_or(0, |o| 4 * o.len())
+    }
+}
+
+/// `y = x w^T` for row-major f32 `x` (m, k) and an [`Int8Weight`] (n, k); returns `y` (m, n).
+pub fn matmul_t_int8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
+    let (n, k) = (w.n, w.k);
+    assert_eq!(x.len(), m * k, "x is not (m, k)");
+    let mut yt = vec![0f32; n * m];
+    if m == 0 || n == 0 {
+        return yt;
+    }
+    let threads = candle_core::utils::get_num_threads().max(1);
+    let rows_per_task = if threads == 1 || n * k < 1 << 16 {
+        n
+    } else {
+        n.div_ceil(threads)
+    };
+    let bpr = k / w.block;
+    let run = |o0: usize, out: &mut [f32]| {
+        let rows = out.len() / m;
+        let q = &w.q[o0 * k..(o0 + rows) * k];
+        let sc = &w.scale[o0 * bpr..(o0 + rows) * bpr];
+        let off = w.offset.as_ref().map(|o| &o[o0 * bpr..(o0 + rows) * bpr]);
+        int8_kernel(x, m, k, w.block, q, sc, off, out);
+    };
+    if rows_per_task >= n {
+        run(0, &mut yt);
+    } else {
+        yt.par_chunks_mut(rows_per_task * m)
+            .enumerate()
+            .for_each(|(i, out)| run(i * rows_per_task, out));
+    }
+    let mut y = vec![0f32; m * n];
+    for (o, col) in yt.chunks_exact(m).enumerate() {
+        for (r, v) in col.iter().enumerate() {
+            y[r * n + o] = *v;
+        }
+    }
+    y
+}
+
+#[allow(clippy::too_many_arguments)]
+fn int8_kernel(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    block: usize,
+    q: &[i8],
+    sc: &[f32],
+    off: Option<&[f32]>,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            unsafe { avx2::int8_kernel(x, m, k, block, q, sc, off, out) };
+            return;
+        }
+    }
+    let bpr = k / block;
+    let mut row = vec![0f32; k];
+    for o in 0..out.len() / m {
+        for (i, v) in row.iter_mut().enumerate() {
+            let b = o * bpr + i / block;
+            *v = (q[o * k + i] as f32).mul_add(sc[b], off.map_or(0.0, |f| f[b]));
+        }
+        for r in 0..m {
+            out[o * m + r] = x[r * k..(r + 1) * k]
+                .iter()
+                .zip(&row)
+                .map(|(a, b)| a * b)
+                .sum();
+        }
+    }
+}
+
+fn pick_kernel() -> Kernel {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return avx2::kernel;
+        }
+    }
+    scalar_kernel
+}
+
+/// `out[o * m + r] = x[r] . w[o]` for every weight row `o` of `w`.
+fn scalar_kernel(x: &[f32], m: usize, k: usize, w: &[f32], out: &mut [f32]) {
+    for (o, wr) in w.chunks_exact(k).enumerate() {
+        for r in 0..m {
+            let xr = &x[r * k..(r + 1) * k];
+            out[o * m + r] = xr.iter().zip(wr).map(|(a, b)| a * b).sum();
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    pub fn kernel(x: &[f32], m: usize, k: usize, w: &[f32], out: &mut [f32]) {
+        // SAFETY: only selected after runtime detection of AVX2 and FMA; every load stays within
+        // the slices (checked by the loop bounds in `rows`).
+        unsafe { kernel_avx2(x, m, k, w, out) }
+    }
+
+    /// Few-row kernel over int8 weights: each block of 8 weights is widened to f32 once
+    /// (`fma(q, scale, offset)`, exact) and multiplied with up to 8 input rows.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn int8_kernel(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        block: usize,
+        q: &[i8],
+        sc: &[f32],
+        off: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let bpr = k / block;
+        let n = out.len() / m;
+        assert!(q.len() >= n * k && sc.len() >= n * bpr && x.len() >= m * k);
+        for o in 0..n {
+            let dst = &mut out[o * m..(o + 1) * m];
+            let mut r = 0;
+            while r < m {
+                let take = (m - r).min(8);
+                macro_rules! go {
+                    ($($r:literal)*) => {
+                        match take {
+                            $($r => int8_rows::<$r>(x, r, k, block, q, sc, off, o, dst),)*
+                            _ => unreachable!(),
+                        }
+                    };
+                }
+                go!(1 2 3 4 5 6 7 8);
+                r += take;
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn int8_rows<const R: usize>(
+        x: &[f32],
+        r0: usize,
+        k: usize,
+        block: usize,
+        q: &[i8],
+        sc: &[f32],
+        off: Option<&[f32]>,
+        o: usize,
+        dst: &mut [f32],
+    ) {
+        let bpr = k / block;
+        let xp = x.as_ptr().add(r0 * k);
+        let qp = q.as_ptr().add(o * k);
+        // two accumulators per row: independent FMA chains for the even and odd groups of 8
+        let mut a0 = [_mm256_setzero_ps(); R];
+        let mut a1 = [_mm256_setzero_ps(); R];
+        for b in 0..bpr {
+            let s = _mm256_set1_ps(*sc.get_unchecked(o * bpr + b));
+            let f = _mm256_set1_ps(off.map_or(0.0, |f| *f.get_unchecked(o * bpr + b)));
+            let mut i = b * block;
+            let end = i + block;
+            while i < end {
+                let q0 = _mm_loadl_epi64(qp.add(i) as *const __m128i);
+                let q1 = _mm_loadl_epi64(qp.add(i + 8) as *const __m128i);
+                let w0 = _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(q0)), s, f);
+                let w1 = _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(q1)), s, f);
+                for j in 0..R {
+                    let xj = xp.add(j * k + i);
+                    a0[j] = _mm256_fmadd_ps(_mm256_loadu_ps(xj), w0, a0[j]);
+                    a1[j] = _mm256_fmadd_ps(_mm256_loadu_ps(xj.add(8)), w1, a1[j]);
+                }
+                i += 16;
+            }
+        }
+        for j in 0..R {
+            let v = _mm256_add_ps(a0[j], a1[j]);
+            let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+            let s = _mm_hadd_ps(s, s);
+            let s = _mm_hadd_ps(s, s);
+            dst[r0 + j] = _mm_cvtss_f32(s);
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn kernel_avx2(x: &[f32], m: usize, k: usize, w: &[f32], out: &mut [f32]) {
+        for (o, wr) in w.chunks_exact(k).enumerate() {
+            let dst = &mut out[o * m..(o + 1) * m];
+            let mut r = 0;
+            while r < m {
+                match m - r {
+                    1 => {
+                        rows::<1>(x, r, k, wr, dst);
+                        r += 1
+                    }
+                    2 => {
+                        rows::<2>(x, r, k, wr, dst);
+                        r += 2
+                    }
+                    3 => {
+                        rows::<3>(x, r, k, wr, dst);
+                        r += 3
+                    }
+                    _ => {
+                        rows::<4>(x, r, k, wr, dst);
+                        r += 4
+                    }
+                }
+            }
+        }
+    }
+
+    /// Dot products of input rows `r0..r0 + R` with one weight row, two accumulators per row.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn rows<const R: usize>(x: &[f32], r0: usize, k: usize, wr: &[f32], dst: &mut [f32]) {
+        debug_assert!(x.len() >= (r0 + R) * k && wr.len() == k);
+        let xp = x.as_ptr().add(r0 * k);
+        let wp = wr.as_ptr();
+        let mut a0 = [_mm256_setzero_ps(); R];
+        let mut a1 = [_mm256_setzero_ps(); R];
+        let k16 = k / 16 * 16;
+        let mut i = 0;
+        while i < k16 {
+            let w0 = _mm256_loadu_ps(wp.add(i));
+            let w1 = _mm256_loadu_ps(wp.add(i + 8));
+            for j in 0..R {
+                let xj = xp.add(j * k + i);
+                a0[j] = _mm256_fmadd_ps(_mm256_loadu_ps(xj), w0, a0[j]);
+                a1[j] = _mm256_fmadd_ps(_mm256_loadu_ps(xj.add(8)), w1, a1[j]);
+            }
+            i += 16;
+        }
+        for j in 0..R {
+            let v = _mm256_add_ps(a0[j], a1[j]);
+            let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+            let s = _mm_hadd_ps(s, s);
+            let s = _mm_hadd_ps(s, s);
+            let mut total = _mm_cvtss_f32(s);
+            for t in k16..k {
+                total += *xp.add(j * k + t) * *wp.add(t);
+            }
+            dst[r0 + j] = total;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn int8_weights_reproduce_candle_dequantization_exactly() {
+        use candle_core::quantized::QTensor;
+        use candle_core::{Device, Tensor};
+        let (n, k) = (5, 512);
+        let vals: Vec<f32> = (0..n * k)
+            .map(|i| ((i as f32) * 0.37).sin() * (1.0 + (i % 7) as f32))
+            .collect();
+        let t = Tensor::from_vec(vals, (n, k), &Device::Cpu).unwrap();
+        let x: Vec<f32> = (0..3 * k).map(|i| ((i as f32) * 0.11).cos()).collect();
+        for dt in [
+            GgmlDType::Q8_0,
+            GgmlDType::Q5_0,
+            GgmlDType::Q4K,
+            GgmlDType::Q6K,
+        ] {
+            let qt = QTensor::quantize(&t, dt).unwrap();
+            let deq: Vec<f32> = qt
+                .dequantize(&Device::Cpu)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let data = qt.data().unwrap();
+            let w = Int8Weight::from_gguf(dt, &data, n, k).expect("decodable");
+            assert!(w.reproduces(&deq), "{dt:?}");
+            let y = matmul_t_int8(&x, 3, &w);
+            let r = matmul_t_small(&x, 3, k, &deq, n);
+            for (a, b) in y.iter().zip(&r) {
+                assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{dt:?}: {a} vs {b}");
+            }
+        }
+        assert!(Int8Weight::from_gguf(GgmlDType::Q4_1, &[], 1, 32).is_none());
+    }
+
+    fn reference(x: &[f32], m: usize, k: usize, w: &[f32], n: usize) -> Vec<f64> {
+        let mut y = vec![0f64; m * n];
+        for r in 0..m {
+            for o in 0..n {
+                y[r * n + o] = (0..k)
+                    .map(|i| x[r * k + i] as f64 * w[o * k + i] as f64)
+                    .sum();
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn small_matmul_matches_a_reference_for_odd_shapes() {
+        let mut s = 1u64;
+        let mut rnd = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
+        };
+        for &(m, k, n) in &[
+            (1, 7, 3),
+            (5, 640, 33),
+            (4, 16, 5),
+            (7, 100, 300),
+            (16, 37, 1),
+        ] {
+            let x: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+            let w: Vec<f32> = (0..n * k).map(|_| rnd()).collect();
+            let y = matmul_t_small(&x, m, k, &w, n);
+            let r = reference(&x, m, k, &w, n);
+            for (a, b) in y.iter().zip(&r) {
+                assert!(
+                    (*a as f64 - b).abs() < 1e-5 * (1.0 + b.abs()),
+                    "{m}x{k}x{n}: {a} vs {b}"
+                );
+            }
+            let mut ys = vec![0f32; n * m];
+            scalar_kernel(&x, m, k, &w, &mut ys);
+            for o in 0..n {
+                for row in 0..m {
+                    let b = r[row * n + o];
+                    assert!((ys[o * m + row] as f64 - b).abs() < 1e-5 * (1.0 + b.abs()));
+                }
+            }
+        }
+    }
+}
