@@ -396,6 +396,10 @@ pub struct ShipArgs {
     /// The command that trained the student (recorded in the manifest).
     #[arg(long)]
     student_command: String,
+    /// Total training wall time of the student in seconds, when it ran in several resumed parts
+    /// (default: the last part's, from its config.json).
+    #[arg(long)]
+    student_wall_s: Option<f64>,
     /// Output folder (default shipped/<task>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -450,7 +454,9 @@ pub fn run_ship(a: ShipArgs) -> Result<()> {
                     .unwrap_or_default(),
                 sjson["provenance"]["train_examples"]
             ),
-            wall_s: sjson["wall_s"].as_f64().unwrap_or(f64::NAN),
+            wall_s: a
+                .student_wall_s
+                .unwrap_or_else(|| sjson["wall_s"].as_f64().unwrap_or(f64::NAN)),
             source: a.student.display().to_string(),
         },
     };

@@ -230,7 +230,8 @@ impl Student {
             if var.dims() != t.dims() {
                 return Err(ck_err(&wp, "added_embeddings has the wrong shape"));
             }
-            var.set(t)?;
+            // Shipped checkpoints store f16; the variable keeps the backbone's dtype.
+            var.set(&t.to_dtype(var.dtype())?)?;
         }
         s.backbone
             .load_lora(&dir.join("lora"))

@@ -30,11 +30,12 @@ pub const MANIFEST_FILE: &str = "MANIFEST.json";
 pub struct Provenance {
     /// The command that produced the original checkpoint.
     pub command: String,
-    /// Git commit of the tree that ran it.
+    /// Git commit of the tree that shipped it (`dillo ship` reads `git rev-parse HEAD`; training
+    /// metadata does not record its own commit).
     pub commit: String,
     /// The data it was trained on (dataset folder and id, or the environment for RL).
     pub data: String,
-    /// Wall time of the training run, seconds.
+    /// Wall time of the training run, seconds (over all its resumed parts).
     pub wall_s: f64,
     /// Path of the original (full-precision) checkpoint.
     pub source: String,

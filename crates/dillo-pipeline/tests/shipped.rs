@@ -1,0 +1,114 @@
+//! Shipping a student and a policy in f16, then loading them back through the manifest.
+use candle_core::{DType, Device};
+use dillo_lm::hf::random_backbone;
+use dillo_lm::GemmaConfig;
+use dillo_model::student::EvalOptions;
+use dillo_model::{Example, Normalizer, Student, StudentConfig};
+use dillo_pipeline::demo::load_student;
+use dillo_pipeline::manifest::{ship, verify, Provenance, ShipRequest};
+use dillo_policy::sac::{SacNet, SacPolicy};
+use dillo_policy::{checkpoint, Policy};
+use dillo_sim::Task;
+
+fn examples(latent: usize, chunk: usize) -> Vec<Example> {
+    (0..4)
+        .map(|i| Example {
+            task: "drawer-open-v3".into(),
+            latent: (0..latent)
+                .map(|j| ((i * 7 + j) as f32 * 0.37).sin())
+                .collect(),
+            chunk: (0..chunk)
+                .map(|j| ((i * 3 + j) as f32 * 0.91).cos())
+                .collect(),
+            description: ["arm goes left", "arm stays"][i % 2].into(),
+            positive: i % 2 == 0,
+            episode_id: i as u64,
+            decision_index: 0,
+        })
+        .collect()
+}
+
+fn tiny_backbone() -> dillo_lm::Backbone {
+    random_backbone(&GemmaConfig::tiny(), 7, DType::F32, &Device::Cpu).unwrap()
+}
+
+fn policy(hidden: usize) -> SacPolicy {
+    let net = SacNet {
+        obs_dim: 39,
+        action_dim: 4,
+        k: 5,
+        hidden,
+    };
+    SacPolicy::new(Task::DrawerOpen, net, 3, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn a_shipped_f16_student_loads_and_predicts_like_the_original() {
+    let root = tempfile::tempdir().unwrap();
+    let p = policy(16);
+    p.save(&root.path().join("policy")).unwrap();
+    let ex = examples(p.latent_dim(), 20);
+    let bb = tiny_backbone();
+    let vocab = Student::description_vocab(&bb, ex.iter().map(|e| e.description.clone()));
+    let cfg = StudentConfig {
+        lora_r: 4,
+        ..StudentConfig::default()
+    };
+    let s = Student::new(bb, cfg, Normalizer::fit(&ex).unwrap(), vocab).unwrap();
+    s.save(&root.path().join("student"), serde_json::json!({}))
+        .unwrap();
+
+    let out = root.path().join("shipped");
+    ship(
+        &ShipRequest {
+            task: "drawer-open-v3".into(),
+            policy_dir: root.path().join("policy"),
+            student_dir: root.path().join("student"),
+            policy: Provenance::default(),
+            student: Provenance::default(),
+        },
+        &out,
+    )
+    .unwrap();
+    verify(&out).unwrap();
+
+    let shipped_policy = checkpoint::load_any(&out.join("policy"), &Device::Cpu).unwrap();
+    assert_eq!(shipped_policy.latent_dim(), p.latent_dim());
+    // The student's backbone identity (no file: a random model) and shapes are checked at load.
+    let meta = Student::read_meta(&out.join("student")).unwrap();
+    assert_eq!(meta.latent_dim, 16);
+    let shipped = Student::load(&out.join("student"), tiny_backbone()).unwrap();
+    let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
+    let a = s
+        .evaluate(
+            "drawer-open-v3",
+            &ex[0].latent,
+            &chunks,
+            &EvalOptions::default(),
+        )
+        .unwrap();
+    let b = shipped
+        .evaluate(
+            "drawer-open-v3",
+            &ex[0].latent,
+            &chunks,
+            &EvalOptions::default(),
+        )
+        .unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x.p_positive - y.p_positive).abs() < 2e-2,
+            "f16 weights changed p from {} to {}",
+            x.p_positive,
+            y.p_positive
+        );
+    }
+
+    // A policy whose latent the student was not trained on is refused by name.
+    let other = policy(24);
+    let e = load_student(&out.join("student"), &other)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("D_z=16") && e.contains("D_z=24"), "{e}");
+}
