@@ -148,8 +148,8 @@ fn print_report(r: &DemoReport, wall_s: f64) {
     );
     println!("| T2T (vs teacher text) | {} |", opt_pct(r.t2t));
     println!(
-        "| latency per decision (p50 / p95) | policy {:.1} / {:.1} ms, student verdicts {:.1} / {:.1} ms |",
-        s.policy_ms.p50, s.policy_ms.p95, s.judge_ms.p50, s.judge_ms.p95
+        "| latency per decision (p50 / p95) | {:.1} / {:.1} ms (policy {:.1} / {:.1} ms, student verdicts {:.1} / {:.1} ms) |",
+        s.decision_ms.p50, s.decision_ms.p95, s.policy_ms.p50, s.policy_ms.p95, s.judge_ms.p50, s.judge_ms.p95
     );
     println!(
         "| student, one candidate | verdict {:.1} ms, verdict + description {:.0} ms |",
@@ -191,7 +191,7 @@ fn print_report(r: &DemoReport, wall_s: f64) {
     let line = serde_json::json!({
         "task": r.task, "episodes": s.base.episodes, "base_sr": s.base.rate,
         "steered_sr": s.steered.rate, "verdict_acc": r.verdict_acc, "t2o": r.t2o,
-        "decision_ms_p50": s.policy_ms.p50 + s.judge_ms.p50, "wall_s": wall_s,
+        "decision_ms_p50": s.decision_ms.p50, "wall_s": wall_s,
     });
     println!("DEMO_RESULT {line}");
 }

@@ -30,6 +30,9 @@ use serde::{Deserialize, Serialize};
 use crate::manifest::{verify, Manifest};
 use crate::{PipelineError, Result};
 
+/// Bumped whenever a cached artifact's contents change meaning (part of every cache key).
+const CACHE_VERSION: u32 = 2;
+
 /// Annotation set written into the evaluation dataset.
 const TEACHER_SET: &str = "geometric";
 
@@ -336,7 +339,7 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         .collect();
     let pred_path = cfg.run_dir.join("predictions.json");
     let pred_key = serde_json::json!({
-        "shipped": shipped_key, "dataset": dataset.info().total_tuples, "described": cfg.described,
+        "version": CACHE_VERSION, "shipped": shipped_key, "dataset": dataset.info().total_tuples, "described": cfg.described,
         "collect": ccfg,
     });
     progress.start("predict", examples.len() as u64);
@@ -436,7 +439,7 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
     // --- steer: paired base vs steered episodes ---------------------------------------------
     let steer_path = cfg.run_dir.join("steering.json");
     let steer_key = serde_json::json!({
-        "shipped": shipped_key, "episodes": cfg.steer_episodes, "variant_seed": cfg.variant_seed,
+        "version": CACHE_VERSION, "shipped": shipped_key, "episodes": cfg.steer_episodes, "variant_seed": cfg.variant_seed,
         "seed": cfg.seed, "steer": cfg.steer,
     });
     progress.start("steer", cfg.steer_episodes as u64);

@@ -72,6 +72,9 @@ pub struct PairedReport {
     pub deadline_misses: usize,
     pub policy_ms: Latency,
     pub judge_ms: Latency,
+    /// Whole decision (encode, every round's sampling and verdicts), descriptions excluded.
+    #[serde(default)]
+    pub decision_ms: Latency,
     /// Which candidates were described.
     #[serde(default)]
     pub describe: Describe,
@@ -208,6 +211,7 @@ pub fn paired_eval(
     let (mut base_s, mut steer_s, mut base_steps, mut steer_steps) = (0, 0, 0, 0);
     let (mut refused, mut policy_ms, mut judge_ms) = (0usize, Vec::new(), Vec::new());
     let mut describe_ms = Vec::new();
+    let mut decision_ms = Vec::new();
     report.describe = steerer.config.describe;
     let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
     for (i, v) in variants.iter().enumerate() {
@@ -225,6 +229,7 @@ pub fn paired_eval(
                     report.deadline_misses += d.deadline_missed as usize;
                     policy_ms.push(d.policy_ms);
                     judge_ms.push(d.judge_ms);
+                    decision_ms.push(d.policy_ms + d.judge_ms);
                     if let Some(ms) = d.describe_ms {
                         describe_ms.push(ms);
                     }
@@ -287,6 +292,7 @@ pub fn paired_eval(
         p95: percentile(&mut judge_ms, 0.95),
     };
     report.describe_ms = Latency::of(&describe_ms);
+    report.decision_ms = Latency::of(&decision_ms).unwrap_or_default();
     Ok(report)
 }
 
