@@ -272,6 +272,9 @@ pub struct CriticArgs {
     /// Epochs.
     #[arg(long, default_value_t = 20)]
     epochs: usize,
+    /// Also write the test split's predictions (method `mlp-critic`) to this Parquet table.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 pub fn run_critic(a: CriticArgs) -> Result<()> {
@@ -286,6 +289,22 @@ pub fn run_critic(a: CriticArgs) -> Result<()> {
     };
     let (critic, loss) = dillo_model::critic::MlpCritic::train(&train_ex, &cfg)?;
     let p = critic.predict(&test_ex)?;
+    if let Some(out) = &a.out {
+        let rows: Vec<dillo_data::PredictionRow> = p
+            .iter()
+            .zip(&test_ex)
+            .map(|(p, e)| dillo_data::PredictionRow {
+                episode_id: e.episode_id,
+                decision_index: e.decision_index,
+                method: "mlp-critic".into(),
+                positive: Some(*p >= 0.5),
+                p_positive: Some(*p),
+                description: None,
+            })
+            .collect();
+        dillo_data::write_predictions(out, &rows)?;
+        println!("{} predictions -> {}", rows.len(), out.display());
+    }
     let (mut tp, mut tn, mut fp, mut fneg) = (0usize, 0usize, 0usize, 0usize);
     for (p, e) in p.iter().zip(&test_ex) {
         match (*p >= 0.5, e.positive) {
