@@ -34,7 +34,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 5)]
     n: usize,
     /// Resampling rounds.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 1)]
     rounds: usize,
     /// Seed of the policy's sampling.
     #[arg(long, default_value_t = 0)]

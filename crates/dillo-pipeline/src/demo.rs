@@ -55,7 +55,8 @@ pub struct DemoConfig {
     pub variant_seed: u32,
     /// Seed of the policy's sampling. Default 0.
     pub seed: u64,
-    /// Steering settings. Default: N = 5, R = 2, first-positive, highest-p fallback.
+    /// Steering settings. Default: the paper's rule, N = 5, R = 1, first positive, else the first
+    /// candidate.
     pub steer: SteerConfig,
 }
 
@@ -73,9 +74,9 @@ impl DemoConfig {
             seed: 0,
             steer: SteerConfig {
                 n: 5,
-                rounds: 2,
+                rounds: 1,
                 selection: Selection::FirstPositive,
-                fallback: Fallback::HighestP,
+                fallback: Fallback::FirstCandidate,
                 ..SteerConfig::default()
             },
         }
