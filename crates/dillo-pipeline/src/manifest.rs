@@ -11,12 +11,10 @@
 //!   student/  config.json, normalizer.json, weights.safetensors, lora/...   (dillo-model, f16)
 //! ```
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::{PipelineError, Result};
 
@@ -60,17 +58,7 @@ pub struct Manifest {
 
 /// SHA-256 of a file, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
-    let mut f = std::fs::File::open(path).map_err(|e| PipelineError::io(path, e))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf).map_err(|e| PipelineError::io(path, e))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(format!("{:x}", h.finalize()))
+    dillo_model::checkpoint::sha256_file(path).map_err(|e| PipelineError::artifact(path, e))
 }
 
 /// Every file under `root`, as sorted relative paths with `/` separators.
