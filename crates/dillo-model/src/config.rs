@@ -280,4 +280,24 @@ mod tests {
         assert_eq!(cfg.stage1.lr, 1e-3);
         assert_eq!(cfg.checkpoint_every, 50);
     }
+
+    #[test]
+    fn the_configs_of_the_recorded_runs_parse() {
+        let head =
+            TrainConfig::from_toml(include_str!("../../../configs/student-drawer-head.toml"))
+                .unwrap();
+        assert_eq!(head.student.verdict, VerdictMode::Head);
+        assert_eq!((head.desc_weight, head.stage1.epochs), (0.0, 0.0));
+        assert!(!head.init_from.is_empty());
+        let after = TrainConfig::from_toml(include_str!(
+            "../../../configs/student-drawer-after-description.toml"
+        ))
+        .unwrap();
+        assert_eq!(after.student.verdict, VerdictMode::AfterDescription);
+        let main = TrainConfig::from_toml(include_str!(
+            "../../../configs/student-drawer-token-first.toml"
+        ))
+        .unwrap();
+        assert_eq!(main.max_train_examples, 960);
+    }
 }
