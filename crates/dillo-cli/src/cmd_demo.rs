@@ -36,6 +36,15 @@ pub struct DemoArgs {
     /// Resampling rounds.
     #[arg(long, default_value_t = 1)]
     rounds: usize,
+    /// Selection rule: first-positive (the paper) or max-p-positive.
+    #[arg(long, default_value = "max-p-positive")]
+    selection: String,
+    /// Fallback when every candidate is refused: first-candidate (the paper), last-refused or highest-p.
+    #[arg(long, default_value = "highest-p")]
+    fallback: String,
+    /// MT1 seed of the demo's task variants (training data uses 42, the steering studies 1042).
+    #[arg(long, default_value_t = 2042)]
+    variant_seed: u32,
     /// Seed of the policy's sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -224,6 +233,9 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     cfg.seed = a.seed;
     cfg.steer.n = a.n;
     cfg.steer.rounds = a.rounds;
+    cfg.steer.selection = a.selection.parse()?;
+    cfg.steer.fallback = a.fallback.parse()?;
+    cfg.variant_seed = a.variant_seed;
     if !cfg
         .shipped
         .join(dillo_pipeline::manifest::MANIFEST_FILE)

@@ -98,17 +98,8 @@ pub fn run(a: SteerArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let selection = match a.selection.as_str() {
-        "first-positive" => Selection::FirstPositive,
-        "max-p-positive" => Selection::MaxPPositive,
-        s => bail!("unknown selection '{s}'"),
-    };
-    let fallback = match a.fallback.as_str() {
-        "first-candidate" => Fallback::FirstCandidate,
-        "last-refused" => Fallback::LastRefused,
-        "highest-p" => Fallback::HighestP,
-        s => bail!("unknown fallback '{s}'"),
-    };
+    let selection: Selection = a.selection.parse()?;
+    let fallback: Fallback = a.fallback.parse()?;
     let steerer = Steerer::new(SteerConfig {
         n: a.n,
         rounds: a.rounds,

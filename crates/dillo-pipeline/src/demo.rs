@@ -3,7 +3,7 @@
 //! Stages (each cached in the run folder; a second run reuses what is still valid):
 //! 1. `verify`: the shipped policy and student are checked against their manifest;
 //! 2. `load`: policy, Gemma-3 backbone, student (their shapes must agree);
-//! 3. `collect`: a fresh evaluation set from held-out task variants (MT1 seed 1042 by default;
+//! 3. `collect`: a fresh evaluation set from held-out task variants (MT1 seed 2042 by default;
 //!    training data uses 42), rolled out by the shipped policy;
 //! 4. `annotate`: the geometric teacher describes and judges every decision step from privileged
 //!    states;
@@ -51,12 +51,14 @@ pub struct DemoConfig {
     pub described: usize,
     /// Paired base vs steered episodes. Default 20.
     pub steer_episodes: usize,
-    /// MT1 seed of the held-out variants (the training data uses 42). Default 1042.
+    /// MT1 seed of the held-out variants (the training data uses 42, the steering studies that chose
+    /// the default rule 1042). Default 2042.
     pub variant_seed: u32,
     /// Seed of the policy's sampling. Default 0.
     pub seed: u64,
-    /// Steering settings. Default: the paper's rule, N = 5, R = 1, first positive, else the first
-    /// candidate.
+    /// Steering settings. Default: N = 5, R = 1, the Positive with the highest p, else the highest p
+    /// (with the shipped head-verdict student this beat the paper's first-positive rule on 50 paired
+    /// episodes of MT1 seed 1042; see the README).
     pub steer: SteerConfig,
 }
 
@@ -70,13 +72,13 @@ impl DemoConfig {
             eval_episodes: 8,
             described: 24,
             steer_episodes: 20,
-            variant_seed: 1042,
+            variant_seed: 2042,
             seed: 0,
             steer: SteerConfig {
                 n: 5,
                 rounds: 1,
-                selection: Selection::FirstPositive,
-                fallback: Fallback::FirstCandidate,
+                selection: Selection::MaxPPositive,
+                fallback: Fallback::HighestP,
                 ..SteerConfig::default()
             },
         }

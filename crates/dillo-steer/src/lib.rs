@@ -170,6 +170,33 @@ impl std::str::FromStr for Describe {
     }
 }
 
+impl std::str::FromStr for Selection {
+    type Err = SteerError;
+    fn from_str(s: &str) -> Result<Self, SteerError> {
+        match s {
+            "first-positive" => Ok(Selection::FirstPositive),
+            "max-p-positive" => Ok(Selection::MaxPPositive),
+            _ => Err(SteerError::Config(format!(
+                "unknown selection '{s}' (first-positive or max-p-positive)"
+            ))),
+        }
+    }
+}
+
+impl std::str::FromStr for Fallback {
+    type Err = SteerError;
+    fn from_str(s: &str) -> Result<Self, SteerError> {
+        match s {
+            "first-candidate" => Ok(Fallback::FirstCandidate),
+            "last-refused" => Ok(Fallback::LastRefused),
+            "highest-p" => Ok(Fallback::HighestP),
+            _ => Err(SteerError::Config(format!(
+                "unknown fallback '{s}' (first-candidate, last-refused or highest-p)"
+            ))),
+        }
+    }
+}
+
 /// Which accepted candidate is executed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
