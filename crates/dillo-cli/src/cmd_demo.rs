@@ -22,13 +22,13 @@ pub struct DemoArgs {
     #[arg(long)]
     run_dir: Option<PathBuf>,
     /// Episodes rolled out for the fresh held-out evaluation set.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 20)]
     eval_episodes: usize,
     /// Evaluation steps that also get a description.
-    #[arg(long, default_value_t = 24)]
+    #[arg(long, default_value_t = 48)]
     described: usize,
     /// Paired base vs steered episodes.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 50)]
     steer_episodes: usize,
     /// Candidates per decision.
     #[arg(long, default_value_t = 5)]

@@ -45,11 +45,11 @@ pub struct DemoConfig {
     pub shipped: PathBuf,
     /// Run folder for every artifact. Default `runs/demo/<task>`.
     pub run_dir: PathBuf,
-    /// Episodes rolled out for the fresh evaluation set. Default 8.
+    /// Episodes rolled out for the fresh evaluation set. Default 20.
     pub eval_episodes: usize,
-    /// Decision steps of the evaluation set that also get a description (evenly spread). Default 24.
+    /// Decision steps of the evaluation set that also get a description (evenly spread). Default 48.
     pub described: usize,
-    /// Paired base vs steered episodes. Default 20.
+    /// Paired base vs steered episodes. Default 50.
     pub steer_episodes: usize,
     /// MT1 seed of the held-out variants (the training data uses 42, the steering studies that chose
     /// the default rule 1042). Default 2042.
@@ -69,9 +69,9 @@ impl DemoConfig {
             task,
             shipped: PathBuf::from("shipped").join(task.name()),
             run_dir: PathBuf::from("runs/demo").join(task.name()),
-            eval_episodes: 8,
-            described: 24,
-            steer_episodes: 20,
+            eval_episodes: 20,
+            described: 48,
+            steer_episodes: 50,
             variant_seed: 2042,
             seed: 0,
             steer: SteerConfig {
@@ -480,21 +480,27 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         steering.steered.episodes
     ));
 
-    // Three examples: a correct and an incorrect verdict when there are both.
+    // Three examples with distinct descriptions: a right Positive, a wrong verdict, a right Negative
+    // (when the set has them), then whatever comes first.
     let mut examples_out: Vec<ExamplePrediction> = Vec::new();
-    for want_correct in [true, false, true] {
-        if let Some(x) = scored.iter().find(|x| {
-            (x.positive == x.teacher_positive) == want_correct && !examples_out.contains(x)
-        }) {
-            examples_out.push(x.clone());
-        }
-    }
-    for x in &scored {
-        if examples_out.len() >= 3 {
-            break;
-        }
-        if !examples_out.contains(x) {
-            examples_out.push(x.clone());
+    let wanted: [&dyn Fn(&ExamplePrediction) -> bool; 4] = [
+        &|x| x.positive && x.teacher_positive,
+        &|x| x.positive != x.teacher_positive,
+        &|x| !x.positive && !x.teacher_positive,
+        &|_| true,
+    ];
+    for (i, want) in wanted.iter().enumerate() {
+        // one example from each of the first three kinds, then fill up from any
+        let room = if i < 3 { 1 } else { 3 };
+        let mut taken = 0;
+        for x in &scored {
+            if taken == room || examples_out.len() == 3 {
+                break;
+            }
+            if want(x) && !examples_out.iter().any(|y| y.description == x.description) {
+                examples_out.push(x.clone());
+                taken += 1;
+            }
         }
     }
     let positives = examples.iter().filter(|e| e.positive).count() as f64;
