@@ -751,7 +751,12 @@ impl Student {
             .copied()
             .take_while(|i| !self.verdict_ids.contains(i) && *i != tok.eos_id())
             .collect();
-        tok.decode(&kept, true).trim().to_string()
+        // A student continued from token-first training into `head` mode sometimes opens with the
+        // ':' it learnt to write after the verdict token.
+        tok.decode(&kept, true)
+            .trim_start_matches(|c: char| c == ':' || c.is_whitespace())
+            .trim_end()
+            .to_string()
     }
 
     /// After-description mode: p(Positive) at the position after each candidate's description.

@@ -31,7 +31,7 @@ use crate::manifest::{verify, Manifest};
 use crate::{PipelineError, Result};
 
 /// Bumped whenever a cached artifact's contents change meaning (part of every cache key).
-const CACHE_VERSION: u32 = 2;
+const CACHE_VERSION: u32 = 3;
 
 /// Annotation set written into the evaluation dataset.
 const TEACHER_SET: &str = "geometric";
