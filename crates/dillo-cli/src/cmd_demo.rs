@@ -324,7 +324,12 @@ fn from_scratch(
     }
     let mut spectrum: Vec<PathBuf> = std::fs::read_dir(run.join("policy"))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("meta.json").is_file())
+        .filter(|p| {
+            // the saved spectrum: threshold-* and final (not the resume state or periodic evals)
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned());
+            let name = name.unwrap_or_default();
+            (name == "final" || name.starts_with("threshold-")) && p.join("meta.json").is_file()
+        })
         .collect();
     spectrum.sort();
     let list = spectrum
