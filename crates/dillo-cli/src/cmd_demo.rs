@@ -122,22 +122,16 @@ fn print_report(r: &DemoReport, wall_s: f64) {
     println!();
     println!("| metric | value |");
     println!("|---|---|");
-    println!(
-        "| base success | {} [{}, {}] ({}/{}) |",
-        pct(s.base.rate),
-        pct(s.base.wilson_lo),
-        pct(s.base.wilson_hi),
-        s.base.successes,
-        s.base.episodes
-    );
-    println!(
-        "| steered success | {} [{}, {}] ({}/{}) |",
-        pct(s.steered.rate),
-        pct(s.steered.wilson_lo),
-        pct(s.steered.wilson_hi),
-        s.steered.successes,
-        s.steered.episodes
-    );
+    for (name, arm) in [("base", &s.base), ("steered", &s.steered)] {
+        println!(
+            "| {name} success | {} [{}, {}] ({}/{}) |",
+            pct(arm.rate),
+            pct(arm.wilson_lo),
+            pct(arm.wilson_hi),
+            arm.successes,
+            arm.episodes
+        );
+    }
     println!(
         "| paired test | steered-only {} / base-only {}, exact McNemar p = {:.3} |",
         s.steered_only, s.base_only, s.mcnemar_p
@@ -434,9 +428,6 @@ fn git_commit() -> String {
 
 pub fn run_ship(a: ShipArgs) -> Result<()> {
     let pmeta = dillo_policy::checkpoint::read_meta(&a.policy)?;
-    let pjson: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(a.policy.join("meta.json")).context("reading the policy meta")?,
-    )?;
     let smeta = dillo_model::Student::read_meta(&a.student)?;
     let sjson = &smeta.provenance;
     let commit = git_commit();
@@ -445,13 +436,13 @@ pub fn run_ship(a: ShipArgs) -> Result<()> {
         policy_dir: a.policy.clone(),
         student_dir: a.student.clone(),
         policy: Provenance {
-            command: pjson["command"].as_str().unwrap_or_default().into(),
+            command: pmeta.command.clone(),
             commit: commit.clone(),
             data: format!(
                 "online RL on {} ({} env steps{})",
                 a.task,
                 pmeta.train_env_steps,
-                if pjson.get("expert_seeding").is_some_and(|v| !v.is_null()) {
+                if pmeta.expert_seeding.is_some() {
                     ", replay seeded with scripted-expert episodes"
                 } else {
                     ""

@@ -111,21 +111,11 @@ pub fn run(a: SteerArgs) -> Result<()> {
     })?;
     let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
     let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
-        (Some(s), None) => {
-            let meta = dillo_model::Student::read_meta(s)?;
-            let bb = if meta.student.backbone.is_empty() {
-                dillo_lm::load_default(&dillo_lm::LoadOptions::default())?
-            } else {
-                dillo_lm::load_backbone(
-                    std::path::Path::new(&meta.student.backbone),
-                    &dillo_lm::LoadOptions::default(),
-                )?
-            };
-            (
-                Box::new(dillo_model::Student::load(s, bb)?),
-                format!("student {}", s.display()),
-            )
-        }
+        (Some(s), None) => (
+            // the same loader as the demo: backbone from the student's config, shapes checked
+            Box::new(dillo_pipeline::demo::load_student(s, policy.as_ref())?),
+            format!("student {}", s.display()),
+        ),
         (None, Some(d)) => {
             let ds = Dataset::open(d)?;
             let ex = load_examples(&ds, "geometric", Split::Train)?;

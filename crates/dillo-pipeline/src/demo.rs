@@ -14,10 +14,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dillo_collect::{collect, CollectConfig};
-use dillo_data::{ChunkStates, Dataset, DecisionStep, PredictionRow};
-use dillo_eval::{
-    f_extract, g_parse, ExtractInput, FidelityAccumulator, ParseMode, Slots, TaskKind,
-};
+use dillo_data::{Dataset, DecisionStep, PredictionRow};
+use dillo_eval::report::true_slots;
+use dillo_eval::{g_parse, FidelityAccumulator, ParseMode, Slots, VerdictMetrics, VerdictSample};
 use dillo_model::student::{DescribeWhich, EvalOptions};
 use dillo_model::Student;
 use dillo_policy::{checkpoint, Device, Policy};
@@ -187,23 +186,6 @@ fn write_cached<T: Serialize>(path: &Path, key: &serde_json::Value, value: &T) -
     .expect("serialisable");
     dillo_data::dataset::write_atomic(path, text.as_bytes())
         .map_err(|e| PipelineError::artifact(path, e))
-}
-
-/// The true transition of a decision step as `f_extract` inputs (before, after).
-pub fn transition(step: &DecisionStep) -> (ExtractInput, ExtractInput) {
-    let kind = match step.task.as_str() {
-        "drawer-open-v3" => TaskKind::DrawerOpen,
-        _ => TaskKind::ObjectToGoal,
-    };
-    let s = &step.states;
-    let at = |j: usize| ExtractInput {
-        hand: ChunkStates::at3(&s.hand, j),
-        gripper: s.gripper[j],
-        object: ChunkStates::at3(&s.object_pos, j),
-        goal: step.goal,
-        task_kind: kind,
-    };
-    (at(0), at(s.len() - 1))
 }
 
 struct Timer<'a> {
@@ -398,20 +380,17 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         FidelityAccumulator::t2o(),
         FidelityAccumulator::t2t(),
     );
-    let (mut tp, mut tn, mut fp, mut fneg) = (0usize, 0usize, 0usize, 0usize);
+    let mut verdicts = Vec::with_capacity(examples.len());
     let mut scored = Vec::new();
     for (e, p) in examples.iter().zip(&preds) {
         let positive = p.positive.unwrap_or(false);
-        match (positive, e.positive) {
-            (true, true) => tp += 1,
-            (false, false) => tn += 1,
-            (true, false) => fp += 1,
-            (false, true) => fneg += 1,
-        }
+        verdicts.push(VerdictSample {
+            truth: e.positive,
+            predicted: positive,
+            p_positive: p.p_positive,
+        });
         let Some(desc) = &p.description else { continue };
-        let step = rows_by_key[&(e.episode_id, e.decision_index)];
-        let (before, after) = transition(step);
-        let truth = f_extract(&before, &after);
+        let truth = true_slots(rows_by_key[&(e.episode_id, e.decision_index)]);
         let parsed = g_parse(desc, ParseMode::Improved);
         let score = t2o.add(&parsed, &truth);
         t2o_ref.add(&g_parse(desc, ParseMode::Reference), &truth);
@@ -429,9 +408,8 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         });
     }
     let n = examples.len() as f64;
-    let tpr = tp as f64 / (tp + fneg).max(1) as f64;
-    let tnr = tn as f64 / (tn + fp).max(1) as f64;
-    let verdict_acc = (tp + tn) as f64 / n;
+    let metrics = VerdictMetrics::compute(&verdicts);
+    let verdict_acc = metrics.accuracy.unwrap_or(f64::NAN);
     progress.finish(&format!(
         "{} verdicts, {} descriptions; verdict accuracy {:.1} %",
         examples.len(),
@@ -510,7 +488,7 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         eval_steps: examples.len(),
         described_steps: described.len(),
         verdict_acc,
-        verdict_balanced_acc: (tpr + tnr) / 2.0,
+        verdict_balanced_acc: metrics.balanced_accuracy.unwrap_or(f64::NAN),
         teacher_positive_share: positives / n,
         t2o: t2o.overall(),
         t2o_reference: t2o_ref.overall(),
