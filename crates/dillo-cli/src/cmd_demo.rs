@@ -211,6 +211,17 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     if let Some(r) = a.run_dir.clone() {
         cfg.run_dir = r;
     }
+    cfg.eval_episodes = a.eval_episodes;
+    cfg.described = a.described;
+    cfg.steer_episodes = a.steer_episodes;
+    cfg.seed = a.seed;
+    cfg.steer.n = a.n;
+    cfg.steer.rounds = a.rounds;
+    cfg.steer.selection = a.selection.parse()?;
+    cfg.steer.fallback = a.fallback.parse()?;
+    cfg.variant_seed = a.variant_seed;
+    // Bad settings fail now, not after the from-scratch stages.
+    cfg.validate()?;
     if a.from_scratch {
         if a.shipped.is_some() {
             bail!("--from-scratch makes its own checkpoints: leave out --shipped");
@@ -221,15 +232,6 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
         cfg.shipped = cfg.run_dir.join("shipped");
         from_scratch(a.task, &cfg.run_dir, &cfg.shipped, &a)?;
     }
-    cfg.eval_episodes = a.eval_episodes;
-    cfg.described = a.described;
-    cfg.steer_episodes = a.steer_episodes;
-    cfg.seed = a.seed;
-    cfg.steer.n = a.n;
-    cfg.steer.rounds = a.rounds;
-    cfg.steer.selection = a.selection.parse()?;
-    cfg.steer.fallback = a.fallback.parse()?;
-    cfg.variant_seed = a.variant_seed;
     if !cfg
         .shipped
         .join(dillo_pipeline::manifest::MANIFEST_FILE)

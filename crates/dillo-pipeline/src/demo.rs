@@ -83,7 +83,8 @@ impl DemoConfig {
         }
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Check the settings (episodes at least 1, a valid steering configuration).
+    pub fn validate(&self) -> Result<()> {
         if self.eval_episodes == 0 || self.steer_episodes == 0 {
             return Err(PipelineError::Config(
                 "evaluation and steering episodes must be at least 1".into(),
