@@ -528,9 +528,60 @@ impl Student {
         opts: &EvalOptions,
     ) -> Result<Vec<Prediction>> {
         let (z, a) = self.check_inputs(latent, chunks)?;
+        self.evaluate_normalized(task, &[z], &a, opts)
+    }
+
+    /// Evaluate the candidates of several decisions (each group: one latent and its chunks) in one
+    /// batched pass, as a server does for requests from several clients. The task prompt's cache is
+    /// shared by every candidate of every group; results come back per group, in order. Equal to calling
+    /// [`Student::evaluate`] on each group, up to float noise.
+    pub fn evaluate_many(
+        &self,
+        task: &str,
+        groups: &[(&[f32], &[Vec<f32>])],
+        opts: &EvalOptions,
+    ) -> Result<Vec<Vec<Prediction>>> {
+        let (zs, a, sizes) = self.check_groups(groups.iter().map(|&(z, c)| (z, c)))?;
+        let mut flat = self.evaluate_normalized(task, &zs, &a, opts)?.into_iter();
+        Ok(sizes
+            .into_iter()
+            .map(|n| flat.by_ref().take(n).collect())
+            .collect())
+    }
+
+    /// Check and normalise groups of (latent, chunks): one normalised latent per candidate, the
+    /// normalised chunks, and the group sizes.
+    #[allow(clippy::type_complexity)]
+    fn check_groups<'a>(
+        &self,
+        groups: impl Iterator<Item = (&'a [f32], &'a [Vec<f32>])>,
+    ) -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<usize>)> {
+        let (mut zs, mut a, mut sizes) = (Vec::new(), Vec::new(), Vec::new());
+        for (g, (latent, chunks)) in groups.enumerate() {
+            let (z, c) = self
+                .check_inputs(latent, chunks)
+                .map_err(|e| ModelError::Invalid(format!("group {g}: {e}")))?;
+            sizes.push(c.len());
+            zs.extend(std::iter::repeat_n(z, c.len()));
+            a.extend(c);
+        }
+        if sizes.is_empty() {
+            return Err(ModelError::Invalid("no groups to evaluate".into()));
+        }
+        Ok((zs, a, sizes))
+    }
+
+    /// [`Student::evaluate`] on normalised inputs; `zs` holds one latent for all candidates or one each.
+    fn evaluate_normalized(
+        &self,
+        task: &str,
+        zs: &[Vec<f32>],
+        a: &[Vec<f32>],
+        opts: &EvalOptions,
+    ) -> Result<Vec<Prediction>> {
         let n = a.len();
         // Inference only: no autograd graph through the projectors' variables.
-        let prefix = self.prefix(&[z], &a)?.detach();
+        let prefix = self.prefix(zs, a)?.detach();
         let (prompt_ids, cache) = self.prompt_for(task, opts)?;
         let p_pos: Vec<f64> = match (&self.head, self.cfg.verdict) {
             (Some(head), _) => candle_nn::ops::sigmoid(&head.forward(&prefix)?)?
@@ -587,20 +638,39 @@ impl Student {
         positive: &[bool],
         opts: &EvalOptions,
     ) -> Result<Vec<String>> {
-        let (z, a) = self.check_inputs(latent, chunks)?;
-        if positive.len() != a.len() {
-            return Err(ModelError::Invalid(format!(
-                "{} verdicts for {} candidates",
-                positive.len(),
-                a.len()
-            )));
-        }
-        let prefix = self.prefix(&[z], &a)?.detach();
-        let (prompt_ids, cache) = self.prompt_for(task, opts)?;
         Ok(self
-            .describe_batch(&prompt_ids, cache.as_ref(), &prefix, positive, opts)?
+            .describe_many(task, &[(latent, chunks, positive)], opts)?
+            .swap_remove(0))
+    }
+
+    /// [`Student::describe_candidates`] for several decisions (each group: latent, chunks, verdicts) in
+    /// one batched decoding; results per group, in order.
+    pub fn describe_many(
+        &self,
+        task: &str,
+        groups: &[(&[f32], &[Vec<f32>], &[bool])],
+        opts: &EvalOptions,
+    ) -> Result<Vec<Vec<String>>> {
+        for (g, (_, chunks, positive)) in groups.iter().enumerate() {
+            if positive.len() != chunks.len() {
+                return Err(ModelError::Invalid(format!(
+                    "group {g}: {} verdicts for {} candidates",
+                    positive.len(),
+                    chunks.len()
+                )));
+            }
+        }
+        let (zs, a, sizes) = self.check_groups(groups.iter().map(|&(z, c, _)| (z, c)))?;
+        let positive: Vec<bool> = groups.iter().flat_map(|g| g.2.iter().copied()).collect();
+        let prefix = self.prefix(&zs, &a)?.detach();
+        let (prompt_ids, cache) = self.prompt_for(task, opts)?;
+        let mut flat = self
+            .describe_batch(&prompt_ids, cache.as_ref(), &prefix, &positive, opts)?
             .into_iter()
-            .map(|(t, _)| t)
+            .map(|(t, _)| t);
+        Ok(sizes
+            .into_iter()
+            .map(|n| flat.by_ref().take(n).collect())
             .collect())
     }
 

@@ -202,6 +202,55 @@ fn batched_verdicts_equal_one_by_one_verdicts() {
 }
 
 #[test]
+fn groups_of_several_decisions_batch_like_one_call_per_decision() {
+    let ex = examples();
+    let mut s = student(VerdictMode::TokenFirst, &ex);
+    train(&mut s, &ex, &[], &quick(3.0), None, |_, _| Ok(()), |_| {}).unwrap();
+    let opts = EvalOptions::default();
+    let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
+    // Three decisions with different latents and candidate counts.
+    let groups: Vec<(&[f32], &[Vec<f32>])> = vec![
+        (&ex[0].latent, &chunks[..1]),
+        (&ex[2].latent, &chunks[..]),
+        (&ex[3].latent, &chunks[1..3]),
+    ];
+    let many = s.evaluate_many("soccer-v3", &groups, &opts).unwrap();
+    assert_eq!(many.iter().map(Vec::len).collect::<Vec<_>>(), vec![1, 4, 2]);
+    let mut distinct = std::collections::BTreeSet::new();
+    for (g, (z, c)) in groups.iter().enumerate() {
+        let one = s.evaluate("soccer-v3", z, c, &opts).unwrap();
+        for (a, b) in one.iter().zip(&many[g]) {
+            assert!((a.p_positive - b.p_positive).abs() < 1e-5, "group {g}");
+            distinct.insert((a.p_positive * 1e6) as i64);
+        }
+    }
+    assert!(distinct.len() > 1, "latents must matter");
+    // Descriptions, batched over groups, equal per-decision descriptions.
+    let pos = [true, false, true, false];
+    let dgroups: Vec<(&[f32], &[Vec<f32>], &[bool])> = vec![
+        (&ex[0].latent, &chunks[..2], &pos[..2]),
+        (&ex[1].latent, &chunks[2..], &pos[2..]),
+    ];
+    let texts = s.describe_many("soccer-v3", &dgroups, &opts).unwrap();
+    for (g, (z, c, p)) in dgroups.iter().enumerate() {
+        assert_eq!(
+            s.describe_candidates("soccer-v3", z, c, p, &opts).unwrap(),
+            texts[g]
+        );
+    }
+    // A bad group is named.
+    let bad: Vec<(&[f32], &[Vec<f32>])> = vec![
+        (&ex[0].latent, &chunks[..1]),
+        (&ex[0].latent[..3], &chunks[..1]),
+    ];
+    let err = s
+        .evaluate_many("soccer-v3", &bad, &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("group 1"), "{err}");
+}
+
+#[test]
 fn mlp_critic_learns_separable_verdicts() {
     let mut ex = Vec::new();
     for i in 0..64 {

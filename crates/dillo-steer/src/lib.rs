@@ -76,6 +76,35 @@ pub trait Judge {
     ) -> Result<Option<Vec<String>>, SteerError> {
         Ok(None)
     }
+
+    /// Verdicts for several decisions at once (each group: a latent and its chunks), as a server
+    /// batches requests from several clients. The default calls [`Judge::judge`] per group; judges that
+    /// can share one batched pass override it.
+    fn judge_many(
+        &self,
+        task: Task,
+        groups: &[(&[f32], &[Vec<f32>])],
+    ) -> Result<Vec<Vec<Prediction>>, SteerError> {
+        groups.iter().map(|(z, c)| self.judge(task, z, c)).collect()
+    }
+
+    /// Descriptions for several decisions at once (each group: latent, chunks, their verdicts);
+    /// `Ok(None)` when this judge has no descriptions. The default calls [`Judge::describe`] per group.
+    #[allow(clippy::type_complexity)]
+    fn describe_many(
+        &self,
+        task: Task,
+        groups: &[(&[f32], &[Vec<f32>], &[bool])],
+    ) -> Result<Option<Vec<Vec<String>>>, SteerError> {
+        let mut out = Vec::with_capacity(groups.len());
+        for (z, c, p) in groups {
+            match self.describe(task, z, c, p)? {
+                Some(texts) => out.push(texts),
+                None => return Ok(None),
+            }
+        }
+        Ok(Some(out))
+    }
 }
 
 impl Judge for dillo_model::critic::MlpCritic {
@@ -129,6 +158,25 @@ impl Judge for Student {
         )
         .map(Some)
         .map_err(|e| SteerError::Judge(e.to_string()))
+    }
+
+    fn judge_many(
+        &self,
+        task: Task,
+        groups: &[(&[f32], &[Vec<f32>])],
+    ) -> Result<Vec<Vec<Prediction>>, SteerError> {
+        self.evaluate_many(task.name(), groups, &EvalOptions::default())
+            .map_err(|e| SteerError::Judge(e.to_string()))
+    }
+
+    fn describe_many(
+        &self,
+        task: Task,
+        groups: &[(&[f32], &[Vec<f32>], &[bool])],
+    ) -> Result<Option<Vec<Vec<String>>>, SteerError> {
+        Student::describe_many(self, task.name(), groups, &EvalOptions::default())
+            .map(Some)
+            .map_err(|e| SteerError::Judge(e.to_string()))
     }
 }
 
@@ -217,6 +265,30 @@ pub enum Fallback {
     LastRefused,
     /// The candidate with the highest p_positive over all rounds.
     HighestP,
+}
+
+/// The accepted candidate among one round's probabilities of Positive under `selection`, or None when
+/// none reaches `threshold`.
+pub fn select(p_positive: &[f64], threshold: f64, selection: Selection) -> Option<usize> {
+    let mut accepted = (0..p_positive.len()).filter(|&i| p_positive[i] >= threshold);
+    match selection {
+        Selection::FirstPositive => accepted.next(),
+        Selection::MaxPPositive => {
+            accepted.max_by(|&a, &b| p_positive[a].total_cmp(&p_positive[b]))
+        }
+    }
+}
+
+/// The candidate the fallback rule executes when none was accepted (`p_positive` over all judged
+/// candidates, in order; it must not be empty).
+pub fn fall_back(p_positive: &[f64], fallback: Fallback) -> usize {
+    match fallback {
+        Fallback::FirstCandidate => 0,
+        Fallback::LastRefused => p_positive.len().saturating_sub(1),
+        Fallback::HighestP => (0..p_positive.len())
+            .max_by(|&a, &b| p_positive[a].total_cmp(&p_positive[b]))
+            .unwrap_or(0),
+    }
 }
 
 /// Steering settings.
@@ -416,18 +488,8 @@ impl Steerer {
             }
             rounds += 1;
             last_round = r0.elapsed();
-            let this_round = base..candidates.len();
-            let accepted = match c.selection {
-                Selection::FirstPositive => this_round.clone().find(|&i| candidates[i].positive),
-                Selection::MaxPPositive => this_round
-                    .clone()
-                    .filter(|&i| candidates[i].positive)
-                    .max_by(|&a, &b| {
-                        candidates[a]
-                            .p_positive
-                            .total_cmp(&candidates[b].p_positive)
-                    }),
-            };
+            let ps: Vec<f64> = candidates[base..].iter().map(|x| x.p_positive).collect();
+            let accepted = select(&ps, c.threshold, c.selection).map(|i| base + i);
             if let Some(i) = accepted {
                 let refused = candidates[..i].iter().filter(|x| !x.positive).count();
                 return Ok((
@@ -452,17 +514,8 @@ impl Steerer {
                 }
             }
         }
-        let chosen = match c.fallback {
-            Fallback::FirstCandidate => 0,
-            Fallback::LastRefused => candidates.len() - 1,
-            Fallback::HighestP => (0..candidates.len())
-                .max_by(|&a, &b| {
-                    candidates[a]
-                        .p_positive
-                        .total_cmp(&candidates[b].p_positive)
-                })
-                .expect("at least one round ran"),
-        };
+        let ps: Vec<f64> = candidates.iter().map(|x| x.p_positive).collect();
+        let chosen = fall_back(&ps, c.fallback);
         let refused = candidates.len();
         Ok((
             Decision {
@@ -478,5 +531,22 @@ impl Steerer {
             },
             z.into_vec(),
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn selection_and_fallback_rules() {
+        let p = [0.2, 0.7, 0.4, 0.9, 0.6];
+        assert_eq!(select(&p, 0.5, Selection::FirstPositive), Some(1));
+        assert_eq!(select(&p, 0.5, Selection::MaxPPositive), Some(3));
+        assert_eq!(select(&p, 0.95, Selection::FirstPositive), None);
+        assert_eq!(select(&[], 0.5, Selection::MaxPPositive), None);
+        assert_eq!(fall_back(&p, Fallback::FirstCandidate), 0);
+        assert_eq!(fall_back(&p, Fallback::LastRefused), 4);
+        assert_eq!(fall_back(&p, Fallback::HighestP), 3);
     }
 }

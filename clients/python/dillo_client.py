@@ -1,0 +1,94 @@
+"""A client of `dillo serve`, the DILLO steering service (Python standard library only).
+
+    from dillo_client import DilloClient
+    client = DilloClient("http://127.0.0.1:8090")
+    info = client.info()                      # latent_dim, chunk_dim, k, action_dim, tasks, ...
+    answer = client.evaluate(latent, candidates, deadline_ms=50)
+    chunk = candidates[answer["selected"]]    # always set, also after a fallback or a missed deadline
+
+`latent` is a sequence of D_z floats; `candidates` a sequence of N chunks, each k*action_dim floats
+(flat) or k rows of action_dim floats. NumPy arrays are accepted (anything with `.tolist()`).
+Errors from the service raise `DilloError` with its message, HTTP status and the field at fault.
+"""
+import json
+import math
+import urllib.error
+import urllib.request
+
+__all__ = ["DilloClient", "DilloError"]
+
+
+class DilloError(Exception):
+    """The service refused a request (status >= 400) or could not be reached (status None)."""
+
+    def __init__(self, message, status=None, param=None):
+        super().__init__(message if status is None else f"HTTP {status}: {message}")
+        self.message = message
+        self.status = status
+        self.param = param
+
+
+def _plain(x):
+    """Nested lists of floats from lists, tuples or NumPy arrays; refuses NaN/inf before sending."""
+    if hasattr(x, "tolist"):
+        x = x.tolist()
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    v = float(x)
+    if not math.isfinite(v):
+        raise DilloError(f"non-finite value {v} (every value must be finite)")
+    return v
+
+
+class DilloClient:
+    """A blocking client; one instance may be used from one thread at a time."""
+
+    def __init__(self, base_url="http://127.0.0.1:8090", timeout=30.0):
+        if not base_url.startswith(("http://", "https://")):
+            raise DilloError(f"base URL {base_url!r} must start with http:// or https://")
+        self.base_url = base_url.rstrip("/")
+        self.timeout = timeout
+
+    def _call(self, method, path, body=None):
+        data = None if body is None else json.dumps(body, allow_nan=False).encode()
+        req = urllib.request.Request(
+            self.base_url + path, data=data, method=method,
+            headers={"Content-Type": "application/json"} if data is not None else {})
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                return json.loads(resp.read())
+        except urllib.error.HTTPError as e:
+            raw = e.read()
+            try:
+                err = json.loads(raw)["error"]
+                raise DilloError(err.get("message", ""), e.code, err.get("param")) from None
+            except (ValueError, KeyError, TypeError):
+                raise DilloError(raw.decode(errors="replace"), e.code) from None
+        except urllib.error.URLError as e:
+            raise DilloError(f"cannot reach {self.base_url}: {e.reason}") from None
+
+    def health(self):
+        """`GET /v1/health`: status, uptime, queue lengths, counters."""
+        return self._call("GET", "/v1/health")
+
+    def info(self):
+        """`GET /v1/info`: the student's dimensions, tasks, defaults and limits."""
+        return self._call("GET", "/v1/info")
+
+    def evaluate(self, latent, candidates, task=None, descriptions=None, deadline_ms=None,
+                 selection=None, fallback=None, threshold=None):
+        """`POST /v1/evaluate`: a verdict per candidate and the candidate to execute.
+
+        descriptions: "none" | "selected" | "all"; selection: "first-positive" | "max-p-positive";
+        fallback: "first-candidate" | "last-refused" | "highest-p". Options left as None take the
+        service's defaults (see `info()["defaults"]`).
+        """
+        body = {"latent": _plain(latent), "candidates": _plain(candidates)}
+        if task is not None:
+            body["task"] = task
+        options = {k: v for k, v in [("descriptions", descriptions), ("deadline_ms", deadline_ms),
+                                     ("selection", selection), ("fallback", fallback),
+                                     ("threshold", threshold)] if v is not None}
+        if options:
+            body["options"] = options
+        return self._call("POST", "/v1/evaluate", body)

@@ -1,0 +1,91 @@
+"""Tests of dillo_client.py against a running `dillo serve` (the Rust test suite starts one and runs
+this file with DILLO_SERVE_URL set). Standard library only: python3 -m unittest test_client."""
+import os
+import subprocess
+import sys
+import unittest
+
+from dillo_client import DilloClient, DilloError
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+URL = os.environ.get("DILLO_SERVE_URL")
+
+
+@unittest.skipUnless(URL, "set DILLO_SERVE_URL to a running dillo serve")
+class ClientTest(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.client = DilloClient(URL, timeout=60)
+        cls.info = cls.client.info()
+
+    def request(self, n=3):
+        d, c = self.info["latent_dim"], self.info["chunk_dim"]
+        latent = [((i * 7) % 11) / 11.0 - 0.5 for i in range(d)]
+        cands = [[((i * 3 + j) % 5) / 5.0 - 0.4 for i in range(c)] for j in range(n)]
+        return latent, cands
+
+    def test_health_and_info(self):
+        self.assertEqual(self.client.health()["status"], "ok")
+        for key in ("student_id", "latent_dim", "chunk_dim", "tasks", "defaults", "limits"):
+            self.assertIn(key, self.info)
+
+    def test_evaluate_gives_a_verdict_per_candidate_and_a_selection(self):
+        latent, cands = self.request(4)
+        a = self.client.evaluate(latent, cands)
+        self.assertEqual(len(a["candidates"]), 4)
+        self.assertIn(a["selected"], range(4))
+        for c in a["candidates"]:
+            self.assertIn(c["verdict"], ("positive", "negative"))
+            self.assertTrue(0.0 <= c["p_positive"] <= 1.0)
+        # Same inputs, same verdicts.
+        b = self.client.evaluate(latent, cands)
+        self.assertEqual([c["p_positive"] for c in a["candidates"]], [c["p_positive"] for c in b["candidates"]])
+
+    def test_nested_chunks_equal_flat_chunks(self):
+        k, ad = self.info["k"], self.info["action_dim"]
+        latent, cands = self.request(2)
+        nested = [[c[r * ad:(r + 1) * ad] for r in range(k)] for c in cands]
+        a = self.client.evaluate(latent, cands)
+        b = self.client.evaluate(latent, nested)
+        self.assertEqual(a["candidates"], b["candidates"])
+
+    def test_selected_description(self):
+        if not self.info["describes"]:
+            self.skipTest("judge gives no descriptions")
+        latent, cands = self.request(3)
+        a = self.client.evaluate(latent, cands, descriptions="selected")
+        described = [c["index"] for c in a["candidates"] if c["description"] is not None]
+        self.assertEqual(described, [a["selected"]])
+
+    def test_errors_name_the_field(self):
+        latent, cands = self.request(2)
+        with self.assertRaises(DilloError) as e:
+            self.client.evaluate(latent[:-1], cands)
+        self.assertEqual(e.exception.status, 400)
+        self.assertEqual(e.exception.param, "latent")
+        self.assertIn("D_z", e.exception.message)
+        with self.assertRaises(DilloError) as e:
+            self.client.evaluate(latent, [c[:-1] for c in cands])
+        self.assertEqual(e.exception.param, "candidates")
+        with self.assertRaises(DilloError) as e:
+            self.client.evaluate(latent, cands, selection="best")
+        self.assertEqual(e.exception.param, "selection")
+        with self.assertRaises(DilloError) as e:  # refused before sending
+            self.client.evaluate([float("nan")] + latent[1:], cands)
+        self.assertIsNone(e.exception.status)
+
+    def test_unreachable_server(self):
+        with self.assertRaises(DilloError) as e:
+            DilloClient("http://127.0.0.1:9", timeout=2).health()
+        self.assertIn("cannot reach", str(e.exception))
+
+    def test_example_loop_runs(self):
+        out = subprocess.run([sys.executable, os.path.join(HERE, "example_loop.py"), "--url", URL,
+                              "--decisions", "3", "--deadline-ms", "30000"],
+                             capture_output=True, text=True, timeout=120)
+        self.assertEqual(out.returncode, 0, out.stderr)
+        self.assertIn("3 decisions", out.stdout)
+
+
+if __name__ == "__main__":
+    unittest.main()

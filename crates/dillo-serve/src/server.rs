@@ -1,0 +1,443 @@
+//! The HTTP service: `POST /v1/evaluate`, `GET /v1/health`, `GET /v1/info`.
+//!
+//! A request's deadline counts from the moment its body has been read and checked. When the verdicts
+//! are not ready by then, the answer goes out at the deadline with every verdict null,
+//! `deadline_missed: true` and the fallback rule's candidate (which, with no verdicts, is the first
+//! candidate, or the last one under `last-refused`); when the descriptions are not ready, the verdicts
+//! and the selection stand and the descriptions are null.
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::{to_bytes, Body};
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use dillo_steer::{fall_back, select, Fallback};
+use serde_json::json;
+
+use crate::api::{
+    ApiError, BatchInfo, CandidateVerdict, Descriptions, EvaluateRequest, EvaluateResponse,
+    ServiceInfo, Timing, Verdict,
+};
+use crate::engine::{Busy, Candidates, Engine, EngineConfig, SharedJudge};
+use crate::{Result, ServeError};
+
+/// Server settings.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// Listen address. Default 127.0.0.1:8090.
+    pub addr: SocketAddr,
+    /// Batching settings.
+    pub engine: EngineConfig,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        ServeConfig {
+            addr: "127.0.0.1:8090".parse().expect("a valid address"),
+            engine: EngineConfig::default(),
+        }
+    }
+}
+
+struct AppState {
+    info: ServiceInfo,
+    engine: Engine,
+    started: Instant,
+    served: AtomicU64,
+    refused: AtomicU64,
+    late: AtomicU64,
+}
+
+fn error_response(e: &ApiError) -> Response {
+    let status = StatusCode::from_u16(e.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+    (status, Json(e.body())).into_response()
+}
+
+fn server_error(message: impl Into<String>) -> ApiError {
+    ApiError {
+        status: 500,
+        kind: "server_error",
+        message: message.into(),
+        param: None,
+    }
+}
+
+fn busy(b: Busy) -> ApiError {
+    match b {
+        Busy::Full => ApiError {
+            status: 429,
+            kind: "busy",
+            message: "the service is busy: too many requests are waiting, retry later".into(),
+            param: None,
+        },
+        Busy::Stopped => ApiError {
+            status: 503,
+            kind: "unavailable",
+            message: "the service is shutting down".into(),
+            param: None,
+        },
+    }
+}
+
+/// The router over `judge` (exposed for embedding into other servers). Call inside a tokio runtime.
+pub fn router(judge: SharedJudge, info: ServiceInfo, cfg: &ServeConfig) -> Router {
+    let state = Arc::new(AppState {
+        engine: Engine::start(judge, cfg.engine.clone()),
+        info,
+        started: Instant::now(),
+        served: AtomicU64::new(0),
+        refused: AtomicU64::new(0),
+        late: AtomicU64::new(0),
+    });
+    Router::new()
+        .route("/v1/evaluate", post(evaluate).fallback(method_not_allowed))
+        .route("/v1/health", get(health).fallback(method_not_allowed))
+        .route("/v1/info", get(info_handler).fallback(method_not_allowed))
+        .fallback(not_found)
+        .with_state(state)
+}
+
+async fn not_found() -> Response {
+    error_response(&ApiError {
+        status: 404,
+        kind: "not_found",
+        message:
+            "unknown endpoint (this service has POST /v1/evaluate, GET /v1/health, GET /v1/info)"
+                .into(),
+        param: None,
+    })
+}
+
+async fn method_not_allowed() -> Response {
+    error_response(&ApiError {
+        status: 405,
+        kind: "method_not_allowed",
+        message: "method not allowed on this endpoint".into(),
+        param: None,
+    })
+}
+
+async fn health(State(st): State<Arc<AppState>>) -> Response {
+    let (v, d) = st.engine.queued();
+    Json(json!({
+        "status": "ok",
+        "uptime_s": st.started.elapsed().as_secs_f64(),
+        "queued": {"verdicts": v, "descriptions": d},
+        "served": st.served.load(Ordering::Relaxed),
+        "refused": st.refused.load(Ordering::Relaxed),
+        "deadline_missed": st.late.load(Ordering::Relaxed),
+    }))
+    .into_response()
+}
+
+async fn info_handler(State(st): State<Arc<AppState>>) -> Response {
+    Json(&st.info).into_response()
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+async fn evaluate(State(st): State<Arc<AppState>>, body: Body) -> Response {
+    match evaluate_inner(&st, body).await {
+        Ok(r) => {
+            st.served.fetch_add(1, Ordering::Relaxed);
+            if r.deadline_missed {
+                st.late.fetch_add(1, Ordering::Relaxed);
+            }
+            Json(r).into_response()
+        }
+        Err(e) => {
+            st.refused.fetch_add(1, Ordering::Relaxed);
+            error_response(&e)
+        }
+    }
+}
+
+/// Wait for `rx` until `deadline`; None when the deadline passed (or the job was dropped because of it).
+async fn until<T>(
+    rx: tokio::sync::oneshot::Receiver<crate::engine::Reply<T>>,
+    deadline: Option<Instant>,
+) -> std::result::Result<Option<crate::engine::BatchOutcome<T>>, ApiError> {
+    let got = match deadline {
+        Some(d) => match tokio::time::timeout_at(d.into(), rx).await {
+            Ok(r) => r,
+            Err(_) => return Ok(None),
+        },
+        None => rx.await,
+    };
+    match got {
+        Ok(Ok(outcome)) => Ok(Some(outcome)),
+        Ok(Err(message)) => Err(server_error(format!("the judge failed: {message}"))),
+        Err(_) if deadline.is_some_and(|d| Instant::now() >= d) => Ok(None),
+        Err(_) => Err(server_error("the worker stopped before answering")),
+    }
+}
+
+async fn evaluate_inner(
+    st: &AppState,
+    body: Body,
+) -> std::result::Result<EvaluateResponse, ApiError> {
+    let limit = st.info.limits.max_body_bytes;
+    let bytes = to_bytes(body, limit).await.map_err(|_| ApiError {
+        status: 413,
+        kind: "too_large",
+        message: format!("request body over the limit of {limit} bytes (or unreadable)"),
+        param: None,
+    })?;
+    let req = EvaluateRequest::parse(&bytes, &st.info)?;
+    let arrived = Instant::now();
+    let deadline = req
+        .options
+        .deadline_ms
+        .map(|d| arrived + Duration::from_secs_f64(d / 1e3));
+    let opts = req.options.clone();
+    let n = req.candidates.len();
+    let data = Arc::new(Candidates {
+        task: req.task,
+        latent: req.latent,
+        chunks: req.candidates,
+    });
+    let rx = st
+        .engine
+        .submit_verdicts(data.clone(), deadline)
+        .map_err(busy)?;
+    let Some(verdicts) = until(rx, deadline).await? else {
+        // No verdicts in time: the fallback rule over no information.
+        let selected = match opts.fallback {
+            Fallback::LastRefused => n - 1,
+            Fallback::FirstCandidate | Fallback::HighestP => 0,
+        };
+        return Ok(EvaluateResponse {
+            student_id: st.info.student_id.clone(),
+            task: data.task.name().into(),
+            selected,
+            fallback: true,
+            deadline_missed: true,
+            candidates: (0..n)
+                .map(|index| CandidateVerdict {
+                    index,
+                    verdict: None,
+                    p_positive: None,
+                    description: None,
+                })
+                .collect(),
+            timing_ms: Timing {
+                queue: ms(arrived.elapsed()),
+                verdicts: None,
+                descriptions: None,
+                total: ms(arrived.elapsed()),
+            },
+            batch: None,
+        });
+    };
+    let p = &verdicts.value;
+    let (selected, fallback) = match select(p, opts.threshold, opts.selection) {
+        Some(i) => (i, false),
+        None => (fall_back(p, opts.fallback), true),
+    };
+    let positive = |i: usize| p[i] >= opts.threshold;
+    let which: Vec<(usize, bool)> = match opts.descriptions {
+        Descriptions::None => Vec::new(),
+        Descriptions::Selected => vec![(selected, positive(selected))],
+        Descriptions::All => (0..n).map(|i| (i, positive(i))).collect(),
+    };
+    let mut texts: Vec<Option<String>> = vec![None; n];
+    let mut describe_ms = None;
+    let mut deadline_missed = false;
+    if !which.is_empty() {
+        let rx = st
+            .engine
+            .submit_descriptions(data.clone(), which.clone(), deadline)
+            .map_err(busy)?;
+        match until(rx, deadline).await? {
+            Some(outcome) => {
+                describe_ms = Some(ms(outcome.compute));
+                for ((i, _), t) in which.iter().zip(outcome.value) {
+                    texts[*i] = Some(t);
+                }
+            }
+            None => deadline_missed = true,
+        }
+    }
+    Ok(EvaluateResponse {
+        student_id: st.info.student_id.clone(),
+        task: data.task.name().into(),
+        selected,
+        fallback,
+        deadline_missed,
+        candidates: p
+            .iter()
+            .zip(texts)
+            .enumerate()
+            .map(|(index, (&pp, description))| CandidateVerdict {
+                index,
+                verdict: Some(if pp >= opts.threshold {
+                    Verdict::Positive
+                } else {
+                    Verdict::Negative
+                }),
+                p_positive: Some(pp),
+                description,
+            })
+            .collect(),
+        timing_ms: Timing {
+            queue: ms(verdicts.queued),
+            verdicts: Some(ms(verdicts.compute)),
+            descriptions: describe_ms,
+            total: ms(arrived.elapsed()),
+        },
+        batch: Some(BatchInfo {
+            requests: verdicts.batch_requests,
+            candidates: verdicts.batch_candidates,
+        }),
+    })
+}
+
+/// Serve until `shutdown` resolves, then finish in-flight requests and return. `on_bound` receives the
+/// bound address (useful with port 0).
+pub async fn serve(
+    judge: SharedJudge,
+    info: ServiceInfo,
+    cfg: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    on_bound: impl FnOnce(SocketAddr),
+) -> Result<()> {
+    let listener = tokio::net::TcpListener::bind(cfg.addr)
+        .await
+        .map_err(|e| ServeError::io(format!("binding {}", cfg.addr), e))?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| ServeError::io(cfg.addr.to_string(), e))?;
+    on_bound(addr);
+    axum::serve(listener, router(judge, info, &cfg))
+        .with_graceful_shutdown(shutdown)
+        .await
+        .map_err(|e| ServeError::io(addr.to_string(), e))
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| ServeError::io("starting the tokio runtime", e))
+}
+
+/// A server on its own thread and runtime; [`RunningServer::shutdown`] stops it (dropping it does too).
+pub struct RunningServer {
+    /// The bound address.
+    pub addr: SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+}
+
+impl RunningServer {
+    /// Start serving in the background; returns once the socket is bound.
+    pub fn start(judge: SharedJudge, info: ServiceInfo, cfg: ServeConfig) -> Result<Self> {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || -> Result<()> {
+            let rt = runtime()?;
+            let tx = addr_tx.clone();
+            let r = rt.block_on(serve(
+                judge,
+                info,
+                cfg,
+                async move {
+                    let _ = stop_rx.await;
+                },
+                move |a| {
+                    let _ = tx.send(Ok(a));
+                },
+            ));
+            if let Err(e) = &r {
+                let _ = addr_tx.send(Err(e.to_string()));
+            }
+            r
+        });
+        let addr = match addr_rx.recv() {
+            Ok(Ok(a)) => a,
+            Ok(Err(e)) => {
+                return Err(ServeError::Invalid(format!(
+                    "the server failed to start: {e}"
+                )))
+            }
+            Err(_) => {
+                return Err(ServeError::Invalid(
+                    "the server thread ended before binding".into(),
+                ))
+            }
+        };
+        Ok(RunningServer {
+            addr,
+            stop: Some(stop_tx),
+            thread: Some(thread),
+        })
+    }
+
+    /// The base URL, e.g. `http://127.0.0.1:40123`.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Stop accepting connections, finish in-flight requests, join the thread.
+    pub fn shutdown(mut self) -> Result<()> {
+        self.stop_and_join()
+    }
+
+    fn stop_and_join(&mut self) -> Result<()> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        match self.thread.take().map(|t| t.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(ServeError::Invalid("the server thread panicked".into())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for RunningServer {
+    fn drop(&mut self) {
+        let _ = self.stop_and_join();
+    }
+}
+
+/// Serve on a fresh runtime until Ctrl-C or SIGTERM, then shut down gracefully.
+pub fn serve_blocking(
+    judge: SharedJudge,
+    info: ServiceInfo,
+    cfg: ServeConfig,
+    on_bound: impl FnOnce(SocketAddr),
+) -> Result<()> {
+    runtime()?.block_on(serve(judge, info, cfg, shutdown_signal(), on_bound))
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {},
+                    _ = term.recv() => {},
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
