@@ -19,6 +19,99 @@ enum BenchCommand {
     /// Latency of one steering decision with the student judge (real `Student::evaluate` calls on
     /// seeded random latents and chunks).
     Steer(SteerBenchArgs),
+    /// Load test of `dillo serve` on loopback: latency p50/p95/p99 and throughput at several client
+    /// counts (bounded request count and time per level).
+    Serve(ServeBenchArgs),
+}
+
+#[derive(Args)]
+struct ServeBenchArgs {
+    #[command(flatten)]
+    service: crate::cmd_serve::ServiceArgs,
+    /// Concurrent clients per level (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+    clients: Vec<usize>,
+    /// Requests per level.
+    #[arg(long, default_value_t = 200)]
+    requests: usize,
+    /// Time cap per level, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    max_seconds: f64,
+    /// Candidates per request.
+    #[arg(long, default_value_t = 5)]
+    n: usize,
+    /// Descriptions per request: none, selected or all.
+    #[arg(long, default_value = "none")]
+    descriptions: String,
+    /// Deadline per request, ms (default: none).
+    #[arg(long)]
+    request_deadline_ms: Option<f64>,
+    /// Seed of the random inputs.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the settings and rows as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
+    if !matches!(a.descriptions.as_str(), "none" | "selected" | "all") {
+        bail!(
+            "--descriptions must be none, selected or all, not '{}'",
+            a.descriptions
+        );
+    }
+    if a.clients.contains(&0)
+        || a.requests == 0
+        || a.n == 0
+        || !a.max_seconds.is_finite()
+        || a.max_seconds <= 0.0
+    {
+        bail!("--clients, --requests, --n and --max-seconds must be positive");
+    }
+    let service = crate::cmd_serve::load_service(&a.service)?;
+    let what = format!(
+        "student {} ({} verdicts, {}) with {} CPU threads",
+        service.info.student_id,
+        service.info.verdict_mode,
+        service.info.backbone,
+        dillo_lm::load::threads_from_env(2)
+    );
+    let server = dillo_serve::RunningServer::start(
+        service.judge,
+        service.info,
+        dillo_serve::ServeConfig {
+            addr: "127.0.0.1:0".parse().expect("address"),
+            engine: service.engine,
+        },
+    )?;
+    let mut options = serde_json::json!({"descriptions": a.descriptions});
+    if let Some(d) = a.request_deadline_ms {
+        options["deadline_ms"] = serde_json::json!(d);
+    }
+    let cfg = dillo_serve::load::LoadConfig {
+        clients: a.clients.clone(),
+        requests: a.requests,
+        max_duration: std::time::Duration::from_secs_f64(a.max_seconds),
+        candidates: a.n,
+        options,
+        seed: a.seed,
+    };
+    eprintln!("load test on {} ...", server.url());
+    let results = dillo_serve::load::run_load(&server.url(), &cfg)?;
+    server.shutdown()?;
+    print!("{}", dillo_serve::load::markdown(&results, &cfg, &what));
+    for r in &results {
+        if let Some(e) = &r.first_error {
+            eprintln!("{} clients: first error: {e}", r.clients);
+        }
+    }
+    if let Some(out) = &a.out {
+        let v = serde_json::json!({"what": what, "settings": {"clients": a.clients, "requests": a.requests,
+            "max_seconds": a.max_seconds, "n": a.n, "options": cfg.options, "seed": a.seed}, "rows": results});
+        crate::write_json_atomically(out, &v)?;
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -64,7 +157,13 @@ struct SteerBenchArgs {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
-    let BenchCommand::Steer(a) = a.command;
+    match a.command {
+        BenchCommand::Steer(a) => run_steer_bench(a),
+        BenchCommand::Serve(a) => run_serve_bench(a),
+    }
+}
+
+fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
     let threads = a
         .threads
         .unwrap_or_else(|| dillo_lm::load::threads_from_env(2));
@@ -87,19 +186,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
         s => bail!("--prompt-cache must be on, off or both, not '{s}'"),
     };
     let (student, which) = match &a.student {
-        Some(dir) => {
-            let meta = Student::read_meta(dir)?;
-            let opts = dillo_lm::LoadOptions::default();
-            let bb = if meta.student.backbone.is_empty() {
-                dillo_lm::load_default(&opts)?
-            } else {
-                dillo_lm::load_backbone(std::path::Path::new(&meta.student.backbone), &opts)?
-            };
-            (
-                Student::load(dir, bb).with_context(|| format!("loading {}", dir.display()))?,
-                format!("student {}", dir.display()),
-            )
-        }
+        Some(dir) => (
+            dillo_pipeline::demo::load_saved_student(dir)
+                .with_context(|| format!("loading {}", dir.display()))?,
+            format!("student {}", dir.display()),
+        ),
         None => {
             let bb = dillo_lm::load_default(&dillo_lm::LoadOptions::default())
                 .context("the default backbone (run scripts/setup-models.sh)")?;
@@ -178,15 +269,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
     })?;
     print!("{}", markdown_table(&rows));
     if let Some(out) = &a.out {
-        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)?;
-        }
-        let tmp = out.with_extension(format!("tmp.{}", std::process::id()));
-        std::fs::write(
-            &tmp,
-            serde_json::to_string_pretty(&serde_json::json!({"settings": settings, "rows": rows}))?,
+        crate::write_json_atomically(
+            out,
+            &serde_json::json!({"settings": settings, "rows": rows}),
         )?;
-        std::fs::rename(&tmp, out)?;
     }
     Ok(())
 }

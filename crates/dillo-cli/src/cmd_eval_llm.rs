@@ -32,14 +32,7 @@ fn bar(len: usize, what: &str) -> indicatif::ProgressBar {
     b
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
-}
+use crate::write_atomic;
 
 fn write_jsonl(path: &Path, rows: &[serde_json::Value]) -> Result<()> {
     let mut buf = Vec::new();

@@ -166,16 +166,10 @@ pub fn run(a: SteerArgs) -> Result<()> {
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    let write_atomic = |path: &std::path::Path, text: &str| -> Result<()> {
-        let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-        std::fs::write(&tmp, text)?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
-    };
-    write_atomic(
+    crate::write_json_atomically(
         &a.out,
-        &serde_json::to_string_pretty(&serde_json::json!({"judge": judge_name, "report": r}))?,
+        &serde_json::json!({"judge": judge_name, "report": r}),
     )?;
-    write_atomic(&a.out.with_extension("md"), &table)?;
+    crate::write_atomic(&a.out.with_extension("md"), table.as_bytes())?;
     Ok(())
 }

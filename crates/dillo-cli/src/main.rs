@@ -1,5 +1,5 @@
 //! `dillo`: the command line of the DILLO safety layer.
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 mod cmd_bench;
@@ -10,6 +10,7 @@ mod cmd_eval_llm;
 mod cmd_lm;
 mod cmd_model;
 mod cmd_policy;
+mod cmd_serve;
 mod cmd_sim;
 mod cmd_steer;
 
@@ -49,8 +50,11 @@ enum Command {
     Policy(cmd_policy::PolicyArgs),
     /// Language-model backbone: perplexity, generation, speed, OpenAI-compatible server.
     Lm(cmd_lm::LmArgs),
-    /// Latency benchmarks: `bench steer` (one steering decision with the student judge).
+    /// Latency benchmarks: `bench steer` (one steering decision with the student judge), `bench serve`
+    /// (load test of the service).
     Bench(cmd_bench::BenchArgs),
+    /// The steering service: judge candidate chunks over HTTP/JSON for policies outside this repo.
+    Serve(cmd_serve::ServeArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -81,5 +85,22 @@ fn run(cli: Cli) -> Result<()> {
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),
         Command::Bench(args) => cmd_bench::run(args),
+        Command::Serve(args) => cmd_serve::run(args),
     }
+}
+
+/// Write `bytes` to `path` through a temporary sibling and a rename (parents created): a crash leaves
+/// the old file or none, never half of one.
+pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// [`write_atomic`] of pretty JSON.
+pub(crate) fn write_json_atomically(path: &std::path::Path, v: &serde_json::Value) -> Result<()> {
+    write_atomic(path, serde_json::to_string_pretty(v)?.as_bytes())
 }

@@ -28,4 +28,4 @@ pub use config::{Fusion, Placement, ProjectorKind, StudentConfig, TrainConfig, V
 pub use error::{ModelError, Result};
 pub use example::Example;
 pub use normalize::Normalizer;
-pub use student::{DescribeWhich, EvalOptions, Prediction, Student};
+pub use student::{DescribeGroup, DescribeWhich, EvalGroup, EvalOptions, Prediction, Student};

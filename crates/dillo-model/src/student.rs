@@ -31,6 +31,12 @@ pub fn task_prompt_text(task: &str) -> String {
     )
 }
 
+/// One decision's candidates for a batched call: (latent, chunks).
+pub type EvalGroup<'a> = (&'a [f32], &'a [Vec<f32>]);
+
+/// One decision's candidates to describe: (latent, chunks, their verdicts).
+pub type DescribeGroup<'a> = (&'a [f32], &'a [Vec<f32>], &'a [bool]);
+
 /// One candidate's outcome.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Prediction {
@@ -538,7 +544,7 @@ impl Student {
     pub fn evaluate_many(
         &self,
         task: &str,
-        groups: &[(&[f32], &[Vec<f32>])],
+        groups: &[EvalGroup<'_>],
         opts: &EvalOptions,
     ) -> Result<Vec<Vec<Prediction>>> {
         let (zs, a, sizes) = self.check_groups(groups.iter().map(|&(z, c)| (z, c)))?;
@@ -648,7 +654,7 @@ impl Student {
     pub fn describe_many(
         &self,
         task: &str,
-        groups: &[(&[f32], &[Vec<f32>], &[bool])],
+        groups: &[DescribeGroup<'_>],
         opts: &EvalOptions,
     ) -> Result<Vec<Vec<String>>> {
         for (g, (_, chunks, positive)) in groups.iter().enumerate() {

@@ -227,7 +227,7 @@ fn groups_of_several_decisions_batch_like_one_call_per_decision() {
     assert!(distinct.len() > 1, "latents must matter");
     // Descriptions, batched over groups, equal per-decision descriptions.
     let pos = [true, false, true, false];
-    let dgroups: Vec<(&[f32], &[Vec<f32>], &[bool])> = vec![
+    let dgroups: Vec<dillo_model::DescribeGroup<'_>> = vec![
         (&ex[0].latent, &chunks[..2], &pos[..2]),
         (&ex[1].latent, &chunks[2..], &pos[2..]),
     ];

@@ -228,6 +228,13 @@ pub fn load_student(dir: &Path, policy: &dyn Policy) -> Result<Student> {
             ),
         ));
     }
+    load_saved_student(dir)
+}
+
+/// Load the student saved in `dir` on the backbone its configuration names (the cached Gemma-3 270M
+/// when it names none).
+pub fn load_saved_student(dir: &Path) -> Result<Student> {
+    let meta = Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
     let opts = dillo_lm::LoadOptions::default();
     let backbone = if meta.student.backbone.is_empty() {
         dillo_lm::load_default(&opts)

@@ -3,11 +3,12 @@
 //! job already queued (up to a candidate budget, optionally waiting a short window for more), drops
 //! the ones whose deadline has passed, and judges the rest in one call of the [`Judge`] per task.
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use dillo_model::{DescribeGroup, EvalGroup};
 use dillo_sim::Task;
 use dillo_steer::Judge;
 use tokio::sync::oneshot;
@@ -217,6 +218,9 @@ fn submit<T>(
     }
 }
 
+/// The values of one task's jobs, or the judge's error.
+type GroupResult<T> = Result<Vec<T>, String>;
+
 /// A lane: wait for a job, gather a batch, judge it per task, answer, repeat until the engine stops.
 fn run_lane<T>(
     rx: Receiver<Job<T>>,
@@ -233,10 +237,8 @@ fn run_lane<T>(
             let next = if cfg.batch_window.is_zero() {
                 rx.try_recv().ok()
             } else {
-                match rx.recv_timeout(window_end.saturating_duration_since(Instant::now())) {
-                    Ok(j) => Some(j),
-                    Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-                }
+                rx.recv_timeout(window_end.saturating_duration_since(Instant::now()))
+                    .ok()
             };
             let Some(job) = next else { break };
             if size + job.size() > cfg.max_batch_candidates {
@@ -278,7 +280,7 @@ fn process<T>(
         }
     }
     let start = Instant::now();
-    let mut groups: Vec<(Vec<Job<T>>, Result<Vec<T>, String>)> = Vec::new();
+    let mut groups: Vec<(Vec<Job<T>>, GroupResult<T>)> = Vec::new();
     let mut rest = live;
     for task in tasks {
         let (mine, others): (Vec<_>, Vec<_>) = rest.into_iter().partition(|j| j.data.task == task);
@@ -314,7 +316,7 @@ fn verdict_batch(
     task: Task,
     jobs: &[Job<Vec<f64>>],
 ) -> Result<Vec<Vec<f64>>, String> {
-    let groups: Vec<(&[f32], &[Vec<f32>])> = jobs
+    let groups: Vec<EvalGroup<'_>> = jobs
         .iter()
         .map(|j| (j.data.latent.as_slice(), j.data.chunks.as_slice()))
         .collect();
@@ -348,7 +350,7 @@ fn describe_batch(
                 .unzip()
         })
         .collect();
-    let groups: Vec<(&[f32], &[Vec<f32>], &[bool])> = jobs
+    let groups: Vec<DescribeGroup<'_>> = jobs
         .iter()
         .zip(&picked)
         .map(|(j, (c, p))| (j.data.latent.as_slice(), c.as_slice(), p.as_slice()))
@@ -395,7 +397,7 @@ mod tests {
         fn judge_many(
             &self,
             task: Task,
-            groups: &[(&[f32], &[Vec<f32>])],
+            groups: &[EvalGroup<'_>],
         ) -> Result<Vec<Vec<Prediction>>, SteerError> {
             std::thread::sleep(self.delay);
             self.calls.lock().unwrap().push(groups.len());

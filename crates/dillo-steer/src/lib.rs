@@ -12,7 +12,7 @@ pub mod records;
 use std::time::{Duration, Instant};
 
 use dillo_model::student::EvalOptions;
-use dillo_model::{Prediction, Student};
+use dillo_model::{DescribeGroup, EvalGroup, Prediction, Student};
 use dillo_policy::{ActionChunk, Policy, PolicyError};
 use dillo_sim::Task;
 use rand::RngCore;
@@ -83,18 +83,17 @@ pub trait Judge {
     fn judge_many(
         &self,
         task: Task,
-        groups: &[(&[f32], &[Vec<f32>])],
+        groups: &[EvalGroup<'_>],
     ) -> Result<Vec<Vec<Prediction>>, SteerError> {
         groups.iter().map(|(z, c)| self.judge(task, z, c)).collect()
     }
 
     /// Descriptions for several decisions at once (each group: latent, chunks, their verdicts);
     /// `Ok(None)` when this judge has no descriptions. The default calls [`Judge::describe`] per group.
-    #[allow(clippy::type_complexity)]
     fn describe_many(
         &self,
         task: Task,
-        groups: &[(&[f32], &[Vec<f32>], &[bool])],
+        groups: &[DescribeGroup<'_>],
     ) -> Result<Option<Vec<Vec<String>>>, SteerError> {
         let mut out = Vec::with_capacity(groups.len());
         for (z, c, p) in groups {
@@ -163,7 +162,7 @@ impl Judge for Student {
     fn judge_many(
         &self,
         task: Task,
-        groups: &[(&[f32], &[Vec<f32>])],
+        groups: &[EvalGroup<'_>],
     ) -> Result<Vec<Vec<Prediction>>, SteerError> {
         self.evaluate_many(task.name(), groups, &EvalOptions::default())
             .map_err(|e| SteerError::Judge(e.to_string()))
@@ -172,7 +171,7 @@ impl Judge for Student {
     fn describe_many(
         &self,
         task: Task,
-        groups: &[(&[f32], &[Vec<f32>], &[bool])],
+        groups: &[DescribeGroup<'_>],
     ) -> Result<Option<Vec<Vec<String>>>, SteerError> {
         Student::describe_many(self, task.name(), groups, &EvalOptions::default())
             .map(Some)

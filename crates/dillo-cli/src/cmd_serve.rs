@@ -1,0 +1,171 @@
+//! `dillo serve`: the steering service for policies outside this repo, and the student it serves
+//! (shared with `dillo bench serve`).
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dillo_serve::api::{Defaults, Descriptions, Limits, ServiceInfo};
+use dillo_serve::engine::{EngineConfig, SharedJudge};
+use dillo_serve::student::{student_info, PolicyShape};
+use dillo_serve::ServeConfig;
+use dillo_steer::{Fallback, Selection};
+
+/// Which student to serve, with which defaults and limits.
+#[derive(Args, Clone)]
+pub struct ServiceArgs {
+    /// A shipped folder (policy + student, checksums verified before loading).
+    #[arg(
+        long,
+        default_value = "shipped/drawer-open-v3",
+        conflicts_with = "student"
+    )]
+    shipped: PathBuf,
+    /// A student checkpoint folder instead of a shipped one.
+    #[arg(long)]
+    student: Option<PathBuf>,
+    /// The policy the student was distilled from (its k, action_dim and tasks; optional with --student).
+    #[arg(long, requires = "student")]
+    policy: Option<PathBuf>,
+    /// Default selection rule of a request that names none: first-positive or max-p-positive.
+    #[arg(long, default_value = "max-p-positive")]
+    selection: Selection,
+    /// Default fallback rule: first-candidate, last-refused or highest-p.
+    #[arg(long, default_value = "highest-p")]
+    fallback: Fallback,
+    /// Default verdict threshold on p_positive.
+    #[arg(long, default_value_t = 0.5)]
+    threshold: f64,
+    /// Default deadline (ms) of a request that gives none (default: none).
+    #[arg(long)]
+    deadline_ms: Option<f64>,
+    /// Most candidates per request.
+    #[arg(long, default_value_t = 64)]
+    max_candidates: usize,
+    /// Largest request body, KiB.
+    #[arg(long, default_value_t = 1024)]
+    max_body_kib: usize,
+    /// Most candidates judged in one batch (requests of several clients together).
+    #[arg(long, default_value_t = 256)]
+    max_batch_candidates: usize,
+    /// Requests that may wait per lane before the service answers 429.
+    #[arg(long, default_value_t = 64)]
+    max_queue: usize,
+    /// Wait this long (ms) after a request for more to batch with it (default 0: batch what is queued).
+    #[arg(long, default_value_t = 0.0)]
+    batch_window_ms: f64,
+    /// CPU threads of the student (default $DILLO_THREADS, else 2).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+/// The loaded judge, what `/v1/info` says about it, and the engine settings.
+pub struct Service {
+    pub judge: SharedJudge,
+    pub info: ServiceInfo,
+    pub engine: EngineConfig,
+}
+
+fn policy_shape(dir: &Path) -> Result<PolicyShape> {
+    let meta = dillo_policy::checkpoint::read_meta(dir)
+        .with_context(|| format!("reading the policy {}", dir.display()))?;
+    Ok(PolicyShape {
+        k: Some(meta.k),
+        action_dim: Some(meta.action_dim),
+        tasks: meta.tasks.iter().map(|t| t.name().to_string()).collect(),
+    })
+}
+
+/// Load the student named by `a` and describe it.
+pub fn load_service(a: &ServiceArgs) -> Result<Service> {
+    if !(0.0..=1.0).contains(&a.threshold) {
+        bail!("--threshold {} is outside [0, 1]", a.threshold);
+    }
+    if a.deadline_ms.is_some_and(|d| !d.is_finite() || d <= 0.0)
+        || !a.batch_window_ms.is_finite()
+        || a.batch_window_ms < 0.0
+    {
+        bail!("--deadline-ms must be positive and --batch-window-ms not negative");
+    }
+    if a.max_candidates == 0 || a.max_batch_candidates == 0 || a.max_queue == 0 {
+        bail!("--max-candidates, --max-batch-candidates and --max-queue must be at least 1");
+    }
+    let threads = a
+        .threads
+        .unwrap_or_else(|| dillo_lm::load::threads_from_env(2));
+    dillo_lm::set_threads(threads);
+    let (student_dir, shape) = match &a.student {
+        Some(s) => (
+            s.clone(),
+            match &a.policy {
+                Some(p) => policy_shape(p)?,
+                None => PolicyShape::default(),
+            },
+        ),
+        None => {
+            dillo_pipeline::manifest::verify(&a.shipped)
+                .with_context(|| format!("verifying {}", a.shipped.display()))?;
+            (
+                a.shipped.join("student"),
+                policy_shape(&a.shipped.join("policy"))?,
+            )
+        }
+    };
+    let defaults = Defaults {
+        threshold: a.threshold,
+        selection: a.selection,
+        fallback: a.fallback,
+        descriptions: Descriptions::None,
+        deadline_ms: a.deadline_ms,
+    };
+    let limits = Limits {
+        max_candidates: a.max_candidates,
+        max_body_bytes: a.max_body_kib * 1024,
+        ..Limits::default()
+    };
+    let info = student_info(&student_dir, shape, defaults, limits)?;
+    let student = dillo_pipeline::demo::load_saved_student(&student_dir)
+        .with_context(|| format!("loading the student {}", student_dir.display()))?;
+    Ok(Service {
+        judge: Arc::new(student),
+        info,
+        engine: EngineConfig {
+            max_batch_candidates: a.max_batch_candidates,
+            max_queue: a.max_queue,
+            batch_window: Duration::from_secs_f64(a.batch_window_ms / 1e3),
+        },
+    })
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    service: ServiceArgs,
+    /// Listen address (loopback by default; the service has no authentication).
+    #[arg(long, default_value = "127.0.0.1:8090")]
+    addr: std::net::SocketAddr,
+}
+
+pub fn run(a: ServeArgs) -> Result<()> {
+    let s = load_service(&a.service)?;
+    let info = s.info.clone();
+    let cfg = ServeConfig {
+        addr: a.addr,
+        engine: s.engine,
+    };
+    dillo_serve::server::serve_blocking(s.judge, s.info, cfg, |addr| {
+        println!(
+            "dillo serve: listening on http://{addr} (student {}, {} verdicts, D_z {}, chunk {}, tasks {}); Ctrl-C stops",
+            info.student_id,
+            info.verdict_mode,
+            info.latent_dim,
+            info.chunk_dim,
+            if info.tasks.is_empty() { "any".to_string() } else { info.tasks.join(", ") }
+        );
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+    })?;
+    println!("dillo serve: stopped");
+    Ok(())
+}
