@@ -64,6 +64,9 @@ enum PolicyCommand {
         /// Behaviour-cloning warm-start updates on the expert buffer (0 = none).
         #[arg(long, default_value_t = 0)]
         bc_warm_start: usize,
+        /// Weight of a behaviour-cloning term in every SAC actor update, TD3+BC style (0 = none).
+        #[arg(long, default_value_t = 0.0)]
+        bc_weight: f64,
         /// Random-action decisions before learning.
         #[arg(long, default_value_t = 1000)]
         warmup: usize,
@@ -147,6 +150,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             expert_fraction,
             expert_action_noise,
             bc_warm_start,
+            bc_weight,
             warmup,
             utd,
             init_alpha,
@@ -171,6 +175,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         expert_fraction,
                         expert_action_noise,
                         bc_warm_start_updates: bc_warm_start,
+                        bc_weight,
                         warmup_decisions: warmup,
                         updates_per_decision: utd,
                         init_alpha,

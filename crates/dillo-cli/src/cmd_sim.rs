@@ -50,6 +50,36 @@ enum SimCommand {
         #[arg(long, default_value_t = 5000)]
         steps: usize,
     },
+    /// Render frames offscreen (EGL, software OpenGL on a CPU) to PNG: the scene after a reset and
+    /// `--steps` scripted-expert steps, from each camera; prints the render time per frame.
+    Render {
+        /// Task to render.
+        #[arg(long)]
+        task: Task,
+        /// Cameras (comma-separated): corner, corner2, corner3, corner4, topview, behindGripper, gripperPOV.
+        #[arg(long, value_delimiter = ',', default_value = "corner")]
+        camera: Vec<String>,
+        /// Frame width.
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        /// Frame height.
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        /// Scripted-expert steps before the frame.
+        #[arg(long, default_value_t = 0)]
+        steps: usize,
+        /// MT1 seed and variant index of the episode.
+        #[arg(long, default_value_t = 42)]
+        seed: u32,
+        #[arg(long, default_value_t = 0)]
+        variant: usize,
+        /// Timed renders per camera for the time per frame.
+        #[arg(long, default_value_t = 20)]
+        repeat: usize,
+        /// Output folder (`<task>-<camera>.png`).
+        #[arg(long, default_value = "runs/frames")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -68,7 +98,66 @@ pub fn run(args: SimArgs) -> Result<()> {
             seed,
         } => run_rollout(task, episodes, seed),
         SimCommand::Bench { task, steps } => run_bench(task, steps),
+        SimCommand::Render {
+            task,
+            camera,
+            width,
+            height,
+            steps,
+            seed,
+            variant,
+            repeat,
+            out,
+        } => run_render(
+            task,
+            &camera,
+            width,
+            height,
+            steps,
+            (seed, variant),
+            repeat,
+            &out,
+        ),
     }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_render(
+    task: Task,
+    cameras: &[String],
+    width: u32,
+    height: u32,
+    steps: usize,
+    (seed, variant): (u32, usize),
+    repeat: usize,
+    out: &std::path::Path,
+) -> Result<()> {
+    use dillo_sim::render::{RenderConfig, Renderer};
+    let mut env = MetaWorldEnv::new(task)?;
+    let mut obs = env.reset(&TaskVariant::mt1(task, seed, variant)?)?;
+    let expert = ScriptedExpert::new(task);
+    for _ in 0..steps {
+        obs = env.step(&expert.act(&obs))?.obs;
+    }
+    let t = Instant::now();
+    let mut r = Renderer::new(&mut env, RenderConfig { width, height })?;
+    let setup_ms = t.elapsed().as_secs_f64() * 1e3;
+    for cam in cameras {
+        let frame = r.render(&mut env, cam)?;
+        let t = Instant::now();
+        for _ in 0..repeat {
+            r.render(&mut env, cam)?;
+        }
+        let per_frame = t.elapsed().as_secs_f64() * 1e3 / repeat.max(1) as f64;
+        let path = out.join(format!("{}-{cam}.png", task.name()));
+        frame.save_png(&path)?;
+        println!(
+            "task={} camera={cam} size={width}x{height} steps={steps} render_ms_per_frame={per_frame:.2} (mean of {repeat}, after one untimed; renderer set-up {setup_ms:.0} ms) -> {}",
+            task.name(),
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 fn run_parity(fixture: &std::path::Path) -> Result<()> {

@@ -739,6 +739,7 @@ impl ActTrainer {
             action_noise: self.cfg.action_noise,
             batch_fraction: 1.0,
             bc_warm_start: false,
+            bc_weight: 0.0,
         });
         m.command = tc.command.clone();
         m.label = "final".into();

@@ -369,6 +369,11 @@ pub struct SacConfig {
     pub expert_fraction: f64,
     /// Behaviour-cloning updates of the actor mean on expert data before SAC [0].
     pub bc_warm_start_updates: usize,
+    /// Weight of a behaviour-cloning term in every actor update [0 = none]: the actor loss becomes
+    /// `(alpha * log pi - Q) / mean|Q| + bc_weight * mean (tanh(mu) - a_expert)^2` on an expert
+    /// mini-batch (TD3+BC's normalisation; 0.4 matches its alpha = 2.5). Needs an expert buffer.
+    #[serde(default)]
+    pub bc_weight: f64,
     /// A training episode ends this many env steps after its first success (bootstrapped) [50].
     pub post_success_steps: usize,
     /// Seed of initialisation, exploration and sampling [0].
@@ -394,6 +399,7 @@ impl Default for SacConfig {
             expert_action_noise: 0.1,
             expert_fraction: 0.5,
             bc_warm_start_updates: 0,
+            bc_weight: 0.0,
             post_success_steps: 50,
             seed: 0,
         }
@@ -524,6 +530,12 @@ impl SacTrainer {
                 "batch_size, k and hidden must be positive and gamma in [0, 1): {cfg:?}"
             )));
         }
+        if cfg.bc_weight < 0.0 || !cfg.bc_weight.is_finite() {
+            return Err(PolicyError::InvalidConfig(format!(
+                "bc_weight must be a finite number >= 0, not {}",
+                cfg.bc_weight
+            )));
+        }
         if !(0.0..=1.0).contains(&cfg.expert_fraction) || cfg.init_alpha <= 0.0 {
             return Err(PolicyError::InvalidConfig(
                 "expert_fraction must lie in [0, 1] and init_alpha be > 0".into(),
@@ -598,6 +610,7 @@ impl SacTrainer {
             action_noise: self.cfg.expert_action_noise,
             batch_fraction: self.cfg.expert_fraction,
             bc_warm_start: self.cfg.bc_warm_start_updates > 0,
+            bc_weight: self.cfg.bc_weight,
         })
     }
 
@@ -701,7 +714,17 @@ impl SacTrainer {
         // Actor: the critic's weights enter as constants (their gradients would be discarded).
         let (a, logp) = self.policy.actor.sample(&b.obs, &mut self.rng)?;
         let (p1, p2) = self.critic.forward(&b.obs, &a, true)?;
-        let actor_loss = (logp.broadcast_mul(&alpha)? - p1.minimum(&p2)?)?.mean_all()?;
+        let q = p1.minimum(&p2)?;
+        let mut actor_loss = (logp.broadcast_mul(&alpha)? - &q)?.mean_all()?;
+        if self.cfg.bc_weight > 0.0 && !self.expert.is_empty() {
+            let scale = q.abs()?.mean_all()?.to_scalar::<f32>()?.max(1e-3) as f64;
+            let e = self
+                .expert
+                .sample(self.cfg.batch_size / 2, &mut self.rng, &self.dev)?;
+            let (mu, _) = self.policy.actor.heads(&self.policy.actor.trunk(&e.obs)?)?;
+            let bc = (mu.tanh()? - &e.act)?.sqr()?.mean_all()?;
+            actor_loss = ((actor_loss / scale)? + (bc * self.cfg.bc_weight)?)?;
+        }
         self.opt_actor.backward_step(&self.policy.ps, &actor_loss)?;
         // Temperature.
         let gap = (logp.detach() + self.target_entropy)?;

@@ -217,6 +217,9 @@ pub struct ExpertSeeding {
     pub batch_fraction: f64,
     /// Whether the actor was warm-started by behaviour cloning.
     pub bc_warm_start: bool,
+    /// Weight of the behaviour-cloning term in every SAC actor update (0: none).
+    #[serde(default)]
+    pub bc_weight: f64,
 }
 
 /// What every policy says about itself; stored as the JSON half of a checkpoint.

@@ -31,6 +31,7 @@ pub mod metaworld;
 pub mod mt19937;
 pub mod parity;
 pub(crate) mod physics;
+pub mod render;
 pub mod reward;
 pub mod variants;
 

@@ -51,6 +51,34 @@ impl Physics {
     pub fn geom_id(&self, name: &str) -> Result<usize, SimError> {
         self.id(MjtObjBase::mjOBJ_GEOM, "geom", name)
     }
+    pub fn camera_id(&self, name: &str) -> Result<usize, SimError> {
+        self.id(MjtObjBase::mjOBJ_CAMERA, "camera", name)
+    }
+    /// Names of the model's cameras, in id order.
+    pub fn camera_names(&self) -> Vec<String> {
+        let n = self.data.model().ffi().ncam as usize;
+        (0..n)
+            .filter_map(|i| {
+                self.data
+                    .model()
+                    .id_to_name(MjtObjBase::mjOBJ_CAMERA, i)
+                    .map(str::to_string)
+            })
+            .collect()
+    }
+    /// Raw pointers for the renderer (valid while `self` lives and is not moved).
+    pub fn raw(
+        &mut self,
+    ) -> (
+        *mut mujoco_rs::mujoco_c::mjModel,
+        *mut mujoco_rs::mujoco_c::mjData,
+    ) {
+        // SAFETY: the pointers are only used by the renderer while the physics lives, on one thread.
+        unsafe {
+            let m = self.data.model_mut().ffi_mut() as *mut _;
+            (m, self.data.ffi_mut() as *mut _)
+        }
+    }
     pub fn actuator_count(&self) -> usize {
         self.data.model().ffi().nu as usize
     }

@@ -141,6 +141,15 @@ pub struct MetaWorldEnv {
 }
 
 impl MetaWorldEnv {
+    /// Names of the scene's cameras (`corner`, `topview`, `gripperPOV`, ...).
+    pub fn camera_names(&self) -> Vec<String> {
+        self.physics.camera_names()
+    }
+
+    pub(crate) fn physics_mut(&mut self) -> &mut Physics {
+        &mut self.physics
+    }
+
     /// Load the task's scene from the MetaWorld assets in the cache.
     pub fn new(task: Task) -> Result<Self, SimError> {
         let path = crate::assets::metaworld_scene(task.scene())?;
