@@ -66,6 +66,40 @@ pub struct CollectArgs {
     /// Worker threads.
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Also store RGB frames of every kept decision step (offscreen rendering; JPEG under frames/).
+    #[arg(long)]
+    frames: bool,
+    /// Cameras of the frames (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "corner3")]
+    frame_cameras: Vec<String>,
+    /// Frame size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "320x240")]
+    frame_size: String,
+    /// A frame every this many env steps of a chunk (the chunk's last step always).
+    #[arg(long, default_value_t = 1)]
+    frame_every: usize,
+}
+
+/// The first camera a dataset stores frames of, if it stores any.
+fn stored_frame_camera(ds: &dillo_data::Dataset) -> Option<String> {
+    ds.info().config["collect"]["frames"]["cameras"][0]
+        .as_str()
+        .map(str::to_string)
+}
+
+/// `WIDTHxHEIGHT`.
+pub(crate) fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| anyhow::anyhow!("size '{s}' must look like 320x240"))?;
+    Ok((
+        w.trim()
+            .parse()
+            .with_context(|| format!("width in '{s}'"))?,
+        h.trim()
+            .parse()
+            .with_context(|| format!("height in '{s}'"))?,
+    ))
 }
 
 pub fn run_collect(a: CollectArgs) -> Result<()> {
@@ -81,6 +115,17 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
     cfg.episodes_per_shard = a.episodes_per_shard;
     cfg.stochastic = !a.deterministic;
     cfg.workers = a.workers;
+    if a.frames {
+        let (width, height) = parse_size(&a.frame_size)?;
+        dillo_sim::render::probe().context("--frames needs offscreen rendering")?;
+        cfg.frames = Some(dillo_collect::FrameConfig {
+            cameras: a.frame_cameras,
+            width,
+            height,
+            every: a.frame_every,
+            ..Default::default()
+        });
+    }
     let units = cfg.units().len();
     let pb = bar(units, "collect");
     let start = Instant::now();
@@ -115,6 +160,15 @@ pub struct AnnotateArgs {
     /// Dataset folder.
     #[arg(long)]
     data: PathBuf,
+    /// OpenAI teacher: do not send the dataset's frames even when it stores them.
+    #[arg(long)]
+    no_frames: bool,
+    /// OpenAI teacher: camera of the frames sent (default: the first the dataset stores).
+    #[arg(long)]
+    frame_camera: Option<String>,
+    /// OpenAI teacher: most frames per chunk (the authors: 8).
+    #[arg(long, default_value_t = 8)]
+    max_frames: usize,
     /// Which teacher.
     #[arg(long, value_enum, default_value_t = TeacherKind::Geometric)]
     teacher: TeacherKind,
@@ -152,6 +206,15 @@ pub fn run_annotate(a: AnnotateArgs) -> Result<()> {
             a.seed,
         )),
         TeacherKind::Openai => Box::new(OpenAiTeacher::new(OpenAiConfig {
+            frames: if a.no_frames {
+                None
+            } else {
+                stored_frame_camera(&ds).map(|cam| dillo_teacher::TeacherFrames {
+                    root: a.data.clone(),
+                    camera: a.frame_camera.clone().unwrap_or(cam),
+                    max_frames: a.max_frames,
+                })
+            },
             base_url: a.base_url,
             model: a.model,
             api_key_env: a.api_key_env,

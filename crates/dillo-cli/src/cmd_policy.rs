@@ -67,6 +67,9 @@ enum PolicyCommand {
         /// Weight of a behaviour-cloning term in every SAC actor update, TD3+BC style (0 = none).
         #[arg(long, default_value_t = 0.0)]
         bc_weight: f64,
+        /// Adam learning rate (default: SAC 3e-4, ACT 1e-3).
+        #[arg(long)]
+        lr: Option<f64>,
         /// Random-action decisions before learning.
         #[arg(long, default_value_t = 1000)]
         warmup: usize,
@@ -151,6 +154,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             expert_action_noise,
             bc_warm_start,
             bc_weight,
+            lr,
             warmup,
             utd,
             init_alpha,
@@ -176,6 +180,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         expert_action_noise,
                         bc_warm_start_updates: bc_warm_start,
                         bc_weight,
+                        lr: lr.unwrap_or(SacConfig::default().lr),
                         warmup_decisions: warmup,
                         updates_per_decision: utd,
                         init_alpha,
@@ -210,6 +215,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         action_noise: expert_action_noise,
                         updates: steps as usize,
                         seed,
+                        lr: lr.unwrap_or(ActConfig::default().lr),
                         ..ActConfig::default()
                     };
                     let tc = TrainConfig {

@@ -13,6 +13,7 @@ mod cmd_policy;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_steer;
+mod cmd_viz;
 
 /// dillo: describe-then-act steering for robot policies.
 #[derive(Parser)]
@@ -55,6 +56,8 @@ enum Command {
     Bench(cmd_bench::BenchArgs),
     /// The steering service: judge candidate chunks over HTTP/JSON for policies outside this repo.
     Serve(cmd_serve::ServeArgs),
+    /// Qualitative figures: contact sheets of episodes with frames and descriptions.
+    Viz(cmd_viz::VizArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -86,6 +89,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Lm(args) => cmd_lm::run(args),
         Command::Bench(args) => cmd_bench::run(args),
         Command::Serve(args) => cmd_serve::run(args),
+        Command::Viz(args) => cmd_viz::run(args),
     }
 }
 

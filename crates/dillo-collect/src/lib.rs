@@ -15,7 +15,8 @@ use std::sync::Mutex;
 use dillo_data::{ChunkStates, DataError, DatasetWriter, DecisionStep, Dims, SamplingMode};
 use dillo_policy::eval::add_obs_noise;
 use dillo_policy::{checkpoint, Device, Policy, PolicyError};
-use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, SimError, Task, TaskVariant};
+use dillo_sim::render::RenderError;
+use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, SimError, Snapshot, Task, TaskVariant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -29,6 +30,8 @@ pub enum CollectError {
     Policy(#[from] PolicyError),
     #[error(transparent)]
     Data(#[from] DataError),
+    #[error("frames: {0}")]
+    Render(#[from] RenderError),
     #[error("{0}")]
     Config(String),
 }
@@ -58,6 +61,46 @@ pub struct CollectConfig {
     pub chunks_after_success: usize,
     /// Worker threads (each with its own simulator and policies). Default 2.
     pub workers: usize,
+    /// RGB frames of every kept decision step (none by default). Rendering is offscreen on the CPU.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames: Option<FrameConfig>,
+}
+
+/// Which frames a collection stores (see [`dillo_data::frames`] for the layout).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameConfig {
+    /// Cameras. Default `["corner3"]` (upright, the whole table; MetaWorld's `corner` is upside down).
+    pub cameras: Vec<String>,
+    /// Frame size. Default 320 x 240.
+    pub width: u32,
+    pub height: u32,
+    /// Every m-th env step of a chunk, plus its last (o_{t+k}). Default 1: k + 1 frames per chunk.
+    pub every: usize,
+    /// JPEG quality. Default 90.
+    pub jpeg_quality: u8,
+}
+
+impl Default for FrameConfig {
+    fn default() -> Self {
+        FrameConfig {
+            cameras: vec!["corner3".into()],
+            width: 320,
+            height: 240,
+            every: 1,
+            jpeg_quality: 90,
+        }
+    }
+}
+
+impl FrameConfig {
+    /// Offsets within a chunk of `k` steps at which frames are taken: 0, m, 2m, ... and k.
+    pub fn offsets(&self, k: usize) -> Vec<usize> {
+        let mut v: Vec<usize> = (0..=k).step_by(self.every.max(1)).collect();
+        if v.last() != Some(&k) {
+            v.push(k);
+        }
+        v
+    }
 }
 
 impl CollectConfig {
@@ -75,6 +118,7 @@ impl CollectConfig {
             stochastic: true,
             chunks_after_success: 3,
             workers: 2,
+            frames: None,
         }
     }
 
@@ -88,6 +132,11 @@ impl CollectConfig {
         }
         if self.episodes == 0 || self.episodes_per_shard == 0 || self.workers == 0 {
             return bad("episodes, episodes per shard and workers must be at least 1");
+        }
+        if let Some(f) = &self.frames {
+            if f.cameras.is_empty() || f.every == 0 || f.width == 0 || f.height == 0 {
+                return bad("frames need at least one camera, every >= 1 and a non-empty size");
+            }
         }
         Ok(())
     }
@@ -170,6 +219,25 @@ pub fn collect_episode(
     cfg: &CollectConfig,
     rng: &mut ChaCha8Rng,
 ) -> Result<Vec<DecisionStep>, CollectError> {
+    collect_episode_with_snapshots(
+        policy, policy_id, env, variant, episode_id, obs_noise, cfg, rng, None,
+    )
+}
+
+/// [`collect_episode`], also keeping the simulator snapshot before each decision (to render the kept
+/// decisions' frames afterwards without rendering every step).
+#[allow(clippy::too_many_arguments)]
+pub fn collect_episode_with_snapshots(
+    policy: &dyn Policy,
+    policy_id: &str,
+    env: &mut MetaWorldEnv,
+    variant: &TaskVariant,
+    episode_id: u64,
+    obs_noise: f64,
+    cfg: &CollectConfig,
+    rng: &mut ChaCha8Rng,
+    mut snapshots: Option<&mut Vec<Snapshot>>,
+) -> Result<Vec<DecisionStep>, CollectError> {
     let task = env.task();
     let k = policy.k();
     let max_steps = env.spec().max_episode_steps;
@@ -187,6 +255,9 @@ pub fn collect_episode(
             policy.act(&z, task, &seen)?
         };
         let obs_t = obs.clone();
+        if let Some(snaps) = snapshots.as_deref_mut() {
+            snaps.push(env.snapshot()?);
+        }
         let mut states = ChunkStates::default();
         let start = env.privileged_state()?;
         push_state(&mut states, &start);
@@ -245,6 +316,46 @@ pub fn collect_episode(
         r.episode_length = t as u32;
     }
     Ok(rows)
+}
+
+/// Render and store the frames of one kept decision step: restore the snapshot taken before it,
+/// replay its chunk (bit-exact), and write a JPEG per camera at each of [`FrameConfig::offsets`].
+pub fn render_decision(
+    env: &mut MetaWorldEnv,
+    renderer: &mut dillo_sim::render::Renderer,
+    frames: &FrameConfig,
+    root: &std::path::Path,
+    row: &DecisionStep,
+    before: &Snapshot,
+    action_dim: usize,
+) -> Result<(), CollectError> {
+    env.restore(before)?;
+    let executed = row.steps_executed as usize;
+    let offsets = frames.offsets(executed);
+    let mut actions = row.chunk.chunks(action_dim);
+    for t in 0..=executed {
+        if offsets.contains(&t) {
+            for cam in &frames.cameras {
+                let frame = renderer.render(env, cam)?;
+                let path = dillo_data::frames::frame_path(
+                    root,
+                    row.episode_id,
+                    row.decision_index,
+                    t as u32,
+                    cam,
+                );
+                let bytes = frame.to_jpeg(frames.jpeg_quality)?;
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+                }
+                dillo_data::dataset::write_atomic(&path, &bytes)?;
+            }
+        }
+        if t < executed {
+            env.step(actions.next().expect("chunk holds steps_executed actions"))?;
+        }
+    }
+    Ok(())
 }
 
 /// Progress after one unit.
@@ -346,6 +457,16 @@ pub fn collect(
             scope.spawn(|| {
                 let work = || -> Result<(), CollectError> {
                     let mut env = MetaWorldEnv::new(cfg.task)?;
+                    let mut renderer = match &cfg.frames {
+                        Some(f) => Some(dillo_sim::render::Renderer::new(
+                            &mut env,
+                            dillo_sim::render::RenderConfig {
+                                width: f.width,
+                                height: f.height,
+                            },
+                        )?),
+                        None => None,
+                    };
                     let mut loaded: Vec<Option<Box<dyn Policy>>> =
                         (0..cfg.policies.len()).map(|_| None).collect();
                     loop {
@@ -374,11 +495,34 @@ pub fn collect(
                             let mut rng = ChaCha8Rng::seed_from_u64(
                                 cfg.seed.wrapping_mul(0x9E37_79B9).wrapping_add(episode_id),
                             );
-                            let ep = collect_episode(
-                                policy, &pid, &mut env, variant, episode_id, sigma, cfg, &mut rng,
+                            let mut snaps = Vec::new();
+                            let ep = collect_episode_with_snapshots(
+                                policy,
+                                &pid,
+                                &mut env,
+                                variant,
+                                episode_id,
+                                sigma,
+                                cfg,
+                                &mut rng,
+                                renderer.is_some().then_some(&mut snaps),
                             )?;
                             successes += ep.first().is_some_and(|r| r.episode_success) as usize;
-                            rows.extend(cfg.sampling.select(ep, cfg.seed ^ episode_id));
+                            let kept = cfg.sampling.select(ep, cfg.seed ^ episode_id);
+                            if let (Some(r), Some(f)) = (renderer.as_mut(), &cfg.frames) {
+                                for row in &kept {
+                                    render_decision(
+                                        &mut env,
+                                        r,
+                                        f,
+                                        out,
+                                        row,
+                                        &snaps[row.decision_index as usize],
+                                        policy.action_dim(),
+                                    )?;
+                                }
+                            }
+                            rows.extend(kept);
                         }
                         let n_rows = rows.len();
                         writer

@@ -121,3 +121,62 @@ fn policies_of_different_shapes_or_tasks_are_refused() {
     cfg.obs_noise = vec![f64::NAN];
     assert!(collect(&cfg, &tmp.path().join("o3"), |_| true).is_err());
 }
+
+/// Frames of kept decisions are rendered by replaying each chunk from its snapshot: the last frame of
+/// a decision is the first of the next one (same state), and a decision has k + 1 frames per camera.
+#[test]
+fn frames_replay_each_chunk_and_join_up_between_decisions() {
+    if let Err(e) = dillo_sim::render::probe() {
+        eprintln!("rendering unavailable, skipped: {e}");
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let a = tiny_policy(tmp.path(), "a", 1, 5);
+    let mut cfg = CollectConfig::new(Task::DrawerOpen, vec![a], 1);
+    cfg.sampling = SamplingMode::Authors {
+        after_success: 2,
+        failed_window: 3,
+    };
+    cfg.workers = 1;
+    cfg.frames = Some(dillo_collect::FrameConfig {
+        cameras: vec!["corner3".into(), "topview".into()],
+        width: 64,
+        height: 48,
+        ..Default::default()
+    });
+    let out = tmp.path().join("ds");
+    collect(&cfg, &out, |_| true).unwrap();
+    let rows = Dataset::open(&out).unwrap().read_all().unwrap();
+    assert_eq!(rows.len(), 3);
+    for r in &rows {
+        for cam in ["corner3", "topview"] {
+            let f = dillo_data::frames::decision_frames(&out, r.episode_id, r.decision_index, cam);
+            assert_eq!(
+                f.iter().map(|x| x.0).collect::<Vec<_>>(),
+                (0..=r.steps_executed).collect::<Vec<_>>()
+            );
+        }
+    }
+    for w in rows.windows(2) {
+        if w[1].decision_index == w[0].decision_index + 1 {
+            let last = dillo_data::frames::frame_path(
+                &out,
+                w[0].episode_id,
+                w[0].decision_index,
+                w[0].steps_executed,
+                "corner3",
+            );
+            let first = dillo_data::frames::frame_path(
+                &out,
+                w[1].episode_id,
+                w[1].decision_index,
+                0,
+                "corner3",
+            );
+            assert_eq!(std::fs::read(last).unwrap(), std::fs::read(first).unwrap());
+        }
+    }
+    // The frame settings are recorded with the collection.
+    let info = Dataset::open(&out).unwrap().info().clone();
+    assert_eq!(info.config["collect"]["frames"]["cameras"][1], "topview");
+}

@@ -25,6 +25,7 @@
 pub mod annotations;
 pub mod dataset;
 pub mod error;
+pub mod frames;
 pub mod predictions;
 pub mod record;
 pub mod sampling;

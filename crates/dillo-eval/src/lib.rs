@@ -24,6 +24,7 @@ pub mod report_plots;
 pub mod slots;
 pub mod steering;
 pub mod verdict;
+pub mod viz;
 
 pub use extract::{f_extract, f_extract_with, ExtractConfig, ExtractInput, TaskKind};
 pub use fidelity::{FidelityAccumulator, FidelityKind, FidelityReport, SlotCounts};

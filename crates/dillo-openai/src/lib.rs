@@ -178,6 +178,30 @@ impl ChatClient {
         })
     }
 
+    /// [`ChatClient::user_request`] with JPEG images after the text, as base64 `data:` URLs in
+    /// OpenAI's `image_url` content parts (what vision servers such as vLLM and llama.cpp accept).
+    pub fn user_request_with_images(
+        &self,
+        prompt: &str,
+        jpegs: &[Vec<u8>],
+        temperature: f64,
+        max_tokens: u32,
+    ) -> Value {
+        use base64::Engine;
+        let mut content = vec![json!({"type": "text", "text": prompt})];
+        for j in jpegs {
+            let b64 = base64::engine::general_purpose::STANDARD.encode(j);
+            content.push(json!({"type": "image_url",
+                "image_url": {"url": format!("data:image/jpeg;base64,{b64}")}}));
+        }
+        json!({
+            "model": self.config.model,
+            "messages": [{"role": "user", "content": content}],
+            "temperature": temperature,
+            "max_tokens": max_tokens,
+        })
+    }
+
     /// Where the answer to `body` at `attempt` (0-based) is cached, if caching is on.
     pub fn cache_path(&self, body: &Value, attempt: u32) -> Option<PathBuf> {
         let dir = self.config.cache_dir.as_ref()?;

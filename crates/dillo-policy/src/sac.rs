@@ -530,6 +530,12 @@ impl SacTrainer {
                 "batch_size, k and hidden must be positive and gamma in [0, 1): {cfg:?}"
             )));
         }
+        if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
+            return Err(PolicyError::InvalidConfig(format!(
+                "lr must be a finite number > 0, not {}",
+                cfg.lr
+            )));
+        }
         if cfg.bc_weight < 0.0 || !cfg.bc_weight.is_finite() {
             return Err(PolicyError::InvalidConfig(format!(
                 "bc_weight must be a finite number >= 0, not {}",

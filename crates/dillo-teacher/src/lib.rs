@@ -19,7 +19,7 @@ pub mod task_info;
 pub use annotate::{annotate_dataset, AnnotateReport};
 pub use geometric::{GeometricTeacher, VerdictRule};
 pub use motion::ChunkMotion;
-pub use openai::{OpenAiConfig, OpenAiTeacher};
+pub use openai::{OpenAiConfig, OpenAiTeacher, TeacherFrames};
 pub use task_info::TaskInfo;
 
 use dillo_data::{DecisionStep, Verdict};

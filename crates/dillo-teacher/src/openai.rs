@@ -40,6 +40,65 @@ pub struct OpenAiConfig {
     pub cache_dir: PathBuf,
     /// Instants of the chunk shown as observations (evenly spaced, the end is the oracle). Default 4.
     pub observations: usize,
+    /// Frames sent with each request, when the dataset stores them (`dillo collect --frames`): the
+    /// dataset's root, a camera, and at most this many frames per chunk, evenly spread, first and last
+    /// included (the authors: up to 8). Default: none (text only).
+    pub frames: Option<TeacherFrames>,
+}
+
+/// Where the teacher finds the frames of a decision step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TeacherFrames {
+    /// The dataset folder.
+    pub root: PathBuf,
+    /// Camera name. Default `corner3`.
+    pub camera: String,
+    /// Frames per chunk at most. Default 8.
+    pub max_frames: usize,
+}
+
+impl TeacherFrames {
+    /// Frames of `root` from `corner3`, at most 8 per chunk.
+    pub fn new(root: PathBuf) -> Self {
+        TeacherFrames {
+            root,
+            camera: "corner3".into(),
+            max_frames: 8,
+        }
+    }
+
+    /// The JPEG bytes to send for `step`, evenly spread over its chunk; an error when it has none.
+    pub fn load(&self, step: &DecisionStep) -> Result<Vec<Vec<u8>>, TeacherError> {
+        let all = dillo_data::frames::decision_frames(
+            &self.root,
+            step.episode_id,
+            step.decision_index,
+            &self.camera,
+        );
+        if all.is_empty() {
+            return Err(TeacherError::Config(format!(
+                "no '{}' frames for episode {} decision {} under {} (collect with --frames, or annotate without frames)",
+                self.camera,
+                step.episode_id,
+                step.decision_index,
+                self.root.join("frames").display()
+            )));
+        }
+        let n = all.len().min(self.max_frames.max(1));
+        let picks: Vec<usize> = if n == 1 {
+            vec![all.len() - 1]
+        } else {
+            (0..n).map(|i| i * (all.len() - 1) / (n - 1)).collect()
+        };
+        picks
+            .into_iter()
+            .map(|i| {
+                std::fs::read(&all[i].1).map_err(|e| {
+                    TeacherError::Config(format!("reading {}: {e}", all[i].1.display()))
+                })
+            })
+            .collect()
+    }
 }
 
 impl Default for OpenAiConfig {
@@ -56,6 +115,7 @@ impl Default for OpenAiConfig {
             concurrency: 4,
             cache_dir: PathBuf::from(".cache/dillo/teacher"),
             observations: 4,
+            frames: None,
         }
     }
 }
@@ -214,11 +274,19 @@ impl Teacher for OpenAiTeacher {
 
     fn annotate(&self, step: &DecisionStep) -> Result<TeacherOutput, TeacherError> {
         let info = TaskInfo::for_task(&step.task)?;
-        let body = self.client.user_request(
-            &build_prompt(step, &info, self.config.observations),
-            self.config.temperature,
-            self.config.max_tokens,
-        );
+        let prompt = build_prompt(step, &info, self.config.observations);
+        let body = match &self.config.frames {
+            Some(f) => self.client.user_request_with_images(
+                &prompt,
+                &f.load(step)?,
+                self.config.temperature,
+                self.config.max_tokens,
+            ),
+            None => {
+                self.client
+                    .user_request(&prompt, self.config.temperature, self.config.max_tokens)
+            }
+        };
         match self.client.complete(&body, parse_answer) {
             Ok(c) => Ok(TeacherOutput {
                 description: c.value.0,

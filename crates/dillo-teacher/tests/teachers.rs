@@ -207,10 +207,20 @@ fn geometric_descriptions_are_faithful_under_the_metric() {
 
 /// A tiny HTTP/1.1 server on loopback: answers each request with the next canned response.
 fn serve(responses: Vec<(u16, String)>) -> (String, Arc<AtomicUsize>) {
+    let (url, count, _) = serve_capturing(responses);
+    (url, count)
+}
+
+/// [`serve`], also keeping every request body.
+fn serve_capturing(
+    responses: Vec<(u16, String)>,
+) -> (String, Arc<AtomicUsize>, Arc<std::sync::Mutex<Vec<String>>>) {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
     let count = Arc::new(AtomicUsize::new(0));
     let seen = count.clone();
+    let bodies = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let kept = bodies.clone();
     std::thread::spawn(move || {
         for (stream, (status, body)) in listener.incoming().zip(responses.into_iter().cycle()) {
             let mut stream = stream.unwrap();
@@ -228,6 +238,9 @@ fn serve(responses: Vec<(u16, String)>) -> (String, Arc<AtomicUsize>) {
             }
             let mut buf = vec![0; len];
             reader.read_exact(&mut buf).unwrap();
+            kept.lock()
+                .unwrap()
+                .push(String::from_utf8_lossy(&buf).into_owned());
             seen.fetch_add(1, Ordering::SeqCst);
             let reply = format!(
                 "HTTP/1.1 {status} X\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
@@ -236,7 +249,7 @@ fn serve(responses: Vec<(u16, String)>) -> (String, Arc<AtomicUsize>) {
             stream.write_all(reply.as_bytes()).unwrap();
         }
     });
-    (format!("http://{addr}/v1"), count)
+    (format!("http://{addr}/v1"), count, bodies)
 }
 
 fn completion(content: &str) -> String {
@@ -349,4 +362,60 @@ fn prompts_follow_the_appendix_schema() {
     ] {
         assert!(p.contains(needle), "missing '{needle}' in prompt:\n{p}");
     }
+}
+
+/// With a dataset's frames, the request carries them as base64 JPEG image parts after the prompt
+/// (at most `max_frames`, first and last included); a step without frames is a clear failure.
+#[test]
+fn openai_teacher_sends_the_chunks_frames_as_base64_jpeg() {
+    use base64::Engine;
+    let cache = tempfile::tempdir().unwrap();
+    let root = tempfile::tempdir().unwrap();
+    let s = step("soccer-v3", [0.02, 0.0, 0.0], [0.0; 3], 0.0, SOCCER);
+    for offset in 0..6u32 {
+        let p = dillo_data::frames::frame_path(
+            root.path(),
+            s.episode_id,
+            s.decision_index,
+            offset,
+            "corner3",
+        );
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(&p, [0xFF, 0xD8, offset as u8]).unwrap();
+    }
+    let (url, _, bodies) = serve_capturing(vec![(
+        200,
+        completion("The arm moves right.\nVerdict: Positive"),
+    )]);
+    let mut frames = dillo_teacher::TeacherFrames::new(root.path().to_path_buf());
+    frames.max_frames = 3;
+    let t = OpenAiTeacher::new(OpenAiConfig {
+        base_url: url,
+        model: "vlm".into(),
+        api_key_env: "DILLO_TEST_NO_KEY".into(),
+        cache_dir: cache.path().into(),
+        backoff: Duration::from_millis(10),
+        frames: Some(frames.clone()),
+        ..OpenAiConfig::default()
+    })
+    .unwrap();
+    t.annotate(&s).unwrap();
+    let body: serde_json::Value = serde_json::from_str(&bodies.lock().unwrap()[0]).unwrap();
+    let parts = body["messages"][0]["content"].as_array().unwrap();
+    assert_eq!(parts[0]["type"], "text");
+    let sent: Vec<u8> = parts[1..]
+        .iter()
+        .map(|p| {
+            let url = p["image_url"]["url"].as_str().unwrap();
+            let b64 = url.strip_prefix("data:image/jpeg;base64,").unwrap();
+            base64::engine::general_purpose::STANDARD
+                .decode(b64)
+                .unwrap()[2]
+        })
+        .collect();
+    assert_eq!(sent, vec![0, 2, 5], "evenly spread, first and last");
+    let mut other = s.clone();
+    other.decision_index += 1;
+    let e = frames.load(&other).unwrap_err().to_string();
+    assert!(e.contains("collect with --frames"), "{e}");
 }
