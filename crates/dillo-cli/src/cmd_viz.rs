@@ -18,6 +18,38 @@ enum VizCommand {
     /// One episode of a dataset collected with `--frames`: o_t and o_{t+k} of each decision next to
     /// the teacher's and the predictions' descriptions and verdicts, and what happened.
     Episode(EpisodeArgs),
+    /// One steered episode from `dillo steer eval --records`: replayed in the simulator, each shown
+    /// decision with the frame where every candidate would have led (chosen in green, rejected in red)
+    /// and the verdicts and descriptions.
+    Steer(SteerVizArgs),
+}
+
+#[derive(Args)]
+struct SteerVizArgs {
+    /// Decision records of `dillo steer eval --records`.
+    #[arg(long)]
+    records: PathBuf,
+    /// The task of the run.
+    #[arg(long)]
+    task: dillo_sim::Task,
+    /// The run's --variant-seed.
+    #[arg(long, default_value_t = 1042)]
+    variant_seed: u32,
+    /// Episode index in the run.
+    #[arg(long, default_value_t = 0)]
+    episode: usize,
+    /// Camera.
+    #[arg(long, default_value = "corner3")]
+    camera: String,
+    /// Most decisions shown (evenly spread).
+    #[arg(long, default_value_t = 6)]
+    max_decisions: usize,
+    /// Frame size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "240x180")]
+    size: String,
+    /// Output SVG.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -51,6 +83,7 @@ type PredictionsByStep = HashMap<(u64, u32), dillo_data::PredictionRow>;
 pub fn run(a: VizArgs) -> Result<()> {
     match a.command {
         VizCommand::Episode(a) => run_episode(a),
+        VizCommand::Steer(a) => run_steer(a),
     }
 }
 
@@ -211,6 +244,141 @@ fn run_episode(a: EpisodeArgs) -> Result<()> {
         a.out.display(),
         sheet.len(),
         rows.len()
+    );
+    Ok(())
+}
+
+fn run_steer(a: SteerVizArgs) -> Result<()> {
+    use dillo_sim::render::{RenderConfig, Renderer};
+    use dillo_sim::{Env, MetaWorldEnv, TaskVariant};
+    if a.max_decisions == 0 {
+        bail!("--max-decisions must be at least 1");
+    }
+    let (width, height) = crate::cmd_data::parse_size(&a.size)?;
+    let mut records: Vec<_> = dillo_steer::records::read_records(&a.records)?
+        .into_iter()
+        .filter(|r| r.episode == a.episode && r.arm == "steered")
+        .collect();
+    if records.is_empty() {
+        bail!(
+            "no steered decisions of episode {} in {}",
+            a.episode,
+            a.records.display()
+        );
+    }
+    records.sort_by_key(|r| r.step);
+    let variants = TaskVariant::mt1_all(a.task, a.variant_seed);
+    let mut env = MetaWorldEnv::new(a.task)?;
+    env.reset(&variants[a.episode % variants.len()])?;
+    let mut renderer = Renderer::new(&mut env, RenderConfig { width, height })
+        .context("`dillo viz steer` renders the candidates' outcomes")?;
+    let n = records.len().min(a.max_decisions);
+    let picks: Vec<usize> = (0..n)
+        .map(|i| {
+            if n == 1 {
+                0
+            } else {
+                i * (records.len() - 1) / (n - 1)
+            }
+        })
+        .collect();
+    let action_dim = env.spec().action_dim;
+    let run_chunk = |env: &mut MetaWorldEnv, chunk: &[f32]| -> Result<bool> {
+        for act in chunk.chunks(action_dim) {
+            let s = env.step(act)?;
+            if s.truncated {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    };
+    let mut sheet = Vec::new();
+    let mut success = false;
+    for (i, rec) in records.iter().enumerate() {
+        let at = env.privileged_state()?.step;
+        if at != rec.step {
+            bail!(
+                "the records do not replay: decision at step {} but the simulator is at step {at} (wrong --task, --variant-seed or --episode?)",
+                rec.step
+            );
+        }
+        let d = &rec.decision;
+        if picks.contains(&i) {
+            let before = env.snapshot()?;
+            let mut images = vec![SheetImage {
+                caption: format!("o_t (step {})", rec.step),
+                jpeg: renderer.render(&mut env, &a.camera)?.to_jpeg(90)?,
+                border: None,
+            }];
+            let mut lines = Vec::new();
+            for (j, c) in d.candidates.iter().enumerate() {
+                env.restore(&before)?;
+                run_chunk(&mut env, &c.chunk)?;
+                let chosen = j == d.chosen;
+                let (tag, color) = match (chosen, c.positive) {
+                    (true, _) => ("executed", "#1e7b34"),
+                    (false, false) => ("rejected", "#b03a2e"),
+                    (false, true) => ("accepted, not executed", "#777777"),
+                };
+                images.push(SheetImage {
+                    caption: format!("candidate {j}: {tag}"),
+                    jpeg: renderer.render(&mut env, &a.camera)?.to_jpeg(90)?,
+                    border: Some(color.into()),
+                });
+                lines.push(SheetLine {
+                    label: format!(
+                        "candidate {j} [{} p={:.2}]",
+                        if c.positive { "positive" } else { "negative" },
+                        c.p_positive
+                    ),
+                    text: c
+                        .description
+                        .clone()
+                        .unwrap_or_else(|| format!("{tag}; not described")),
+                    color: color.into(),
+                });
+            }
+            env.restore(&before)?;
+            sheet.push(SheetRow {
+                title: format!(
+                    "decision {i} (env step {}): executed candidate {}{}",
+                    rec.step,
+                    d.chosen,
+                    if d.fallback {
+                        " by fallback (none accepted)"
+                    } else {
+                        ""
+                    }
+                ),
+                images,
+                lines,
+            });
+        }
+        if run_chunk(&mut env, d.chunk())? {
+            break;
+        }
+        success |= env.privileged_state()?.success;
+    }
+    let heading = format!(
+        "{} steered episode {} (variant seed {}), {} decisions, {}",
+        a.task,
+        a.episode,
+        a.variant_seed,
+        records.len(),
+        if success { "succeeds" } else { "fails" }
+    );
+    let layout = SheetLayout {
+        image_width: width.min(240),
+        image_height: height.min(180),
+        text_width: 460,
+        wrap: 60,
+    };
+    crate::write_atomic(&a.out, contact_sheet(&heading, &sheet, &layout).as_bytes())?;
+    println!(
+        "wrote {} ({} of {} decisions)",
+        a.out.display(),
+        sheet.len(),
+        records.len()
     );
     Ok(())
 }
