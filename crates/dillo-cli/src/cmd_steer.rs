@@ -36,8 +36,12 @@ struct EvalArgs {
     #[arg(long, conflicts_with = "critic_data")]
     student: Option<PathBuf>,
     /// Instead of a student: train the MLP critic ablation on this dataset's train split and use it.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "oracle")]
     critic_data: Option<PathBuf>,
+    /// Diagnostic instead of a student: the oracle simulates every candidate and gives the geometric
+    /// teacher's verdict on what happened (an upper bound for students distilled from that teacher).
+    #[arg(long, conflicts_with = "student")]
+    oracle: bool,
     /// Paired episodes.
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -111,6 +115,14 @@ pub fn run(a: SteerArgs) -> Result<()> {
     })?;
     let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
     let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
+        _ if a.oracle => (
+            Box::new(dillo_steer::oracle::OracleJudge::new(
+                a.task,
+                policy.k(),
+                policy.action_dim(),
+            )?),
+            "oracle (simulated outcome, geometric teacher's progress rule)".into(),
+        ),
         (Some(s), None) => (
             // the same loader as the demo: backbone from the student's config, shapes checked
             Box::new(dillo_pipeline::demo::load_student(s, policy.as_ref())?),
@@ -128,7 +140,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
             );
             (Box::new(critic), format!("mlp critic on {}", d.display()))
         }
-        _ => bail!("give --student S or --critic-data DIR"),
+        _ => bail!("give --student S, --critic-data DIR or --oracle"),
     };
     if a.describe != Describe::None && !judge.describes() {
         eprintln!(

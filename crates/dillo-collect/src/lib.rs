@@ -14,7 +14,7 @@ use std::sync::Mutex;
 
 use dillo_data::{ChunkStates, DataError, DatasetWriter, DecisionStep, Dims, SamplingMode};
 use dillo_policy::eval::add_obs_noise;
-use dillo_policy::{checkpoint, Device, Policy, PolicyError};
+use dillo_policy::{checkpoint, ActionChunk, Device, Policy, PolicyError};
 use dillo_sim::render::RenderError;
 use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, SimError, Snapshot, Task, TaskVariant};
 use rand::SeedableRng;
@@ -258,29 +258,14 @@ pub fn collect_episode_with_snapshots(
         if let Some(snaps) = snapshots.as_deref_mut() {
             snaps.push(env.snapshot()?);
         }
-        let mut states = ChunkStates::default();
-        let start = env.privileged_state()?;
-        push_state(&mut states, &start);
-        let (mut reward, mut chunk_success, mut executed) = (0.0f64, false, 0u32);
-        for a in chunk.actions() {
-            let step = env.step(a)?;
-            t += 1;
-            executed += 1;
-            reward += step.reward;
-            obs = step.obs;
-            if step.success {
-                chunk_success = true;
-                success_step.get_or_insert(t);
-            }
-            push_state(&mut states, &env.privileged_state()?);
-            if step.truncated {
-                break;
-            }
+        let run = run_chunk(env, &chunk, k)?;
+        t += run.executed as usize;
+        obs = run.obs;
+        if run.success {
+            success_step.get_or_insert(t - run.executed as usize + run.first_success_offset);
         }
-        let last = env.privileged_state()?;
-        for _ in executed as usize..k {
-            push_state(&mut states, &last);
-        }
+        let (states, reward, chunk_success, executed, start_goal) =
+            (run.states, run.reward, run.success, run.executed, run.goal);
         rows.push(DecisionStep {
             episode_id,
             decision_index: rows.len() as u32,
@@ -294,7 +279,7 @@ pub fn collect_episode_with_snapshots(
             chunk: chunk.into_vec(),
             obs_t,
             obs_tk: obs.clone(),
-            goal: start.goal,
+            goal: start_goal,
             states,
             steps_executed: executed,
             chunk_reward: reward as f32,
@@ -316,6 +301,56 @@ pub fn collect_episode_with_snapshots(
         r.episode_length = t as u32;
     }
     Ok(rows)
+}
+
+/// What executing one chunk did: the privileged states at its k + 1 instants (padded with the last
+/// when the episode was truncated early), the summed reward, whether the task was solved, the steps
+/// executed, the final observation, and the goal.
+pub struct ChunkRun {
+    pub states: ChunkStates,
+    pub reward: f64,
+    pub success: bool,
+    /// Offset (1-based step within the chunk) of the first success, when `success`.
+    pub first_success_offset: usize,
+    pub executed: u32,
+    pub obs: Vec<f64>,
+    pub goal: [f64; 3],
+}
+
+/// Execute `chunk` open-loop in `env` from its current state, recording what the teacher needs.
+pub fn run_chunk(env: &mut MetaWorldEnv, chunk: &ActionChunk, k: usize) -> Result<ChunkRun, CollectError> {
+    let mut states = ChunkStates::default();
+    let start = env.privileged_state()?;
+    push_state(&mut states, &start);
+    let (mut reward, mut success, mut executed, mut first) = (0.0f64, false, 0u32, 0usize);
+    let mut obs = Vec::new();
+    for a in chunk.actions() {
+        let step = env.step(a)?;
+        executed += 1;
+        reward += step.reward;
+        obs = step.obs;
+        if step.success && !success {
+            success = true;
+            first = executed as usize;
+        }
+        push_state(&mut states, &env.privileged_state()?);
+        if step.truncated {
+            break;
+        }
+    }
+    let last = env.privileged_state()?;
+    for _ in executed as usize..k {
+        push_state(&mut states, &last);
+    }
+    Ok(ChunkRun {
+        states,
+        reward,
+        success,
+        first_success_offset: first,
+        executed,
+        obs,
+        goal: start.goal,
+    })
 }
 
 /// Render and store the frames of one kept decision step: restore the snapshot taken before it,

@@ -299,5 +299,13 @@ mod tests {
         ))
         .unwrap();
         assert_eq!(main.max_train_examples, 960);
+        for cfg in [
+            include_str!("../../../configs/student-sweep-head.toml"),
+            include_str!("../../../configs/student-soccer-head.toml"),
+        ] {
+            let c = TrainConfig::from_toml(cfg).unwrap();
+            assert_eq!(c.student.verdict, VerdictMode::Head);
+            assert!(c.init_from.is_empty() && c.stage3.epochs == 3.0);
+        }
     }
 }

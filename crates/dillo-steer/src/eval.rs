@@ -222,6 +222,7 @@ pub fn paired_eval(
             let mut t = 0;
             'episode: while t < max_steps {
                 let chunk: Vec<f32> = if steered {
+                    judge.observe(&env)?;
                     let d = steerer.decide(policy, judge, task, &obs, &mut rng)?;
                     report.decisions += 1;
                     refused += d.refused;

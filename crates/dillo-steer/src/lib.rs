@@ -7,6 +7,7 @@
 //! can be described in words ([`Describe`]), timed apart from the verdicts.
 pub mod bench;
 pub mod eval;
+pub mod oracle;
 pub mod records;
 
 use std::time::{Duration, Instant};
@@ -59,6 +60,12 @@ pub trait Judge {
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError>;
+
+    /// Shown the simulator before each decision of a closed-loop evaluation. Deployed judges ignore it
+    /// (the default); the diagnostic [`oracle::OracleJudge`] reads the state from it.
+    fn observe(&self, _env: &dillo_sim::MetaWorldEnv) -> Result<(), SteerError> {
+        Ok(())
+    }
 
     /// Whether [`Judge::describe`] gives descriptions. Default false.
     fn describes(&self) -> bool {
