@@ -261,7 +261,7 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
 }
 
 /// Run one of our own subcommands as a child process (so each stage is a command a user can rerun).
-fn dillo(args: &[String]) -> Result<()> {
+pub(crate) fn dillo(args: &[String]) -> Result<()> {
     let exe = std::env::current_exe().context("locating the dillo binary")?;
     eprintln!("+ dillo {}", args.join(" "));
     let status = std::process::Command::new(exe)
@@ -274,7 +274,7 @@ fn dillo(args: &[String]) -> Result<()> {
     Ok(())
 }
 
-fn strings(v: &[&str]) -> Vec<String> {
+pub(crate) fn strings(v: &[&str]) -> Vec<String> {
     v.iter().map(|s| s.to_string()).collect()
 }
 
@@ -418,7 +418,7 @@ pub struct ShipArgs {
     out: Option<PathBuf>,
 }
 
-fn git_commit() -> String {
+pub(crate) fn git_commit() -> String {
     std::process::Command::new("git")
         .args(["rev-parse", "HEAD"])
         .output()

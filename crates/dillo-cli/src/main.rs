@@ -10,6 +10,7 @@ mod cmd_eval_llm;
 mod cmd_lm;
 mod cmd_model;
 mod cmd_policy;
+mod cmd_reproduce;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_steer;
@@ -58,6 +59,8 @@ enum Command {
     Serve(cmd_serve::ServeArgs),
     /// Qualitative figures: contact sheets of episodes with frames and descriptions.
     Viz(cmd_viz::VizArgs),
+    /// Rebuild the paper's tables: `reproduce metaworld` (all stages, cached, resumable).
+    Reproduce(cmd_reproduce::ReproduceArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -90,6 +93,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(args) => cmd_bench::run(args),
         Command::Serve(args) => cmd_serve::run(args),
         Command::Viz(args) => cmd_viz::run(args),
+        Command::Reproduce(args) => cmd_reproduce::run(args),
     }
 }
 

@@ -318,7 +318,11 @@ pub struct ChunkRun {
 }
 
 /// Execute `chunk` open-loop in `env` from its current state, recording what the teacher needs.
-pub fn run_chunk(env: &mut MetaWorldEnv, chunk: &ActionChunk, k: usize) -> Result<ChunkRun, CollectError> {
+pub fn run_chunk(
+    env: &mut MetaWorldEnv,
+    chunk: &ActionChunk,
+    k: usize,
+) -> Result<ChunkRun, CollectError> {
     let mut states = ChunkStates::default();
     let start = env.privileged_state()?;
     push_state(&mut states, &start);

@@ -54,9 +54,9 @@ impl Judge for OracleJudge {
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError> {
         let state = self.state.lock().expect("oracle state");
-        let state = state
-            .as_ref()
-            .ok_or_else(|| SteerError::Judge("the oracle was not shown the simulator state".into()))?;
+        let state = state.as_ref().ok_or_else(|| {
+            SteerError::Judge("the oracle was not shown the simulator state".into())
+        })?;
         let mut env = self.env.lock().expect("oracle env");
         let mut out = Vec::with_capacity(chunks.len());
         for c in chunks {
