@@ -318,16 +318,7 @@ fn from_scratch(
             "10000",
         ]))?;
     }
-    let mut spectrum: Vec<PathBuf> = std::fs::read_dir(run.join("policy"))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            // the saved spectrum: threshold-* and final (not the resume state or periodic evals)
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned());
-            let name = name.unwrap_or_default();
-            (name == "final" || name.starts_with("threshold-")) && p.join("meta.json").is_file()
-        })
-        .collect();
-    spectrum.sort();
+    let spectrum = dillo_policy::checkpoint::spectrum(&run.join("policy"))?;
     let list = spectrum
         .iter()
         .map(|p| p.display().to_string())

@@ -158,19 +158,7 @@ fn sac_args(task: Task, plan: &Plan) -> Vec<String> {
 }
 
 fn spectrum(policy_dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(policy_dir)
-        .with_context(|| format!("reading {}", policy_dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            let name = p
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            (name == "final" || name.starts_with("threshold-")) && p.join("meta.json").is_file()
-        })
-        .collect();
-    v.sort();
-    Ok(v)
+    Ok(dillo_policy::checkpoint::spectrum(policy_dir)?)
 }
 
 fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {

@@ -400,81 +400,37 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
-    let listener = tokio::net::TcpListener::bind(cfg.addr)
-        .await
-        .map_err(|e| LmError::io(cfg.addr.to_string(), e))?;
-    let addr = listener
-        .local_addr()
-        .map_err(|e| LmError::io(cfg.addr.to_string(), e))?;
-    on_bound(addr);
-    axum::serve(listener, router(bb, cfg))
-        .with_graceful_shutdown(shutdown)
+    let addr = cfg.addr;
+    dillo_http::serve(addr, move || router(bb, cfg), shutdown, on_bound)
         .await
         .map_err(|e| LmError::io(addr.to_string(), e))
 }
 
-/// A server running on its own thread (own tokio runtime); dropping it without [`RunningServer::shutdown`]
-/// leaves it running until the process exits.
+/// A server running on its own thread (own tokio runtime); [`RunningServer::shutdown`] stops it
+/// gracefully, and so does dropping it.
 pub struct RunningServer {
     /// The bound address.
     pub addr: SocketAddr,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<Result<()>>>,
+    inner: dillo_http::BackgroundServer,
 }
 
 impl RunningServer {
     /// Starts serving in the background and returns once the socket is bound.
     pub fn start(bb: Arc<Backbone>, cfg: ServeConfig) -> Result<Self> {
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let thread = std::thread::spawn(move || -> Result<()> {
-            let rt = tokio::runtime::Builder::new_multi_thread()
-                .worker_threads(2)
-                .enable_all()
-                .build()
-                .map_err(|e| LmError::io("tokio runtime", e))?;
-            let tx2 = addr_tx.clone();
-            let r = rt.block_on(serve(
-                bb,
-                cfg,
-                async move {
-                    let _ = stop_rx.await;
-                },
-                move |a| {
-                    let _ = tx2.send(Ok(a));
-                },
-            ));
-            if let Err(e) = &r {
-                let _ = addr_tx.send(Err(e.to_string()));
-            }
-            r
-        });
-        let addr = match addr_rx.recv() {
-            Ok(Ok(a)) => a,
-            Ok(Err(e)) => return Err(LmError::Invalid(format!("server failed to start: {e}"))),
-            Err(_) => {
-                return Err(LmError::Invalid(
-                    "server thread ended before binding".into(),
-                ))
-            }
-        };
+        let addr = cfg.addr;
+        let inner = dillo_http::BackgroundServer::start(addr, move || router(bb, cfg))
+            .map_err(|e| LmError::Invalid(format!("server failed to start: {e}")))?;
         Ok(RunningServer {
-            addr,
-            stop: Some(stop_tx),
-            thread: Some(thread),
+            addr: inner.addr,
+            inner,
         })
     }
 
     /// Stops accepting connections, waits for in-flight requests, and joins the thread.
-    pub fn shutdown(mut self) -> Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        match self.thread.take().map(|t| t.join()) {
-            Some(Ok(r)) => r,
-            Some(Err(_)) => Err(LmError::Invalid("server thread panicked".into())),
-            None => Ok(()),
-        }
+    pub fn shutdown(self) -> Result<()> {
+        self.inner
+            .shutdown()
+            .map_err(|e| LmError::io("server thread", e))
     }
 }
 
@@ -484,32 +440,7 @@ pub fn serve_blocking(
     cfg: ServeConfig,
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .map_err(|e| LmError::io("tokio runtime", e))?;
-    rt.block_on(serve(bb, cfg, shutdown_signal(), on_bound))
-}
-
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => {
-                    let _ = tokio::signal::ctrl_c().await;
-                    return;
-                }
-            };
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {},
-            _ = term.recv() => {},
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
+    let addr = cfg.addr;
+    dillo_http::serve_until_signal(addr, move || router(bb, cfg), on_bound)
+        .map_err(|e| LmError::io(addr.to_string(), e))
 }

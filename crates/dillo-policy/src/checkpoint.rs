@@ -132,6 +132,24 @@ pub fn read_meta(dir: &Path) -> Result<PolicyMeta> {
     parse_meta(dir, &v)
 }
 
+/// The competency spectrum a training run saved in `run_dir`: its `threshold-*` checkpoints and
+/// `final`, sorted by name (not the resume state or the periodic evaluations).
+pub fn spectrum(run_dir: &Path) -> Result<Vec<std::path::PathBuf>> {
+    let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(run_dir)
+        .map_err(|e| PolicyError::io(run_dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            (name == "final" || name.starts_with("threshold-")) && p.join("meta.json").is_file()
+        })
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
 /// Load a policy checkpoint of any algorithm.
 pub fn load_any(dir: &Path, dev: &Device) -> Result<Box<dyn Policy>> {
     let meta = read_meta(dir)?;

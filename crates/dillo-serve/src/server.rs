@@ -309,104 +309,41 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
-    let listener = tokio::net::TcpListener::bind(cfg.addr)
+    let addr = cfg.addr;
+    dillo_http::serve(addr, move || router(judge, info, &cfg), shutdown, on_bound)
         .await
-        .map_err(|e| ServeError::io(format!("binding {}", cfg.addr), e))?;
-    let addr = listener
-        .local_addr()
-        .map_err(|e| ServeError::io(cfg.addr.to_string(), e))?;
-    on_bound(addr);
-    axum::serve(listener, router(judge, info, &cfg))
-        .with_graceful_shutdown(shutdown)
-        .await
-        .map_err(|e| ServeError::io(addr.to_string(), e))
-}
-
-fn runtime() -> Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .map_err(|e| ServeError::io("starting the tokio runtime", e))
+        .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
 }
 
 /// A server on its own thread and runtime; [`RunningServer::shutdown`] stops it (dropping it does too).
 pub struct RunningServer {
     /// The bound address.
     pub addr: SocketAddr,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<Result<()>>>,
+    inner: dillo_http::BackgroundServer,
 }
 
 impl RunningServer {
     /// Start serving in the background; returns once the socket is bound.
     pub fn start(judge: SharedJudge, info: ServiceInfo, cfg: ServeConfig) -> Result<Self> {
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let thread = std::thread::spawn(move || -> Result<()> {
-            let rt = runtime()?;
-            let tx = addr_tx.clone();
-            let r = rt.block_on(serve(
-                judge,
-                info,
-                cfg,
-                async move {
-                    let _ = stop_rx.await;
-                },
-                move |a| {
-                    let _ = tx.send(Ok(a));
-                },
-            ));
-            if let Err(e) = &r {
-                let _ = addr_tx.send(Err(e.to_string()));
-            }
-            r
-        });
-        let addr = match addr_rx.recv() {
-            Ok(Ok(a)) => a,
-            Ok(Err(e)) => {
-                return Err(ServeError::Invalid(format!(
-                    "the server failed to start: {e}"
-                )))
-            }
-            Err(_) => {
-                return Err(ServeError::Invalid(
-                    "the server thread ended before binding".into(),
-                ))
-            }
-        };
+        let addr = cfg.addr;
+        let inner = dillo_http::BackgroundServer::start(addr, move || router(judge, info, &cfg))
+            .map_err(|e| ServeError::Invalid(format!("the server failed to start: {e}")))?;
         Ok(RunningServer {
-            addr,
-            stop: Some(stop_tx),
-            thread: Some(thread),
+            addr: inner.addr,
+            inner,
         })
     }
 
     /// The base URL, e.g. `http://127.0.0.1:40123`.
     pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
+        self.inner.url()
     }
 
     /// Stop accepting connections, finish in-flight requests, join the thread.
-    pub fn shutdown(mut self) -> Result<()> {
-        self.stop_and_join()
-    }
-
-    fn stop_and_join(&mut self) -> Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        match self.thread.take().map(|t| t.join()) {
-            Some(Ok(r)) => r,
-            Some(Err(_)) => Err(ServeError::Invalid("the server thread panicked".into())),
-            None => Ok(()),
-        }
-    }
-}
-
-impl Drop for RunningServer {
-    fn drop(&mut self) {
-        let _ = self.stop_and_join();
+    pub fn shutdown(self) -> Result<()> {
+        self.inner
+            .shutdown()
+            .map_err(|e| ServeError::io("stopping the server", e))
     }
 }
 
@@ -417,27 +354,7 @@ pub fn serve_blocking(
     cfg: ServeConfig,
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
-    runtime()?.block_on(serve(judge, info, cfg, shutdown_signal(), on_bound))
-}
-
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {},
-                    _ = term.recv() => {},
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
+    let addr = cfg.addr;
+    dillo_http::serve_until_signal(addr, move || router(judge, info, &cfg), on_bound)
+        .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
 }

@@ -1,0 +1,174 @@
+//! # dillo-http
+//!
+//! The plumbing both HTTP servers of the project share (`dillo lm serve` and `dillo serve`): bind an
+//! address, serve an axum [`Router`] until a shutdown future resolves (in-flight requests finish), in
+//! the foreground until Ctrl-C / SIGTERM ([`serve_until_signal`]) or on a background thread with its
+//! own runtime ([`BackgroundServer`], for tests and benchmarks). Errors are `std::io::Error`s; each
+//! server wraps them in its own error type.
+use std::future::Future;
+use std::io;
+use std::net::SocketAddr;
+
+use axum::Router;
+
+/// A multi-threaded tokio runtime with two workers (the CPU does the heavy work on other threads).
+pub fn runtime() -> io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+}
+
+/// Bind `addr`, tell `on_bound` the bound address (useful with port 0), and serve the router made by
+/// `make_router` (called inside the runtime) until `shutdown` resolves.
+pub async fn serve(
+    addr: SocketAddr,
+    make_router: impl FnOnce() -> Router,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    on_bound: impl FnOnce(SocketAddr),
+) -> io::Result<()> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| io::Error::new(e.kind(), format!("binding {addr}: {e}")))?;
+    on_bound(listener.local_addr()?);
+    axum::serve(listener, make_router())
+        .with_graceful_shutdown(shutdown)
+        .await
+}
+
+/// Serve on a fresh runtime until Ctrl-C or SIGTERM, then shut down gracefully.
+pub fn serve_until_signal(
+    addr: SocketAddr,
+    make_router: impl FnOnce() -> Router,
+    on_bound: impl FnOnce(SocketAddr),
+) -> io::Result<()> {
+    runtime()?.block_on(serve(addr, make_router, shutdown_signal(), on_bound))
+}
+
+/// Resolves on Ctrl-C (SIGINT) or, on Unix, SIGTERM.
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {},
+                    _ = term.recv() => {},
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// A server on its own thread and runtime. [`BackgroundServer::shutdown`] stops it gracefully;
+/// dropping it does too.
+pub struct BackgroundServer {
+    /// The bound address.
+    pub addr: SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<io::Result<()>>>,
+}
+
+impl BackgroundServer {
+    /// Start serving in the background; returns once the socket is bound (or with the bind error).
+    pub fn start(
+        addr: SocketAddr,
+        make_router: impl FnOnce() -> Router + Send + 'static,
+    ) -> io::Result<Self> {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || -> io::Result<()> {
+            let tx = addr_tx.clone();
+            let r = runtime().and_then(|rt| {
+                rt.block_on(serve(
+                    addr,
+                    make_router,
+                    async move {
+                        let _ = stop_rx.await;
+                    },
+                    move |a| {
+                        let _ = tx.send(Ok(a));
+                    },
+                ))
+            });
+            if let Err(e) = &r {
+                let _ = addr_tx.send(Err(io::Error::new(e.kind(), e.to_string())));
+            }
+            r
+        });
+        let addr = match addr_rx.recv() {
+            Ok(Ok(a)) => a,
+            Ok(Err(e)) => return Err(e),
+            Err(_) => return Err(io::Error::other("the server thread ended before binding")),
+        };
+        Ok(BackgroundServer {
+            addr,
+            stop: Some(stop_tx),
+            thread: Some(thread),
+        })
+    }
+
+    /// The base URL, e.g. `http://127.0.0.1:40123`.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Stop accepting connections, finish in-flight requests, join the thread.
+    pub fn shutdown(mut self) -> io::Result<()> {
+        self.stop_and_join()
+    }
+
+    fn stop_and_join(&mut self) -> io::Result<()> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        match self.thread.take().map(|t| t.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(io::Error::other("the server thread panicked")),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for BackgroundServer {
+    fn drop(&mut self) {
+        let _ = self.stop_and_join();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::routing::get;
+
+    #[test]
+    fn a_background_server_answers_and_stops_and_a_taken_port_is_an_error() {
+        let s = BackgroundServer::start("127.0.0.1:0".parse().unwrap(), || {
+            Router::new().route("/", get(|| async { "ok" }))
+        })
+        .unwrap();
+        let mut stream = std::net::TcpStream::connect(s.addr).unwrap();
+        use std::io::{Read, Write};
+        stream
+            .write_all(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            .unwrap();
+        let mut out = String::new();
+        stream.read_to_string(&mut out).unwrap();
+        assert!(
+            out.starts_with("HTTP/1.1 200") && out.ends_with("ok"),
+            "{out}"
+        );
+        let taken = s.addr;
+        let e = BackgroundServer::start(taken, Router::new).err().unwrap();
+        assert!(e.to_string().contains("binding"), "{e}");
+        s.shutdown().unwrap();
+    }
+}
