@@ -533,6 +533,25 @@ impl Demos {
     }
 }
 
+/// The learning rate at update `u`: a linear warm-up over `warmup_updates`, then a cosine from `lr`
+/// down to `lr / 10` at `updates`.
+pub fn lr_schedule(cfg: &ActConfig, u: usize) -> f64 {
+    let (lr, w, n) = (cfg.lr, cfg.warmup_updates, cfg.updates.max(1));
+    if u < w {
+        return lr * (u + 1) as f64 / w as f64;
+    }
+    let progress = ((u - w) as f64 / (n.saturating_sub(w)).max(1) as f64).min(1.0);
+    lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+}
+
+fn default_warmup() -> usize {
+    200
+}
+
+fn default_clip() -> f64 {
+    1.0
+}
+
 /// ACT training settings (defaults in brackets).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActConfig {
@@ -546,8 +565,14 @@ pub struct ActConfig {
     pub updates: usize,
     /// Batch size [64].
     pub batch_size: usize,
-    /// Adam learning rate [1e-3].
+    /// Adam learning rate [1e-3], reached after a linear warm-up and decayed by a cosine to 10 %.
     pub lr: f64,
+    /// Linear learning-rate warm-up, updates [200].
+    #[serde(default = "default_warmup")]
+    pub warmup_updates: usize,
+    /// Global gradient-norm clip [1.0] (the transformer's loss spiked without it).
+    #[serde(default = "default_clip")]
+    pub grad_clip: f64,
     /// Seed [0].
     pub seed: u64,
 }
@@ -561,6 +586,8 @@ impl Default for ActConfig {
             updates: 3000,
             batch_size: 64,
             lr: 1e-3,
+            warmup_updates: default_warmup(),
+            grad_clip: default_clip(),
             seed: 0,
         }
     }
@@ -655,6 +682,11 @@ impl ActTrainer {
         &self.policy
     }
 
+    /// The learning rate at update `u` (see [`lr_schedule`]).
+    pub fn lr_at(&self, u: usize) -> f64 {
+        lr_schedule(&self.cfg, u)
+    }
+
     /// One gradient step on a random batch; returns the loss (mean NLL per masked step).
     pub fn step(&mut self, demos: &Demos) -> Result<f32> {
         if demos.is_empty() {
@@ -682,7 +714,9 @@ impl ActTrainer {
             &Tensor::from_vec(mk, (b, k), &dev)?,
         )?;
         let l = loss.to_scalar::<f32>()?;
-        self.opt.backward_step(&self.policy.ps, &loss)?;
+        self.opt.set_lr(self.lr_at(self.updates as usize));
+        self.opt
+            .backward_step_clipped(&self.policy.ps, &loss, self.cfg.grad_clip)?;
         self.updates += 1;
         Ok(l)
     }

@@ -182,9 +182,52 @@ impl Adam {
         })
     }
 
+    /// The learning rate of the next steps (for schedules).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.lr = lr;
+    }
+
+    /// [`Adam::backward_step`] with the gradients scaled down so that their global L2 norm is at most
+    /// `max_norm` (returns the norm before clipping).
+    pub fn backward_step_clipped(
+        &mut self,
+        ps: &ParamSet,
+        loss: &Tensor,
+        max_norm: f64,
+    ) -> Result<f64> {
+        let grads = loss.backward()?;
+        let mut sq = 0.0f64;
+        for (_, var) in &ps.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                sq += g
+                    .sqr()?
+                    .sum_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_scalar::<f64>()?;
+            }
+        }
+        let norm = sq.sqrt();
+        let scale = if norm > max_norm && norm > 0.0 {
+            max_norm / norm
+        } else {
+            1.0
+        };
+        self.apply(ps, &grads, scale)?;
+        Ok(norm)
+    }
+
     /// One step on the gradients of `loss` for the parameters of `ps`.
     pub fn backward_step(&mut self, ps: &ParamSet, loss: &Tensor) -> Result<()> {
         let grads = loss.backward()?;
+        self.apply(ps, &grads, 1.0)
+    }
+
+    fn apply(
+        &mut self,
+        ps: &ParamSet,
+        grads: &candle_core::backprop::GradStore,
+        scale: f64,
+    ) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
@@ -195,7 +238,11 @@ impl Adam {
                 continue;
             };
             // Gradients can carry a graph; detach so that the moments never chain one.
-            let g = g.detach();
+            let g = if scale == 1.0 {
+                g.detach()
+            } else {
+                (g.detach() * scale)?
+            };
             let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?.detach();
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
             let upd = (&m / (v.sqrt()? + self.eps)?)?;

@@ -408,3 +408,20 @@ fn act_overfits_a_few_demos_and_round_trips() {
         p.act(&z, Task::Soccer, &obs).unwrap()
     );
 }
+
+#[test]
+fn act_learning_rate_warms_up_then_decays_to_a_tenth() {
+    let cfg = dillo_policy::act::ActConfig {
+        lr: 1e-3,
+        warmup_updates: 100,
+        updates: 1100,
+        ..Default::default()
+    };
+    let lr = |u| dillo_policy::act::lr_schedule(&cfg, u);
+    assert!((lr(0) - 1e-5).abs() < 1e-12);
+    assert!((lr(99) - 1e-3).abs() < 1e-12);
+    assert!((lr(100) - 1e-3).abs() < 1e-12);
+    assert!((lr(600) - 0.55e-3).abs() < 1e-9);
+    assert!((lr(1100) - 1e-4).abs() < 1e-12);
+    assert!(lr(5000) >= 1e-4 - 1e-12, "never below a tenth");
+}
