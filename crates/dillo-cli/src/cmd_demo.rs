@@ -291,7 +291,7 @@ fn from_scratch(
     let t0 = Instant::now();
     // 1. policy: SAC over action chunks, checkpoints when success first crosses 0.2 / 0.5 / 0.8
     if !run.join("policy/final/meta.json").is_file() {
-        dillo(&strings(&[
+        let mut args = strings(&[
             "policy",
             "train",
             "--algo",
@@ -300,23 +300,12 @@ fn from_scratch(
             task.name(),
             "--out",
             &r("policy"),
-            "--steps",
-            &a.scratch_policy_steps.to_string(),
-            "--batch",
-            "128",
-            "--threads",
-            "1",
-            "--expert-seed-episodes",
-            "25",
-            "--warmup",
-            "500",
-            "--eval-every",
-            "5000",
-            "--eval-episodes",
-            "20",
-            "--resume-every",
-            "10000",
-        ]))?;
+        ]);
+        args.extend(crate::cmd_reproduce::sac_args(
+            task,
+            a.scratch_policy_steps as u64,
+        ));
+        dillo(&args)?;
     }
     let spectrum = dillo_policy::checkpoint::spectrum(&run.join("policy"))?;
     let list = spectrum

@@ -118,7 +118,7 @@ fn p(dir: &Path, rel: &str) -> String {
 
 /// SAC settings per task: soccer needs the behaviour-cloning term (pure SAC and plain expert seeding
 /// stalled below 25 % here).
-fn sac_args(task: Task, plan: &Plan) -> Vec<String> {
+pub(crate) fn sac_args(task: Task, steps: u64) -> Vec<String> {
     let mut v = strings(&[
         "--batch",
         "128",
@@ -132,12 +132,11 @@ fn sac_args(task: Task, plan: &Plan) -> Vec<String> {
         "20",
         "--resume-every",
         "10000",
-        "--no-progress",
     ]);
     match task {
         Task::Soccer => v.extend(strings(&[
             "--steps",
-            &plan.sac_steps.min(200_000).to_string(),
+            &steps.min(200_000).to_string(),
             "--expert-seed-episodes",
             "50",
             "--bc-warm-start",
@@ -149,7 +148,7 @@ fn sac_args(task: Task, plan: &Plan) -> Vec<String> {
         ])),
         _ => v.extend(strings(&[
             "--steps",
-            &plan.sac_steps.to_string(),
+            &steps.to_string(),
             "--expert-seed-episodes",
             "25",
         ])),
@@ -175,7 +174,8 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
             "--out",
             &p(dir, "policy"),
         ]);
-        args.extend(sac_args(task, plan));
+        args.extend(sac_args(task, plan.sac_steps));
+        args.push("--no-progress".into());
         dillo(&args)?;
     }
     let spec = spectrum(&dir.join("policy"))?;
