@@ -291,20 +291,8 @@ fn from_scratch(
     let t0 = Instant::now();
     // 1. policy: SAC over action chunks, checkpoints when success first crosses 0.2 / 0.5 / 0.8
     if !run.join("policy/final/meta.json").is_file() {
-        let mut args = strings(&[
-            "policy",
-            "train",
-            "--algo",
-            "sac",
-            "--task",
-            task.name(),
-            "--out",
-            &r("policy"),
-        ]);
-        args.extend(crate::cmd_reproduce::sac_args(
-            task,
-            a.scratch_policy_steps as u64,
-        ));
+        let args =
+            crate::cmd_reproduce::sac_train_args(task, &r("policy"), a.scratch_policy_steps as u64);
         dillo(&args)?;
     }
     let spectrum = dillo_policy::checkpoint::spectrum(&run.join("policy"))?;

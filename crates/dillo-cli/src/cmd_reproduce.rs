@@ -116,10 +116,18 @@ fn p(dir: &Path, rel: &str) -> String {
     dir.join(rel).display().to_string()
 }
 
-/// SAC settings per task: soccer needs the behaviour-cloning term (pure SAC and plain expert seeding
-/// stalled below 25 % here).
-pub(crate) fn sac_args(task: Task, steps: u64) -> Vec<String> {
+/// `dillo policy train` arguments of the SAC run of `task` into `out` (soccer needs the behaviour-cloning
+/// term: pure SAC and plain expert seeding stalled below 25 % here).
+pub(crate) fn sac_train_args(task: Task, out: &str, steps: u64) -> Vec<String> {
     let mut v = strings(&[
+        "policy",
+        "train",
+        "--algo",
+        "sac",
+        "--task",
+        task.name(),
+        "--out",
+        out,
         "--batch",
         "128",
         "--threads",
@@ -156,29 +164,15 @@ pub(crate) fn sac_args(task: Task, steps: u64) -> Vec<String> {
     v
 }
 
-fn spectrum(policy_dir: &Path) -> Result<Vec<PathBuf>> {
-    Ok(dillo_policy::checkpoint::spectrum(policy_dir)?)
-}
-
 fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     let name = task.name();
     if !dir.join("policy/final/meta.json").is_file() {
-        let mut args = strings(&[
-            "policy",
-            "train",
-            "--algo",
-            "sac",
-            "--task",
-            name,
-            "--out",
-            &p(dir, "policy"),
-        ]);
-        args.extend(sac_args(task, plan.sac_steps));
+        let mut args = sac_train_args(task, &p(dir, "policy"), plan.sac_steps);
         args.push("--no-progress".into());
         dillo(&args)?;
     }
-    let spec = spectrum(&dir.join("policy"))?;
+    let spec = dillo_policy::checkpoint::spectrum(&dir.join("policy"))?;
     let list: Vec<String> = spec.iter().map(|p| p.display().to_string()).collect();
     // A finished collection (meta/stats.json) is kept as it is; an unfinished one resumes.
     if !dir.join("data/meta/stats.json").is_file() {
@@ -344,7 +338,7 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
         let dir = runs.join(t.name()).join("policy");
         let mut cells = Vec::new();
         let mut wall = 0.0f64;
-        for c in spectrum(&dir).unwrap_or_default() {
+        for c in dillo_policy::checkpoint::spectrum(&dir).unwrap_or_default() {
             let m = read_json(&c.join("meta.json")).unwrap_or(Value::Null);
             wall = wall.max(m["train_wall_s"].as_f64().unwrap_or(0.0));
             cells.push(format!(
