@@ -7,6 +7,7 @@ use dillo_policy::act::{ActConfig, ActTrainer};
 use dillo_policy::checkpoint;
 use dillo_policy::eval::{self, EvalConfig};
 use dillo_policy::sac::{SacConfig, SacTrainer, TrainConfig};
+use dillo_policy::select::{self, SelectConfig};
 use dillo_sim::Task;
 
 /// Train and evaluate policies with readable latents.
@@ -79,10 +80,11 @@ enum PolicyCommand {
         /// Initial entropy temperature.
         #[arg(long, default_value_t = 0.1)]
         init_alpha: f64,
-        /// Evaluate every this many env steps.
-        #[arg(long, default_value_t = 10_000)]
-        eval_every: u64,
-        /// Episodes per periodic evaluation.
+        /// Evaluate every this many env steps (SAC, default 10000) / updates (ACT, default 500);
+        /// 0 = only the final evaluation.
+        #[arg(long)]
+        eval_every: Option<u64>,
+        /// Episodes per periodic evaluation (per task for ACT).
         #[arg(long, default_value_t = 20)]
         eval_episodes: usize,
         /// Episodes of the final evaluation.
@@ -91,9 +93,10 @@ enum PolicyCommand {
         /// Success thresholds that trigger a checkpoint, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "0.2,0.5,0.8")]
         thresholds: Vec<f64>,
-        /// Write the resume state every this many env steps.
-        #[arg(long, default_value_t = 25_000)]
-        resume_every: u64,
+        /// Write the resume state every this many env steps (SAC, default 25000) / updates (ACT,
+        /// default 500).
+        #[arg(long)]
+        resume_every: Option<u64>,
         /// ACT: scripted-expert demonstration episodes attempted per task (successful ones kept).
         #[arg(long, default_value_t = 30)]
         act_demos: usize,
@@ -103,6 +106,26 @@ enum PolicyCommand {
         /// Hide the progress bar.
         #[arg(long)]
         no_progress: bool,
+    },
+    /// Pick a run's best checkpoint on validation variants (MT1 seed 2042), copy it to RUN/best and
+    /// measure it on held-out variants: the periodic checkpoints with the highest recorded success
+    /// and `final` are re-measured, so the reported number is not inflated by the choice.
+    Select {
+        /// Training run folder (holding evals/step-* and final).
+        #[arg(long)]
+        run: PathBuf,
+        /// Periodic checkpoints re-measured (by recorded success), plus final.
+        #[arg(long, default_value_t = 4)]
+        top: usize,
+        /// Validation episodes per candidate and task.
+        #[arg(long, default_value_t = 30)]
+        validation_episodes: usize,
+        /// Held-out episodes for the winner, per task.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// CPU threads (default: env DILLO_THREADS or 2).
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Evaluate a checkpoint on held-out variants: success rate with a 95 % Wilson interval.
     Eval {
@@ -190,11 +213,11 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                     let tc = TrainConfig {
                         out,
                         total_env_steps: steps,
-                        eval_every,
+                        eval_every: eval_every.unwrap_or(10_000),
                         eval_episodes,
                         final_eval_episodes,
                         thresholds,
-                        resume_every,
+                        resume_every: resume_every.unwrap_or(25_000),
                         command,
                         progress: !no_progress,
                         ..TrainConfig::default()
@@ -220,7 +243,11 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                     };
                     let tc = TrainConfig {
                         out,
+                        eval_every: eval_every.unwrap_or(500),
+                        eval_episodes,
                         final_eval_episodes,
+                        thresholds,
+                        resume_every: resume_every.unwrap_or(500),
                         command,
                         progress: !no_progress,
                         ..TrainConfig::default()
@@ -235,6 +262,48 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         println!("ACT {t}: {st}");
                     }
                 }
+            }
+            Ok(())
+        }
+        PolicyCommand::Select {
+            run,
+            top,
+            validation_episodes,
+            episodes,
+            threads,
+        } => {
+            dillo_policy::set_threads(threads);
+            let cfg = SelectConfig {
+                top,
+                validation_episodes,
+                held_out_episodes: episodes,
+                ..SelectConfig::default()
+            };
+            eprintln!(
+                "selecting in {}: top {top} periodic checkpoints + final, {validation_episodes} \
+                 validation episodes each (MT1 seed {})",
+                run.display(),
+                cfg.validation_seed
+            );
+            let sel = select::select_best(&run, &cfg, &dev, |c| {
+                eprintln!(
+                    "  {:<40} recorded {:>5}  validation {}",
+                    c.dir.display(),
+                    c.recorded
+                        .map_or("-".to_string(), |s| format!("{:.0} %", 100.0 * s.rate)),
+                    c.validation
+                );
+            })
+            .with_context(|| format!("selecting in {}", run.display()))?;
+            println!(
+                "best: {} -> {}; held-out (MT1 seed {}): {}",
+                sel.candidates[sel.winner].dir.display(),
+                sel.best_dir.display(),
+                cfg.held_out_seed,
+                sel.held_out
+            );
+            for (t, st) in &sel.held_out_per_task {
+                println!("  {t}: {st}");
             }
             Ok(())
         }

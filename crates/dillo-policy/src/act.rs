@@ -661,6 +661,7 @@ pub struct ActTrainer {
     opt: Adam,
     rng: ChaCha8Rng,
     updates: u64,
+    progress: ActProgress,
 }
 
 impl ActTrainer {
@@ -674,6 +675,7 @@ impl ActTrainer {
             policy,
             opt,
             updates: 0,
+            progress: ActProgress::default(),
         })
     }
 
@@ -721,10 +723,113 @@ impl ActTrainer {
         Ok(l)
     }
 
-    /// Full run: collect demos, train with a progress bar, evaluate every task on held-out variants,
-    /// save `final` (and `threshold-X.XX` for the mean success). Returns per-task success.
+    /// Every task of the policy on held-out variants, `episodes` each; returns per-task success
+    /// and the pooled success over all tasks.
+    fn evaluate_all(
+        &self,
+        episodes: usize,
+        variant_seed: u32,
+    ) -> Result<(Vec<(Task, SuccessStats)>, SuccessStats)> {
+        let mut per_task = Vec::new();
+        for &task in &self.cfg.net.tasks {
+            let st = eval::evaluate_task(
+                &self.policy,
+                task,
+                &EvalConfig {
+                    episodes,
+                    variant_seed,
+                    seed: 7,
+                    ..EvalConfig::default()
+                },
+            )?;
+            per_task.push((task, st));
+        }
+        let (s, n) = per_task.iter().fold((0, 0), |(s, n), (_, st)| {
+            (s + st.successes, n + st.episodes)
+        });
+        Ok((per_task, eval::success_stats(s, n, 0.0, variant_seed)))
+    }
+
+    /// Save the current policy as a checkpoint labelled `label`, with its measured success.
+    fn save_snapshot(
+        &mut self,
+        dir: &Path,
+        label: &str,
+        tc: &crate::sac::TrainConfig,
+        demos: &Demos,
+        success: Option<SuccessStats>,
+    ) -> Result<()> {
+        let seeding = ExpertSeeding {
+            episodes: demos.episodes,
+            action_noise: self.cfg.action_noise,
+            batch_fraction: 1.0,
+            bc_warm_start: false,
+            bc_weight: 0.0,
+        };
+        let m = &mut self.policy.meta;
+        m.train_updates = self.updates;
+        m.train_wall_s = self.progress.wall_s;
+        m.train_env_steps = demos.len() as u64;
+        m.expert_seeding = Some(seeding);
+        m.command = tc.command.clone();
+        m.label = label.to_string();
+        m.measured_success = success;
+        self.policy.save(dir)
+    }
+
+    fn resume_dir(tc: &crate::sac::TrainConfig) -> std::path::PathBuf {
+        tc.out.join("resume")
+    }
+
+    /// Write the weights, the optimiser moments and the counters to `tc.out/resume`.
+    fn save_resume(&self, tc: &crate::sac::TrainConfig) -> Result<()> {
+        let mut t = self.policy.ps.tensors("");
+        t.extend(self.opt.tensors(&self.policy.ps, "adam.")?);
+        let meta = serde_json::json!({
+            "kind": "dillo-policy/act-resume",
+            "act": self.cfg,
+            "updates": self.updates,
+            "progress": self.progress,
+        });
+        checkpoint::save_folder(&Self::resume_dir(tc), &t, &meta)
+    }
+
+    /// Continue from a `resume/` folder written by a run with the same network and demonstrations.
+    fn load_resume(&mut self, dir: &Path) -> Result<()> {
+        let (t, meta) = checkpoint::load_folder(dir, &self.policy.dev)?;
+        let cfg: ActConfig = serde_json::from_value(meta["act"].clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no ACT config: {e}")))?;
+        if cfg.net != self.cfg.net
+            || cfg.demos_per_task != self.cfg.demos_per_task
+            || cfg.action_noise != self.cfg.action_noise
+            || cfg.seed != self.cfg.seed
+        {
+            return Err(PolicyError::ckpt(
+                dir,
+                "resume state was written with another ACT network, demonstration set or seed; \
+                 use a new --out folder or the original settings",
+            ));
+        }
+        let w = dir.join(checkpoint::WEIGHTS);
+        self.policy.ps.load_from(&t, "", &w)?;
+        self.opt.load_from(&self.policy.ps, &t, "adam.", &w)?;
+        self.updates = serde_json::from_value(meta["updates"].clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no update count: {e}")))?;
+        self.progress = serde_json::from_value(meta["progress"].clone())
+            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no progress: {e}")))?;
+        self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(1 + self.updates));
+        Ok(())
+    }
+
+    /// Full run: collect demos; train with a progress bar; every `tc.eval_every` updates evaluate
+    /// every task on `tc.eval_episodes` held-out variants (a line of `evals.jsonl`, the weights under
+    /// `evals/`), saving `threshold-X.XX` when the pooled success first reaches each of
+    /// `tc.thresholds`; write `resume/` every `tc.resume_every` updates (a killed run continues
+    /// from there); finally evaluate on `tc.final_eval_episodes` per task and save `final`.
+    /// Returns the final per-task success.
     pub fn train(&mut self, tc: &crate::sac::TrainConfig) -> Result<Vec<(Task, SuccessStats)>> {
         let t0 = Instant::now();
+        std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
         let demos = collect_demos(&self.cfg, tc.train_variant_seed)?;
         eprintln!(
             "ACT demos: {}/{} successful episodes, {} samples",
@@ -732,63 +837,135 @@ impl ActTrainer {
             demos.attempted,
             demos.len()
         );
+        let resume = Self::resume_dir(tc);
+        if resume.join(checkpoint::META).is_file() {
+            self.load_resume(&resume)?;
+            eprintln!(
+                "resumed from {} at update {}",
+                resume.display(),
+                self.updates
+            );
+        }
+        let wall_base = self.progress.wall_s;
         let pb = if tc.progress {
             indicatif::ProgressBar::new(self.cfg.updates as u64)
         } else {
             indicatif::ProgressBar::hidden()
         };
+        pb.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} updates ({per_sec}, eta {eta}) {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        pb.set_position(self.updates);
+        let log = |msg: String| {
+            if pb.is_hidden() {
+                eprintln!("{msg}");
+            } else {
+                pb.println(msg);
+            }
+        };
+        let evals_path = tc.out.join("evals.jsonl");
+        let mut evals = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&evals_path)
+            .map_err(|e| PolicyError::io(&evals_path, e))?;
         let mut recent = 0.0;
-        for u in 0..self.cfg.updates {
+        while (self.updates as usize) < self.cfg.updates {
             let l = self.step(&demos)?;
-            recent = if u == 0 { l } else { 0.98 * recent + 0.02 * l };
+            recent = if recent == 0.0 {
+                l
+            } else {
+                0.98 * recent + 0.02 * l
+            };
             pb.inc(1);
-            if u % 50 == 0 {
+            if self.updates % 50 == 0 {
                 pb.set_message(format!("nll {recent:.3}"));
             }
-            if pb.is_hidden() && u % 500 == 0 {
-                eprintln!("update {u}: nll {recent:.3}");
+            self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
+            if tc.eval_every > 0 && self.updates % tc.eval_every == 0 {
+                let (per_task, pooled) =
+                    self.evaluate_all(tc.eval_episodes, tc.eval_variant_seed)?;
+                let rec = ActEvalRecord {
+                    updates: self.updates,
+                    wall_s: self.progress.wall_s,
+                    nll: recent as f64,
+                    lr: self.lr_at(self.updates as usize),
+                    success: pooled,
+                    per_task: per_task.iter().map(|(t, s)| (*t, *s)).collect(),
+                };
+                use std::io::Write;
+                writeln!(evals, "{}", serde_json::to_string(&rec)?)
+                    .map_err(|e| PolicyError::io(&evals_path, e))?;
+                let detail: Vec<String> = per_task
+                    .iter()
+                    .map(|(t, s)| format!("{} {:.0} %", t.name(), 100.0 * s.rate))
+                    .collect();
+                log(format!(
+                    "[update {:>6}, {:>5.0} s] nll {recent:.3}; success {:.0} % ({})",
+                    self.updates,
+                    self.progress.wall_s,
+                    100.0 * pooled.rate,
+                    detail.join(", ")
+                ));
+                if tc.keep_eval_checkpoints {
+                    let dir = tc
+                        .out
+                        .join("evals")
+                        .join(format!("step-{:09}", self.updates));
+                    self.save_snapshot(&dir, "periodic-eval", tc, &demos, Some(pooled))?;
+                }
+                for &th in &tc.thresholds {
+                    if pooled.rate >= th && !self.progress.thresholds_hit.contains(&th) {
+                        self.progress.thresholds_hit.push(th);
+                        let label = format!("threshold-{th:.2}");
+                        self.save_snapshot(&tc.out.join(&label), &label, tc, &demos, Some(pooled))?;
+                        log(format!("saved {label} ({pooled})"));
+                    }
+                }
+            }
+            if tc.resume_every > 0 && self.updates % tc.resume_every == 0 {
+                self.save_resume(tc)?;
             }
         }
         pb.finish_and_clear();
-        let mut out = Vec::new();
-        for &task in &self.cfg.net.tasks {
-            let st = eval::evaluate_task(
-                &self.policy,
-                task,
-                &EvalConfig {
-                    episodes: tc.final_eval_episodes,
-                    variant_seed: tc.eval_variant_seed,
-                    ..EvalConfig::default()
-                },
-            )?;
+        self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
+        let (out, pooled) = self.evaluate_all(tc.final_eval_episodes, tc.eval_variant_seed)?;
+        for (task, st) in &out {
             eprintln!("ACT {task}: {st}");
-            out.push((task, st));
         }
-        let m = &mut self.policy.meta;
-        m.train_updates = self.updates;
-        m.train_wall_s = t0.elapsed().as_secs_f64();
-        m.train_env_steps = (demos.len()) as u64;
-        m.expert_seeding = Some(ExpertSeeding {
-            episodes: demos.episodes,
-            action_noise: self.cfg.action_noise,
-            batch_fraction: 1.0,
-            bc_warm_start: false,
-            bc_weight: 0.0,
-        });
-        m.command = tc.command.clone();
-        m.label = "final".into();
-        let (s, n): (usize, usize) = out.iter().fold((0, 0), |(s, n), (_, st)| {
-            (s + st.successes, n + st.episodes)
-        });
-        m.measured_success = Some(eval::success_stats(s, n, 0.0, tc.eval_variant_seed));
-        self.policy.save(&tc.out.join("final"))?;
-        std::fs::write(
-            tc.out.join("per_task_success.json"),
-            serde_json::to_string_pretty(
-                &out.iter().map(|(t, s)| (t.name(), *s)).collect::<Vec<_>>(),
-            )?,
-        )
-        .map_err(|e| PolicyError::io(tc.out.join("per_task_success.json"), e))?;
+        self.save_snapshot(&tc.out.join("final"), "final", tc, &demos, Some(pooled))?;
+        self.save_resume(tc)?;
+        crate::checkpoint::write_json_atomically(
+            &tc.out.join("per_task_success.json"),
+            &serde_json::to_value(out.iter().map(|(t, s)| (t.name(), *s)).collect::<Vec<_>>())?,
+        )?;
         Ok(out)
     }
+}
+
+/// Counters saved with the ACT resume state.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct ActProgress {
+    wall_s: f64,
+    thresholds_hit: Vec<f64>,
+}
+
+/// One periodic evaluation of an ACT run (a line of `evals.jsonl`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ActEvalRecord {
+    /// Gradient updates so far.
+    pub updates: u64,
+    /// Training wall time so far, seconds.
+    pub wall_s: f64,
+    /// Smoothed training loss (mean NLL per step).
+    pub nll: f64,
+    /// Learning rate at this update.
+    pub lr: f64,
+    /// Success pooled over all tasks.
+    pub success: SuccessStats,
+    /// Success per task.
+    pub per_task: Vec<(Task, SuccessStats)>,
 }

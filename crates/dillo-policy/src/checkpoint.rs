@@ -73,6 +73,14 @@ pub fn save_folder(
     })
 }
 
+/// Write `value` as pretty JSON to `path` through a temporary sibling and a rename.
+pub fn write_json_atomically(path: &Path, value: &serde_json::Value) -> Result<()> {
+    let tmp = path.with_extension(format!("json.tmp-{}", std::process::id()));
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(&tmp, text).map_err(|e| PolicyError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| PolicyError::io(path, e))
+}
+
 /// Read a checkpoint folder: its tensors and its JSON metadata.
 pub fn load_folder(
     dir: &Path,

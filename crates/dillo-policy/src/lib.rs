@@ -3,7 +3,8 @@
 //! Robot policies whose latents DILLO reads: the [`Policy`] trait, the shared [`Latent`] and
 //! [`ActionChunk`] types, chunked soft actor-critic ([`sac`]) for single MetaWorld tasks, an ACT-style
 //! imitation policy ([`act`]) over all three tasks, atomic safetensors checkpoints ([`checkpoint`]) and
-//! evaluation with Wilson intervals and observation-noise injection ([`eval`]).
+//! evaluation with Wilson intervals and observation-noise injection ([`eval`]) and checkpoint
+//! selection on validation variants ([`select`]).
 //!
 //! The loop a caller runs (data collection, steering):
 //!
@@ -30,6 +31,7 @@ pub mod eval;
 pub mod nn;
 pub mod replay;
 pub mod sac;
+pub mod select;
 pub mod types;
 
 use std::path::Path;

@@ -425,3 +425,170 @@ fn act_learning_rate_warms_up_then_decays_to_a_tenth() {
     assert!((lr(1100) - 1e-4).abs() < 1e-12);
     assert!(lr(5000) >= 1e-4 - 1e-12, "never below a tenth");
 }
+
+fn tiny_act() -> dillo_policy::act::ActConfig {
+    use dillo_policy::act::{ActConfig, ActNet};
+    ActConfig {
+        net: ActNet {
+            embed: 16,
+            heads: 2,
+            enc_layers: 1,
+            dec_layers: 1,
+            ff: 32,
+            chunk: 4,
+            modes: 2,
+            tasks: vec![Task::DrawerOpen],
+        },
+        demos_per_task: 1,
+        action_noise: 0.05,
+        batch_size: 16,
+        updates: 20,
+        warmup_updates: 2,
+        ..ActConfig::default()
+    }
+}
+
+#[test]
+fn act_training_evaluates_periodically_saves_thresholds_and_resumes() {
+    use dillo_policy::act::{ActConfig, ActEvalRecord, ActTrainer};
+    dillo_policy::set_threads(Some(1));
+    let dir = tempfile::tempdir().unwrap();
+    let tc = TrainConfig {
+        out: dir.path().to_path_buf(),
+        eval_every: 10,
+        eval_episodes: 1,
+        final_eval_episodes: 1,
+        thresholds: vec![0.0, 1.01],
+        resume_every: 10,
+        keep_eval_checkpoints: true,
+        command: "test".into(),
+        progress: false,
+        ..TrainConfig::default()
+    };
+    let mut t = ActTrainer::new(tiny_act(), &Device::Cpu).unwrap();
+    let out = t.train(&tc).unwrap();
+    assert_eq!(out.len(), 1);
+    let evals: Vec<ActEvalRecord> = std::fs::read_to_string(dir.path().join("evals.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(
+        evals.iter().map(|r| r.updates).collect::<Vec<_>>(),
+        [10, 20]
+    );
+    assert_eq!(evals[0].per_task.len(), 1);
+    let th = checkpoint::read_meta(&dir.path().join("threshold-0.00")).unwrap();
+    assert_eq!(
+        (th.label.as_str(), th.train_updates),
+        ("threshold-0.00", 10)
+    );
+    assert!(!dir.path().join("threshold-1.01").exists());
+    assert!(dir.path().join("evals/step-000000020/meta.json").is_file());
+    let fin = checkpoint::read_meta(&dir.path().join("final")).unwrap();
+    assert_eq!((fin.train_updates, fin.command.as_str()), (20, "test"));
+
+    // A longer run in the same folder continues from update 20.
+    let mut t2 = ActTrainer::new(
+        ActConfig {
+            updates: 30,
+            ..tiny_act()
+        },
+        &Device::Cpu,
+    )
+    .unwrap();
+    t2.train(&tc).unwrap();
+    let fin2 = checkpoint::read_meta(&dir.path().join("final")).unwrap();
+    assert_eq!(fin2.train_updates, 30);
+    assert!(fin2.train_wall_s >= fin.train_wall_s);
+    let n = std::fs::read_to_string(dir.path().join("evals.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(n, 3, "resumed, not restarted");
+
+    // Another demonstration set cannot resume this state.
+    let mut other = ActTrainer::new(
+        ActConfig {
+            demos_per_task: 2,
+            updates: 40,
+            ..tiny_act()
+        },
+        &Device::Cpu,
+    )
+    .unwrap();
+    let e = other.train(&tc).unwrap_err().to_string();
+    assert!(
+        e.contains("another ACT network, demonstration set or seed"),
+        "{e}"
+    );
+}
+
+#[test]
+fn selection_remeasures_candidates_on_validation_variants_and_copies_the_winner() {
+    use dillo_policy::act::ActTrainer;
+    use dillo_policy::select::{candidates, select_best, SelectConfig};
+    dillo_policy::set_threads(Some(1));
+    let dir = tempfile::tempdir().unwrap();
+    // Nothing to select from yet.
+    let e = select_best(dir.path(), &SelectConfig::default(), &Device::Cpu, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no checkpoints to select from"), "{e}");
+
+    let tc = TrainConfig {
+        out: dir.path().to_path_buf(),
+        eval_every: 5,
+        eval_episodes: 1,
+        final_eval_episodes: 1,
+        resume_every: 0,
+        progress: false,
+        ..TrainConfig::default()
+    };
+    ActTrainer::new(tiny_act(), &Device::Cpu)
+        .unwrap()
+        .train(&tc)
+        .unwrap();
+    let c = candidates(dir.path(), 2).unwrap();
+    assert_eq!(c.len(), 3, "two periodic checkpoints and final: {c:?}");
+    assert!(c.last().unwrap().ends_with("final"));
+
+    let same_seed = SelectConfig {
+        validation_seed: 1042,
+        ..SelectConfig::default()
+    };
+    assert!(select_best(dir.path(), &same_seed, &Device::Cpu, |_| {}).is_err());
+
+    let cfg = SelectConfig {
+        top: 2,
+        validation_episodes: 2,
+        held_out_episodes: 2,
+        ..SelectConfig::default()
+    };
+    let mut seen = 0;
+    let sel = select_best(dir.path(), &cfg, &Device::Cpu, |_| seen += 1).unwrap();
+    assert_eq!((seen, sel.candidates.len()), (3, 3));
+    let best_rate = sel.candidates[sel.winner].validation.rate;
+    assert!(sel
+        .candidates
+        .iter()
+        .all(|c| c.validation.rate <= best_rate));
+    assert!(sel
+        .candidates
+        .iter()
+        .all(|c| c.validation.variant_seed == 2042 && c.validation.episodes == 2));
+    assert_eq!(sel.held_out.variant_seed, 1042);
+    let meta = checkpoint::read_meta(&dir.path().join("best")).unwrap();
+    assert_eq!(meta.label, "best");
+    assert_eq!(meta.measured_success, Some(sel.held_out));
+    assert!(dir.path().join("best/selection.json").is_file());
+    // The copy is a loadable policy that acts like the winner.
+    let obs = first_obs(Task::DrawerOpen);
+    let a = checkpoint::load_any(&dir.path().join("best"), &Device::Cpu).unwrap();
+    let b = checkpoint::load_any(&sel.candidates[sel.winner].dir, &Device::Cpu).unwrap();
+    let z = a.encode(Task::DrawerOpen, &obs).unwrap();
+    assert_eq!(
+        a.act(&z, Task::DrawerOpen, &obs).unwrap(),
+        b.act(&z, Task::DrawerOpen, &obs).unwrap()
+    );
+}

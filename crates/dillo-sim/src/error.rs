@@ -31,6 +31,9 @@ pub enum SimError {
     /// A parity fixture that cannot be read or parsed.
     #[error("fixture {path}: {message}")]
     Fixture { path: PathBuf, message: String },
+    /// An environment in another process (see the `dillo-bridge` crate) failed.
+    #[error("external environment {env}: {message}")]
+    External { env: String, message: String },
     /// An I/O error with the file it happened on.
     #[error("{path}: {source}")]
     Io {
