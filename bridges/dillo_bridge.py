@@ -18,7 +18,7 @@ import sys
 import time
 import traceback
 
-HELLO, RESET, STEP, PRIVILEGED, SNAPSHOT, RESTORE, RENDER, CLOSE, BENCH = range(1, 10)
+HELLO, RESET, STEP, PRIVILEGED, SNAPSHOT, RESTORE, RENDER, CLOSE, BENCH, EXPERT = range(1, 11)
 OK, ERR = 0, 1
 PROTOCOL_VERSION = 1
 
@@ -59,6 +59,11 @@ class Adapter:
     def render(self, camera, width, height):
         """RGB bytes, row-major, top row first, width*height*3 long."""
         raise NotImplementedError("this environment cannot render")
+
+    def expert_action(self):
+        """A scripted expert's action for the current state (a list of floats); say
+        has_expert: true in hello() when implemented."""
+        raise NotImplementedError("this environment has no scripted expert")
 
 
 def _read_exact(f, n):
@@ -123,6 +128,11 @@ def _handle(adapter, op, body, dims):
         for _ in range(steps):
             adapter.step(action)
         return json.dumps({"steps": steps, "seconds": time.perf_counter() - t0}).encode()
+    if op == EXPERT:
+        return _f64s(adapter.expert_action())
+    extra = getattr(adapter, "handle_extra", None)
+    if extra is not None:  # environment-specific opcodes (11 and up)
+        return bytes(extra(op, body))
     raise ValueError("unknown opcode %d" % op)
 
 

@@ -35,6 +35,7 @@ class Toy(dillo_bridge.Adapter):
             "cameras": ["top"],
             "can_snapshot": True,
             "can_render": True,
+            "has_expert": True,
         }
 
     def reset(self, task, init_state):
@@ -60,6 +61,10 @@ class Toy(dillo_bridge.Adapter):
         self.state = [x, y, gx, gy]
         d = math.hypot(gx - x, gy - y)
         return list(self.state), -d, d < 0.05, False, self.steps >= 100
+
+    def expert_action(self):
+        x, y, gx, gy = self.state
+        return [max(-1.0, min(1.0, 5.0 * (gx - x))), max(-1.0, min(1.0, 5.0 * (gy - y)))]
 
     def privileged(self):
         x, y, gx, gy = self.state

@@ -268,6 +268,18 @@ impl BridgeEnv {
         })
     }
 
+    /// The environment's scripted expert's action for the current state (`has_expert` in HELLO).
+    pub fn expert_action(&self) -> Result<Vec<f64>> {
+        if !self.hello.has_expert {
+            return Err(BridgeError::InvalidInput(format!(
+                "environment `{}` has no scripted expert",
+                self.hello.name
+            )));
+        }
+        let body = self.proc.borrow_mut().call(Op::Expert, b"{}")?;
+        self.floats(&body, Op::Expert, self.hello.action_dim)
+    }
+
     /// Ask the environment to take `steps` zero-action steps in its own process and time them:
     /// the in-process baseline for the bridge's per-step overhead. Returns seconds per step.
     pub fn bench_in_process(&mut self, steps: usize) -> Result<f64> {

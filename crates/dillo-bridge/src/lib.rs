@@ -22,6 +22,7 @@
 //! ```
 pub mod env;
 pub mod error;
+pub mod libero;
 pub mod pool;
 pub mod process;
 pub mod protocol;

@@ -40,6 +40,8 @@ pub enum Op {
     Close = 8,
     /// JSON `{"steps"}` -> JSON `{"steps", "seconds"}`: in-process stepping timed by the environment.
     Bench = 9,
+    /// `{}` -> `f64[action_dim]`: the environment's scripted expert's action for the current state.
+    Expert = 10,
 }
 
 impl Op {
@@ -55,6 +57,7 @@ impl Op {
             Op::Render => "render",
             Op::Close => "close",
             Op::Bench => "bench",
+            Op::Expert => "expert",
         }
     }
 }
@@ -83,6 +86,9 @@ pub struct Hello {
     /// Whether RENDER works.
     #[serde(default)]
     pub can_render: bool,
+    /// Whether EXPERT works (a scripted expert reading privileged state).
+    #[serde(default)]
+    pub has_expert: bool,
     /// Seconds per step, if the environment says.
     #[serde(default)]
     pub control_dt: Option<f64>,

@@ -70,6 +70,17 @@ fn hello_reset_step_privileged_and_render_work_end_to_end() {
         .to_string()
         .contains("no camera 'side'"));
     assert!(env.bench_in_process(100).unwrap() > 0.0);
+    // The scripted expert drives the point mass to the goal by itself.
+    env.reset_task("reach-near", 5).unwrap();
+    let mut reached = false;
+    for _ in 0..20 {
+        let a = env.expert_action().unwrap();
+        if env.step_raw(&a).unwrap().2 & 1 != 0 {
+            reached = true;
+            break;
+        }
+    }
+    assert!(reached, "the toy expert reaches the goal");
     env.close();
 }
 

@@ -3,6 +3,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 mod cmd_bench;
+mod cmd_bridge;
 mod cmd_data;
 mod cmd_demo;
 mod cmd_eval;
@@ -61,6 +62,8 @@ enum Command {
     Viz(cmd_viz::VizArgs),
     /// Rebuild the paper's tables: `reproduce metaworld` (all stages, cached, resumable).
     Reproduce(cmd_reproduce::ReproduceArgs),
+    /// Environments in another process (LIBERO in Python): inspect them, time the bridge.
+    Bridge(cmd_bridge::BridgeArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -78,6 +81,7 @@ fn main() -> std::process::ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo(args) => cmd_demo::run_demo_cmd(args),
+        Command::Bridge(args) => cmd_bridge::run(args),
         Command::Ship(args) => cmd_demo::run_ship(args),
         Command::Sim(args) => cmd_sim::run(args),
         Command::Collect(args) => cmd_data::run_collect(args),

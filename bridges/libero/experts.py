@@ -1,0 +1,426 @@
+"""Scripted experts for LIBERO-Object, -Spatial and -Goal, reading privileged state only.
+
+Each expert sees an ExpertView: the grip-site position and orientation, the gripper opening, the
+poses of the manipulated object and the target (as chosen in libero_adapter.py), and their
+world-frame bounding boxes (from the collision geoms: the expert needs an object's size to know
+where to grasp and how high to carry it). It returns LIBERO's 7-D OSC delta action from a
+proportional controller, clipped to [-1, 1]. Experts are small phase machines; their phase is
+part of the adapter's snapshot (state() / set_state()).
+
+  PickPlace  (On/In A B, every libero_object and libero_spatial task, 6 libero_goal tasks):
+             above the grasp point, descend, close, lift, carry above the target, lower until the
+             object touches (or is just above) the target, open, retreat. Small objects are
+             grasped at their centre; objects wider than the gripper (bowls) at the rim.
+  Push       (push_the_plate_to_the_front_of_the_stove): closed gripper behind the plate, push
+             it along the line to the target region.
+  TurnOn     (turn_on_the_stove): closed gripper beside one arm of the knob, sweep around the hinge.
+  OpenDrawer (open_the_middle_drawer_of_the_cabinet, and the first half of
+             open_the_top_drawer_and_put_the_bowl_inside): hook the fingertips behind the handle
+             bar from above and pull along the opening direction.
+"""
+import math
+
+import numpy as np
+
+POS_SCALE = 0.05  # metres per unit of action (robosuite OSC_POSE default output_max)
+ROT_SCALE = 0.5   # radians per unit of action
+OPEN, CLOSE = -1.0, 1.0
+GRIPPER_SPAN = 0.075  # an object narrower than this (along the finger axis) is grasped whole
+
+
+def _quat2mat(q):
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _axis_angle(R):
+    """Axis-angle vector of rotation matrix R."""
+    c = max(-1.0, min(1.0, (np.trace(R) - 1) / 2))
+    ang = math.acos(c)
+    if ang < 1e-6:
+        return np.zeros(3)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = np.linalg.norm(v)
+    if s < 1e-9:  # 180 degrees
+        w, V = np.linalg.eigh((R + np.eye(3)) / 2)
+        return V[:, -1] * ang
+    return v / s * ang
+
+
+# The gripper pointing straight down, fingers closing along world y (the LIBERO start pose).
+R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _rz(yaw):
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class ExpertView:
+    """The privileged state an expert may read, taken from a libero_adapter.TaskEnv."""
+
+    def __init__(self, te, step):
+        self.te = te
+        self.step = step
+        self.hand, q = te.eef()
+        self.hand_R = _quat2mat(q)
+        self.opening = te.gripper_opening()
+        self.obj_pos, self.obj_quat = te.object_pose()
+        self.target_pos, self.target_quat = te.target_pose()
+        self.joint = te.joint_value()
+
+    def obj_box(self):
+        if self.te.kind in ("open", "turnon"):
+            return None
+        return body_aabb(self.te, self.te.obj_name)
+
+    def target_box(self):
+        name = self.te.target_name
+        if name is None or name in self.te.e.object_sites_dict:
+            return None
+        return body_aabb(self.te, name)
+
+
+def _body_geoms(te, name):
+    cache = te.__dict__.setdefault("_geom_cache", {})
+    if name in cache:
+        return cache[name]
+    m = te.sim.model
+    root = te.e.obj_body_id[name]
+    bodies = {root}
+    for b in range(m.nbody):
+        p = b
+        while p > 0:
+            if p == root:
+                bodies.add(b)
+                break
+            p = m.body_parentid[p]
+    geoms = [g for g in range(m.ngeom)
+             if m.geom_bodyid[g] in bodies and (m.geom_contype[g] or m.geom_conaffinity[g])]
+    local = []
+    for g in geoms:
+        t = m.geom_type[g]
+        size = m.geom_size[g]
+        if t == 7:  # mesh
+            mid = m.geom_dataid[g]
+            a, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+            local.append(np.array(m.mesh_vert[a:a + n], dtype=np.float64))
+        elif t == 6:  # box
+            sx, sy, sz = size
+            local.append(np.array([[i * sx, j * sy, k * sz] for i in (-1, 1) for j in (-1, 1)
+                                   for k in (-1, 1)]))
+        elif t == 5:  # cylinder (radius, half-height)
+            r, hh = size[0], size[1]
+            local.append(np.array([[r * math.cos(a), r * math.sin(a), k * hh]
+                                   for a in np.linspace(0, 2 * math.pi, 12, endpoint=False)
+                                   for k in (-1, 1)]))
+        else:
+            r = m.geom_rbound[g]
+            local.append(np.array([[i * r, j * r, k * r] for i in (-1, 1) for j in (-1, 1)
+                                   for k in (-1, 1)]))
+    cache[name] = list(zip(geoms, local))
+    return cache[name]
+
+
+def body_aabb(te, name):
+    d = te.sim.data
+    pts = []
+    for g, v in _body_geoms(te, name):
+        pts.append(d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T)
+    if not pts:
+        p = d.body_xpos[te.e.obj_body_id[name]]
+        return np.array(p) - 0.01, np.array(p) + 0.01
+    pts = np.concatenate(pts)
+    return pts.min(axis=0), pts.max(axis=0)
+
+
+class Expert:
+    """Phase machine base: phase, a step counter in the phase, and a few remembered values."""
+
+    NMEM = 6
+
+    def __init__(self, te):
+        self.te = te
+        self.phase = 0
+        self.count = 0
+        self.retries = 0
+        self.mem = [0.0] * self.NMEM
+        self.yaw = 0.0
+
+    def state(self):
+        return [float(self.phase), float(self.count), float(self.retries), float(self.yaw)] + list(self.mem)
+
+    def set_state(self, s):
+        if not s:
+            return
+        self.phase, self.count, self.retries = int(s[0]), int(s[1]), int(s[2])
+        self.yaw = float(s[3])
+        self.mem = [float(x) for x in s[4:4 + self.NMEM]]
+
+    def goto(self, v, target, gripper, gain=10.0, R_target=None):
+        a = np.zeros(7)
+        a[:3] = np.clip(gain * (np.asarray(target) - v.hand) * POS_SCALE / POS_SCALE, -1, 1)
+        if R_target is None:
+            R_target = _rz(self.yaw) @ R_DOWN
+        aa = _axis_angle(R_target @ v.hand_R.T)
+        a[3:6] = np.clip(aa / ROT_SCALE * 1.5, -1, 1)
+        a[6] = gripper
+        return a
+
+    def next(self, phase):
+        self.phase = phase
+        self.count = 0
+
+    def act(self, v):
+        a = self._act(v)
+        self.count += 1
+        return np.clip(a, -1.0, 1.0)
+
+
+class PickPlace(Expert):
+    """mem: [grasp dx, grasp dy, grasp dz (grasp point minus object pos), lift-check z, -, -]"""
+
+    def grasp_point(self, v):
+        lo, hi = v.obj_box()
+        c = (lo + hi) / 2
+        size = hi - lo
+        self.yaw = 0.0
+        if size[1] <= GRIPPER_SPAN:
+            z = max(hi[2] - min(0.03, 0.5 * size[2]), lo[2] + 0.012)
+            return np.array([c[0], c[1], z])
+        if size[0] <= GRIPPER_SPAN:
+            self.yaw = math.pi / 2  # fingers along world x
+            z = max(hi[2] - min(0.03, 0.5 * size[2]), lo[2] + 0.012)
+            return np.array([c[0], c[1], z])
+        # Wider than the gripper both ways (a bowl): take the rim on the side nearer the robot's
+        # y, fingers straddling the wall.
+        side = 1.0 if v.hand[1] >= c[1] else -1.0
+        y = hi[1] - 0.012 if side > 0 else lo[1] + 0.012
+        return np.array([c[0], y, hi[2] - 0.012])
+
+    def target_top(self, v):
+        tb = v.target_box()
+        if tb is not None:
+            return float(tb[1][2])
+        return float(v.target_pos[2])
+
+    def _act(self, v):
+        ph = self.phase
+        if ph == 0:  # above the grasp point
+            gp = self.grasp_point(v)
+            self.mem[0:3] = list(gp - v.obj_pos)
+            goal = gp + np.array([0, 0, 0.08])
+            if np.linalg.norm((goal - v.hand)[:2]) < 0.01 and abs(goal[2] - v.hand[2]) < 0.02 or self.count > 80:
+                self.next(1)
+            return self.goto(v, goal, OPEN)
+        gp = v.obj_pos + np.array(self.mem[0:3])
+        if ph == 1:  # descend
+            if np.linalg.norm(gp - v.hand) < 0.008 or self.count > 40:
+                self.next(2)
+            return self.goto(v, gp, OPEN)
+        if ph == 2:  # close
+            if self.count >= 12:
+                self.mem[3] = float(v.obj_box()[0][2])
+                self.next(3)
+            return self.goto(v, gp, CLOSE)
+        lo, hi = v.obj_box()
+        top = self.target_top(v)
+        carry_z = max(top + 0.06 + (v.hand[2] - lo[2]), self.mem[3] + 0.12 + (v.hand[2] - lo[2]))
+        if ph == 3:  # lift
+            goal = np.array([v.hand[0], v.hand[1], carry_z])
+            if v.hand[2] > carry_z - 0.02 or self.count > 50:
+                if lo[2] < self.mem[3] + 0.03 or v.opening < 0.05:  # not holding it: again
+                    self.retries += 1
+                    self.next(8)
+                else:
+                    self.next(4)
+            return self.goto(v, goal, CLOSE)
+        off = v.hand[:2] - v.obj_pos[:2]
+        above = np.array([v.target_pos[0] + off[0], v.target_pos[1] + off[1], carry_z])
+        if ph == 4:  # carry above the target
+            if v.opening < 0.03:
+                self.retries += 1
+                self.next(8)
+                return self.goto(v, v.hand + np.array([0, 0, 0.05]), OPEN)
+            if np.linalg.norm((above - v.hand)[:2]) < 0.008 or self.count > 120:
+                self.next(5)
+            return self.goto(v, above, CLOSE)
+        if ph == 5:  # lower until the object is just above the target or stops going down
+            goal = above.copy()
+            goal[2] = v.hand[2] - 0.04
+            self.mem[4] = self.mem[4] if self.count else v.hand[2]
+            stalled = self.count > 6 and v.hand[2] > self.mem[4] - 0.002
+            if self.count % 6 == 0:
+                self.mem[4] = v.hand[2]
+            if lo[2] < top + 0.015 or stalled or self.count > 60:
+                self.next(6)
+            return self.goto(v, goal, CLOSE, gain=5.0)
+        if ph == 6:  # open
+            if self.count >= 10:
+                self.next(7)
+            return self.goto(v, v.hand, OPEN)
+        if ph == 7:  # retreat
+            return self.goto(v, np.array([v.hand[0], v.hand[1], carry_z + 0.05]), OPEN)
+        if ph == 8:  # retry: open and rise, then start over
+            if self.count >= 10:
+                self.next(0)
+            return self.goto(v, v.hand + np.array([0, 0, 0.03]), OPEN)
+        return np.zeros(7)
+
+
+class Push(Expert):
+    """Push the object along the line to the target with the closed gripper."""
+
+    def _act(self, v):
+        lo, hi = v.obj_box()
+        r = 0.5 * max(hi[0] - lo[0], hi[1] - lo[1])
+        o = v.obj_pos
+        d = v.target_pos[:2] - o[:2]
+        dist = np.linalg.norm(d)
+        u = d / max(dist, 1e-6)
+        zp = lo[2] + 0.012
+        behind = np.array([o[0] - u[0] * (r + 0.03), o[1] - u[1] * (r + 0.03), zp])
+        ph = self.phase
+        if ph == 0:
+            goal = behind + np.array([0, 0, 0.10])
+            if np.linalg.norm(goal - v.hand) < 0.015 or self.count > 80:
+                self.next(1)
+            return self.goto(v, goal, CLOSE)
+        if ph == 1:
+            if np.linalg.norm(behind - v.hand) < 0.01 or self.count > 40:
+                self.next(2)
+            return self.goto(v, behind, CLOSE)
+        if ph == 2:
+            if dist < 0.015 or self.count > 150:
+                self.next(3)
+            # stay on the line behind the object centre, pressing forward
+            along = o[:2] - u * (r + 0.005)
+            lateral = along - v.hand[:2]
+            goal2 = v.hand[:2] + lateral + u * min(0.03, dist + 0.005)
+            return self.goto(v, np.array([goal2[0], goal2[1], zp]), CLOSE, gain=6.0)
+        return self.goto(v, np.array([v.hand[0], v.hand[1], zp + 0.12]), CLOSE)
+
+
+class TurnOn(Expert):
+    """Sweep the closed gripper around the knob hinge (+z, counter-clockwise from above)."""
+
+    RADIUS = 0.04
+
+    def _act(self, v):
+        k = v.obj_pos
+        lo, hi = body_aabb(self.te, self.te.obj_name)
+        z = float(v.te.sim.data.xpos[v.te.knob_body][2]) + 0.02
+        ph = self.phase
+        q = v.joint
+        if ph == 0:
+            self.mem[0] = -0.75
+            p = k + self.RADIUS * np.array([math.cos(-0.75), math.sin(-0.75), 0])
+            goal = np.array([p[0], p[1], z + 0.08])
+            if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 80:
+                self.next(1)
+            return self.goto(v, goal, CLOSE)
+        th = self.mem[0]
+        p = k + self.RADIUS * np.array([math.cos(th), math.sin(th), 0])
+        if ph == 1:
+            goal = np.array([p[0], p[1], z])
+            if np.linalg.norm(goal - v.hand) < 0.008 or self.count > 40:
+                self.next(2)
+            return self.goto(v, goal, CLOSE)
+        if ph == 2:
+            if q > 0.9 or self.count > 120:
+                self.next(3)
+            # advance the angle only as far as the hand keeps up
+            hand_th = math.atan2(v.hand[1] - k[1], v.hand[0] - k[0])
+            self.mem[0] = min(th + 0.08, hand_th + 0.25, 1.6)
+            p = k + self.RADIUS * np.array([math.cos(self.mem[0]), math.sin(self.mem[0]), 0])
+            return self.goto(v, np.array([p[0], p[1], z]), CLOSE, gain=8.0)
+        return self.goto(v, np.array([v.hand[0], v.hand[1], z + 0.1]), CLOSE)
+
+
+class OpenDrawer(Expert):
+    """Grip the drawer's handle bar from above and pull it along the opening direction."""
+
+    def _act(self, v):
+        h = v.obj_pos  # centre of the handle bar
+        u = np.array(v.te.open_dir_world)
+        ph = self.phase
+        grip = h + np.array([0, 0, 0.0])
+        if ph == 0:
+            goal = grip + u * 0.0 + np.array([0, 0, 0.06])
+            if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 80:
+                self.next(1)
+            return self.goto(v, goal, OPEN)
+        if ph == 1:
+            if np.linalg.norm(grip - v.hand) < 0.008 or self.count > 40:
+                self.next(2)
+            return self.goto(v, grip, OPEN)
+        if ph == 2:
+            if self.count >= 12:
+                self.next(3)
+            return self.goto(v, grip, CLOSE)
+        if ph == 3:
+            if v.joint < -0.155 or self.count > 100:
+                self.next(4)
+            return self.goto(v, v.hand + u * 0.03, CLOSE, gain=8.0)
+        if ph == 4:
+            if self.count >= 8:
+                self.next(5)
+            return self.goto(v, v.hand, OPEN)
+        return self.goto(v, v.hand + np.array([0, 0, 0.05]) + u * 0.02, OPEN)
+
+
+class Sequence(Expert):
+    """Open the drawer first (if it is closed), then pick and place into it."""
+
+    def __init__(self, te):
+        super().__init__(te)
+        self.a = OpenDrawer(te)
+        self.b = PickPlace(te)
+
+    def state(self):
+        return [float(self.phase)] + self.a.state() + self.b.state()
+
+    def set_state(self, s):
+        if not s:
+            return
+        n = len(self.a.state())
+        self.phase = int(s[0])
+        self.a.set_state(s[1:1 + n])
+        self.b.set_state(s[1 + n:])
+
+    def act(self, v):
+        if self.phase == 0:
+            if self.a.phase >= 5 and self.a.count > 10:
+                self.phase = 1
+            else:
+                return self.a.act(DrawerView(v))
+        return self.b.act(v)
+
+
+class DrawerView:
+    """An ExpertView whose object is the drawer handle and joint is its slide."""
+
+    def __init__(self, v):
+        self.__dict__.update(v.__dict__)
+        te = v.te
+        self.obj_pos = te.drawer_handle_pos()
+        self.joint = te.drawer_joint_value()
+
+
+def make_expert(te):
+    kind = te.kind
+    if kind in ("on", "in"):
+        if te.name.endswith("open_the_top_drawer_and_put_the_bowl_inside"):
+            return Sequence(te) if hasattr(te, "drawer_handle_pos") else PickPlace(te)
+        if te.name.endswith("push_the_plate_to_the_front_of_the_stove"):
+            return Push(te)
+        return PickPlace(te)
+    if kind == "turnon":
+        return TurnOn(te)
+    if kind == "open":
+        return OpenDrawer(te)
+    raise ValueError("no expert for goal %s" % (te.goal,))

@@ -1,0 +1,204 @@
+//! `dillo bridge`: environments in another process (LIBERO in Python) — inspect and time them.
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use dillo_bridge::{libero, BridgeCommand, BridgeEnv, BridgePool};
+
+#[derive(Args)]
+pub struct BridgeArgs {
+    #[command(subcommand)]
+    command: BridgeCommandArg,
+}
+
+/// Which environment process to start.
+#[derive(Args, Clone)]
+struct Target {
+    /// Serve LIBERO from the set-up's venv (`scripts/setup.sh libero`).
+    #[arg(long, conflicts_with = "cmd")]
+    libero: bool,
+    /// Restrict LIBERO to these suites (comma-separated, e.g. libero_object).
+    #[arg(long, requires = "libero")]
+    suites: Option<String>,
+    /// Any other environment process: program and arguments, e.g. "python3 bridges/toy_env.py".
+    #[arg(long)]
+    cmd: Option<String>,
+    /// Seconds to wait for the process's first answer (imports, scene loading).
+    #[arg(long, default_value_t = 180.0)]
+    startup_timeout: f64,
+    /// Seconds to wait for any other answer.
+    #[arg(long, default_value_t = 30.0)]
+    timeout: f64,
+}
+
+impl Target {
+    fn command(&self) -> Result<BridgeCommand> {
+        let mut cmd = if self.libero {
+            libero::libero_command(self.suites.as_deref())?
+        } else if let Some(c) = &self.cmd {
+            let parts: Vec<&str> = c.split_whitespace().collect();
+            let Some((program, args)) = parts.split_first() else {
+                bail!("--cmd is empty");
+            };
+            BridgeCommand::new(*program, args)
+        } else {
+            bail!("say which environment: --libero or --cmd \"PROGRAM ARGS...\"");
+        };
+        for (name, v) in [
+            ("--startup-timeout", self.startup_timeout),
+            ("--timeout", self.timeout),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{name} must be a positive number of seconds, got {v}");
+            }
+        }
+        cmd.startup_timeout = std::time::Duration::from_secs_f64(self.startup_timeout);
+        cmd.timeout = std::time::Duration::from_secs_f64(self.timeout);
+        Ok(cmd)
+    }
+}
+
+#[derive(Subcommand)]
+enum BridgeCommandArg {
+    /// Start the environment and print what it says about itself (HELLO).
+    Info {
+        #[command(flatten)]
+        target: Target,
+    },
+    /// Time stepping through the bridge against stepping inside the environment's own process,
+    /// and the throughput of N worker processes.
+    Bench {
+        #[command(flatten)]
+        target: Target,
+        /// Task (default: the environment's first).
+        #[arg(long)]
+        task: Option<String>,
+        /// Steps timed each way.
+        #[arg(long, default_value_t = 500)]
+        steps: usize,
+        /// Worker processes for the throughput part (0 = skip it).
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// Print the result as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Run `dillo bridge ...`.
+pub fn run(args: BridgeArgs) -> Result<()> {
+    match args.command {
+        BridgeCommandArg::Info { target } => {
+            let cmd = target.command()?;
+            let t0 = Instant::now();
+            let env = BridgeEnv::spawn(&cmd, None).with_context(|| cmd.display())?;
+            let h = env.hello();
+            println!(
+                "{} (protocol {}), started in {:.1} s",
+                h.name,
+                h.protocol,
+                t0.elapsed().as_secs_f64()
+            );
+            println!(
+                "obs_dim {}, action_dim {}, max_steps {}, snapshot {}, render {}, expert {}",
+                h.obs_dim, h.action_dim, h.max_steps, h.can_snapshot, h.can_render, h.has_expert
+            );
+            println!("cameras: {}", h.cameras.join(", "));
+            println!("{} tasks:", h.tasks.len());
+            for t in &h.tasks {
+                println!("  {t}");
+            }
+            env.close();
+            Ok(())
+        }
+        BridgeCommandArg::Bench {
+            target,
+            task,
+            steps,
+            workers,
+            json,
+        } => {
+            if steps == 0 {
+                bail!("--steps must be at least 1");
+            }
+            let cmd = target.command()?;
+            let t0 = Instant::now();
+            let mut env = BridgeEnv::spawn(&cmd, task.as_deref()).with_context(|| cmd.display())?;
+            let startup_s = t0.elapsed().as_secs_f64();
+            let task = env.task().to_string();
+            let h = env.hello().clone();
+            // Episodes end at max_steps; stay below it and reset between rounds.
+            let per_episode = h.max_steps.saturating_sub(1).clamp(1, steps);
+            let zero = vec![0.0; h.action_dim];
+            let (mut bridged_s, mut inproc_s, mut done) = (0.0, 0.0, 0);
+            while done < steps {
+                let n = per_episode.min(steps - done);
+                env.reset_task(&task, 0)?;
+                let t = Instant::now();
+                for _ in 0..n {
+                    env.step_raw(&zero)?;
+                }
+                bridged_s += t.elapsed().as_secs_f64();
+                env.reset_task(&task, 0)?;
+                inproc_s += env.bench_in_process(n)? * n as f64;
+                done += n;
+            }
+            let bridged = bridged_s / steps as f64;
+            let inproc = inproc_s / steps as f64;
+            env.close();
+            let mut throughput = None;
+            if workers > 0 {
+                let mut pool = BridgePool::spawn(&cmd, workers, Some(&task))?;
+                let per_worker = per_episode.min(steps);
+                let t = Instant::now();
+                pool.map(
+                    (0..workers).collect(),
+                    |env, i| -> dillo_bridge::Result<()> {
+                        env.reset_task(&task, i)?;
+                        for _ in 0..per_worker {
+                            env.step_raw(&zero)?;
+                        }
+                        Ok(())
+                    },
+                )?;
+                throughput = Some((workers * per_worker) as f64 / t.elapsed().as_secs_f64());
+            }
+            let report = serde_json::json!({
+                "env": h.name,
+                "task": task,
+                "steps": steps,
+                "startup_s": startup_s,
+                "bridged_ms_per_step": 1e3 * bridged,
+                "in_process_ms_per_step": 1e3 * inproc,
+                "overhead_ms_per_step": 1e3 * (bridged - inproc),
+                "workers": workers,
+                "pool_steps_per_s": throughput,
+                "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            });
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!(
+                    "{} / {task}: {steps} zero-action steps each way (start-up {startup_s:.1} s)",
+                    h.name
+                );
+                println!("  through the bridge   {:>8.3} ms/step", 1e3 * bridged);
+                println!(
+                    "  in-process (Python)  {:>8.3} ms/step (timed by the environment itself)",
+                    1e3 * inproc
+                );
+                println!(
+                    "  bridge overhead      {:>8.3} ms/step",
+                    1e3 * (bridged - inproc)
+                );
+                if let Some(tp) = throughput {
+                    println!(
+                        "  {workers} worker processes: {tp:.0} steps/s in all ({} cores here)",
+                        report["cores"]
+                    );
+                }
+            }
+            Ok(())
+        }
+    }
+}
