@@ -12,7 +12,7 @@ export DILLO_PYTHON ?= $(DILLO_CACHE)/pyvenv/bin/python
 FIXTURE ?= ../shared/fixtures/metaworld-parity/metaworld317_scripted_10ep.txt.xz
 TASKS := drawer-open-v3 soccer-v3 sweep-into-v3
 
-.PHONY: setup build demo demo-scratch test lint fmt bench-sim
+.PHONY: setup build demo demo-scratch test test-libero lint fmt bench-sim
 
 ## setup: fetch MuJoCo 3.17.0, MetaWorld 3.1.1 assets and the Gemma-3 270M weights (idempotent)
 setup:
@@ -34,6 +34,11 @@ demo-scratch: build
 test: setup
 	$(CARGO) fmt --all -- --check
 	RAYON_NUM_THREADS=$(DILLO_THREADS) $(CARGO) test --workspace
+
+## test-libero: the LIBERO bridge against the real LIBERO (sets up its 2.1 GB venv once; not in `make test`)
+test-libero: setup
+	scripts/setup.sh libero
+	$(CARGO) test -p dillo-bridge --test libero -- --ignored --test-threads 1
 
 lint:
 	$(CARGO) fmt --all -- --check

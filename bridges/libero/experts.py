@@ -79,9 +79,16 @@ class ExpertView:
         return body_aabb(self.te, self.te.obj_name)
 
     def target_box(self):
+        """The target's bounding box; for a region site, its parent's (the basket, stove,
+        cabinet, rack), except table and floor regions (None: use the site's height)."""
         name = self.te.target_name
-        if name is None or name in self.te.e.object_sites_dict:
+        if name is None:
             return None
+        sites = self.te.e.object_sites_dict
+        if name in sites:
+            name = sites[name].parent_name
+            if name is None or name not in self.te.e.obj_body_id:
+                return None
         return body_aabb(self.te, name)
 
 

@@ -245,6 +245,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         self.envs = {}  # name -> TaskEnv, least recently used first
         self.cur = None
         self.expert = None
+        self._expert_cache = None
         self.steps = 0
 
     # -- environments ----------------------------------------------------------------------------
@@ -299,6 +300,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         self.cur = te
         self.steps = 0
         self.expert = self.experts.make_expert(te)
+        self._expert_cache = None
         return te.obs()
 
     def step(self, action):
@@ -308,6 +310,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         _, reward, done, _ = te.env.step(a)
         self.steps += 1
+        self._expert_cache = None
         success = bool(done)
         return te.obs(), float(reward), success, success, self.steps >= MAX_STEPS
 
@@ -345,6 +348,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         sim = te.sim
         state = [float(x) for x in sim.get_state().flatten()]
         warm = [float(x) for x in sim.data.qacc_warmstart]
+        ctrl_in = [float(x) for x in sim.data.ctrl]  # the next step's first forward sees it
         ctrl = te.e.robots[0].controller
         grip = te.e.robots[0].gripper
         robot = list(ctrl.goal_pos) + list(np.asarray(ctrl.goal_ori).reshape(9)) + list(grip.current_action)
@@ -352,7 +356,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         exp = self.expert.state() if self.expert is not None else []
         task_id = float(self.task_names.index(te.name))
         blob = [SNAPSHOT_FORMAT, task_id, float(self.steps)]
-        for part in (state, warm, robot, fix, exp):
+        for part in (state, warm, ctrl_in, robot, fix, exp):
             blob.append(float(len(part)))
             blob.extend(float(x) for x in part)
         return blob
@@ -363,25 +367,29 @@ class LiberoAdapter(dillo_bridge.Adapter):
         name = self.task_names[int(blob[1])]
         te = self._env(name) if (self.cur is None or self.cur.name != name) else self.cur
         parts, i = [], 3
-        for _ in range(5):
+        for _ in range(6):
             n = int(blob[i])
             parts.append(np.array(blob[i + 1:i + 1 + n]))
             i += 1 + n
-        state, warm, robot, fix, exp = parts
+        state, warm, ctrl_in, robot, fix, exp = parts
         te.set_fixture_poses(fix)
         te.sim.set_state_from_flattened(state)
-        te.sim.data.qacc_warmstart[:] = warm
         te.sim.forward()
         ctrl = te.e.robots[0].controller
+        ctrl.update(force=True)  # (runs sim.forward() again)
+        ctrl.new_update = True  # as after run_controller(): the next step recomputes
         ctrl.goal_pos = np.array(robot[:3])
         ctrl.goal_ori = np.array(robot[3:12]).reshape(3, 3)
         te.e.robots[0].gripper.current_action = np.array(robot[12:14])
-        ctrl.update(force=True)
+        # last: MuJoCo's forward pass overwrites the solver's warm start
+        te.sim.data.qacc_warmstart[:] = warm
+        te.sim.data.ctrl[:] = ctrl_in
         if self.cur is not te or self.expert is None:
             self.expert = self.experts.make_expert(te)
         self.cur = te
         self.steps = int(blob[2])
         self.expert.set_state(list(exp))
+        self._expert_cache = None
 
     def render(self, camera, width, height):
         te = self._need()
@@ -393,8 +401,14 @@ class LiberoAdapter(dillo_bridge.Adapter):
 
     # -- extras ----------------------------------------------------------------------------------
     def expert_action(self):
+        """The expert's action for the current state. The expert is a phase machine that advances
+        once per env step: asking twice before the next STEP gives the same action."""
         te = self._need()
-        return [float(x) for x in self.expert.act(self.privileged_for_expert(te))]
+        if self._expert_cache is not None and self._expert_cache[0] == self.steps:
+            return list(self._expert_cache[1])
+        a = [float(x) for x in self.expert.act(self.privileged_for_expert(te))]
+        self._expert_cache = (self.steps, a)
+        return a
 
     def privileged_for_expert(self, te):
         return self.experts.ExpertView(te, self.steps)
@@ -403,13 +417,13 @@ class LiberoAdapter(dillo_bridge.Adapter):
         if op == EXPERT:
             a = self.expert_action()
             return struct.pack("<%dd" % len(a), *a)
-        return None
+        raise ValueError("unknown opcode %d" % op)
 
 
 def install_extra_dispatch():
     """Until dillo_bridge dispatches unknown opcodes itself: route them to adapter.handle_extra."""
-    if getattr(dillo_bridge, "_extra_dispatch", False):
-        return
+    if getattr(dillo_bridge, "_extra_dispatch", False) or hasattr(dillo_bridge, "EXPERT"):
+        return  # this dillo_bridge already answers EXPERT and dispatches to handle_extra
     orig = dillo_bridge._handle
 
     def _handle(adapter, op, body, dims):

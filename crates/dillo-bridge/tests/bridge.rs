@@ -209,3 +209,97 @@ fn a_pool_spreads_episodes_over_processes_in_order() {
         .unwrap_err();
     assert_eq!(e, "item 4");
 }
+
+#[test]
+fn expert_demonstrations_are_recorded_deterministically_and_saved() {
+    use dillo_bridge::demos::{self, DemoConfig, DemoIndex};
+    let cfg = DemoConfig {
+        tasks: vec!["reach-near".into(), "reach-far".into()],
+        episodes_per_task: 3,
+        action_noise: 0.3,
+        post_success_steps: 2,
+        seed: 5,
+    };
+    let mut one = BridgePool::spawn(&toy(&[]), 1, None).unwrap();
+    let mut two = BridgePool::spawn(&toy(&[]), 2, None).unwrap();
+    let a = demos::record(&mut one, &cfg, |_| {}).unwrap();
+    let b = demos::record(&mut two, &cfg, |_| {}).unwrap();
+    let facts = |v: &[demos::DemoEpisode]| -> Vec<_> {
+        v.iter()
+            .map(|e| {
+                (
+                    e.task.clone(),
+                    e.init_state,
+                    e.success_step,
+                    e.obs.clone(),
+                    e.actions.clone(),
+                )
+            })
+            .collect()
+    };
+    assert!(
+        facts(&a) == facts(&b),
+        "the same episodes whatever the number of workers"
+    );
+    assert_eq!(a.len(), 6);
+    assert!(
+        a.iter().all(|e| e.success),
+        "the toy expert always succeeds"
+    );
+    let e = &a[0];
+    assert_eq!(
+        e.steps,
+        e.success_step.unwrap() + 3,
+        "2 steps recorded after success"
+    );
+    assert_eq!((e.obs.len(), e.actions.len()), (e.steps, e.steps));
+    // Labels are the clean expert actions; the noise moved the executed ones off them.
+    let clean_first = [
+        (e.obs[0][2] * 5.0).clamp(-1.0, 1.0),
+        (e.obs[0][3] * 5.0).clamp(-1.0, 1.0),
+    ];
+    assert!((e.actions[0][0] - clean_first[0]).abs() < 1e-12);
+    assert!((e.actions[0][1] - clean_first[1]).abs() < 1e-12);
+    let no_noise = demos::record(
+        &mut one,
+        &DemoConfig {
+            action_noise: 0.0,
+            ..cfg.clone()
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert_ne!(no_noise[0].obs, e.obs);
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demos");
+    let hello = BridgeEnv::spawn(&toy(&[]), None).unwrap().hello().clone();
+    demos::save(&out, &hello, &cfg, &a, "test").unwrap();
+    let index: DemoIndex =
+        serde_json::from_str(&std::fs::read_to_string(out.join("demos.json")).unwrap()).unwrap();
+    let rows: usize = a.iter().map(|e| e.steps).sum();
+    assert_eq!(
+        std::fs::metadata(out.join("obs.f64")).unwrap().len() as usize,
+        rows * 4 * 8
+    );
+    assert_eq!(
+        std::fs::metadata(out.join("actions.f64")).unwrap().len() as usize,
+        rows * 2 * 8
+    );
+    assert_eq!(
+        index.per_task,
+        [
+            ("reach-near".to_string(), 3, 3),
+            ("reach-far".to_string(), 3, 3)
+        ]
+    );
+    assert_eq!(index.episodes[1].offset, Some(a[0].steps));
+    let bad = DemoConfig {
+        action_noise: f64::NAN,
+        ..cfg
+    };
+    assert!(demos::record(&mut one, &bad, |_| {})
+        .unwrap_err()
+        .to_string()
+        .contains("finite"));
+}

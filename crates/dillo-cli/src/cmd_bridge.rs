@@ -3,7 +3,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use dillo_bridge::{libero, BridgeCommand, BridgeEnv, BridgePool};
+use dillo_bridge::{demos, libero, BridgeCommand, BridgeEnv, BridgePool};
 
 #[derive(Args)]
 pub struct BridgeArgs {
@@ -83,11 +83,111 @@ enum BridgeCommandArg {
         #[arg(long)]
         json: bool,
     },
+    /// Record scripted-expert demonstrations (success-filtered, state-based) into a folder:
+    /// obs.f64, actions.f64 and demos.json (per-task success, settings, command).
+    Demos {
+        #[command(flatten)]
+        target: Target,
+        /// Tasks (comma-separated; default: every task the environment lists).
+        #[arg(long, value_delimiter = ',')]
+        tasks: Vec<String>,
+        /// Initial states per task.
+        #[arg(long, default_value_t = 10)]
+        episodes_per_task: usize,
+        /// Std of the Gaussian noise on executed actions.
+        #[arg(long, default_value_t = 0.05)]
+        action_noise: f64,
+        /// Seed of the noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Worker processes.
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// Output folder (replaced atomically).
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
 }
 
 /// Run `dillo bridge ...`.
 pub fn run(args: BridgeArgs) -> Result<()> {
     match args.command {
+        BridgeCommandArg::Demos {
+            target,
+            tasks,
+            episodes_per_task,
+            action_noise,
+            seed,
+            workers,
+            out,
+        } => {
+            let cmd = target.command()?;
+            let mut pool = BridgePool::spawn(&cmd, workers, None).with_context(|| cmd.display())?;
+            let hello = pool.envs_mut()[0].hello().clone();
+            if !hello.has_expert {
+                bail!(
+                    "environment `{}` has no scripted expert (has_expert is false)",
+                    hello.name
+                );
+            }
+            let tasks = if tasks.is_empty() {
+                hello.tasks.clone()
+            } else {
+                for t in &tasks {
+                    if !hello.tasks.contains(t) {
+                        bail!(
+                            "environment `{}` has no task '{t}' (see `dillo bridge info`)",
+                            hello.name
+                        );
+                    }
+                }
+                tasks
+            };
+            let cfg = demos::DemoConfig {
+                tasks,
+                episodes_per_task,
+                action_noise,
+                seed,
+                ..demos::DemoConfig::default()
+            };
+            let total = (cfg.tasks.len() * episodes_per_task) as u64;
+            let pb = indicatif::ProgressBar::new(total);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:30}] {pos}/{len} episodes (eta {eta}) {msg}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let ok = std::sync::atomic::AtomicUsize::new(0);
+            let t0 = Instant::now();
+            let episodes = demos::record(&mut pool, &cfg, |e| {
+                if e.success {
+                    ok.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                pb.inc(1);
+                pb.set_message(format!(
+                    "{} successful",
+                    ok.load(std::sync::atomic::Ordering::Relaxed)
+                ));
+            })?;
+            pb.finish_and_clear();
+            let command = std::env::args().collect::<Vec<_>>().join(" ");
+            let index = demos::save(&out, &hello, &cfg, &episodes, &command)?;
+            let steps: usize = episodes.iter().map(|e| e.steps).sum();
+            println!(
+                "{} of {} episodes successful, {steps} steps in {:.0} s ({:.1} ms/step with {} workers) -> {}",
+                ok.into_inner(),
+                episodes.len(),
+                t0.elapsed().as_secs_f64(),
+                1e3 * t0.elapsed().as_secs_f64() / steps.max(1) as f64,
+                pool.len(),
+                out.display()
+            );
+            for (t, kept, n) in &index.per_task {
+                println!("  {t}: {kept}/{n}");
+            }
+            Ok(())
+        }
         BridgeCommandArg::Info { target } => {
             let cmd = target.command()?;
             let t0 = Instant::now();
