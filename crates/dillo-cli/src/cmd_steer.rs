@@ -66,6 +66,10 @@ struct EvalArgs {
     /// Deadline per decision in milliseconds.
     #[arg(long)]
     deadline_ms: Option<u64>,
+    /// Scale of the policy's sampling spread for every candidate but the first of each round
+    /// (1 = the policy's own samples, the paper; > 1 = more diverse candidates to choose from).
+    #[arg(long, default_value_t = 1.0)]
+    proposal_temperature: f64,
     /// Describe candidates after each decision: none, chosen (the executed one) or all (timed apart
     /// from the verdicts; the MLP critic has no descriptions).
     #[arg(long, default_value = "none")]
@@ -111,6 +115,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         fallback,
         deadline: a.deadline_ms.map(Duration::from_millis),
         describe: a.describe,
+        proposal_temperature: a.proposal_temperature,
         ..SteerConfig::default()
     })?;
     let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;

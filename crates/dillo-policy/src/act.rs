@@ -464,7 +464,21 @@ impl Policy for ActPolicy {
         n: usize,
         rng: &mut dyn RngCore,
     ) -> Result<Vec<ActionChunk>> {
+        self.propose_tempered(latent, task, obs, n, 1.0, rng)
+    }
+
+    fn propose_tempered(
+        &self,
+        latent: &Latent,
+        task: Task,
+        obs: &[f64],
+        n: usize,
+        temperature: f64,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>> {
         latent.expect_dim(self.net.embed)?;
+        crate::check_temperature(temperature)?;
+        let temp = temperature as f32;
         let (w, mean, sd) = self.mixture(task, obs)?;
         (0..n)
             .map(|_| {
@@ -481,7 +495,7 @@ impl Policy for ActPolicy {
                         }
                     }
                     for a in 0..ACTION_DIM {
-                        v.push((mean[t][m][a] + sd[t][m][a] * randn(rng)).clamp(-1.0, 1.0));
+                        v.push((mean[t][m][a] + temp * sd[t][m][a] * randn(rng)).clamp(-1.0, 1.0));
                     }
                 }
                 ActionChunk::new(self.net.chunk, ACTION_DIM, v)

@@ -68,6 +68,28 @@ pub trait Policy: Send {
         rng: &mut dyn RngCore,
     ) -> Result<Vec<ActionChunk>>;
 
+    /// `n` samples with the spread of the action distribution scaled by `temperature` (the
+    /// Gaussian standard deviations, before any squashing or clamping); `1.0` is [`Policy::propose`].
+    /// Steering uses it for more diverse candidates. The default supports only `1.0`.
+    fn propose_tempered(
+        &self,
+        latent: &Latent,
+        task: Task,
+        obs: &[f64],
+        n: usize,
+        temperature: f64,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>> {
+        check_temperature(temperature)?;
+        if temperature != 1.0 {
+            return Err(PolicyError::InvalidInput(format!(
+                "this {} policy cannot scale its sampling spread (temperature {temperature})",
+                self.meta().algo
+            )));
+        }
+        self.propose(latent, task, obs, n, rng)
+    }
+
     /// The deterministic chunk.
     fn act(&self, latent: &Latent, task: Task, obs: &[f64]) -> Result<ActionChunk>;
 
@@ -108,6 +130,16 @@ pub fn set_threads(n: Option<usize>) -> usize {
         .num_threads(n)
         .build_global();
     n
+}
+
+/// Check that a sampling temperature is a finite value > 0.
+pub(crate) fn check_temperature(t: f64) -> Result<()> {
+    if !(t.is_finite() && t > 0.0) {
+        return Err(PolicyError::InvalidInput(format!(
+            "sampling temperature must be a finite value > 0, got {t}"
+        )));
+    }
+    Ok(())
 }
 
 /// Check that `task` is one the policy was trained on.

@@ -294,11 +294,25 @@ impl Policy for SacPolicy {
         &self,
         latent: &Latent,
         task: Task,
-        _obs: &[f64],
+        obs: &[f64],
         n: usize,
         rng: &mut dyn RngCore,
     ) -> Result<Vec<ActionChunk>> {
+        self.propose_tempered(latent, task, obs, n, 1.0, rng)
+    }
+
+    fn propose_tempered(
+        &self,
+        latent: &Latent,
+        task: Task,
+        _obs: &[f64],
+        n: usize,
+        temperature: f64,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>> {
         crate::check_task(&self.meta, task)?;
+        crate::check_temperature(temperature)?;
+        let temp = temperature as f32;
         let (mu, ls) = self.actor.heads(&self.latent_tensor(latent)?)?;
         let mu = mu.flatten_all()?.to_vec1::<f32>()?;
         let sd: Vec<f32> = ls
@@ -312,7 +326,7 @@ impl Policy for SacPolicy {
                 let v = mu
                     .iter()
                     .zip(&sd)
-                    .map(|(m, s)| (m + s * randn(rng)).tanh())
+                    .map(|(m, s)| (m + temp * s * randn(rng)).tanh())
                     .collect();
                 self.chunk(v)
             })

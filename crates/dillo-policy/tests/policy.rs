@@ -592,3 +592,43 @@ fn selection_remeasures_candidates_on_validation_variants_and_copies_the_winner(
         b.act(&z, Task::DrawerOpen, &obs).unwrap()
     );
 }
+
+#[test]
+fn tempered_proposals_spread_with_the_temperature() {
+    let obs = first_obs(Task::DrawerOpen);
+    let p = SacPolicy::new(Task::DrawerOpen, tiny_net(5), 3, &Device::Cpu).unwrap();
+    let z = p.encode(Task::DrawerOpen, &obs).unwrap();
+    let mean = p.act(&z, Task::DrawerOpen, &obs).unwrap();
+    // Mean absolute distance of 40 samples from the deterministic chunk.
+    let spread = |t: f64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let c = p
+            .propose_tempered(&z, Task::DrawerOpen, &obs, 40, t, &mut rng)
+            .unwrap();
+        c.iter()
+            .flat_map(|c| {
+                c.as_slice()
+                    .iter()
+                    .zip(mean.as_slice())
+                    .map(|(a, m)| (a - m).abs())
+            })
+            .sum::<f32>()
+            / (40 * 20) as f32
+    };
+    let (cold, one, hot) = (spread(0.25), spread(1.0), spread(2.0));
+    assert!(cold < one && one < hot, "{cold} {one} {hot}");
+    // Temperature 1 is exactly `propose` with the same generator.
+    let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
+    assert_eq!(
+        p.propose(&z, Task::DrawerOpen, &obs, 3, &mut r1).unwrap(),
+        p.propose_tempered(&z, Task::DrawerOpen, &obs, 3, 1.0, &mut r2)
+            .unwrap()
+    );
+    for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let e = p
+            .propose_tempered(&z, Task::DrawerOpen, &obs, 1, bad, &mut r1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("temperature must be a finite value > 0"), "{e}");
+    }
+}

@@ -84,6 +84,13 @@ pub struct PairedReport {
     /// Time per decision spent describing (None when nothing was described).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub describe_ms: Option<Latency>,
+    /// The steerer's proposal temperature (1 = the policy's own samples).
+    #[serde(default = "one")]
+    pub proposal_temperature: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl PairedReport {
@@ -134,6 +141,12 @@ impl PairedReport {
         ];
         for (k, v) in rows {
             s.push_str(&format!("| {k} | {v} |\n"));
+        }
+        if self.proposal_temperature != 1.0 {
+            s.push_str(&format!(
+                "| proposal temperature (candidates 2..N) | {} |\n",
+                self.proposal_temperature
+            ));
         }
         let desc = match (&self.describe, &self.describe_ms) {
             (Describe::None, _) => "not asked".to_string(),
@@ -213,6 +226,7 @@ pub fn paired_eval(
     let mut describe_ms = Vec::new();
     let mut decision_ms = Vec::new();
     report.describe = steerer.config.describe;
+    report.proposal_temperature = steerer.config.proposal_temperature;
     let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
     for (i, v) in variants.iter().enumerate() {
         let mut outcome = [false; 2];

@@ -316,6 +316,16 @@ pub struct SteerConfig {
     /// Candidates described after the decision. Default none.
     #[serde(default)]
     pub describe: Describe,
+    /// Spread of the candidates after the first of each round: the policy's sampling standard
+    /// deviations are scaled by this (see `Policy::propose_tempered`). The first candidate is
+    /// always the policy's own sample, so the first-candidate fallback behaves as the base policy.
+    /// Default 1.0 (every candidate as the policy samples it, the paper).
+    #[serde(default = "default_temperature")]
+    pub proposal_temperature: f64,
+}
+
+fn default_temperature() -> f64 {
+    1.0
 }
 
 impl Default for SteerConfig {
@@ -328,6 +338,7 @@ impl Default for SteerConfig {
             threshold: 0.5,
             deadline: None,
             describe: Describe::None,
+            proposal_temperature: 1.0,
         }
     }
 }
@@ -393,6 +404,12 @@ impl Steerer {
             return Err(SteerError::Config(format!(
                 "threshold {} is outside [0, 1]",
                 config.threshold
+            )));
+        }
+        let t = config.proposal_temperature;
+        if !(t.is_finite() && t > 0.0) {
+            return Err(SteerError::Config(format!(
+                "proposal temperature {t} must be a finite value > 0"
             )));
         }
         Ok(Self { config })
@@ -466,11 +483,18 @@ impl Steerer {
             }
             let r0 = Instant::now();
             let t = Instant::now();
-            let chunks: Vec<Vec<f32>> = policy
-                .propose(&z, task, obs, c.n, rng)?
-                .into_iter()
-                .map(ActionChunk::into_vec)
-                .collect();
+            let mut proposed = policy.propose(&z, task, obs, 1.min(c.n), rng)?;
+            if c.n > 1 {
+                proposed.extend(policy.propose_tempered(
+                    &z,
+                    task,
+                    obs,
+                    c.n - 1,
+                    c.proposal_temperature,
+                    rng,
+                )?);
+            }
+            let chunks: Vec<Vec<f32>> = proposed.into_iter().map(ActionChunk::into_vec).collect();
             policy_ms += t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             let preds = judge.judge(task, z.as_slice(), &chunks)?;
