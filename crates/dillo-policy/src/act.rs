@@ -744,24 +744,15 @@ impl ActTrainer {
         episodes: usize,
         variant_seed: u32,
     ) -> Result<(Vec<(Task, SuccessStats)>, SuccessStats)> {
-        let mut per_task = Vec::new();
-        for &task in &self.cfg.net.tasks {
-            let st = eval::evaluate_task(
-                &self.policy,
-                task,
-                &EvalConfig {
-                    episodes,
-                    variant_seed,
-                    seed: 7,
-                    ..EvalConfig::default()
-                },
-            )?;
-            per_task.push((task, st));
-        }
-        let (s, n) = per_task.iter().fold((0, 0), |(s, n), (_, st)| {
-            (s + st.successes, n + st.episodes)
-        });
-        Ok((per_task, eval::success_stats(s, n, 0.0, variant_seed)))
+        eval::evaluate_all_tasks(
+            &self.policy,
+            &EvalConfig {
+                episodes,
+                variant_seed,
+                seed: 7,
+                ..EvalConfig::default()
+            },
+        )
     }
 
     /// Save the current policy as a checkpoint labelled `label`, with its measured success.

@@ -175,6 +175,25 @@ pub fn evaluate_task(policy: &dyn Policy, task: Task, cfg: &EvalConfig) -> Resul
     evaluate(policy, &mut env, cfg)
 }
 
+/// [`evaluate_task`] on every task of the policy's metadata with `cfg`; returns per-task success
+/// and the success pooled over all tasks' episodes.
+pub fn evaluate_all_tasks(
+    policy: &dyn Policy,
+    cfg: &EvalConfig,
+) -> Result<(Vec<(Task, SuccessStats)>, SuccessStats)> {
+    let mut per_task = Vec::new();
+    for &task in &policy.meta().tasks {
+        per_task.push((task, evaluate_task(policy, task, cfg)?));
+    }
+    let (s, n) = per_task.iter().fold((0, 0), |(s, n), (_, st)| {
+        (s + st.successes, n + st.episodes)
+    });
+    Ok((
+        per_task,
+        success_stats(s, n, cfg.obs_noise, cfg.variant_seed),
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

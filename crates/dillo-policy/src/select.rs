@@ -79,30 +79,21 @@ pub struct Selection {
     pub best_dir: PathBuf,
 }
 
-/// Success of the policy in `dir` over all its tasks, `episodes` each, on MT1 seed `variant_seed`.
+/// Success of `policy` over all its tasks, `episodes` each, on MT1 seed `variant_seed`.
 fn measure(
     policy: &dyn crate::Policy,
     episodes: usize,
     variant_seed: u32,
 ) -> Result<(Vec<(dillo_sim::Task, SuccessStats)>, SuccessStats)> {
-    let mut per_task = Vec::new();
-    for &task in &policy.meta().tasks {
-        let st = eval::evaluate_task(
-            policy,
-            task,
-            &EvalConfig {
-                episodes,
-                variant_seed,
-                seed: 11,
-                ..EvalConfig::default()
-            },
-        )?;
-        per_task.push((task, st));
-    }
-    let (s, n) = per_task.iter().fold((0, 0), |(s, n), (_, st)| {
-        (s + st.successes, n + st.episodes)
-    });
-    Ok((per_task, eval::success_stats(s, n, 0.0, variant_seed)))
+    eval::evaluate_all_tasks(
+        policy,
+        &EvalConfig {
+            episodes,
+            variant_seed,
+            seed: 11,
+            ..EvalConfig::default()
+        },
+    )
 }
 
 /// The candidates of `run_dir`: the `top` periodic checkpoints under `evals/` by recorded success
