@@ -172,6 +172,17 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
         args.push("--no-progress".into());
         dillo(&args)?;
     }
+    // The run's best checkpoint, chosen on validation variants (reported, not used for data).
+    if !dir.join("policy/best/meta.json").is_file() {
+        dillo(&strings(&[
+            "policy",
+            "select",
+            "--run",
+            &p(dir, "policy"),
+            "--threads",
+            "1",
+        ]))?;
+    }
     let spec = dillo_policy::checkpoint::spectrum(&dir.join("policy"))?;
     let list: Vec<String> = spec.iter().map(|p| p.display().to_string()).collect();
     // A finished collection (meta/stats.json) is kept as it is; an unfinished one resumes.
@@ -344,6 +355,13 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
             cells.push(format!(
                 "{} {} ({} eps)",
                 c.file_name().unwrap_or_default().to_string_lossy(),
+                pct(&m["measured_success"]["rate"]),
+                m["measured_success"]["episodes"]
+            ));
+        }
+        if let Some(m) = read_json(&dir.join("best/meta.json")) {
+            cells.push(format!(
+                "**best** {} ({} eps; chosen on validation variants, MT1 seed 2042)",
                 pct(&m["measured_success"]["rate"]),
                 m["measured_success"]["episodes"]
             ));
