@@ -131,8 +131,10 @@ def _handle(adapter, op, body, dims):
     if op == EXPERT:
         return _f64s(adapter.expert_action())
     extra = getattr(adapter, "handle_extra", None)
-    if extra is not None:  # environment-specific opcodes (11 and up)
-        return bytes(extra(op, body))
+    if extra is not None:  # environment-specific opcodes (11 and up); None = not one of its own
+        answer = extra(op, body)
+        if answer is not None:
+            return bytes(answer)
     raise ValueError("unknown opcode %d" % op)
 
 

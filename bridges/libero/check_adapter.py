@@ -135,6 +135,10 @@ def main():
     check(f64s(br.ok(EXPERT)) == exp_after, "expert after replay gives the same action (expert phase restored)")
     print("STEP+EXPERT round trips: %.1f ms per step" % (1000 * t_steps / args.steps))
 
+    bench = json.loads(br.ok(BENCH, json.dumps({"steps": 100}).encode()))
+    print("BENCH: %.1f ms per in-process env step (zero actions, no expert, no cameras)"
+          % (1000 * bench["seconds"] / bench["steps"]))
+
     for cam in hello["cameras"]:
         br.ok(RENDER, json.dumps({"camera": cam, "width": 128, "height": 128}).encode())
         t0 = time.perf_counter()

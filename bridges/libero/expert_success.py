@@ -76,7 +76,7 @@ def main():
         covered = [r for r in recs if r["has_expert"]]
         succ = sum(r["successes"] for r in covered)
         eps = sum(r["episodes"] for r in covered)
-        steps = sum(r["seconds_per_step"] * sum(1 for _ in [0]) for r in covered if r["seconds_per_step"])
+        steps = sum(r["seconds_per_step"] for r in covered if r["seconds_per_step"])
         summary["suites"][s] = {"tasks": len(recs), "tasks_with_expert": len(covered),
                                 "successes": succ, "episodes": eps,
                                 "success_rate": succ / eps if eps else None,

@@ -12,11 +12,15 @@ part of the adapter's snapshot (state() / set_state()).
              object touches (or is just above) the target, open, retreat. Small objects are
              grasped at their centre; objects wider than the gripper (bowls) at the rim.
   Push       (push_the_plate_to_the_front_of_the_stove): closed gripper behind the plate, push
-             it along the line to the target region.
-  TurnOn     (turn_on_the_stove): closed gripper beside one arm of the knob, sweep around the hinge.
+             it along the line to the target region.                      [0/3: does not work yet]
+  TurnOn     (turn_on_the_stove): closed gripper beside one arm of the knob, sweep around the
+             hinge.                                                       [0/3: does not work yet]
   OpenDrawer (open_the_middle_drawer_of_the_cabinet, and the first half of
-             open_the_top_drawer_and_put_the_bowl_inside): hook the fingertips behind the handle
-             bar from above and pull along the opening direction.
+             open_the_top_drawer_and_put_the_bowl_inside): turn the gripper horizontal facing
+             the drawer front, close on the handle bar (fingers above and below it), pull along
+             the opening direction.                  [1/3 middle drawer, 0/3 top drawer + bowl]
+Measured with expert_success.py; see the bracketed rates (init states 0-2) before relying on the
+last three.
 """
 import math
 
@@ -53,6 +57,12 @@ def _axis_angle(R):
 
 # The gripper pointing straight down, fingers closing along world y (the LIBERO start pose).
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _axis_rot(k, a):
+    k = np.asarray(k, dtype=np.float64) / np.linalg.norm(k)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
 
 
 def _rz(yaw):
@@ -133,15 +143,42 @@ def _body_geoms(te, name):
     return cache[name]
 
 
-def body_aabb(te, name):
+def object_points(te, name):
+    """World-frame points bounding a body's collision geoms (mesh vertices, box corners)."""
     d = te.sim.data
     pts = []
     for g, v in _body_geoms(te, name):
         pts.append(d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T)
     if not pts:
-        p = d.body_xpos[te.e.obj_body_id[name]]
-        return np.array(p) - 0.01, np.array(p) + 0.01
-    pts = np.concatenate(pts)
+        p = np.array(d.body_xpos[te.e.obj_body_id[name]])
+        return np.stack([p - 0.01, p + 0.01])
+    return np.concatenate(pts)
+
+
+def obstacle_boxes(te, exclude):
+    """Oriented boxes (centre, rotation, half sizes) of the collision geoms of every object and
+    fixture except `exclude` (a mesh geom's box is its vertices' box in the geom frame)."""
+    m, d = te.sim.model, te.sim.data
+    out = []
+    names = [n for n in list(te.e.objects_dict) + list(te.e.fixtures_dict) if n != exclude]
+    for n in names:
+        for g, v in _body_geoms(te, n):
+            lo, hi = v.min(axis=0), v.max(axis=0)
+            R = d.geom_xmat[g].reshape(3, 3)
+            out.append((d.geom_xpos[g] + R @ ((lo + hi) / 2), R, (hi - lo) / 2))
+    return out
+
+
+def _dist_to_boxes(p, boxes):
+    best = 1.0
+    for c, R, h in boxes:
+        q = np.abs(R.T @ (p - c)) - h
+        best = min(best, float(np.linalg.norm(np.maximum(q, 0.0))))
+    return best
+
+
+def body_aabb(te, name):
+    pts = object_points(te, name)
     return pts.min(axis=0), pts.max(axis=0)
 
 
@@ -172,11 +209,28 @@ class Expert:
         a = np.zeros(7)
         a[:3] = np.clip(gain * (np.asarray(target) - v.hand) * POS_SCALE / POS_SCALE, -1, 1)
         if R_target is None:
-            R_target = _rz(self.yaw) @ R_DOWN
+            R_target = self.down_rotation(target)
         aa = _axis_angle(R_target @ v.hand_R.T)
         a[3:6] = np.clip(aa / ROT_SCALE * 1.5, -1, 1)
         a[6] = gripper
         return a
+
+    def down_rotation(self, target):
+        """Gripper pointing down, turned by self.yaw; far from the robot it also tips forward
+        (away from the base) by up to TILT rad, without which the arm cannot reach the floor
+        at the far side of the LIBERO-Object scene."""
+        base = self.te.e.robots[0].base_pos
+        rho = np.asarray(target[:2], dtype=np.float64) - np.asarray(base[:2])
+        r = float(np.linalg.norm(rho))
+        R = _rz(self.yaw) @ R_DOWN
+        a = self.TILT * min(1.0, max(0.0, (r - self.TILT_FROM) / 0.1))
+        if a <= 0 or r < 1e-6:
+            return R
+        rho /= r
+        k = np.array([rho[1], -rho[0], 0.0])
+        return _axis_rot(k, a) @ R
+
+    TILT, TILT_FROM = 0.35, 0.55
 
     def next(self, phase):
         self.phase = phase
@@ -189,25 +243,60 @@ class Expert:
 
 
 class PickPlace(Expert):
-    """mem: [grasp dx, grasp dy, grasp dz (grasp point minus object pos), lift-check z, -, -]"""
+    """mem: grasp point minus object position (3), object bottom when grasped, hand height at
+    the last stall check, hand-above-object-bottom when lifted."""
 
     def grasp_point(self, v):
-        lo, hi = v.obj_box()
+        """Where the grip site goes, and (in self.yaw) how the gripper turns about z."""
+        pts = object_points(self.te, self.te.obj_name)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        xy = pts[:, :2]
+        best = None
+        for th in np.linspace(0.0, math.pi, 36, endpoint=False):
+            d = np.array([math.cos(th), math.sin(th)])
+            pr = xy @ d
+            w = pr.max() - pr.min()
+            if best is None or w < best[0]:
+                best = (w, th, 0.5 * (pr.max() + pr.min()))
+        width, th, mid = best
+        if width <= GRIPPER_SPAN:
+            # grasp it whole, the fingers closing across its narrowest horizontal side
+            d = np.array([math.cos(th), math.sin(th)])
+            n = np.array([-d[1], d[0]])
+            pn = xy @ n
+            c = d * mid + n * 0.5 * (pn.max() + pn.min())
+            yaw = th + math.pi / 2
+            while yaw > math.pi / 2:
+                yaw -= math.pi
+            while yaw < -math.pi / 2:
+                yaw += math.pi
+            self.yaw = yaw
+            z = max(hi[2] - min(0.03, 0.5 * (hi[2] - lo[2])), lo[2] + 0.012)
+            return np.array([c[0], c[1], z])
+        # Wider than the gripper every way (a bowl): take the rim, fingers straddling the wall,
+        # on whichever of the four sides leaves the most room for the outer finger and the hand.
         c = (lo + hi) / 2
-        size = hi - lo
-        self.yaw = 0.0
-        if size[1] <= GRIPPER_SPAN:
-            z = max(hi[2] - min(0.03, 0.5 * size[2]), lo[2] + 0.012)
-            return np.array([c[0], c[1], z])
-        if size[0] <= GRIPPER_SPAN:
-            self.yaw = math.pi / 2  # fingers along world x
-            z = max(hi[2] - min(0.03, 0.5 * size[2]), lo[2] + 0.012)
-            return np.array([c[0], c[1], z])
-        # Wider than the gripper both ways (a bowl): take the rim on the side nearer the robot's
-        # y, fingers straddling the wall.
-        side = 1.0 if v.hand[1] >= c[1] else -1.0
-        y = hi[1] - 0.012 if side > 0 else lo[1] + 0.012
-        return np.array([c[0], y, hi[2] - 0.012])
+        z = hi[2] - 0.012
+        obbs = obstacle_boxes(self.te, exclude=self.te.obj_name)
+        best = None
+        for out, yaw in (((0, 1), 0.0), ((0, -1), 0.0), ((1, 0), math.pi / 2), ((-1, 0), math.pi / 2)):
+            out = np.array([out[0], out[1], 0.0])
+            edge = hi if out.sum() > 0 else lo
+            gp = c.copy()
+            k = 0 if out[0] else 1
+            gp[k] = edge[k] - 0.012 * out[k]
+            gp[2] = z
+            probes = [gp + out * 0.045, gp + out * 0.045 + [0, 0, 0.03], gp + out * 0.08 + [0, 0, 0.08],
+                      gp - out * 0.08 + [0, 0, 0.08], gp + [0, 0, 0.08]]
+            room = min(_dist_to_boxes(p, obbs) for p in probes)
+            # enough room (1.2 cm past the open outer finger) first, then the side nearest the
+            # robot (far reaches fail)
+            reach = float(np.linalg.norm(gp[:2] - np.asarray(self.te.e.robots[0].base_pos[:2])))
+            score = (min(room, 0.012), -reach)
+            if best is None or score > best[0]:
+                best = (score, gp, yaw)
+        self.yaw = best[2]
+        return best[1]
 
     def target_top(self, v):
         tb = v.target_box()
@@ -217,10 +306,18 @@ class PickPlace(Expert):
 
     def _act(self, v):
         ph = self.phase
-        if ph == 0:  # above the grasp point
-            gp = self.grasp_point(v)
-            self.mem[0:3] = list(gp - v.obj_pos)
+        if ph == 0:  # above the grasp point (chosen once, on entering the phase)
+            if self.count == 0:
+                self.mem[0:3] = list(self.grasp_point(v) - v.obj_pos)
+                # the fingers are symmetric: of yaw and yaw + pi take the one nearer the hand's
+                psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
+                self.yaw = min((self.yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
+                               key=lambda y: abs(math.remainder(y - psi, 2 * math.pi)) + 1e-9 * abs(y))
+                self.yaw = math.remainder(self.yaw, 2 * math.pi)
+            gp = v.obj_pos + np.array(self.mem[0:3])
             goal = gp + np.array([0, 0, 0.08])
+            if np.linalg.norm((goal - v.hand)[:2]) > 0.03:  # no going down while still far
+                goal[2] = max(goal[2], v.hand[2])
             if np.linalg.norm((goal - v.hand)[:2]) < 0.01 and abs(goal[2] - v.hand[2]) < 0.02 or self.count > 80:
                 self.next(1)
             return self.goto(v, goal, OPEN)
@@ -240,16 +337,17 @@ class PickPlace(Expert):
         if ph == 3:  # lift
             goal = np.array([v.hand[0], v.hand[1], carry_z])
             if v.hand[2] > carry_z - 0.02 or self.count > 50:
-                if lo[2] < self.mem[3] + 0.03 or v.opening < 0.05:  # not holding it: again
+                if lo[2] < self.mem[3] + 0.03:  # it did not come up: not holding it, again
                     self.retries += 1
                     self.next(8)
                 else:
+                    self.mem[5] = float(v.hand[2] - lo[2])
                     self.next(4)
             return self.goto(v, goal, CLOSE)
         off = v.hand[:2] - v.obj_pos[:2]
         above = np.array([v.target_pos[0] + off[0], v.target_pos[1] + off[1], carry_z])
         if ph == 4:  # carry above the target
-            if v.opening < 0.03:
+            if v.hand[2] - lo[2] > self.mem[5] + 0.04:  # dropped it
                 self.retries += 1
                 self.next(8)
                 return self.goto(v, v.hand + np.array([0, 0, 0.05]), OPEN)
@@ -315,17 +413,17 @@ class Push(Expert):
 class TurnOn(Expert):
     """Sweep the closed gripper around the knob hinge (+z, counter-clockwise from above)."""
 
-    RADIUS = 0.04
+    RADIUS, START = 0.04, -1.0
 
     def _act(self, v):
         k = v.obj_pos
         lo, hi = body_aabb(self.te, self.te.obj_name)
-        z = float(v.te.sim.data.xpos[v.te.knob_body][2]) + 0.02
+        z = float(v.te.sim.data.xpos[v.te.knob_body][2]) + 0.025
         ph = self.phase
         q = v.joint
         if ph == 0:
-            self.mem[0] = -0.75
-            p = k + self.RADIUS * np.array([math.cos(-0.75), math.sin(-0.75), 0])
+            self.mem[0] = self.START
+            p = k + self.RADIUS * np.array([math.cos(self.START), math.sin(self.START), 0])
             goal = np.array([p[0], p[1], z + 0.08])
             if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 80:
                 self.next(1)
@@ -348,40 +446,66 @@ class TurnOn(Expert):
         return self.goto(v, np.array([v.hand[0], v.hand[1], z + 0.1]), CLOSE)
 
 
+def _front_grasp_rotation(u):
+    """The gripper pointing horizontally along -u (at a drawer front), fingers closing along z."""
+    z = -np.asarray(u, dtype=np.float64)
+    z[2] = 0.0
+    z /= np.linalg.norm(z)
+    y = np.array([0.0, 0.0, 1.0])
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=1)
+
+
+def _rot_err(R_target, R):
+    return float(np.linalg.norm(_axis_angle(R_target @ R.T)))
+
+
 class OpenDrawer(Expert):
-    """Grip the drawer's handle bar from above and pull it along the opening direction."""
+    """Turn the gripper horizontal facing the drawer front, close the fingers around the handle
+    bar (one above, one below), pull along the opening direction, let go and back off."""
+
+    OPENED = -0.152  # slide qpos to pull to (LIBERO counts the drawer open below -0.14)
 
     def _act(self, v):
-        h = v.obj_pos  # centre of the handle bar
-        u = np.array(v.te.open_dir_world)
+        dr = v.te.drawer
+        h = dr.handle_pos()
+        q = dr.qpos()
+        u = dr.open_dir
+        Rf = _front_grasp_rotation(u)
         ph = self.phase
-        grip = h + np.array([0, 0, 0.0])
-        if ph == 0:
-            goal = grip + u * 0.0 + np.array([0, 0, 0.06])
-            if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 80:
+        if ph == 0:  # in front of the handle, turning the gripper
+            goal = h + u * 0.12
+            if (np.linalg.norm(goal - v.hand) < 0.015 and _rot_err(Rf, v.hand_R) < 0.08) or self.count > 80:
                 self.next(1)
-            return self.goto(v, goal, OPEN)
-        if ph == 1:
-            if np.linalg.norm(grip - v.hand) < 0.008 or self.count > 40:
+            return self.goto(v, goal, OPEN, R_target=Rf)
+        if ph == 1:  # move in onto the bar
+            goal = h + u * 0.004
+            if np.linalg.norm(goal - v.hand) < 0.006 or self.count > 40:
                 self.next(2)
-            return self.goto(v, grip, OPEN)
-        if ph == 2:
+            return self.goto(v, goal, OPEN, R_target=Rf)
+        if ph == 2:  # close
             if self.count >= 12:
                 self.next(3)
-            return self.goto(v, grip, CLOSE)
-        if ph == 3:
-            if v.joint < -0.155 or self.count > 100:
+            return self.goto(v, h + u * 0.004, CLOSE, R_target=Rf)
+        if ph == 3:  # pull
+            if q < self.OPENED or self.count > 80:
                 self.next(4)
-            return self.goto(v, v.hand + u * 0.03, CLOSE, gain=8.0)
-        if ph == 4:
+            return self.goto(v, h + u * 0.035, CLOSE, R_target=Rf)
+        if ph == 4:  # let go
             if self.count >= 8:
                 self.next(5)
-            return self.goto(v, v.hand, OPEN)
-        return self.goto(v, v.hand + np.array([0, 0, 0.05]) + u * 0.02, OPEN)
+            return self.goto(v, v.hand, OPEN, R_target=Rf)
+        if ph == 5:  # back off
+            goal = h + u * 0.10
+            if np.linalg.norm(goal - v.hand) < 0.02 or self.count > 40:
+                self.next(6)
+            return self.goto(v, goal, OPEN, R_target=Rf)
+        # rise and turn the gripper back down
+        return self.goto(v, h + u * 0.10 + np.array([0.0, 0.0, 0.10]), OPEN)
 
 
 class Sequence(Expert):
-    """Open the drawer first (if it is closed), then pick and place into it."""
+    """Open the drawer first (unless it already is), then pick and place into it."""
 
     def __init__(self, te):
         super().__init__(te)
@@ -399,30 +523,28 @@ class Sequence(Expert):
         self.a.set_state(s[1:1 + n])
         self.b.set_state(s[1 + n:])
 
+    @property
+    def retries(self):
+        return self.a.retries + self.b.retries
+
+    @retries.setter
+    def retries(self, value):
+        pass
+
     def act(self, v):
         if self.phase == 0:
-            if self.a.phase >= 5 and self.a.count > 10:
+            if v.te.drawer.qpos() < -0.14 and (self.a.phase == 0 or (self.a.phase >= 6 and self.a.count > 15)):
                 self.phase = 1
             else:
-                return self.a.act(DrawerView(v))
+                return self.a.act(v)
         return self.b.act(v)
-
-
-class DrawerView:
-    """An ExpertView whose object is the drawer handle and joint is its slide."""
-
-    def __init__(self, v):
-        self.__dict__.update(v.__dict__)
-        te = v.te
-        self.obj_pos = te.drawer_handle_pos()
-        self.joint = te.drawer_joint_value()
 
 
 def make_expert(te):
     kind = te.kind
     if kind in ("on", "in"):
-        if te.name.endswith("open_the_top_drawer_and_put_the_bowl_inside"):
-            return Sequence(te) if hasattr(te, "drawer_handle_pos") else PickPlace(te)
+        if te.drawer is not None:
+            return Sequence(te)
         if te.name.endswith("push_the_plate_to_the_front_of_the_stove"):
             return Push(te)
         return PickPlace(te)

@@ -14,8 +14,9 @@ Observation: 24 float64, the same layout for every task (one multi-task policy c
   [12:16] manipulated object quaternion (w first)
   [16:19] target position
   [19:23] target quaternion (w first)
-  [23]    articulation joint position of the manipulated part (drawer slide / stove knob hinge),
-          0 for pick-and-place tasks
+  [23]    articulation joint position: the drawer slide for open_the_middle_drawer (and, for
+          open_the_top_drawer_and_put_the_bowl_inside, the top drawer's slide), the stove knob
+          hinge for turn_on_the_stove; 0 for the other tasks
 Object and target come from the BDDL goal's first predicate (all three suites have one):
   (On A B) / (In A B): object = body A; target = B, a body (plate_1, akita_black_bowl_1) or, for a
       region such as basket_1_contain_region, flat_stove_1_cook_region, wooden_cabinet_1_top_side,
@@ -26,6 +27,9 @@ Object and target come from the BDDL goal's first predicate (all three suites ha
   (Turnon S): object = the knob body of stove S, target = the stove's cook region, [23] = knob qpos.
 Nothing is zero-padded today (every task of the three suites has an object and a target); a task
 with no target would get zeros in [16:23].
+
+After every step the adapter runs mj_forward once more, so that positions (and the success
+check) describe the state just reached; stock LIBERO reads them one 2 ms substep stale.
 
 Action: 7 float64 in [-1, 1], LIBERO's OSC_POSE delta: dx, dy, dz (x 0.05 m), droll, dpitch, dyaw
 (axis-angle, x 0.5 rad, world frame), gripper (-1 open, +1 close). Control at 20 Hz
@@ -74,6 +78,31 @@ def _mat2quat_wxyz(mat):
     return q
 
 
+class Drawer:
+    """A cabinet drawer: its slide joint and the handle bar on its front."""
+
+    def __init__(self, te, site_name):
+        m, d = te.sim.model, te.sim.data
+        self.te = te
+        joint = te.e.object_sites_dict[site_name].joints[0]
+        self.addr = m.get_joint_qpos_addr(joint)
+        jid = m.joint_name2id(joint)
+        self.body = m.jnt_bodyid[jid]
+        te.sim.forward()
+        # opening is -qpos (LIBERO's WoodenCabinet: open below -0.14, closed above 0)
+        self.open_dir = -np.array(d.xaxis[jid])
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == self.body and m.geom_contype[g]]
+        proj = {g: float(np.dot(d.geom_xpos[g], self.open_dir)) for g in geoms}
+        # the bar: the collision geom furthest out along the opening direction
+        self.bar = max(proj, key=proj.get)
+
+    def handle_pos(self):
+        return np.array(self.te.sim.data.geom_xpos[self.bar])
+
+    def qpos(self):
+        return float(self.te.sim.data.qpos[self.addr])
+
+
 class TaskEnv:
     """One LIBERO task's environment plus what the adapter derives from its BDDL."""
 
@@ -118,25 +147,10 @@ class TaskEnv:
         self.obj_name = self.goal[1]
         self.target_name = self.goal[2] if len(self.goal) > 2 else None
         self.joint_addr = None
-        self.handle_geoms = None
+        self.drawer = None
         if self.kind == "open":
-            site = e.object_sites_dict[self.obj_name]
-            joint = site.joints[0]
-            self.joint_addr = m.get_joint_qpos_addr(joint)
-            jid = m.joint_name2id(joint)
-            body = m.jnt_bodyid[jid]
-            self.drawer_body = body
-            self.slide_axis_local = np.array(m.jnt_axis[jid])
-            # The handle: the collision geoms of the drawer body that stick out furthest along
-            # the opening direction (the bar and its two mounts).
-            d = self.sim.data
-            self.sim.forward()
-            axis_w = d.xaxis[jid]  # world direction of +qpos; opening is -qpos
-            geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_contype[g]]
-            proj = {g: float(np.dot(d.geom_xpos[g], -axis_w)) for g in geoms}
-            best = max(proj.values())
-            self.handle_geoms = [g for g in geoms if proj[g] > best - 0.025]
-            self.open_dir_world = -axis_w
+            self.drawer = Drawer(self, self.obj_name)
+            self.joint_addr = self.drawer.addr
         elif self.kind == "turnon":
             fixture = e.get_object(self.obj_name)
             joint = fixture.joints[0]
@@ -144,6 +158,11 @@ class TaskEnv:
             self.knob_body = m.jnt_bodyid[m.joint_name2id(joint)]
             sites = [k for k, v in e.object_sites_dict.items() if v.parent_name == self.obj_name]
             self.target_name = sites[0] if sites else None
+        elif self.target_name in e.object_sites_dict and getattr(
+                e.object_sites_dict[self.target_name], "joints", None):
+            # (In bowl wooden_cabinet_1_top_region): the region is a drawer the expert opens first
+            self.drawer = Drawer(self, self.target_name)
+            self.joint_addr = self.drawer.addr
 
     def body_pose(self, name):
         d = self.sim.data
@@ -153,16 +172,10 @@ class TaskEnv:
         bid = self.e.obj_body_id[name]
         return np.array(d.body_xpos[bid]), np.array(d.body_xquat[bid])
 
-    def handle_pos(self):
-        d = self.sim.data
-        g = max(self.handle_geoms, key=lambda g: float(np.dot(d.geom_xpos[g], self.open_dir_world)))
-        bar = d.geom_xpos[g]
-        return np.array(bar)
-
     def object_pose(self):
         d = self.sim.data
         if self.kind == "open":
-            return self.handle_pos(), np.array(d.xquat[self.drawer_body])
+            return self.drawer.handle_pos(), np.array(d.xquat[self.drawer.body])
         if self.kind == "turnon":
             return np.array(d.xpos[self.knob_body]), np.array(d.xquat[self.knob_body])
         return self.body_pose(self.obj_name)
@@ -170,8 +183,8 @@ class TaskEnv:
     def target_pose(self):
         if self.kind == "open":
             pos, quat = self.object_pose()
-            q = float(self.sim.data.qpos[self.joint_addr])
-            return pos + self.open_dir_world * (q - DRAWER_OPEN_QPOS), quat
+            q = self.drawer.qpos()
+            return pos + self.drawer.open_dir * (q - DRAWER_OPEN_QPOS), quat
         if self.target_name is None:
             return np.zeros(3), np.zeros(4)
         return self.body_pose(self.target_name)
@@ -280,6 +293,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
             "can_render": os.environ.get("LIBERO_RENDER", "1") != "0",
             "control_dt": 0.05,
             "init_states": {n: int(self._n_init(n)) for n in self.task_names},
+            "has_expert": True,
             "expert_op": EXPERT,
         }
 
@@ -308,11 +322,15 @@ class LiberoAdapter(dillo_bridge.Adapter):
         if len(action) != ACTION_DIM:
             raise ValueError("action has %d values, expected %d" % (len(action), ACTION_DIM))
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        _, reward, done, _ = te.env.step(a)
+        te.env.step(a)
+        # MuJoCo's step leaves positions derived from the state before its last integration;
+        # recompute them so observations, success and the expert read the current state (and
+        # so that after RESTORE, which must run forward too, they are the same).
+        te.sim.forward()
         self.steps += 1
         self._expert_cache = None
-        success = bool(done)
-        return te.obs(), float(reward), success, success, self.steps >= MAX_STEPS
+        success = te.success()
+        return te.obs(), 1.0 if success else 0.0, success, success, self.steps >= MAX_STEPS
 
     def privileged(self):
         te = self._need()
@@ -326,7 +344,8 @@ class LiberoAdapter(dillo_bridge.Adapter):
         return {
             "step": self.steps,
             "task": te.name,
-            "language": te.language,
+            "language": te.task.language,  # what LIBERO policies are conditioned on
+            "bddl_language": te.language,  # the BDDL file's (:language), often worded differently
             "hand": [float(x) for x in p],
             "tcp": [float(x) for x in p],
             "eef_quat": _wxyz(q),
