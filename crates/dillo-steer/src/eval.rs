@@ -85,12 +85,8 @@ pub struct PairedReport {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub describe_ms: Option<Latency>,
     /// The steerer's proposal temperature (1 = the policy's own samples).
-    #[serde(default = "one")]
+    #[serde(default = "crate::default_temperature")]
     pub proposal_temperature: f64,
-}
-
-fn one() -> f64 {
-    1.0
 }
 
 impl PairedReport {

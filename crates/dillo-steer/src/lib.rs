@@ -324,7 +324,8 @@ pub struct SteerConfig {
     pub proposal_temperature: f64,
 }
 
-fn default_temperature() -> f64 {
+/// The default proposal temperature (1: the policy's own samples).
+pub(crate) fn default_temperature() -> f64 {
     1.0
 }
 
@@ -483,9 +484,13 @@ impl Steerer {
             }
             let r0 = Instant::now();
             let t = Instant::now();
-            let mut proposed = policy.propose(&z, task, obs, 1.min(c.n), rng)?;
-            if c.n > 1 {
-                proposed.extend(policy.propose_tempered(
+            // One sampling pass at the policy's own spread; with a proposal temperature the first
+            // candidate keeps it and the other n - 1 (a second pass) are spread wider.
+            let proposed = if c.proposal_temperature == 1.0 || c.n == 1 {
+                policy.propose(&z, task, obs, c.n, rng)?
+            } else {
+                let mut v = policy.propose(&z, task, obs, 1, rng)?;
+                v.extend(policy.propose_tempered(
                     &z,
                     task,
                     obs,
@@ -493,7 +498,8 @@ impl Steerer {
                     c.proposal_temperature,
                     rng,
                 )?);
-            }
+                v
+            };
             let chunks: Vec<Vec<f32>> = proposed.into_iter().map(ActionChunk::into_vec).collect();
             policy_ms += t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
