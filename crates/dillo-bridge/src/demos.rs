@@ -190,7 +190,7 @@ pub struct IndexedEpisode {
 
 /// Write the successful episodes of `episodes` into folder `dir`: `obs.f64` and `actions.f64`
 /// (little-endian f64 rows, row-major) and `demos.json` (index, settings, per-task success).
-/// Written into a temporary sibling folder, then renamed.
+/// The folder is replaced atomically ([`dillo_sim::atomic::replace_dir`]).
 pub fn save(
     dir: &Path,
     env: &crate::Hello,
@@ -198,9 +198,6 @@ pub fn save(
     episodes: &[DemoEpisode],
     command: &str,
 ) -> Result<DemoIndex> {
-    let io = |p: &Path, e: std::io::Error| {
-        BridgeError::InvalidInput(format!("cannot write {}: {e}", p.display()))
-    };
     let (mut obs, mut act) = (Vec::new(), Vec::new());
     let mut rows = 0;
     let mut indexed = Vec::new();
@@ -239,24 +236,17 @@ pub fn save(
         per_task,
         command: command.to_string(),
     };
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "demos".into());
-    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    for (file, bytes) in [("obs.f64", &obs), ("actions.f64", &act)] {
-        std::fs::write(tmp.join(file), bytes).map_err(|e| io(&tmp.join(file), e))?;
-    }
     let text = serde_json::to_string_pretty(&index)
         .map_err(|e| BridgeError::InvalidInput(format!("cannot encode demos.json: {e}")))?;
-    std::fs::write(tmp.join("demos.json"), text).map_err(|e| io(&tmp.join("demos.json"), e))?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| io(dir, e))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| io(dir, e))?;
+    dillo_sim::atomic::replace_dir(dir, |tmp| -> Result<()> {
+        for (file, bytes) in [
+            ("obs.f64", &obs[..]),
+            ("actions.f64", &act[..]),
+            ("demos.json", text.as_bytes()),
+        ] {
+            dillo_sim::atomic::write_file(&tmp.join(file), bytes)?;
+        }
+        Ok(())
+    })?;
     Ok(index)
 }

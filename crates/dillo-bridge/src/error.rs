@@ -59,6 +59,9 @@ pub enum BridgeError {
     /// A request the caller should not have made (bad action, unknown task, ...).
     #[error("invalid request: {0}")]
     InvalidInput(String),
+    /// Writing an output file or folder failed.
+    #[error("{0}")]
+    Io(#[from] dillo_sim::atomic::AtomicError),
     /// Writing a request failed.
     #[error("cannot write to environment process `{program}`: {source}")]
     Write {

@@ -5,7 +5,7 @@
 //! checkpoint of the same name is renamed aside first and removed afterwards), so a kill at any moment
 //! leaves either the old or the new checkpoint, never a mixture. [`load_any`] opens either kind.
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 
@@ -18,42 +18,13 @@ pub const WEIGHTS: &str = "weights.safetensors";
 /// File name of the metadata inside a checkpoint folder.
 pub const META: &str = "meta.json";
 
-fn tmp_sibling(dir: &Path, tag: &str) -> PathBuf {
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    dir.with_file_name(format!(".{name}.{tag}-{}", std::process::id()))
-}
-
-/// Fill a fresh temporary sibling of `dir` with `write`, then rename it into place.
+/// Fill a fresh temporary sibling of `dir` with `write`, then rename it into place
+/// ([`dillo_sim::atomic::replace_dir`]).
 pub(crate) fn write_dir_atomically(
     dir: &Path,
     write: impl FnOnce(&Path) -> Result<()>,
 ) -> Result<()> {
-    if let Some(parent) = dir.parent() {
-        if !parent.as_os_str().is_empty() {
-            std::fs::create_dir_all(parent).map_err(|e| PolicyError::io(parent, e))?;
-        }
-    }
-    let tmp = tmp_sibling(dir, "tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
-    write(&tmp)?;
-    let old = tmp_sibling(dir, "old");
-    if dir.exists() {
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(|e| PolicyError::io(&old, e))?;
-        }
-        std::fs::rename(dir, &old).map_err(|e| PolicyError::io(dir, e))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(|e| PolicyError::io(&old, e))?;
-    }
-    Ok(())
+    dillo_sim::atomic::replace_dir(dir, write)
 }
 
 /// Save named tensors and a JSON value into checkpoint folder `dir`, atomically.
@@ -75,10 +46,8 @@ pub fn save_folder(
 
 /// Write `value` as pretty JSON to `path` through a temporary sibling and a rename.
 pub fn write_json_atomically(path: &Path, value: &serde_json::Value) -> Result<()> {
-    let tmp = path.with_extension(format!("json.tmp-{}", std::process::id()));
     let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(&tmp, text).map_err(|e| PolicyError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| PolicyError::io(path, e))
+    Ok(dillo_sim::atomic::write_file(path, text.as_bytes())?)
 }
 
 /// Read a checkpoint folder: its tensors and its JSON metadata.

@@ -54,3 +54,9 @@ impl PolicyError {
         }
     }
 }
+
+impl From<dillo_sim::atomic::AtomicError> for PolicyError {
+    fn from(e: dillo_sim::atomic::AtomicError) -> Self {
+        PolicyError::io(e.path, e.source)
+    }
+}

@@ -24,6 +24,7 @@
 //! ```
 
 pub mod assets;
+pub mod atomic;
 pub mod env;
 pub mod error;
 pub mod experts;

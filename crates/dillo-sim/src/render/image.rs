@@ -67,16 +67,10 @@ impl Frame {
 }
 
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RenderError> {
-    let io = |p: &Path, e| RenderError::Io {
-        path: p.to_path_buf(),
-        source: e,
-    };
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    }
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+    crate::atomic::write_file(path, bytes).map_err(|e| RenderError::Io {
+        path: e.path,
+        source: e.source,
+    })
 }
 
 #[cfg(test)]
