@@ -782,10 +782,6 @@ impl ActTrainer {
         self.policy.save(dir)
     }
 
-    fn resume_dir(tc: &crate::sac::TrainConfig) -> std::path::PathBuf {
-        tc.out.join("resume")
-    }
-
     /// Write the weights, the optimiser moments and the counters to `tc.out/resume`.
     fn save_resume(&self, tc: &crate::sac::TrainConfig) -> Result<()> {
         let mut t = self.policy.ps.tensors("");
@@ -796,7 +792,7 @@ impl ActTrainer {
             "updates": self.updates,
             "progress": self.progress,
         });
-        checkpoint::save_folder(&Self::resume_dir(tc), &t, &meta)
+        checkpoint::save_folder(&tc.resume_dir(), &t, &meta)
     }
 
     /// Continue from a `resume/` folder written by a run with the same network and demonstrations.
@@ -842,7 +838,7 @@ impl ActTrainer {
             demos.attempted,
             demos.len()
         );
-        let resume = Self::resume_dir(tc);
+        let resume = tc.resume_dir();
         if resume.join(checkpoint::META).is_file() {
             self.load_resume(&resume)?;
             eprintln!(
@@ -852,39 +848,20 @@ impl ActTrainer {
             );
         }
         let wall_base = self.progress.wall_s;
-        let pb = if tc.progress {
-            indicatif::ProgressBar::new(self.cfg.updates as u64)
-        } else {
-            indicatif::ProgressBar::hidden()
-        };
-        pb.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} updates ({per_sec}, eta {eta}) {msg}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
+        let pb = crate::sac::progress_bar(self.cfg.updates as u64, "updates", tc.progress);
         pb.set_position(self.updates);
-        let log = |msg: String| {
-            if pb.is_hidden() {
-                eprintln!("{msg}");
-            } else {
-                pb.println(msg);
-            }
-        };
+        let log = |msg: String| crate::sac::log_line(&pb, msg);
         let evals_path = tc.out.join("evals.jsonl");
         let mut evals = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&evals_path)
             .map_err(|e| PolicyError::io(&evals_path, e))?;
-        let mut recent = 0.0;
+        // Exponential moving average of the loss, started at the first update of this run.
+        let mut ema: Option<f32> = None;
         while (self.updates as usize) < self.cfg.updates {
             let l = self.step(&demos)?;
-            recent = if recent == 0.0 {
-                l
-            } else {
-                0.98 * recent + 0.02 * l
-            };
+            let recent = *ema.insert(ema.map_or(l, |r| 0.98 * r + 0.02 * l));
             pb.inc(1);
             if self.updates % 50 == 0 {
                 pb.set_message(format!("nll {recent:.3}"));
@@ -899,7 +876,7 @@ impl ActTrainer {
                     nll: recent as f64,
                     lr: self.lr_at(self.updates as usize),
                     success: pooled,
-                    per_task: per_task.iter().map(|(t, s)| (*t, *s)).collect(),
+                    per_task: per_task.clone(),
                 };
                 use std::io::Write;
                 writeln!(evals, "{}", serde_json::to_string(&rec)?)

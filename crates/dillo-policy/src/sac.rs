@@ -468,6 +468,37 @@ impl Default for TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// Where a run keeps its resume state: `out/resume`.
+    pub fn resume_dir(&self) -> PathBuf {
+        self.out.join("resume")
+    }
+}
+
+/// A training progress bar over `len` `unit`s (hidden unless `show`).
+pub(crate) fn progress_bar(len: u64, unit: &str, show: bool) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(len);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}}) {{msg}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    pb
+}
+
+/// Print a line above the progress bar, or to stderr when the bar is hidden.
+pub(crate) fn log_line(pb: &indicatif::ProgressBar, msg: String) {
+    if pb.is_hidden() {
+        eprintln!("{msg}");
+    } else {
+        pb.println(msg);
+    }
+}
+
 /// One periodic evaluation (a line of `evals.jsonl`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalRecord {
@@ -779,10 +810,6 @@ impl SacTrainer {
         Ok(p)
     }
 
-    fn resume_dir(tc: &TrainConfig) -> PathBuf {
-        tc.out.join("resume")
-    }
-
     /// Write everything needed to continue: networks, targets, temperature, optimiser moments,
     /// replay buffer, counters.
     fn save_resume(&self, tc: &TrainConfig) -> Result<()> {
@@ -800,7 +827,7 @@ impl SacTrainer {
             "sac": self.cfg,
             "progress": self.progress,
         });
-        checkpoint::save_folder(&Self::resume_dir(tc), &t, &meta)
+        checkpoint::save_folder(&tc.resume_dir(), &t, &meta)
     }
 
     /// Continue from `dir` (a `resume/` folder); the configuration must match.
@@ -836,14 +863,6 @@ impl SacTrainer {
         Ok(())
     }
 
-    fn log(pb: &indicatif::ProgressBar, msg: String) {
-        if pb.is_hidden() {
-            eprintln!("{msg}");
-        } else {
-            pb.println(msg);
-        }
-    }
-
     /// Train: resumes from `tc.out/resume` when present, evaluates every `eval_every` env steps,
     /// saves `threshold-X.XX` checkpoints when evaluated success first reaches each threshold and
     /// `final` at the end. Returns the final evaluation.
@@ -852,20 +871,10 @@ impl SacTrainer {
         std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
         let mut env = MetaWorldEnv::new(self.task)?;
         let variants = TaskVariant::mt1_all(self.task, tc.train_variant_seed);
-        let pb = if tc.progress {
-            indicatif::ProgressBar::new(tc.total_env_steps)
-        } else {
-            indicatif::ProgressBar::hidden()
-        };
-        pb.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}, eta {eta}) {msg}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
+        let pb = progress_bar(tc.total_env_steps, "env steps", tc.progress);
         if self.cfg.expert_episodes > 0 {
             let ok = self.seed_with_expert(&mut env, &variants)?;
-            Self::log(
+            log_line(
                 &pb,
                 format!(
                     "expert buffer: {} episodes ({ok} successful), {} chunk transitions",
@@ -874,11 +883,11 @@ impl SacTrainer {
                 ),
             );
         }
-        let resume = Self::resume_dir(tc);
+        let resume = tc.resume_dir();
         let resumed = resume.join(checkpoint::META).is_file();
         if resumed {
             self.load_resume(&resume)?;
-            Self::log(
+            log_line(
                 &pb,
                 format!(
                     "resumed from {} at {} env steps ({} updates, {} transitions)",
@@ -890,7 +899,7 @@ impl SacTrainer {
             );
         } else if self.cfg.bc_warm_start_updates > 0 && !self.expert.is_empty() {
             let l = self.bc_warm_start(self.cfg.bc_warm_start_updates)?;
-            Self::log(
+            log_line(
                 &pb,
                 format!(
                     "BC warm start: {} updates, final MSE {l:.4}",
@@ -993,7 +1002,7 @@ impl SacTrainer {
                 use std::io::Write;
                 writeln!(evals, "{}", serde_json::to_string(&rec)?)
                     .map_err(|e| PolicyError::io(tc.out.join("evals.jsonl"), e))?;
-                Self::log(&pb, format!(
+                log_line(&pb, format!(
                     "[{:>7} steps, {:>6.0} s] eval success {st}; train return {:.0}, alpha {:.4}, critic loss {:.3}, {:.2} ms/update",
                     rec.env_steps, rec.wall_s, rec.train_return, rec.alpha, rec.critic_loss, rec.ms_per_update
                 ));
@@ -1013,7 +1022,7 @@ impl SacTrainer {
                         let label = format!("threshold-{th:.2}");
                         self.snapshot_policy(&label, tc, Some(st))?
                             .save(&tc.out.join(&label))?;
-                        Self::log(&pb, format!("saved {label} ({st})"));
+                        log_line(&pb, format!("saved {label} ({st})"));
                     }
                 }
             }
@@ -1032,7 +1041,7 @@ impl SacTrainer {
         self.snapshot_policy("final", tc, Some(st))?
             .save(&tc.out.join("final"))?;
         self.save_resume(tc)?;
-        Self::log(
+        log_line(
             &pb,
             format!(
                 "final: {st} after {} env steps, {} updates, {:.0} s",

@@ -196,14 +196,8 @@ pub fn select_best(
     };
     let record = serde_json::to_string_pretty(&selection)?;
     checkpoint::write_dir_atomically(&best_dir, |tmp| {
-        // The policy's own files first, then the selection record beside them.
-        let inner = tmp.join("policy");
-        policy.save(&inner)?;
-        for name in [checkpoint::WEIGHTS, checkpoint::META] {
-            std::fs::rename(inner.join(name), tmp.join(name))
-                .map_err(|e| PolicyError::io(tmp.join(name), e))?;
-        }
-        std::fs::remove_dir(&inner).map_err(|e| PolicyError::io(&inner, e))?;
+        // The policy's own files (saved into the fresh folder), then the record beside them.
+        policy.save(tmp)?;
         let p = tmp.join("selection.json");
         std::fs::write(&p, &record).map_err(|e| PolicyError::io(&p, e))
     })?;
