@@ -317,9 +317,7 @@ fn run_settings(method: Method, describer: &dyn Describer, cfg: &BaselineConfig)
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), BaselineError> {
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| BaselineError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| BaselineError::io(path, e))
+    dillo_data::dataset::write_atomic(path, bytes).map_err(BaselineError::from)
 }
 
 /// Reads the finished lines of a partial file (a torn or unreadable line ends it) and rewrites the

@@ -104,12 +104,21 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
         resume,
         |s, state| {
             s.save(&ckpt, provenance.clone())?;
-            std::fs::write(&state_path, serde_json::to_string(&state).expect("state")).map_err(
-                |e| dillo_model::ModelError::Io {
-                    path: state_path.clone(),
-                    source: e,
-                },
+            // A finished stage is also kept as `after-stageN` (a later run can start from it).
+            if state.step == 0 && state.stage >= 2 {
+                s.save(
+                    &out.join(format!("after-stage{}", state.stage - 1)),
+                    provenance.clone(),
+                )?;
+            }
+            dillo_sim::atomic::write_file(
+                &state_path,
+                serde_json::to_string(&state).expect("state").as_bytes(),
             )
+            .map_err(|e| dillo_model::ModelError::Io {
+                path: e.path,
+                source: e.source,
+            })
         },
         |entry| {
             let _ = writeln!(

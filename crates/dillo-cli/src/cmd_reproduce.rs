@@ -2,11 +2,19 @@
 //! commands (each a child process a user can rerun), every stage skipped when its output is complete,
 //! then `results/metaworld/report.md` in the paper's layout next to the paper's numbers.
 //!
-//! Per task, under `RUNS/<task>/`: `policy/` (SAC, checkpoints at 20/50/80 % + final), `data/` (the
-//! spectrum x observation noise 0 and 0.05, geometric annotations, split by variant),
-//! `student-head/` (the verdict head, trained verdict-only), `eval/` (head and MLP-critic predictions
-//! on the test split), `steer/` (paired base vs steered episodes on held-out variants: the head with the
-//! paper's rule and with max-p, and the oracle diagnostic), `report/` (`dillo eval report`).
+//! Per task, under `RUNS/<task>/`:
+//! - `policy/`: SAC, checkpoints at 20/50/80 % + final, and `best/` chosen on validation variants;
+//! - `data/`: the spectrum x observation noise 0 and 0.05, geometric annotations, split by variant;
+//! - `student-main/` (the paper's 3-stage curriculum, token-first verdicts), `student-head/` (the
+//!   verdict head trained verdict-only from `student-main/after-stage2`: the "verdict only" ablation
+//!   and the fast judge), `student-stage3-only/` (the "stage-3 only" ablation);
+//! - `eval/`: the students' and the MLP critic's predictions on the test split (the generating
+//!   students describe an evenly spread sample); `baselines/`: ZS / FS / CAP on the same backbone;
+//! - `steer/`: paired base vs steered episodes on held-out variants with the multistage student, the
+//!   head (also with the max-p rule) and the MLP critic, and the oracle diagnostic;
+//! - `report/`: `dillo eval report` over all of it.
+//!
+//! A stage folder may be a link to an earlier run of the same command; the report names such links.
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -64,9 +72,30 @@ struct MetaworldArgs {
 /// The numbers of one budget.
 struct Plan {
     sac_steps: u64,
+    /// Episodes per checkpoint and observation-noise level.
     episodes: usize,
+    /// The protocol's minimum of decision-step tuples per task (reported; the run warns below it).
+    min_tuples: usize,
+    /// Epochs of the verdict head (all training tuples: it needs no language-model pass per step).
     head_epochs: f64,
+    /// The 3-stage curriculum of the generating students.
+    curriculum: Curriculum,
+    /// Test steps each generating student describes (evenly spread; T2O / T2T are scored on them).
+    describe_limit: usize,
+    /// Test steps of each ZS / FS / CAP baseline.
+    baseline_limit: usize,
     steer_episodes: usize,
+}
+
+/// The budget of a generating (description + verdict) student's curriculum on this CPU.
+struct Curriculum {
+    batch: usize,
+    /// Training examples drawn (evenly) from the train split; the epochs count over these.
+    max_train: usize,
+    max_val: usize,
+    checkpoint_every: usize,
+    /// Epochs and peak learning rate of stages 1, 2 and 3.
+    stages: [(f64, f64); 3],
 }
 
 impl Plan {
@@ -75,13 +104,35 @@ impl Plan {
             Budget::Small => Plan {
                 sac_steps: 20_000,
                 episodes: 10,
+                min_tuples: 0,
                 head_epochs: 1.0,
+                curriculum: Curriculum {
+                    batch: 4,
+                    max_train: 16,
+                    max_val: 8,
+                    checkpoint_every: 4,
+                    stages: [(1.0, 1e-3), (1.0, 2e-4), (1.0, 2e-4)],
+                },
+                describe_limit: 8,
+                baseline_limit: 2,
                 steer_episodes: 6,
             },
+            // The curriculum is the budget of the drawer-open student (`runs/student-main.toml`):
+            // 28 minutes on one core.
             Budget::Full => Plan {
                 sac_steps: 250_000,
-                episodes: 150,
+                episodes: 200,
+                min_tuples: 20_000,
                 head_epochs: 3.0,
+                curriculum: Curriculum {
+                    batch: 8,
+                    max_train: 960,
+                    max_val: 48,
+                    checkpoint_every: 20,
+                    stages: [(0.34, 1e-3), (0.75, 2e-4), (0.5, 2e-4)],
+                },
+                describe_limit: 150,
+                baseline_limit: 40,
                 steer_episodes: 50,
             },
         }
@@ -164,6 +215,161 @@ pub(crate) fn sac_train_args(task: Task, out: &str, steps: u64) -> Vec<String> {
     v
 }
 
+/// The students of one task: the paper's model and its ablations.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum StudentKind {
+    /// The full 3-stage curriculum, token-first verdicts, description + verdict loss (the paper's DILLO).
+    Multistage,
+    /// The verdict head trained verdict-only from the multistage student's stage-2 checkpoint: the
+    /// paper's "verdict only" ablation, and the fast judge steering deploys.
+    VerdictOnlyHead,
+    /// Stage 3 alone (description + verdict) from a fresh student: the paper's "stage-3 only" ablation.
+    Stage3Only,
+}
+
+impl StudentKind {
+    const ALL: [StudentKind; 3] = [
+        StudentKind::Multistage,
+        StudentKind::VerdictOnlyHead,
+        StudentKind::Stage3Only,
+    ];
+
+    /// Folder under the task's run folder.
+    fn dir(self) -> &'static str {
+        match self {
+            StudentKind::Multistage => "student-main",
+            StudentKind::VerdictOnlyHead => "student-head",
+            StudentKind::Stage3Only => "student-stage3-only",
+        }
+    }
+
+    /// Method name of its predictions (the report's row).
+    fn method(self) -> &'static str {
+        match self {
+            StudentKind::Multistage => "dillo-token-first",
+            StudentKind::VerdictOnlyHead => "dillo-head",
+            StudentKind::Stage3Only => "dillo-stage3-only",
+        }
+    }
+
+    /// Whether it generates descriptions (and so is scored for T2O / T2T).
+    fn describes(self) -> bool {
+        self != StudentKind::VerdictOnlyHead
+    }
+
+    /// Its `dillo train` configuration.
+    fn config(self, dir: &Path, plan: &Plan) -> String {
+        let c = &plan.curriculum;
+        let data = p(dir, "data");
+        let out = p(dir, self.dir());
+        let stages = |epochs: [f64; 3]| {
+            (0..3)
+                .map(|i| {
+                    format!(
+                        "[stage{}]\nepochs = {:?}\nlr = {:e}\n",
+                        i + 1,
+                        epochs[i],
+                        c.stages[i].1
+                    )
+                })
+                .collect::<String>()
+        };
+        let (what, init, batch, max_train, max_val, every, desc_weight, verdict, epochs) = match self
+        {
+            StudentKind::Multistage => (
+                "the 3-stage curriculum, token-first verdicts",
+                String::new(),
+                c.batch,
+                c.max_train,
+                c.max_val,
+                c.checkpoint_every,
+                1.0,
+                "token-first",
+                [c.stages[0].0, c.stages[1].0, c.stages[2].0],
+            ),
+            StudentKind::VerdictOnlyHead => (
+                "the verdict head, verdict-only, from the multistage student's stage-2 checkpoint",
+                p(dir, "student-main/after-stage2"),
+                64,
+                0,
+                64,
+                200,
+                0.0,
+                "head",
+                [0.0, 0.0, plan.head_epochs],
+            ),
+            StudentKind::Stage3Only => (
+                "stage 3 alone from a fresh student, token-first verdicts",
+                String::new(),
+                c.batch,
+                c.max_train,
+                c.max_val,
+                c.checkpoint_every,
+                1.0,
+                "token-first",
+                [0.0, 0.0, c.stages[2].0],
+            ),
+        };
+        // The head's stage 3 has its own learning rate (a fresh linear layer).
+        let mut body = stages(epochs);
+        if self == StudentKind::VerdictOnlyHead {
+            body = body.replace(&format!("lr = {:e}\n", c.stages[2].1), "lr = 1e-3\n");
+        }
+        format!(
+            "# written by `dillo reproduce metaworld`: {what}\ndata = \"{data}\"\nannotations = \"geometric\"\nout = \"{out}\"\ninit_from = \"{init}\"\nbatch_size = {batch}\nmax_train_examples = {max_train}\nmax_val_examples = {max_val}\ncheckpoint_every = {every}\nthreads = 1\ndesc_weight = {desc_weight:.1}\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"{verdict}\"\nmax_description_tokens = 48\n\n{body}"
+        )
+    }
+}
+
+/// The steering runs of one task: (file tag, judge, selection, fallback).
+enum Judge {
+    Student(StudentKind),
+    Critic,
+    Oracle,
+}
+
+/// The stage-3-only student is scored on verdicts and descriptions only: a token-first judge costs
+/// ~45 ms per decision on this CPU, and one such steering run (the multistage student's) fits the budget.
+const STEER_RUNS: [(&str, Judge, &str, &str); 5] = [
+    (
+        "head-paper",
+        Judge::Student(StudentKind::VerdictOnlyHead),
+        "first-positive",
+        "first-candidate",
+    ),
+    (
+        "head-maxp",
+        Judge::Student(StudentKind::VerdictOnlyHead),
+        "max-p-positive",
+        "highest-p",
+    ),
+    (
+        "multistage-paper",
+        Judge::Student(StudentKind::Multistage),
+        "first-positive",
+        "first-candidate",
+    ),
+    (
+        "critic-paper",
+        Judge::Critic,
+        "first-positive",
+        "first-candidate",
+    ),
+    ("oracle", Judge::Oracle, "first-positive", "first-candidate"),
+];
+
+/// What each steering run is, for the report.
+fn steer_label(tag: &str) -> &'static str {
+    match tag {
+        "head-paper" => "verdict head, first positive else first candidate (the paper's rule)",
+        "head-maxp" => "verdict head, highest-p positive else highest p",
+        "multistage-paper" => "multistage student (token-first), the paper's rule",
+        "critic-paper" => "MLP critic, the paper's rule",
+        "oracle" => "oracle diagnostic: simulated outcome + teacher rule",
+        _ => "?",
+    }
+}
+
 fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     let name = task.name();
@@ -203,6 +409,15 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
             "1",
         ]))?;
     }
+    let tuples = read_json(&dir.join("data/meta/stats.json"))
+        .and_then(|s| s["tuples"].as_u64())
+        .unwrap_or(0) as usize;
+    if tuples < plan.min_tuples {
+        eprintln!(
+            "warning: {name} has {tuples} tuples, fewer than the protocol's {}",
+            plan.min_tuples
+        );
+    }
     dillo(&strings(&["annotate", "--data", &p(dir, "data")]))?;
     if !dir.join("data/meta/splits.json").is_file() {
         dillo(&strings(&[
@@ -213,42 +428,82 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
             "variant",
         ]))?;
     }
-    let cfg = dir.join("student-head.toml");
-    let toml = format!(
-        "# written by `dillo reproduce metaworld`: the verdict head, verdict-only, from a fresh student\ndata = \"{}\"\nannotations = \"geometric\"\nout = \"{}\"\nbatch_size = 64\nmax_train_examples = 0\nmax_val_examples = 64\ncheckpoint_every = 200\nthreads = 1\ndesc_weight = 0.0\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"head\"\nmax_description_tokens = 48\n\n[stage1]\nepochs = 0.0\n[stage2]\nepochs = 0.0\n[stage3]\nepochs = {:.1}\nlr = 1e-3\n",
-        p(dir, "data"),
-        p(dir, "student-head"),
-        plan.head_epochs
-    );
-    if !dir.join("student-head/student/config.json").is_file() {
-        dillo_data::dataset::write_atomic(&cfg, toml.as_bytes())?;
+    // Students: the multistage one first (the head starts from its stage-2 checkpoint).
+    for kind in StudentKind::ALL {
+        let out = dir.join(kind.dir());
+        if out.join("student/config.json").is_file() {
+            continue;
+        }
+        let cfg = dir.join(format!("{}.toml", kind.dir()));
+        crate::write_atomic(&cfg, kind.config(dir, plan).as_bytes())?;
         dillo(&strings(&["train", "--config", &cfg.display().to_string()]))?;
     }
-    let student = p(dir, "student-head/student");
-    if !dir.join("eval/dillo-head.parquet").is_file() {
-        dillo(&strings(&[
+    // Predictions on the test split: the generating students on an evenly spread sample with
+    // descriptions, the head and the critic on every step.
+    let mut predictions = Vec::new();
+    for kind in StudentKind::ALL {
+        let out = dir.join(format!("eval/{}.parquet", kind.method()));
+        predictions.push(out.display().to_string());
+        if out.is_file() {
+            continue;
+        }
+        let mut args = strings(&[
             "predict",
             "--student",
-            &student,
+            &p(dir, &format!("{}/student", kind.dir())),
             "--data",
             &p(dir, "data"),
             "--split",
             "test",
             "--method",
-            "dillo-head",
+            kind.method(),
             "--out",
-            &p(dir, "eval/dillo-head.parquet"),
-        ]))?;
+            &out.display().to_string(),
+        ]);
+        if kind.describes() {
+            args.extend(strings(&[
+                "--describe",
+                "--limit",
+                &plan.describe_limit.to_string(),
+            ]));
+        }
+        dillo(&args)?;
     }
-    if !dir.join("eval/mlp-critic.parquet").is_file() {
+    let critic = dir.join("eval/mlp-critic.parquet");
+    if !critic.is_file() {
         dillo(&strings(&[
             "critic",
             "--data",
             &p(dir, "data"),
             "--out",
-            &p(dir, "eval/mlp-critic.parquet"),
+            &critic.display().to_string(),
         ]))?;
     }
+    predictions.push(critic.display().to_string());
+    // The ZS / FS / CAP baselines on the same backbone (resumable per example).
+    let methods = ["zs", "fs", "cap"];
+    if !methods
+        .iter()
+        .all(|m| dir.join(format!("baselines/{m}.parquet")).is_file())
+    {
+        dillo(&strings(&[
+            "eval",
+            "baselines",
+            "--data",
+            &p(dir, "data"),
+            "--limit",
+            &plan.baseline_limit.to_string(),
+            "--threads",
+            "1",
+            "--out",
+            &p(dir, "baselines"),
+        ]))?;
+    }
+    predictions.extend(
+        methods
+            .iter()
+            .map(|m| p(dir, &format!("baselines/{m}.parquet"))),
+    );
     // Steering with the spectrum's middle checkpoint (room to help), on held-out variants.
     let policy = spec
         .iter()
@@ -258,17 +513,10 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
         .display()
         .to_string();
     let episodes = plan.steer_episodes.to_string();
-    for (tag, judge, selection, fallback) in [
-        (
-            "head-paper",
-            Some(&student),
-            "first-positive",
-            "first-candidate",
-        ),
-        ("head-maxp", Some(&student), "max-p-positive", "highest-p"),
-        ("oracle", None, "first-positive", "first-candidate"),
-    ] {
+    let mut steers = Vec::new();
+    for (tag, judge, selection, fallback) in &STEER_RUNS {
         let out = dir.join(format!("steer/{tag}.json"));
+        steers.push(out.display().to_string());
         if out.is_file() {
             continue;
         }
@@ -289,31 +537,31 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
             &out.display().to_string(),
         ]);
         match judge {
-            Some(s) => args.extend(strings(&["--student", s])),
-            None => args.push("--oracle".into()),
+            Judge::Student(kind) => args.extend(strings(&[
+                "--student",
+                &p(dir, &format!("{}/student", kind.dir())),
+            ])),
+            Judge::Critic => args.extend(strings(&["--critic-data", &p(dir, "data")])),
+            Judge::Oracle => args.push("--oracle".into()),
         }
         dillo(&args)?;
     }
-    dillo(&strings(&[
+    let mut args = strings(&[
         "eval",
         "report",
         "--data",
         &p(dir, "data"),
         "--split",
         "test",
-        "--predictions",
-        &p(dir, "eval/dillo-head.parquet"),
-        "--predictions",
-        &p(dir, "eval/mlp-critic.parquet"),
-        "--steer",
-        &p(dir, "steer/head-paper.json"),
-        "--steer",
-        &p(dir, "steer/head-maxp.json"),
-        "--steer",
-        &p(dir, "steer/oracle.json"),
-        "--out",
-        &p(dir, "report"),
-    ]))?;
+    ]);
+    for f in &predictions {
+        args.extend(strings(&["--predictions", f]));
+    }
+    for f in &steers {
+        args.extend(strings(&["--steer", f]));
+    }
+    args.extend(strings(&["--out", &p(dir, "report")]));
+    dillo(&args)?;
     Ok(())
 }
 
@@ -326,27 +574,148 @@ fn pct(v: &Value) -> String {
         .map_or("–".into(), |x| format!("{:.1} %", 100.0 * x))
 }
 
-/// The paper's MetaWorld numbers (DILLO-1B / 4B): verdict accuracy, base -> steered success (20 episodes).
-fn paper(task: Task) -> (&'static str, &'static str) {
+/// The paper's MetaWorld numbers, as printed in its tables (DILLO-1B / 4B).
+struct PaperNumbers {
+    verdict: &'static str,
+    steering: &'static str,
+    t2o: &'static str,
+    cap_t2o: &'static str,
+}
+
+fn paper(task: Task) -> PaperNumbers {
     match task {
-        Task::Soccer => ("82.7 / 87.4 %", "65 -> 75 / 80 %"),
-        Task::SweepInto => ("97.7 / 92.1 %", "80 -> 90 / 85 %"),
-        Task::DrawerOpen => ("80.6 / 94.7 %", "75 -> 70 / 90 %"),
+        Task::Soccer => PaperNumbers {
+            verdict: "82.7 / 87.4 %",
+            steering: "65 -> 75 / 80 %",
+            t2o: "0.518 / 0.586",
+            cap_t2o: "0.626",
+        },
+        Task::SweepInto => PaperNumbers {
+            verdict: "97.7 / 92.1 %",
+            steering: "80 -> 90 / 85 %",
+            t2o: "0.562 / 0.554",
+            cap_t2o: "0.725",
+        },
+        Task::DrawerOpen => PaperNumbers {
+            verdict: "80.6 / 94.7 %",
+            steering: "75 -> 70 / 90 %",
+            t2o: "0.706 / 0.705",
+            cap_t2o: "0.609",
+        },
     }
 }
 
+/// The methods of a task's report, by predictions method name: (method, what it is).
+const VERDICT_ROWS: [(&str, &str); 4] = [
+    (
+        "dillo-token-first",
+        "multistage student, token-first verdict",
+    ),
+    ("dillo-head", "verdict head, verdict-only (from stage 2)"),
+    (
+        "dillo-stage3-only",
+        "stage-3-only student, token-first verdict",
+    ),
+    ("mlp-critic", "MLP critic (latent + chunk)"),
+];
+
+const DESCRIPTION_ROWS: [(&str, &str); 5] = [
+    ("dillo-token-first", "DILLO, multistage"),
+    ("dillo-stage3-only", "DILLO, stage 3 only"),
+    ("zs", "zero-shot (ZS)"),
+    ("fs", "few-shot (FS)"),
+    ("cap", "few-shot captioning (CAP, sees o_{t+k})"),
+];
+
+/// One task's run folder, read for the report.
+struct TaskRuns {
+    task: Task,
+    dir: PathBuf,
+    metrics: Value,
+}
+
+impl TaskRuns {
+    fn method(&self, name: &str) -> Option<&Value> {
+        self.metrics["methods"]
+            .as_array()?
+            .iter()
+            .find(|x| x["method"] == name)
+    }
+
+    fn steer(&self, tag: &str) -> Option<Value> {
+        read_json(&self.dir.join(format!("steer/{tag}.json")))
+    }
+
+    /// Where a stage's folder really is when it links to an earlier run.
+    fn reused(&self, rel: &str) -> Option<String> {
+        let link = std::fs::read_link(self.dir.join(rel)).ok()?;
+        let target = self.dir.join(&link);
+        let shown = std::fs::canonicalize(&target).unwrap_or(target);
+        let cwd = std::env::current_dir().unwrap_or_default();
+        Some(
+            shown
+                .strip_prefix(&cwd)
+                .unwrap_or(&shown)
+                .display()
+                .to_string(),
+        )
+    }
+}
+
+fn rate_cell(a: &Value) -> String {
+    format!(
+        "{} [{:.1}, {:.1}]",
+        pct(&a["rate"]),
+        100.0 * a["wilson_lo"].as_f64().unwrap_or(f64::NAN),
+        100.0 * a["wilson_hi"].as_f64().unwrap_or(f64::NAN)
+    )
+}
+
+fn num3(v: &Value) -> String {
+    v.as_f64().map_or("–".into(), |x| format!("{x:.3}"))
+}
+
 fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<String> {
+    let all: Vec<TaskRuns> = tasks
+        .iter()
+        .map(|&task| {
+            let dir = runs.join(task.name());
+            let metrics = read_json(&dir.join("report/metrics.json")).unwrap_or(Value::Null);
+            TaskRuns { task, dir, metrics }
+        })
+        .collect();
     let mut s = String::from("# MetaWorld: DILLO reproduced on a CPU budget\n\n");
     s.push_str(&format!(
-        "Written by `dillo reproduce metaworld` on {} from the runs under `{}` (commit {}; this invocation {:.0} s). Geometric teacher (progress rule), Gemma-3 270M student with the verdict head trained verdict-only, SAC policies over action chunks (k = 5). Steering: N = 5, one round, paired base vs steered episodes on held-out variants (MT1 seed 1042) with the spectrum's 50 % checkpoint. The paper's numbers (DILLO-1B / 4B on a GPU, 20 episodes) are given for reference, not as like-for-like.\n\n",
+        "Written by `dillo reproduce metaworld` on {} from the runs under `{}` (commit {}; this invocation {:.0} s). Geometric teacher (progress rule); Gemma-3 270M students (Q4_K_M GGUF backbone, LoRA r = 16); SAC policies over action chunks (k = 5). Test split: MT1 variants held out of training. Steering: N = 5, one round, 50 paired base vs steered episodes on held-out variants (MT1 seed 1042) with the spectrum's 50 % checkpoint. The paper's numbers (DILLO-1B / 4B on a GPU, 20 steering episodes) are given for reference, not as like-for-like.\n\n",
         chrono_date(),
         runs.display(),
         crate::cmd_demo::git_commit(),
         wall_s
     ));
+    // Stages taken from earlier runs (linked folders) are named, so nothing is passed off as fresh.
+    let mut reused = Vec::new();
+    for r in &all {
+        for rel in [
+            "policy",
+            "data",
+            "student-main",
+            "student-head",
+            "student-stage3-only",
+        ] {
+            if let Some(src) = r.reused(rel) {
+                reused.push(format!("{} `{rel}` = `{src}`", r.task.name()));
+            }
+        }
+    }
+    if !reused.is_empty() {
+        s.push_str(&format!(
+            "Stages reused from earlier runs of the same commands (linked folders): {}.\n\n",
+            reused.join("; ")
+        ));
+    }
     s.push_str("## Policies (success on held-out variants as measured when each checkpoint was saved)\n\n| task | checkpoints (success) | training wall time |\n|---|---|---|\n");
-    for &t in tasks {
-        let dir = runs.join(t.name()).join("policy");
+    for r in &all {
+        let dir = r.dir.join("policy");
         let mut cells = Vec::new();
         let mut wall = 0.0f64;
         for c in dillo_policy::checkpoint::spectrum(&dir).unwrap_or_default() {
@@ -368,96 +737,132 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
         }
         s.push_str(&format!(
             "| {} | {} | {:.0} s |\n",
-            t.name(),
+            r.task.name(),
             cells.join(", "),
             wall
         ));
     }
-    s.push_str("\n## Verdicts (test split, held-out variants, against the geometric teacher)\n\n| task | steps scored | head trained from | DILLO head accuracy | balanced | ROC-AUC | MLP critic accuracy | paper (1B / 4B) |\n|---|---|---|---|---|---|---|---|\n");
-    for &t in tasks {
-        let m = read_json(&runs.join(t.name()).join("report/metrics.json")).unwrap_or(Value::Null);
-        let method = |name: &str| {
-            m["methods"]
-                .as_array()
-                .and_then(|a| a.iter().find(|x| x["method"] == name).cloned())
-                .unwrap_or(Value::Null)
-        };
-        let (h, c) = (method("dillo-head"), method("mlp-critic"));
-        let student = read_json(&runs.join(t.name()).join("student-head/student/config.json"))
-            .unwrap_or(Value::Null);
-        // `dillo train` nests its own record under provenance.provenance.
-        let prov = &student["provenance"];
-        let init = if prov["provenance"].is_object() {
-            &prov["provenance"]["config"]["init_from"]
-        } else {
-            &prov["config"]["init_from"]
-        };
-        let from = match init.as_str() {
-            Some("") | None => "a fresh student (no stage 1-2)".to_string(),
-            Some(dir) => format!("the stage-2 checkpoint `{dir}`"),
-        };
+    s.push_str("\n## Distillation data\n\n| task | tuples (all splits) | test steps | test episodes | teacher positive (test) |\n|---|---|---|---|---|\n");
+    for r in &all {
+        let stats = read_json(&r.dir.join("data/meta/stats.json")).unwrap_or(Value::Null);
+        let m = &r.metrics;
+        let positive = m["teacher_positive"].as_f64().unwrap_or(f64::NAN)
+            / m["teacher_labelled"].as_f64().unwrap_or(f64::NAN);
         s.push_str(&format!(
-            "| {} | {} | {from} | {} | {} | {} | {} | {} |\n",
-            t.name(),
-            h["rows"],
-            pct(&h["verdict"]["accuracy"]),
-            pct(&h["verdict"]["balanced_accuracy"]),
-            h["verdict"]["roc_auc"]
-                .as_f64()
-                .map_or("–".into(), |x| format!("{x:.3}")),
-            pct(&c["verdict"]["accuracy"]),
-            paper(t).0
+            "| {} | {} | {} | {} | {:.1} % |\n",
+            r.task.name(),
+            stats["tuples"],
+            m["decision_steps"],
+            m["episodes"],
+            100.0 * positive
         ));
     }
-    s.push_str("\n## Steering (paired episodes, 95 % Wilson intervals, exact McNemar test)\n\n| task | judge and rule | episodes | base | steered | steered-only / base-only | McNemar p | fallbacks per decision | verdicts p50 | paper (1B / 4B) |\n|---|---|---|---|---|---|---|---|---|---|\n");
-    for &t in tasks {
-        for (tag, what) in [
-            (
-                "head-paper",
-                "head, first positive else first candidate (the paper's rule)",
-            ),
-            ("head-maxp", "head, highest-p positive else highest p"),
-            (
-                "oracle",
-                "oracle diagnostic: simulated outcome + teacher rule",
-            ),
-        ] {
-            let Some(v) = read_json(&runs.join(t.name()).join(format!("steer/{tag}.json"))) else {
-                continue;
+    s.push_str("\n## Descriptions: T2O and T2T fidelity (reference g_parse; each method on its own test sample)\n\n| task | method | steps | T2O | T2T | paper T2O (DILLO-1B / 4B; CAP 4B) |\n|---|---|---|---|---|---|\n");
+    for r in &all {
+        let pn = paper(r.task);
+        for (name, label) in DESCRIPTION_ROWS {
+            let Some(m) = r.method(name) else { continue };
+            let fid = &m["fidelity"]["reference"];
+            let paper_cell = match name {
+                "dillo-token-first" => pn.t2o,
+                "cap" => pn.cap_t2o,
+                _ => "",
             };
-            let r = &v["report"];
-            let arm = |a: &Value| {
-                format!(
-                    "{} [{:.1}, {:.1}]",
-                    pct(&a["rate"]),
-                    100.0 * a["wilson_lo"].as_f64().unwrap_or(f64::NAN),
-                    100.0 * a["wilson_hi"].as_f64().unwrap_or(f64::NAN)
-                )
-            };
-            let decisions = r["decisions"].as_f64().unwrap_or(0.0).max(1.0);
             s.push_str(&format!(
-                "| {} | {what} | {} | {} | {} | {} / {} | {:.3} | {:.2} | {:.2} ms | {} |\n",
-                t.name(),
-                r["base"]["episodes"],
-                arm(&r["base"]),
-                arm(&r["steered"]),
-                r["steered_only"],
-                r["base_only"],
-                r["mcnemar_p"].as_f64().unwrap_or(f64::NAN),
-                r["fallbacks"].as_f64().unwrap_or(0.0) / decisions,
-                r["judge_ms"]["p50"].as_f64().unwrap_or(f64::NAN),
-                paper(t).1
+                "| {} | {label} | {} | {} | {} | {paper_cell} |\n",
+                r.task.name(),
+                m["descriptions"],
+                num3(&fid["t2o"]["overall"]),
+                num3(&fid["t2t"]["overall"]),
+            ));
+        }
+        let t = &r.metrics["teacher_fidelity"]["reference"]["t2o"];
+        if !t.is_null() {
+            s.push_str(&format!(
+                "| {} | the geometric teacher itself | {} | {} | – | |\n",
+                r.task.name(),
+                t["examples"],
+                num3(&t["overall"])
             ));
         }
     }
-    // The per-task reports (T2O, calibration, ROC, plots) go next to this one.
+    s.push_str("\nThe LLM-judge score needs an OpenAI-compatible judge server (`dillo eval judge`); none is reachable on this machine, so it is not reported (paper, DILLO-1B: 0.471 / 0.592 / 0.655).\n");
+    s.push_str("\n## Verdicts (test split, against the geometric teacher)\n\n| task | judge | steps scored | accuracy | balanced | ROC-AUC | paper (1B / 4B) |\n|---|---|---|---|---|---|---|\n");
+    for r in &all {
+        for (name, label) in VERDICT_ROWS {
+            let Some(m) = r.method(name) else { continue };
+            let v = &m["verdict"];
+            s.push_str(&format!(
+                "| {} | {label} | {} | {} | {} | {} | {} |\n",
+                r.task.name(),
+                v["n"],
+                pct(&v["accuracy"]),
+                pct(&v["balanced_accuracy"]),
+                num3(&v["roc_auc"]),
+                if name == "dillo-token-first" {
+                    paper(r.task).verdict
+                } else {
+                    ""
+                }
+            ));
+        }
+    }
+    s.push_str("\n## Steering (paired episodes, 95 % Wilson intervals, exact McNemar test)\n\n| task | judge and rule | episodes | base | steered | steered-only / base-only | McNemar p | fallbacks per decision | verdicts p50 | paper (1B / 4B) |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in &all {
+        for (tag, ..) in &STEER_RUNS {
+            let Some(v) = r.steer(tag) else { continue };
+            let rep = &v["report"];
+            let decisions = rep["decisions"].as_f64().unwrap_or(0.0).max(1.0);
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} / {} | {:.3} | {:.2} | {:.2} ms | {} |\n",
+                r.task.name(),
+                steer_label(tag),
+                rep["base"]["episodes"],
+                rate_cell(&rep["base"]),
+                rate_cell(&rep["steered"]),
+                rep["steered_only"],
+                rep["base_only"],
+                rep["mcnemar_p"].as_f64().unwrap_or(f64::NAN),
+                rep["fallbacks"].as_f64().unwrap_or(0.0) / decisions,
+                rep["judge_ms"]["p50"].as_f64().unwrap_or(f64::NAN),
+                paper(r.task).steering
+            ));
+        }
+    }
+    s.push_str("\n## Ablations (the paper's ablation table: steered success with each judge, the paper's rule; verdict accuracy on the test split)\n\n| task | base | multistage | stage-3 only | verdict only (head) | MLP critic |\n|---|---|---|---|---|---|\n");
+    for r in &all {
+        let base = r
+            .steer("head-paper")
+            .map_or("–".into(), |v| pct(&v["report"]["base"]["rate"]));
+        let cell = |tag: &str, method: &str| {
+            let sr = r
+                .steer(tag)
+                .map_or("–".into(), |v| pct(&v["report"]["steered"]["rate"]));
+            let acc = r
+                .method(method)
+                .map_or("–".into(), |m| pct(&m["verdict"]["accuracy"]));
+            format!("{sr} (verdicts {acc})")
+        };
+        s.push_str(&format!(
+            "| {} | {base} | {} | {} | {} | {} |\n",
+            r.task.name(),
+            cell("multistage-paper", "dillo-token-first"),
+            cell("stage3-only-paper", "dillo-stage3-only"),
+            cell("head-paper", "dillo-head"),
+            cell("critic-paper", "mlp-critic"),
+        ));
+    }
+    s.push_str("\nThe stage-3-only student has no steering run (a token-first judge costs ~45 ms a decision here; the budget holds one, the multistage student's).\n");
+    s.push_str("\nPaper (LIBERO mean success, 1B / 4B): base 74.7, multistage 78.0 / 78.9, stage-3 only 71.6 / 73.5, verdict only 75.1 / 72.2, MLP critic 74.2.\n");
+    // The per-task reports (T2O per slot, calibration, ROC, plots) go next to this one.
     let mut links = Vec::new();
-    for &t in tasks {
-        let src = runs.join(t.name()).join("report");
+    for r in &all {
+        let src = r.dir.join("report");
         if !src.join("report.md").is_file() {
             continue;
         }
-        let dst = out.join(t.name());
+        let name = r.task.name();
+        let dst = out.join(name);
         std::fs::create_dir_all(&dst)?;
         for e in std::fs::read_dir(&src)? {
             let e = e?;
@@ -466,11 +871,11 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
                     .with_context(|| format!("copying {}", e.path().display()))?;
             }
         }
-        links.push(format!("[{0}]({0}/report.md)", t.name()));
+        links.push(format!("[{name}]({name}/report.md)"));
     }
     if !links.is_empty() {
         s.push_str(&format!(
-            "\nPer-task reports (T2O, calibration, ROC, plots): {}.\n",
+            "\nPer-task reports (T2O per slot, calibration, ROC, plots): {}.\n",
             links.join(", ")
         ));
     }
@@ -500,10 +905,130 @@ fn chrono_date() -> String {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use dillo_model::config::VerdictMode;
+    use dillo_model::TrainConfig;
+    use serde_json::json;
+
     #[test]
     fn the_date_is_a_civil_date() {
-        let d = super::chrono_date();
+        let d = chrono_date();
         assert_eq!(d.len(), 10);
         assert!(d.starts_with("20"), "{d}");
+    }
+
+    #[test]
+    fn every_student_configuration_parses_as_the_protocol_says() {
+        let dir = Path::new("runs/x/soccer-v3");
+        for budget in [Budget::Small, Budget::Full] {
+            let plan = Plan::of(budget);
+            for kind in StudentKind::ALL {
+                let text = kind.config(dir, &plan);
+                let cfg = TrainConfig::from_toml(&text).unwrap_or_else(|e| panic!("{e}\n{text}"));
+                assert_eq!(cfg.data, "runs/x/soccer-v3/data");
+                assert_eq!(cfg.out, format!("runs/x/soccer-v3/{}", kind.dir()));
+                let epochs = [cfg.stage1.epochs, cfg.stage2.epochs, cfg.stage3.epochs];
+                match kind {
+                    StudentKind::Multistage => {
+                        assert!(epochs.iter().all(|&e| e > 0.0), "{epochs:?}");
+                        assert_eq!(cfg.student.verdict, VerdictMode::TokenFirst);
+                        assert!(cfg.init_from.is_empty() && cfg.desc_weight > 0.0);
+                    }
+                    StudentKind::VerdictOnlyHead => {
+                        assert_eq!(epochs, [0.0, 0.0, plan.head_epochs]);
+                        assert_eq!(cfg.student.verdict, VerdictMode::Head);
+                        assert_eq!(cfg.init_from, "runs/x/soccer-v3/student-main/after-stage2");
+                        assert_eq!(cfg.desc_weight, 0.0);
+                        assert_eq!(cfg.stage3.lr, 1e-3);
+                    }
+                    StudentKind::Stage3Only => {
+                        assert_eq!(epochs, [0.0, 0.0, plan.curriculum.stages[2].0]);
+                        assert_eq!(cfg.stage3.lr, plan.curriculum.stages[2].1);
+                        assert!(cfg.init_from.is_empty() && cfg.desc_weight > 0.0);
+                    }
+                }
+            }
+        }
+    }
+
+    fn write(path: &Path, v: &Value) {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, serde_json::to_string(v).unwrap()).unwrap();
+    }
+
+    fn arm(successes: u32) -> Value {
+        let rate = successes as f64 / 50.0;
+        json!({"episodes": 50, "successes": successes, "rate": rate,
+               "wilson_lo": rate - 0.1, "wilson_hi": rate + 0.1})
+    }
+
+    #[test]
+    fn the_report_lays_out_every_table_from_the_runs() {
+        let root =
+            std::env::temp_dir().join(format!("dillo-reproduce-report-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let runs = root.join("runs");
+        let task = runs.join("soccer-v3");
+        write(
+            &task.join("data/meta/stats.json"),
+            &json!({"tuples": 21234}),
+        );
+        let verdict = |acc: f64| json!({"n": 100, "accuracy": acc, "balanced_accuracy": acc - 0.01, "roc_auc": 0.9});
+        let fid = |t2o: f64| json!({"reference": {"t2o": {"overall": t2o}, "t2t": {"overall": t2o + 0.1}}});
+        write(
+            &task.join("report/metrics.json"),
+            &json!({
+                "decision_steps": 1800, "episodes": 160, "teacher_labelled": 1800, "teacher_positive": 900,
+                "teacher_fidelity": {"reference": {"t2o": {"examples": 1800, "overall": 0.97}}},
+                "methods": [
+                    {"method": "dillo-token-first", "descriptions": 300, "fidelity": fid(0.611), "verdict": verdict(0.712)},
+                    {"method": "dillo-head", "descriptions": 0, "fidelity": null, "verdict": verdict(0.803)},
+                    {"method": "dillo-stage3-only", "descriptions": 300, "fidelity": fid(0.432), "verdict": verdict(0.654)},
+                    {"method": "mlp-critic", "descriptions": 0, "fidelity": null, "verdict": verdict(0.771)},
+                    {"method": "cap", "descriptions": 40, "fidelity": fid(0.529), "verdict": null},
+                ]
+            }),
+        );
+        for (tag, steered) in [
+            ("head-paper", 17),
+            ("multistage-paper", 23),
+            ("critic-paper", 19),
+        ] {
+            write(
+                &task.join(format!("steer/{tag}.json")),
+                &json!({"report": {"base": arm(20), "steered": arm(steered), "steered_only": 3,
+                        "base_only": 2, "mcnemar_p": 1.0, "decisions": 100, "fallbacks": 50,
+                        "judge_ms": {"p50": 0.5}}}),
+            );
+        }
+        std::fs::create_dir_all(root.join("earlier-policy")).unwrap();
+        std::os::unix::fs::symlink("../../earlier-policy", task.join("policy")).unwrap();
+        let out = root.join("results");
+        let md = write_report(&[Task::Soccer], &runs, &out, 1.0).unwrap();
+        assert_eq!(std::fs::read_to_string(out.join("report.md")).unwrap(), md);
+        // Data, fidelity, verdicts, steering and the ablation table all carry the runs' numbers.
+        assert!(
+            md.contains("| soccer-v3 | 21234 | 1800 | 160 | 50.0 % |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| soccer-v3 | DILLO, multistage | 300 | 0.611 | 0.711 | 0.518 / 0.586 |"),
+            "{md}"
+        );
+        assert!(md.contains("| soccer-v3 | few-shot captioning (CAP, sees o_{t+k}) | 40 | 0.529 | 0.629 | 0.626 |"), "{md}");
+        assert!(
+            md.contains("| soccer-v3 | the geometric teacher itself | 1800 | 0.970 |"),
+            "{md}"
+        );
+        assert!(md.contains("| soccer-v3 | multistage student, token-first verdict | 100 | 71.2 % | 70.2 % | 0.900 | 82.7 / 87.4 % |"), "{md}");
+        assert!(md.contains("| soccer-v3 | multistage student (token-first), the paper's rule | 50 | 40.0 % [30.0, 50.0] | 46.0 % [36.0, 56.0] | 3 / 2 | 1.000 | 0.50 | 0.50 ms |"), "{md}");
+        assert!(
+            md.contains("| soccer-v3 | 40.0 % | 46.0 % (verdicts 71.2 %) | – (verdicts 65.4 %) | 34.0 % (verdicts 80.3 %) | 38.0 % (verdicts 77.1 %) |"),
+            "{md}"
+        );
+        // Missing runs are dashes or absent rows, never numbers; a linked stage is named.
+        assert!(!md.contains("oracle diagnostic"), "{md}");
+        assert!(md.contains("soccer-v3 `policy` = `"), "{md}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }

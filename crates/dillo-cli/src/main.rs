@@ -1,5 +1,5 @@
 //! `dillo`: the command line of the DILLO safety layer.
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod cmd_bench;
@@ -102,14 +102,9 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 /// Write `bytes` to `path` through a temporary sibling and a rename (parents created): a crash leaves
-/// the old file or none, never half of one.
+/// the old file or none, never half of one ([`dillo_sim::atomic::write_file`]).
 pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+    Ok(dillo_sim::atomic::write_file(path, bytes)?)
 }
 
 /// [`write_atomic`] of pretty JSON.
