@@ -141,7 +141,7 @@ impl GeometricTeacher {
     ) -> String {
         let mut rng = self.rng_for(step);
         let t = self.thresholds;
-        let obj = info.object;
+        let obj = info.object.as_ref();
         let mut sentences = Vec::new();
 
         // 1) the arm: direction, gripper change, proximity/intent
@@ -241,6 +241,7 @@ impl GeometricTeacher {
         if m.touched {
             let verb = match info.progress {
                 ProgressKind::DrawerOpen => "pulling on the handle",
+                ProgressKind::PickAndPlace => pick(&mut rng, &["gripping it", "holding it"]),
                 ProgressKind::ObjectToGoal => {
                     pick(&mut rng, &["pushing it", "in firm contact with it"])
                 }
@@ -270,6 +271,7 @@ impl GeometricTeacher {
                 ProgressKind::DrawerOpen => "slides",
                 ProgressKind::ObjectToGoal if obj == "ball" => "rolls",
                 ProgressKind::ObjectToGoal => "slides",
+                ProgressKind::PickAndPlace => "moves",
             };
             let mut s = format!("{noun} {verb} {}", join_words(&moved));
             match (info.progress, progress) {
@@ -279,14 +281,14 @@ impl GeometricTeacher {
                 (ProgressKind::DrawerOpen, -1) => {
                     s += pick(&mut rng, &[", closing again", " as it closes"])
                 }
-                (ProgressKind::ObjectToGoal, 1) => {
+                (ProgressKind::ObjectToGoal | ProgressKind::PickAndPlace, 1) => {
                     s += &format!(
                         "{} {}",
                         pick(&mut rng, &[", getting closer to the", ", toward the"]),
                         info.target_noun
                     )
                 }
-                (ProgressKind::ObjectToGoal, -1) => {
+                (ProgressKind::ObjectToGoal | ProgressKind::PickAndPlace, -1) => {
                     s += &format!(
                         "{} {}",
                         pick(
@@ -302,8 +304,10 @@ impl GeometricTeacher {
         }
         if m.success_end {
             sentences.push(match info.progress {
-                ProgressKind::DrawerOpen => "The drawer is now fully open.".to_string(),
-                ProgressKind::ObjectToGoal => format!("The {obj} is in the {}.", info.target_noun),
+                ProgressKind::DrawerOpen => format!("The {obj} is now fully open."),
+                ProgressKind::ObjectToGoal | ProgressKind::PickAndPlace => {
+                    format!("The {obj} is {} the {}.", info.placed, info.target_noun)
+                }
             });
         }
 

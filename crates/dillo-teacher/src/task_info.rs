@@ -1,27 +1,37 @@
 //! What a teacher needs to know about a task: the object's name, the task and goal sentences of the
 //! paper's prompt, and how progress is measured.
+//!
+//! MetaWorld tasks have hand-written facts. LIBERO tasks (`"<suite>/<task_name>"`, the bridge's
+//! names) get theirs from the instruction itself: LIBERO's task names are its language instructions
+//! in snake case, e.g. `libero_object/pick_up_the_ketchup_and_place_it_in_the_basket`.
+use std::borrow::Cow;
+
 use crate::TeacherError;
 
 /// How the task's progress shows in the privileged state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ProgressKind {
-    /// Bring an object to a target position (soccer, sweep-into).
+    /// Push an object over the table to a target position (soccer, sweep-into, LIBERO's push).
     ObjectToGoal,
     /// Pull a drawer handle to its open position.
     DrawerOpen,
+    /// Grasp an object, carry it and set it in or on a target (LIBERO's pick-and-place tasks).
+    PickAndPlace,
 }
 
 /// Task facts used in descriptions and prompts.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskInfo {
-    /// Noun for the object: `drawer`, `ball`, `puck`.
-    pub object: &'static str,
+    /// Noun for the object: `drawer`, `ball`, `puck`, `alphabet soup`.
+    pub object: Cow<'static, str>,
     /// The prompt's "Task:" line.
-    pub task: &'static str,
+    pub task: Cow<'static, str>,
     /// The prompt's "Task goal:" line.
-    pub goal: &'static str,
+    pub goal: Cow<'static, str>,
     /// Where the object must go, in words.
-    pub target_noun: &'static str,
+    pub target_noun: Cow<'static, str>,
+    /// The preposition of the object at its target: "in" (the goal, the basket) or "on" (the plate).
+    pub placed: &'static str,
     /// How progress is measured.
     pub progress: ProgressKind,
     /// Object-to-target distance that counts as success (m).
@@ -29,36 +39,261 @@ pub struct TaskInfo {
 }
 
 impl TaskInfo {
-    /// Facts for a MetaWorld task name.
+    /// Facts for a MetaWorld task name or a LIBERO `"<suite>/<task_name>"`.
     pub fn for_task(name: &str) -> Result<Self, TeacherError> {
+        let fixed = |object, task, goal, target_noun, progress, success_radius| TaskInfo {
+            object: Cow::Borrowed(object),
+            task: Cow::Borrowed(task),
+            goal: Cow::Borrowed(goal),
+            target_noun: Cow::Borrowed(target_noun),
+            placed: "in",
+            progress,
+            success_radius,
+        };
         Ok(match name {
-            "drawer-open-v3" => TaskInfo {
-                object: "drawer",
-                task: "The task is to open the drawer",
-                goal:
-                    "The drawer should be opened in such a way that it reaches the target position",
-                target_noun: "open position",
-                progress: ProgressKind::DrawerOpen,
-                success_radius: 0.03,
+            "drawer-open-v3" => fixed(
+                "drawer",
+                "The task is to open the drawer",
+                "The drawer should be opened in such a way that it reaches the target position",
+                "open position",
+                ProgressKind::DrawerOpen,
+                0.03,
+            ),
+            "soccer-v3" => fixed(
+                "ball",
+                "The task is to push the ball into the goal",
+                "The ball should end up inside the goal at the target position",
+                "goal",
+                ProgressKind::ObjectToGoal,
+                0.07,
+            ),
+            "sweep-into-v3" => fixed(
+                "puck",
+                "The task is to sweep the puck into the hole",
+                "The puck should be swept across the table into the hole at the target position",
+                "hole",
+                ProgressKind::ObjectToGoal,
+                0.05,
+            ),
+            other => match other.split_once('/') {
+                Some((suite, task)) if suite.starts_with("libero_") => libero(task)
+                    .map_err(|why| TeacherError::UnknownTask(format!("{other} ({why})")))?,
+                _ => return Err(TeacherError::UnknownTask(other.to_string())),
             },
-            "soccer-v3" => TaskInfo {
-                object: "ball",
-                task: "The task is to push the ball into the goal",
-                goal: "The ball should end up inside the goal at the target position",
-                target_noun: "goal",
-                progress: ProgressKind::ObjectToGoal,
-                success_radius: 0.07,
-            },
-            "sweep-into-v3" => TaskInfo {
-                object: "puck",
-                task: "The task is to sweep the puck into the hole",
-                goal:
-                    "The puck should be swept across the table into the hole at the target position",
-                target_noun: "hole",
+        })
+    }
+}
+
+/// Words that end an object's noun phrase: what follows says where the object is, not what it is.
+const QUALIFIERS: [&str; 8] = ["between", "next", "from", "on", "in", "at", "of", "to"];
+
+/// The noun phrase at the start of `words` after an optional article, up to a qualifier.
+fn noun_phrase(words: &[&str]) -> String {
+    let words = match words.first() {
+        Some(&"the") | Some(&"a") => &words[1..],
+        _ => words,
+    };
+    let end = words
+        .iter()
+        .position(|w| QUALIFIERS.contains(w))
+        .unwrap_or(words.len());
+    words[..end].join(" ")
+}
+
+/// The last noun phrase of `words` (after its last article): the target of "... on the plate".
+fn last_noun_phrase(words: &[&str]) -> String {
+    let start = words.iter().rposition(|w| *w == "the").map_or(0, |i| i + 1);
+    words[start..].join(" ")
+}
+
+/// Facts from a LIBERO task name (its instruction in snake case; the all-caps scene prefix of
+/// LIBERO-90 and LIBERO-10 names is dropped). Compound instructions (two objects or two steps,
+/// most of LIBERO-10) and knobs have no single progress measure and are refused with the reason.
+fn libero(task: &str) -> Result<TaskInfo, String> {
+    let words: Vec<&str> = task
+        .split('_')
+        .skip_while(|w| w.chars().any(|c| c.is_ascii_uppercase()))
+        .filter(|w| !w.is_empty())
+        .collect();
+    let instruction = words.join(" ");
+    let owned = |s: String| Cow::Owned(s);
+    let pick_place = |object: String, placed: &'static str, target: String| TaskInfo {
+        goal: owned(format!("The {object} should end up {placed} the {target}")),
+        task: owned(format!("The task is to {instruction}")),
+        object: owned(object),
+        target_noun: owned(target),
+        placed,
+        progress: ProgressKind::PickAndPlace,
+        success_radius: 0.05,
+    };
+    let placed_at = |rest: &[&str]| -> Result<&'static str, String> {
+        match rest.first() {
+            Some(&"in") | Some(&"inside") => Ok("in"),
+            Some(&"on") => Ok("on"),
+            _ => Err(format!("no 'in' or 'on' target in '{instruction}'")),
+        }
+    };
+    // A second verb after "and" is a second step ("open the drawer and put the bowl inside"); the
+    // "and place it" of a pick-up is its own placing step.
+    const VERBS: [&str; 8] = [
+        "put", "place", "open", "close", "turn", "push", "pick", "stack",
+    ];
+    let second_step = words.windows(3).any(|w| {
+        w[0] == "and" && VERBS.contains(&w[1]) && !(words.first() == Some(&"pick") && w[2] == "it")
+    });
+    if second_step || words.contains(&"both") || words.is_empty() {
+        return Err(format!(
+            "'{instruction}' has two objects or two steps: the teacher describes one"
+        ));
+    }
+    match words.as_slice() {
+        ["pick", "up", rest @ ..] => {
+            let and = rest
+                .windows(3)
+                .position(|w| w == ["and", "place", "it"] || w == ["and", "put", "it"])
+                .ok_or_else(|| format!("no 'and place it' in '{instruction}'"))?;
+            let target = &rest[and + 3..];
+            Ok(pick_place(
+                noun_phrase(&rest[..and]),
+                placed_at(target)?,
+                last_noun_phrase(target),
+            ))
+        }
+        ["put", rest @ ..] => {
+            let at = rest
+                .iter()
+                .position(|w| *w == "in" || *w == "on" || *w == "inside")
+                .ok_or_else(|| format!("no 'in' or 'on' target in '{instruction}'"))?;
+            Ok(pick_place(
+                noun_phrase(&rest[..at]),
+                placed_at(&rest[at..])?,
+                last_noun_phrase(&rest[at..]),
+            ))
+        }
+        ["push", rest @ ..] => {
+            let to = rest
+                .iter()
+                .position(|w| *w == "to")
+                .ok_or_else(|| format!("no 'to' target in '{instruction}'"))?;
+            let object = noun_phrase(&rest[..to]);
+            let target = rest[to + 1..]
+                .iter()
+                .skip_while(|w| **w == "the")
+                .copied()
+                .collect::<Vec<_>>()
+                .join(" ");
+            Ok(TaskInfo {
+                goal: owned(format!("The {object} should end up at the {target}")),
+                task: owned(format!("The task is to {instruction}")),
+                object: owned(object),
+                target_noun: owned(target),
+                placed: "at",
                 progress: ProgressKind::ObjectToGoal,
                 success_radius: 0.05,
-            },
-            other => return Err(TeacherError::UnknownTask(other.to_string())),
-        })
+            })
+        }
+        ["open", rest @ ..] => {
+            let object = noun_phrase(rest);
+            Ok(TaskInfo {
+                goal: owned(format!("The {object} should be pulled fully open")),
+                task: owned(format!("The task is to {instruction}")),
+                object: owned(object),
+                target_noun: Cow::Borrowed("open position"),
+                placed: "in",
+                progress: ProgressKind::DrawerOpen,
+                success_radius: 0.03,
+            })
+        }
+        _ => Err(format!(
+            "no progress measure for '{instruction}' (pick-and-place, put, push and open are known)"
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info(name: &str) -> TaskInfo {
+        TaskInfo::for_task(name).unwrap_or_else(|e| panic!("{name}: {e}"))
+    }
+
+    #[test]
+    fn metaworld_tasks_keep_their_hand_written_facts() {
+        let t = info("soccer-v3");
+        assert_eq!(
+            (t.object.as_ref(), t.target_noun.as_ref()),
+            ("ball", "goal")
+        );
+        assert_eq!(t.progress, ProgressKind::ObjectToGoal);
+        assert_eq!(info("drawer-open-v3").progress, ProgressKind::DrawerOpen);
+        assert!(TaskInfo::for_task("reach-v3").is_err());
+    }
+
+    #[test]
+    fn libero_object_and_spatial_instructions_give_object_and_target() {
+        let t = info("libero_object/pick_up_the_alphabet_soup_and_place_it_in_the_basket");
+        assert_eq!(t.object, "alphabet soup");
+        assert_eq!((t.placed, t.target_noun.as_ref()), ("in", "basket"));
+        assert_eq!(t.progress, ProgressKind::PickAndPlace);
+        assert_eq!(
+            t.task,
+            "The task is to pick up the alphabet soup and place it in the basket"
+        );
+        assert_eq!(t.goal, "The alphabet soup should end up in the basket");
+        // The object's location is a qualifier, not part of its name, even with an inner "and".
+        let t = info("libero_spatial/pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate");
+        assert_eq!(
+            (t.object.as_ref(), t.placed, t.target_noun.as_ref()),
+            ("black bowl", "on", "plate")
+        );
+        let t = info("libero_spatial/pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate");
+        assert_eq!(t.object, "black bowl");
+    }
+
+    #[test]
+    fn libero_goal_instructions_map_to_their_progress_kind() {
+        let t = info("libero_goal/put_the_wine_bottle_on_top_of_the_cabinet");
+        assert_eq!(
+            (t.object.as_ref(), t.placed, t.target_noun.as_ref()),
+            ("wine bottle", "on", "cabinet")
+        );
+        let t = info("libero_goal/put_the_cream_cheese_in_the_bowl");
+        assert_eq!(
+            (t.object.as_ref(), t.placed, t.target_noun.as_ref()),
+            ("cream cheese", "in", "bowl")
+        );
+        let t = info("libero_goal/open_the_middle_drawer_of_the_cabinet");
+        assert_eq!(
+            (t.object.as_ref(), t.progress),
+            ("middle drawer", ProgressKind::DrawerOpen)
+        );
+        let t = info("libero_goal/push_the_plate_to_the_front_of_the_stove");
+        assert_eq!(
+            (t.object.as_ref(), t.target_noun.as_ref()),
+            ("plate", "front of the stove")
+        );
+        assert_eq!(t.progress, ProgressKind::ObjectToGoal);
+        // LIBERO-90's scene prefix is dropped.
+        let t = info("libero_90/KITCHEN_SCENE3_put_the_frying_pan_on_the_stove");
+        assert_eq!(
+            (t.object.as_ref(), t.placed, t.target_noun.as_ref()),
+            ("frying pan", "on", "stove")
+        );
+        assert_eq!(t.task, "The task is to put the frying pan on the stove");
+    }
+
+    #[test]
+    fn compound_and_knob_instructions_are_refused_with_the_reason() {
+        for name in [
+            "libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket",
+            "libero_goal/open_the_top_drawer_and_put_the_bowl_inside",
+            "libero_90/KITCHEN_SCENE10_put_the_butter_at_the_back_in_the_top_drawer_of_the_cabinet_and_close_it",
+            "libero_goal/turn_on_the_stove",
+        ] {
+            let e = TaskInfo::for_task(name).unwrap_err().to_string();
+            assert!(e.contains(name), "{e}");
+            assert!(e.contains("two") || e.contains("no progress measure"), "{e}");
+        }
     }
 }

@@ -126,6 +126,31 @@ fn descriptions_name_the_directions_that_happened() {
 }
 
 #[test]
+fn libero_steps_are_described_with_the_instructions_object_and_target() {
+    let t = GeometricTeacher::default();
+    let name = "libero_object/pick_up_the_ketchup_and_place_it_in_the_basket";
+    // Carrying the ketchup up and toward the basket (the gripper closed on it).
+    let start = ([0.0, 0.0, 1.0], [0.0, 0.0, 0.95], [0.2, 0.1, 0.95]);
+    let carry = step(name, [0.05, 0.03, 0.04], [0.05, 0.03, 0.04], -0.2, start);
+    let out = t.annotate(&carry).unwrap();
+    let d = out.description.to_lowercase();
+    assert!(d.contains("ketchup"), "{d}");
+    assert!(d.contains("basket"), "{d}");
+    assert!(!d.contains("slides") && !d.contains("rolls"), "{d}");
+    assert_eq!(out.verdict, Verdict::Positive, "{d}");
+    // An instruction the teacher cannot measure is an error naming it, not a made-up description.
+    let knob = step(
+        "libero_goal/turn_on_the_stove",
+        [0.0; 3],
+        [0.0; 3],
+        0.0,
+        start,
+    );
+    let e = t.annotate(&knob).unwrap_err().to_string();
+    assert!(e.contains("turn_on_the_stove"), "{e}");
+}
+
+#[test]
 fn sentences_are_one_to_three_and_phrasings_vary_with_the_seed() {
     let s = step(
         "sweep-into-v3",
