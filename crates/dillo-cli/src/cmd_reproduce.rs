@@ -260,65 +260,80 @@ impl StudentKind {
     /// Its `dillo train` configuration.
     fn config(self, dir: &Path, plan: &Plan) -> String {
         let c = &plan.curriculum;
-        let data = p(dir, "data");
-        let out = p(dir, self.dir());
-        let stages = |epochs: [f64; 3]| {
-            (0..3)
-                .map(|i| {
-                    format!(
-                        "[stage{}]\nepochs = {:?}\nlr = {:e}\n",
-                        i + 1,
-                        epochs[i],
-                        c.stages[i].1
-                    )
-                })
-                .collect::<String>()
+        // The generating students share the curriculum's budget; they differ in the stages they run.
+        let generating = |what: &'static str, epochs: [f64; 3]| TrainSettings {
+            what,
+            init_from: String::new(),
+            batch: c.batch,
+            max_train: c.max_train,
+            max_val: c.max_val,
+            checkpoint_every: c.checkpoint_every,
+            desc_weight: 1.0,
+            verdict: "token-first",
+            epochs,
+            lrs: c.stages.map(|(_, lr)| lr),
         };
-        let (what, init, batch, max_train, max_val, every, desc_weight, verdict, epochs) = match self
-        {
-            StudentKind::Multistage => (
+        let t = match self {
+            StudentKind::Multistage => generating(
                 "the 3-stage curriculum, token-first verdicts",
-                String::new(),
-                c.batch,
-                c.max_train,
-                c.max_val,
-                c.checkpoint_every,
-                1.0,
-                "token-first",
-                [c.stages[0].0, c.stages[1].0, c.stages[2].0],
+                c.stages.map(|(epochs, _)| epochs),
             ),
-            StudentKind::VerdictOnlyHead => (
-                "the verdict head, verdict-only, from the multistage student's stage-2 checkpoint",
-                p(dir, "student-main/after-stage2"),
-                64,
-                0,
-                64,
-                200,
-                0.0,
-                "head",
-                [0.0, 0.0, plan.head_epochs],
-            ),
-            StudentKind::Stage3Only => (
+            StudentKind::Stage3Only => generating(
                 "stage 3 alone from a fresh student, token-first verdicts",
-                String::new(),
-                c.batch,
-                c.max_train,
-                c.max_val,
-                c.checkpoint_every,
-                1.0,
-                "token-first",
                 [0.0, 0.0, c.stages[2].0],
             ),
+            // Every training tuple, at the fresh linear layer's own learning rate.
+            StudentKind::VerdictOnlyHead => TrainSettings {
+                what: "the verdict head, verdict-only, from the multistage student's stage-2 checkpoint",
+                init_from: p(dir, "student-main/after-stage2"),
+                batch: 64,
+                max_train: 0,
+                max_val: 64,
+                checkpoint_every: 200,
+                desc_weight: 0.0,
+                verdict: "head",
+                epochs: [0.0, 0.0, plan.head_epochs],
+                lrs: [c.stages[0].1, c.stages[1].1, 1e-3],
+            },
         };
-        // The head's stage 3 has its own learning rate (a fresh linear layer).
-        let mut body = stages(epochs);
-        if self == StudentKind::VerdictOnlyHead {
-            body = body.replace(&format!("lr = {:e}\n", c.stages[2].1), "lr = 1e-3\n");
-        }
+        let stages: String = (0..3)
+            .map(|i| {
+                format!(
+                    "[stage{}]\nepochs = {:?}\nlr = {:e}\n",
+                    i + 1,
+                    t.epochs[i],
+                    t.lrs[i]
+                )
+            })
+            .collect();
         format!(
-            "# written by `dillo reproduce metaworld`: {what}\ndata = \"{data}\"\nannotations = \"geometric\"\nout = \"{out}\"\ninit_from = \"{init}\"\nbatch_size = {batch}\nmax_train_examples = {max_train}\nmax_val_examples = {max_val}\ncheckpoint_every = {every}\nthreads = 1\ndesc_weight = {desc_weight:.1}\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"{verdict}\"\nmax_description_tokens = 48\n\n{body}"
+            "# written by `dillo reproduce metaworld`: {}\ndata = \"{}\"\nannotations = \"geometric\"\nout = \"{}\"\ninit_from = \"{}\"\nbatch_size = {}\nmax_train_examples = {}\nmax_val_examples = {}\ncheckpoint_every = {}\nthreads = 1\ndesc_weight = {:.1}\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"{}\"\nmax_description_tokens = 48\n\n{stages}",
+            t.what,
+            p(dir, "data"),
+            p(dir, self.dir()),
+            t.init_from,
+            t.batch,
+            t.max_train,
+            t.max_val,
+            t.checkpoint_every,
+            t.desc_weight,
+            t.verdict
         )
     }
+}
+
+/// The settings of one student's `dillo train` TOML.
+struct TrainSettings {
+    what: &'static str,
+    init_from: String,
+    batch: usize,
+    max_train: usize,
+    max_val: usize,
+    checkpoint_every: usize,
+    desc_weight: f64,
+    verdict: &'static str,
+    epochs: [f64; 3],
+    lrs: [f64; 3],
 }
 
 /// The steering runs of one task: (file tag, judge, selection, fallback).
