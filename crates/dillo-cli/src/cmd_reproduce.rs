@@ -677,6 +677,26 @@ impl TaskRuns {
     }
 }
 
+/// Training wall time from a `dillo train` log: the sum over its runs (each resumed run restarts
+/// the clock) of the last elapsed time logged.
+fn train_wall_s(log: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(log).ok()?;
+    let (mut total, mut last) = (0.0, 0.0f64);
+    for line in text.lines() {
+        let Some(t) = serde_json::from_str::<Value>(line)
+            .ok()
+            .and_then(|v| v["elapsed_s"].as_f64())
+        else {
+            continue;
+        };
+        if t < last {
+            total += last;
+        }
+        last = t;
+    }
+    (last > 0.0 || total > 0.0).then_some(total + last)
+}
+
 fn rate_cell(a: &Value) -> String {
     format!(
         "{} [{:.1}, {:.1}]",
@@ -869,6 +889,25 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
     }
     s.push_str("\nThe stage-3-only student has no steering run (a token-first judge costs ~45 ms a decision here; the budget holds one, the multistage student's).\n");
     s.push_str("\nPaper (LIBERO mean success, 1B / 4B): base 74.7, multistage 78.0 / 78.9, stage-3 only 71.6 / 73.5, verdict only 75.1 / 72.2, MLP critic 74.2.\n");
+    s.push_str("\n## Compute (wall time; the tasks ran side by side on the 2-core CPU, with other jobs)\n\n| task | SAC training | multistage student | verdict head | stage-3-only student |\n|---|---|---|---|---|\n");
+    for r in &all {
+        let policy = dillo_policy::checkpoint::spectrum(&r.dir.join("policy"))
+            .unwrap_or_default()
+            .iter()
+            .filter_map(|c| read_json(&c.join("meta.json"))?["train_wall_s"].as_f64())
+            .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
+        let secs = |v: Option<f64>| v.map_or("–".into(), |x| format!("{x:.0} s"));
+        let students: Vec<String> = StudentKind::ALL
+            .iter()
+            .map(|k| secs(train_wall_s(&r.dir.join(k.dir()).join("train_log.jsonl"))))
+            .collect();
+        s.push_str(&format!(
+            "| {} | {} | {} |\n",
+            r.task.name(),
+            secs(policy),
+            students.join(" | ")
+        ));
+    }
     // The per-task reports (T2O per slot, calibration, ROC, plots) go next to this one.
     let mut links = Vec::new();
     for r in &all {
@@ -1016,6 +1055,13 @@ mod tests {
                         "judge_ms": {"p50": 0.5}}}),
             );
         }
+        // Two runs of the multistage student (the second resumed): 30 s + 50 s.
+        std::fs::create_dir_all(task.join("student-main")).unwrap();
+        std::fs::write(
+            task.join("student-main/train_log.jsonl"),
+            "{\"elapsed_s\": 10}\n{\"elapsed_s\": 30}\n{\"elapsed_s\": 5}\n{\"elapsed_s\": 50}\n",
+        )
+        .unwrap();
         std::fs::create_dir_all(root.join("earlier-policy")).unwrap();
         std::os::unix::fs::symlink("../../earlier-policy", task.join("policy")).unwrap();
         let out = root.join("results");
@@ -1041,6 +1087,7 @@ mod tests {
             md.contains("| soccer-v3 | 40.0 % | 46.0 % (verdicts 71.2 %) | – (verdicts 65.4 %) | 34.0 % (verdicts 80.3 %) | 38.0 % (verdicts 77.1 %) |"),
             "{md}"
         );
+        assert!(md.contains("| soccer-v3 | – | 80 s | – | – |"), "{md}");
         // Missing runs are dashes or absent rows, never numbers; a linked stage is named.
         assert!(!md.contains("oracle diagnostic"), "{md}");
         assert!(md.contains("soccer-v3 `policy` = `"), "{md}");
