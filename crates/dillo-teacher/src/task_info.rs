@@ -100,12 +100,6 @@ fn noun_phrase(words: &[&str]) -> String {
     words[..end].join(" ")
 }
 
-/// The last noun phrase of `words` (after its last article): the target of "... on the plate".
-fn last_noun_phrase(words: &[&str]) -> String {
-    let start = words.iter().rposition(|w| *w == "the").map_or(0, |i| i + 1);
-    words[start..].join(" ")
-}
-
 /// Facts from a LIBERO task name (its instruction in snake case; the all-caps scene prefix of
 /// LIBERO-90 and LIBERO-10 names is dropped). Compound instructions (two objects or two steps,
 /// most of LIBERO-10) and knobs have no single progress measure and are refused with the reason.
@@ -126,12 +120,19 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
         progress: ProgressKind::PickAndPlace,
         success_radius: 0.05,
     };
-    let placed_at = |rest: &[&str]| -> Result<&'static str, String> {
-        match rest.first() {
-            Some(&"in") | Some(&"inside") => Ok("in"),
-            Some(&"on") => Ok("on"),
-            _ => Err(format!("no 'in' or 'on' target in '{instruction}'")),
-        }
+    let unknown = |why: &str| format!("no progress measure for '{instruction}': {why}");
+    // "in the top drawer of the cabinet", "on the plate", "to the front of the stove": the preposition
+    // and the whole phrase after it (without its article).
+    let target_of = |rest: &[&str]| -> Result<(&'static str, String), String> {
+        let placed = match rest.first() {
+            Some(&"in") | Some(&"inside") => "in",
+            Some(&"on") => "on",
+            Some(&"to") => "at",
+            _ => return Err(unknown("no 'in', 'on' or 'to' target")),
+        };
+        let words = &rest[1..];
+        let words = words.strip_prefix(&["the"]).unwrap_or(words);
+        Ok((placed, words.join(" ")))
     };
     // A second verb after "and" is a second step ("open the drawer and put the bowl inside"); the
     // "and place it" of a pick-up is its own placing step.
@@ -151,37 +152,25 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
             let and = rest
                 .windows(3)
                 .position(|w| w == ["and", "place", "it"] || w == ["and", "put", "it"])
-                .ok_or_else(|| format!("no 'and place it' in '{instruction}'"))?;
-            let target = &rest[and + 3..];
-            Ok(pick_place(
-                noun_phrase(&rest[..and]),
-                placed_at(target)?,
-                last_noun_phrase(target),
-            ))
+                .ok_or_else(|| unknown("no 'and place it'"))?;
+            let (placed, target) = target_of(&rest[and + 3..])?;
+            Ok(pick_place(noun_phrase(&rest[..and]), placed, target))
         }
         ["put", rest @ ..] => {
             let at = rest
                 .iter()
-                .position(|w| *w == "in" || *w == "on" || *w == "inside")
-                .ok_or_else(|| format!("no 'in' or 'on' target in '{instruction}'"))?;
-            Ok(pick_place(
-                noun_phrase(&rest[..at]),
-                placed_at(&rest[at..])?,
-                last_noun_phrase(&rest[at..]),
-            ))
+                .position(|w| ["in", "on", "inside", "to"].contains(w))
+                .ok_or_else(|| unknown("no 'in', 'on' or 'to' target"))?;
+            let (placed, target) = target_of(&rest[at..])?;
+            Ok(pick_place(noun_phrase(&rest[..at]), placed, target))
         }
         ["push", rest @ ..] => {
             let to = rest
                 .iter()
                 .position(|w| *w == "to")
-                .ok_or_else(|| format!("no 'to' target in '{instruction}'"))?;
+                .ok_or_else(|| unknown("no 'to' target"))?;
             let object = noun_phrase(&rest[..to]);
-            let target = rest[to + 1..]
-                .iter()
-                .skip_while(|w| **w == "the")
-                .copied()
-                .collect::<Vec<_>>()
-                .join(" ");
+            let (_, target) = target_of(&rest[to..])?;
             Ok(TaskInfo {
                 goal: owned(format!("The {object} should end up at the {target}")),
                 task: owned(format!("The task is to {instruction}")),
@@ -204,9 +193,7 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
                 success_radius: 0.03,
             })
         }
-        _ => Err(format!(
-            "no progress measure for '{instruction}' (pick-and-place, put, push and open are known)"
-        )),
+        _ => Err(unknown("pick-and-place, put, push and open are known")),
     }
 }
 
@@ -256,7 +243,7 @@ mod tests {
         let t = info("libero_goal/put_the_wine_bottle_on_top_of_the_cabinet");
         assert_eq!(
             (t.object.as_ref(), t.placed, t.target_noun.as_ref()),
-            ("wine bottle", "on", "cabinet")
+            ("wine bottle", "on", "top of the cabinet")
         );
         let t = info("libero_goal/put_the_cream_cheese_in_the_bowl");
         assert_eq!(
