@@ -792,7 +792,7 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
             100.0 * positive
         ));
     }
-    s.push_str("\n## Descriptions: T2O and T2T fidelity (reference g_parse; each method on its own test sample)\n\n| task | method | steps | T2O | T2T | paper T2O (DILLO-1B / 4B; CAP 4B) |\n|---|---|---|---|---|---|\n");
+    s.push_str("\n## Descriptions: T2O and T2T fidelity (reference g_parse; each method on its own test sample)\n\nT2O and T2T score only the slots a description mentions, so a student that claims less can score higher: the claims column is the mean number of scored slots per description.\n\n| task | method | steps | claims per description | T2O | T2T | paper T2O (DILLO-1B / 4B; CAP 4B) |\n|---|---|---|---|---|---|---|\n");
     for r in &all {
         let pn = paper(r.task);
         for (name, label) in DESCRIPTION_ROWS {
@@ -803,10 +803,15 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
                 "cap" => pn.cap_t2o,
                 _ => "",
             };
+            let claims = fid["t2o"]["per_slot"].as_array().map(|slots| {
+                let scored: f64 = slots.iter().filter_map(|x| x["scored"].as_f64()).sum();
+                scored / fid["t2o"]["examples"].as_f64().unwrap_or(f64::NAN)
+            });
             s.push_str(&format!(
-                "| {} | {label} | {} | {} | {} | {paper_cell} |\n",
+                "| {} | {label} | {} | {} | {} | {} | {paper_cell} |\n",
                 r.task.name(),
                 m["descriptions"],
+                claims.map_or("–".into(), |c| format!("{c:.1}")),
                 num3(&fid["t2o"]["overall"]),
                 num3(&fid["t2t"]["overall"]),
             ));
@@ -814,7 +819,7 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
         let t = &r.metrics["teacher_fidelity"]["reference"]["t2o"];
         if !t.is_null() {
             s.push_str(&format!(
-                "| {} | the geometric teacher itself | {} | {} | – | |\n",
+                "| {} | the geometric teacher itself | {} | – | {} | – | |\n",
                 r.task.name(),
                 t["examples"],
                 num3(&t["overall"])
@@ -887,7 +892,7 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
             cell("critic-paper", "mlp-critic"),
         ));
     }
-    s.push_str("\nThe stage-3-only student has no steering run (a token-first judge costs ~45 ms a decision here; the budget holds one, the multistage student's).\n");
+    s.push_str("\nThe stage-3-only student has no steering run (a token-first judge costs 45-150 ms a decision on this CPU; the budget holds one such run, the multistage student's).\n");
     s.push_str("\nPaper (LIBERO mean success, 1B / 4B): base 74.7, multistage 78.0 / 78.9, stage-3 only 71.6 / 73.5, verdict only 75.1 / 72.2, MLP critic 74.2.\n");
     s.push_str("\n## Compute (wall time; the tasks ran side by side on the 2-core CPU, with other jobs)\n\n| task | SAC training | multistage student | verdict head | stage-3-only student |\n|---|---|---|---|---|\n");
     for r in &all {
@@ -1028,7 +1033,10 @@ mod tests {
             &json!({"tuples": 21234}),
         );
         let verdict = |acc: f64| json!({"n": 100, "accuracy": acc, "balanced_accuracy": acc - 0.01, "roc_auc": 0.9});
-        let fid = |t2o: f64| json!({"reference": {"t2o": {"overall": t2o}, "t2t": {"overall": t2o + 0.1}}});
+        let fid = |t2o: f64| {
+            json!({"reference": {"t2o": {"overall": t2o, "examples": 4,
+            "per_slot": [{"scored": 6}, {"scored": 4}]}, "t2t": {"overall": t2o + 0.1}}})
+        };
         write(
             &task.join("report/metrics.json"),
             &json!({
@@ -1073,12 +1081,14 @@ mod tests {
             "{md}"
         );
         assert!(
-            md.contains("| soccer-v3 | DILLO, multistage | 300 | 0.611 | 0.711 | 0.518 / 0.586 |"),
+            md.contains(
+                "| soccer-v3 | DILLO, multistage | 300 | 2.5 | 0.611 | 0.711 | 0.518 / 0.586 |"
+            ),
             "{md}"
         );
-        assert!(md.contains("| soccer-v3 | few-shot captioning (CAP, sees o_{t+k}) | 40 | 0.529 | 0.629 | 0.626 |"), "{md}");
+        assert!(md.contains("| soccer-v3 | few-shot captioning (CAP, sees o_{t+k}) | 40 | 2.5 | 0.529 | 0.629 | 0.626 |"), "{md}");
         assert!(
-            md.contains("| soccer-v3 | the geometric teacher itself | 1800 | 0.970 |"),
+            md.contains("| soccer-v3 | the geometric teacher itself | 1800 | – | 0.970 |"),
             "{md}"
         );
         assert!(md.contains("| soccer-v3 | multistage student, token-first verdict | 100 | 71.2 % | 70.2 % | 0.900 | 82.7 / 87.4 % |"), "{md}");
