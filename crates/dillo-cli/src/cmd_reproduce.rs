@@ -661,10 +661,12 @@ impl TaskRuns {
         read_json(&self.dir.join(format!("steer/{tag}.json")))
     }
 
-    /// Where a stage's folder really is when it links to an earlier run.
+    /// Where a stage's folder or file really is when it links to an earlier run.
     fn reused(&self, rel: &str) -> Option<String> {
-        let link = std::fs::read_link(self.dir.join(rel)).ok()?;
-        let target = self.dir.join(&link);
+        let path = self.dir.join(rel);
+        let link = std::fs::read_link(&path).ok()?;
+        // A relative link is relative to the folder that holds it.
+        let target = path.parent().unwrap_or(&self.dir).join(&link);
         let shown = std::fs::canonicalize(&target).unwrap_or(target);
         let cwd = std::env::current_dir().unwrap_or_default();
         Some(
@@ -730,13 +732,28 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
     // Stages taken from earlier runs (linked folders) are named, so nothing is passed off as fresh.
     let mut reused = Vec::new();
     for r in &all {
-        for rel in [
+        let mut rels: Vec<String> = [
             "policy",
             "data",
             "student-main",
             "student-head",
             "student-stage3-only",
-        ] {
+            "baselines",
+        ]
+        .map(String::from)
+        .to_vec();
+        // Single predictions or steering results may be linked too.
+        for sub in ["eval", "steer"] {
+            let mut files: Vec<String> = std::fs::read_dir(r.dir.join(sub))
+                .into_iter()
+                .flatten()
+                .flatten()
+                .map(|e| format!("{sub}/{}", e.file_name().to_string_lossy()))
+                .collect();
+            files.sort();
+            rels.extend(files);
+        }
+        for rel in &rels {
             if let Some(src) = r.reused(rel) {
                 reused.push(format!("{} `{rel}` = `{src}`", r.task.name()));
             }
@@ -1072,6 +1089,13 @@ mod tests {
         .unwrap();
         std::fs::create_dir_all(root.join("earlier-policy")).unwrap();
         std::os::unix::fs::symlink("../../earlier-policy", task.join("policy")).unwrap();
+        std::fs::write(root.join("earlier-critic.parquet"), "").unwrap();
+        std::fs::create_dir_all(task.join("eval")).unwrap();
+        std::os::unix::fs::symlink(
+            "../../../earlier-critic.parquet",
+            task.join("eval/mlp-critic.parquet"),
+        )
+        .unwrap();
         let out = root.join("results");
         let md = write_report(&[Task::Soccer], &runs, &out, 1.0).unwrap();
         assert_eq!(std::fs::read_to_string(out.join("report.md")).unwrap(), md);
@@ -1100,6 +1124,10 @@ mod tests {
         assert!(md.contains("| soccer-v3 | – | 80 s | – | – |"), "{md}");
         // Missing runs are dashes or absent rows, never numbers; a linked stage is named.
         assert!(!md.contains("oracle diagnostic"), "{md}");
+        assert!(
+            md.contains("soccer-v3 `eval/mlp-critic.parquet` = `"),
+            "{md}"
+        );
         assert!(md.contains("soccer-v3 `policy` = `"), "{md}");
         std::fs::remove_dir_all(&root).unwrap();
     }
