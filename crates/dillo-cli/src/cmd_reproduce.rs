@@ -243,6 +243,11 @@ impl StudentKind {
         }
     }
 
+    /// Its final checkpoint, written by `dillo train`.
+    fn checkpoint(self, dir: &Path) -> String {
+        p(dir, &format!("{}/student", self.dir()))
+    }
+
     /// Method name of its predictions (the report's row).
     fn method(self) -> &'static str {
         match self {
@@ -336,54 +341,63 @@ struct TrainSettings {
     lrs: [f64; 3],
 }
 
-/// The steering runs of one task: (file tag, judge, selection, fallback).
+/// Who judges the candidates of a steering run.
 enum Judge {
     Student(StudentKind),
     Critic,
     Oracle,
 }
 
-/// The stage-3-only student is scored on verdicts and descriptions only: a token-first judge costs
-/// ~45 ms per decision on this CPU, and one such steering run (the multistage student's) fits the budget.
-const STEER_RUNS: [(&str, Judge, &str, &str); 5] = [
-    (
-        "head-paper",
-        Judge::Student(StudentKind::VerdictOnlyHead),
-        "first-positive",
-        "first-candidate",
-    ),
-    (
-        "head-maxp",
-        Judge::Student(StudentKind::VerdictOnlyHead),
-        "max-p-positive",
-        "highest-p",
-    ),
-    (
-        "multistage-paper",
-        Judge::Student(StudentKind::Multistage),
-        "first-positive",
-        "first-candidate",
-    ),
-    (
-        "critic-paper",
-        Judge::Critic,
-        "first-positive",
-        "first-candidate",
-    ),
-    ("oracle", Judge::Oracle, "first-positive", "first-candidate"),
-];
-
-/// What each steering run is, for the report.
-fn steer_label(tag: &str) -> &'static str {
-    match tag {
-        "head-paper" => "verdict head, first positive else first candidate (the paper's rule)",
-        "head-maxp" => "verdict head, highest-p positive else highest p",
-        "multistage-paper" => "multistage student (token-first), the paper's rule",
-        "critic-paper" => "MLP critic, the paper's rule",
-        "oracle" => "oracle diagnostic: simulated outcome + teacher rule",
-        _ => "?",
-    }
+/// One steering run of a task: `steer/<tag>.json`.
+struct SteerRun {
+    tag: &'static str,
+    judge: Judge,
+    selection: &'static str,
+    fallback: &'static str,
+    /// What it is, in the report.
+    label: &'static str,
 }
+
+/// The steering runs of one task. The stage-3-only student is scored on verdicts and descriptions
+/// only: a token-first judge costs 45-150 ms per decision on this CPU, and one such steering run
+/// (the multistage student's) fits the budget.
+const STEER_RUNS: [SteerRun; 5] = [
+    SteerRun {
+        tag: "head-paper",
+        judge: Judge::Student(StudentKind::VerdictOnlyHead),
+        selection: "first-positive",
+        fallback: "first-candidate",
+        label: "verdict head, first positive else first candidate (the paper's rule)",
+    },
+    SteerRun {
+        tag: "head-maxp",
+        judge: Judge::Student(StudentKind::VerdictOnlyHead),
+        selection: "max-p-positive",
+        fallback: "highest-p",
+        label: "verdict head, highest-p positive else highest p",
+    },
+    SteerRun {
+        tag: "multistage-paper",
+        judge: Judge::Student(StudentKind::Multistage),
+        selection: "first-positive",
+        fallback: "first-candidate",
+        label: "multistage student (token-first), the paper's rule",
+    },
+    SteerRun {
+        tag: "critic-paper",
+        judge: Judge::Critic,
+        selection: "first-positive",
+        fallback: "first-candidate",
+        label: "MLP critic, the paper's rule",
+    },
+    SteerRun {
+        tag: "oracle",
+        judge: Judge::Oracle,
+        selection: "first-positive",
+        fallback: "first-candidate",
+        label: "oracle diagnostic: simulated outcome + teacher rule",
+    },
+];
 
 fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
     std::fs::create_dir_all(dir)?;
@@ -465,7 +479,7 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
         let mut args = strings(&[
             "predict",
             "--student",
-            &p(dir, &format!("{}/student", kind.dir())),
+            &kind.checkpoint(dir),
             "--data",
             &p(dir, "data"),
             "--split",
@@ -529,8 +543,8 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
         .to_string();
     let episodes = plan.steer_episodes.to_string();
     let mut steers = Vec::new();
-    for (tag, judge, selection, fallback) in &STEER_RUNS {
-        let out = dir.join(format!("steer/{tag}.json"));
+    for run in &STEER_RUNS {
+        let out = dir.join(format!("steer/{}.json", run.tag));
         steers.push(out.display().to_string());
         if out.is_file() {
             continue;
@@ -545,17 +559,14 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
             "--episodes",
             &episodes,
             "--selection",
-            selection,
+            run.selection,
             "--fallback",
-            fallback,
+            run.fallback,
             "--out",
             &out.display().to_string(),
         ]);
-        match judge {
-            Judge::Student(kind) => args.extend(strings(&[
-                "--student",
-                &p(dir, &format!("{}/student", kind.dir())),
-            ])),
+        match run.judge {
+            Judge::Student(kind) => args.extend(strings(&["--student", &kind.checkpoint(dir)])),
             Judge::Critic => args.extend(strings(&["--critic-data", &p(dir, "data")])),
             Judge::Oracle => args.push("--oracle".into()),
         }
@@ -866,14 +877,14 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
     }
     s.push_str("\n## Steering (paired episodes, 95 % Wilson intervals, exact McNemar test)\n\n| task | judge and rule | episodes | base | steered | steered-only / base-only | McNemar p | fallbacks per decision | verdicts p50 | paper (1B / 4B) |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &all {
-        for (tag, ..) in &STEER_RUNS {
-            let Some(v) = r.steer(tag) else { continue };
+        for run in &STEER_RUNS {
+            let Some(v) = r.steer(run.tag) else { continue };
             let rep = &v["report"];
             let decisions = rep["decisions"].as_f64().unwrap_or(0.0).max(1.0);
             s.push_str(&format!(
                 "| {} | {} | {} | {} | {} | {} / {} | {:.3} | {:.2} | {:.2} ms | {} |\n",
                 r.task.name(),
-                steer_label(tag),
+                run.label,
                 rep["base"]["episodes"],
                 rate_cell(&rep["base"]),
                 rate_cell(&rep["steered"]),
