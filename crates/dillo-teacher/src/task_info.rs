@@ -110,12 +110,11 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
         .filter(|w| !w.is_empty())
         .collect();
     let instruction = words.join(" ");
-    let owned = |s: String| Cow::Owned(s);
     let pick_place = |object: String, placed: &'static str, target: String| TaskInfo {
-        goal: owned(format!("The {object} should end up {placed} the {target}")),
-        task: owned(format!("The task is to {instruction}")),
-        object: owned(object),
-        target_noun: owned(target),
+        goal: format!("The {object} should end up {placed} the {target}").into(),
+        task: format!("The task is to {instruction}").into(),
+        object: object.into(),
+        target_noun: target.into(),
         placed,
         progress: ProgressKind::PickAndPlace,
         success_radius: 0.05,
@@ -172,10 +171,10 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
             let object = noun_phrase(&rest[..to]);
             let (_, target) = target_of(&rest[to..])?;
             Ok(TaskInfo {
-                goal: owned(format!("The {object} should end up at the {target}")),
-                task: owned(format!("The task is to {instruction}")),
-                object: owned(object),
-                target_noun: owned(target),
+                goal: format!("The {object} should end up at the {target}").into(),
+                task: format!("The task is to {instruction}").into(),
+                object: object.into(),
+                target_noun: target.into(),
                 placed: "at",
                 progress: ProgressKind::ObjectToGoal,
                 success_radius: 0.05,
@@ -184,9 +183,9 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
         ["open", rest @ ..] => {
             let object = noun_phrase(rest);
             Ok(TaskInfo {
-                goal: owned(format!("The {object} should be pulled fully open")),
-                task: owned(format!("The task is to {instruction}")),
-                object: owned(object),
+                goal: format!("The {object} should be pulled fully open").into(),
+                task: format!("The task is to {instruction}").into(),
+                object: object.into(),
                 target_noun: Cow::Borrowed("open position"),
                 placed: "in",
                 progress: ProgressKind::DrawerOpen,
