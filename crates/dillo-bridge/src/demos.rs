@@ -73,7 +73,9 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
-fn item_seed(seed: u64, task: &str, init_state: usize) -> u64 {
+/// The seed of the episode of `task` from `init_state` under run seed `seed`: the same whichever
+/// worker runs it, different for every (task, initial state).
+pub fn item_seed(seed: u64, task: &str, init_state: usize) -> u64 {
     // FNV-1a over the task name, mixed with the seed and the init state.
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in task.bytes() {

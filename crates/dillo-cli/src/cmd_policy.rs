@@ -325,9 +325,14 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             let policy = checkpoint::load_any(&dir, &dev)
                 .with_context(|| format!("loading {}", dir.display()))?;
             let meta = policy.meta();
-            let tasks = match task {
+            let tasks: Vec<Task> = match task {
                 Some(t) => vec![t],
-                None => meta.tasks.clone(),
+                None => meta
+                    .tasks
+                    .iter()
+                    .map(|t| t.parse())
+                    .collect::<Result<_, _>>()
+                    .context("`dillo policy eval` evaluates MetaWorld tasks in-process")?,
             };
             eprintln!(
                 "{}: {} policy, k={}, D_z={}, trained {} env steps ({}), label {}",

@@ -73,7 +73,7 @@ fn policy_shape(dir: &Path) -> Result<PolicyShape> {
     Ok(PolicyShape {
         k: Some(meta.k),
         action_dim: Some(meta.action_dim),
-        tasks: meta.tasks.iter().map(|t| t.name().to_string()).collect(),
+        tasks: meta.tasks.clone(),
     })
 }
 

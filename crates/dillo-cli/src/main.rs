@@ -8,6 +8,7 @@ mod cmd_data;
 mod cmd_demo;
 mod cmd_eval;
 mod cmd_eval_llm;
+mod cmd_libero;
 mod cmd_lm;
 mod cmd_model;
 mod cmd_policy;
@@ -64,6 +65,9 @@ enum Command {
     Reproduce(cmd_reproduce::ReproduceArgs),
     /// Environments in another process (LIBERO in Python): inspect them, time the bridge.
     Bridge(cmd_bridge::BridgeArgs),
+    /// The pipeline on LIBERO through the bridge: ACT from scripted demonstrations, success per
+    /// suite, decision-step collection, paired steering.
+    Libero(cmd_libero::LiberoArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -82,6 +86,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo(args) => cmd_demo::run_demo_cmd(args),
         Command::Bridge(args) => cmd_bridge::run(args),
+        Command::Libero(args) => cmd_libero::run(args),
         Command::Ship(args) => cmd_demo::run_ship(args),
         Command::Sim(args) => cmd_sim::run(args),
         Command::Collect(args) => cmd_data::run_collect(args),

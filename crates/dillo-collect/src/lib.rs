@@ -207,6 +207,31 @@ fn push_state(s: &mut ChunkStates, p: &PrivilegedState) {
     s.obj_to_target.push(p.obj_to_target);
 }
 
+/// How one episode is rolled out and cut ([`roll_out`]); [`CollectConfig::episode_rules`] gives
+/// a collection's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeRules {
+    /// Sample chunks from the policy (true) or take its deterministic chunk.
+    pub stochastic: bool,
+    /// Chunks run after the first success before the episode is cut (an environment that ends
+    /// the episode at success, as LIBERO does, stops there).
+    pub chunks_after_success: usize,
+    /// Recorded in every row (`variant_seed`): the seed of the variant list, 0 where the
+    /// environment has fixed initial states.
+    pub variant_seed: u32,
+}
+
+impl CollectConfig {
+    /// The per-episode part of the configuration.
+    pub fn episode_rules(&self) -> EpisodeRules {
+        EpisodeRules {
+            stochastic: self.stochastic,
+            chunks_after_success: self.chunks_after_success,
+            variant_seed: self.variant_seed,
+        }
+    }
+}
+
 /// Roll out one episode and return its decision steps (before sampling).
 #[allow(clippy::too_many_arguments)]
 pub fn collect_episode(
@@ -236,9 +261,33 @@ pub fn collect_episode_with_snapshots(
     obs_noise: f64,
     cfg: &CollectConfig,
     rng: &mut ChaCha8Rng,
+    snapshots: Option<&mut Vec<Snapshot>>,
+) -> Result<Vec<DecisionStep>, CollectError> {
+    let task = env.task().name();
+    let rules = cfg.episode_rules();
+    roll_out(
+        policy, policy_id, task, env, variant, episode_id, obs_noise, &rules, rng, snapshots,
+    )
+}
+
+/// Roll out one episode of the task named `task` in any environment (MetaWorld in-process, LIBERO
+/// through the bridge) and return its decision steps (before sampling): one per executed chunk,
+/// with the latent of the (noisy) observation the policy saw, the noise-free observations at t and
+/// t + k and the privileged states along the chunk. `snapshots`, when given, receives the
+/// simulator state before each decision.
+#[allow(clippy::too_many_arguments)]
+pub fn roll_out<E: Env + ?Sized>(
+    policy: &dyn Policy,
+    policy_id: &str,
+    task: &str,
+    env: &mut E,
+    variant: &TaskVariant,
+    episode_id: u64,
+    obs_noise: f64,
+    rules: &EpisodeRules,
+    rng: &mut ChaCha8Rng,
     mut snapshots: Option<&mut Vec<Snapshot>>,
 ) -> Result<Vec<DecisionStep>, CollectError> {
-    let task = env.task();
     let k = policy.k();
     let max_steps = env.spec().max_episode_steps;
     let mut obs = env.reset(variant)?;
@@ -249,7 +298,7 @@ pub fn collect_episode_with_snapshots(
     while t < max_steps {
         let seen = add_obs_noise(&obs, obs_noise, rng);
         let z = policy.encode(task, &seen)?;
-        let chunk = if cfg.stochastic {
+        let chunk = if rules.stochastic {
             policy.propose(&z, task, &seen, 1, rng)?.swap_remove(0)
         } else {
             policy.act(&z, task, &seen)?
@@ -264,15 +313,21 @@ pub fn collect_episode_with_snapshots(
         if run.success {
             success_step.get_or_insert(t - run.executed as usize + run.first_success_offset);
         }
-        let (states, reward, chunk_success, executed, start_goal) =
-            (run.states, run.reward, run.success, run.executed, run.goal);
+        let (states, reward, chunk_success, executed, start_goal, ended) = (
+            run.states,
+            run.reward,
+            run.success,
+            run.executed,
+            run.goal,
+            run.terminated,
+        );
         rows.push(DecisionStep {
             episode_id,
             decision_index: rows.len() as u32,
             env_step: (t - executed as usize) as u32,
-            task: task.name().to_string(),
+            task: task.to_string(),
             variant_index: variant.index as u32,
-            variant_seed: cfg.variant_seed,
+            variant_seed: rules.variant_seed,
             policy_id: policy_id.to_string(),
             obs_noise: obs_noise as f32,
             latent: z.into_vec(),
@@ -288,9 +343,12 @@ pub fn collect_episode_with_snapshots(
             episode_success_step: -1,
             episode_length: 0,
         });
+        if ended {
+            break;
+        }
         if success_step.is_some() {
             chunks_since_success += 1;
-            if chunks_since_success > cfg.chunks_after_success {
+            if chunks_since_success > rules.chunks_after_success {
                 break;
             }
         }
@@ -304,7 +362,7 @@ pub fn collect_episode_with_snapshots(
 }
 
 /// What executing one chunk did: the privileged states at its k + 1 instants (padded with the last
-/// when the episode was truncated early), the summed reward, whether the task was solved, the steps
+/// when the episode ended early), the summed reward, whether the task was solved, the steps
 /// executed, the final observation, and the goal.
 pub struct ChunkRun {
     pub states: ChunkStates,
@@ -315,11 +373,13 @@ pub struct ChunkRun {
     pub executed: u32,
     pub obs: Vec<f64>,
     pub goal: [f64; 3],
+    /// The environment ended the episode (it terminated, e.g. LIBERO at success, or truncated it).
+    pub terminated: bool,
 }
 
 /// Execute `chunk` open-loop in `env` from its current state, recording what the teacher needs.
-pub fn run_chunk(
-    env: &mut MetaWorldEnv,
+pub fn run_chunk<E: Env + ?Sized>(
+    env: &mut E,
     chunk: &ActionChunk,
     k: usize,
 ) -> Result<ChunkRun, CollectError> {
@@ -327,6 +387,7 @@ pub fn run_chunk(
     let start = env.privileged_state()?;
     push_state(&mut states, &start);
     let (mut reward, mut success, mut executed, mut first) = (0.0f64, false, 0u32, 0usize);
+    let mut ended = false;
     let mut obs = Vec::new();
     for a in chunk.actions() {
         let step = env.step(a)?;
@@ -338,7 +399,8 @@ pub fn run_chunk(
             first = executed as usize;
         }
         push_state(&mut states, &env.privileged_state()?);
-        if step.truncated {
+        if step.truncated || step.terminated {
+            ended = true;
             break;
         }
     }
@@ -354,6 +416,7 @@ pub fn run_chunk(
         executed,
         obs,
         goal: start.goal,
+        terminated: ended,
     })
 }
 
@@ -434,7 +497,7 @@ pub fn collect(
         .collect::<Result<_, _>>()?;
     let first = &metas[0];
     for (m, p) in metas.iter().zip(&cfg.policies) {
-        if !m.tasks.contains(&cfg.task) {
+        if !m.tasks.iter().any(|t| t == cfg.task.name()) {
             return Err(CollectError::Config(format!(
                 "{} was not trained on {}",
                 p.display(),

@@ -14,7 +14,7 @@ fn tiny_policy(dir: &Path, name: &str, seed: u64, k: usize) -> PathBuf {
         k,
         hidden: 16,
     };
-    let p = SacPolicy::new(Task::DrawerOpen, net, seed, &Device::Cpu).unwrap();
+    let p = SacPolicy::new(Task::DrawerOpen.name(), net, seed, &Device::Cpu).unwrap();
     let path = dir.join(name);
     p.save(&path).unwrap();
     path

@@ -18,13 +18,22 @@ use crate::{ModelError, Result};
 /// The verdict tokens added to the vocabulary (the authors' names).
 pub const VERDICT_TOKENS: [&str; 2] = ["<success>", "<failure>"];
 
-/// The task prompt: a short instruction, chat-templated (the paper's `[TASK PROMPT]`).
+/// The task prompt: a short instruction, chat-templated (the paper's `[TASK PROMPT]`). MetaWorld's
+/// tasks get a sentence each; a LIBERO name (`"<suite>/<task_name>"`) gives its instruction (the
+/// task name with spaces); any other name is used as it is.
 pub fn task_prompt_text(task: &str) -> String {
+    let libero;
     let what = match task {
         "drawer-open-v3" => "open the drawer",
         "soccer-v3" => "push the ball into the goal",
         "sweep-into-v3" => "sweep the puck into the hole",
-        other => other,
+        other => match other.split_once('/') {
+            Some((_, name)) => {
+                libero = name.replace('_', " ");
+                &libero
+            }
+            None => other,
+        },
     };
     format!(
         "Task: {what}. Describe what the robot's next action chunk will do and whether it helps."

@@ -39,7 +39,7 @@ fn policy(hidden: usize) -> SacPolicy {
         k: 5,
         hidden,
     };
-    SacPolicy::new(Task::DrawerOpen, net, 3, &Device::Cpu).unwrap()
+    SacPolicy::new(Task::DrawerOpen.name(), net, 3, &Device::Cpu).unwrap()
 }
 
 #[test]

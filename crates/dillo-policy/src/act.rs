@@ -1,13 +1,16 @@
 //! An ACT-style imitation policy (state-based, multi-task, no CVAE).
 //!
-//! The 39-value observation is split into 5 tokens (hand + gripper, object pose, previous hand +
-//! gripper, previous object pose, goal), each projected to the embedding width; a task-embedding token
-//! is prepended and a learned position embedding added. A pre-LayerNorm transformer encoder turns these
+//! The observation is split into tokens ([`ActNet::tokens`]; MetaWorld's 39 values into 5: hand +
+//! gripper, object pose, previous hand + gripper, previous object pose, goal), each projected to the
+//! embedding width; a task-embedding token is prepended and a learned position embedding added. A pre-LayerNorm transformer encoder turns these
 //! 6 tokens into a memory; its mean over tokens is the latent z_t (D_z = `embed`, 64). A decoder of
 //! `chunk` (20) learned queries self-attends and cross-attends to the memory; each query's output goes
-//! to a Gaussian-mixture head (5 modes, diagonal) over the 4 action values of that step. Trained by
-//! maximum likelihood on scripted-expert demonstrations (executed with action noise, labelled with the
-//! clean expert action, successful episodes only) of all three tasks.
+//! to a Gaussian-mixture head (5 modes, diagonal) over the action values of that step (4 for
+//! MetaWorld, 7 for LIBERO). Trained by maximum likelihood on scripted-expert demonstrations
+//! (executed with action noise, labelled with the clean expert action, successful episodes only) of
+//! all its tasks: the three MetaWorld tasks ([`ActTrainer::train`]), or any environment's
+//! demonstrations ([`Demos::add_episode`], [`ActTrainer::train_on`] with that environment's
+//! evaluation).
 //!
 //! `propose` samples, per step, a mode from the mixture weights and a value from its Gaussian
 //! (clamped to `[-1, 1]`); `act` takes the mean of the most likely mode at every step.
@@ -24,15 +27,27 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint;
 use crate::error::{PolicyError, Result};
-use crate::eval::{self, EvalConfig};
+use crate::eval::{self, EvalConfig, PerTaskSuccess};
 use crate::nn::{randn, Adam, Dense, ParamSet};
 use crate::types::{
     validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
 
-/// Observation slices that become tokens.
-const TOKENS: [(usize, usize); 5] = [(0, 4), (4, 11), (18, 22), (22, 29), (36, 39)];
+/// MetaWorld's observation slices that become tokens.
+const METAWORLD_TOKENS: [(usize, usize); 5] = [(0, 4), (4, 11), (18, 22), (22, 29), (36, 39)];
+
+fn default_obs_dim() -> usize {
+    OBS_DIM
+}
+
+fn default_action_dim() -> usize {
+    ACTION_DIM
+}
+
+fn default_tokens() -> Vec<(usize, usize)> {
+    METAWORLD_TOKENS.to_vec()
+}
 
 /// Network shape of an ACT policy (stored in the checkpoint's `net`). Defaults in brackets.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,8 +66,17 @@ pub struct ActNet {
     pub chunk: usize,
     /// Mixture modes [5].
     pub modes: usize,
-    /// Tasks, in task-embedding order [soccer, sweep-into, drawer-open].
-    pub tasks: Vec<Task>,
+    /// Task names, in task-embedding order [soccer-v3, sweep-into-v3, drawer-open-v3].
+    pub tasks: Vec<String>,
+    /// Observation length [39, MetaWorld's].
+    #[serde(default = "default_obs_dim")]
+    pub obs_dim: usize,
+    /// Values per action [4, MetaWorld's].
+    #[serde(default = "default_action_dim")]
+    pub action_dim: usize,
+    /// Observation slices `[start, end)` that become one token each [MetaWorld's five].
+    #[serde(default = "default_tokens")]
+    pub tokens: Vec<(usize, usize)>,
 }
 
 impl Default for ActNet {
@@ -65,7 +89,10 @@ impl Default for ActNet {
             ff: 256,
             chunk: 20,
             modes: 5,
-            tasks: Task::ALL.to_vec(),
+            tasks: Task::ALL.iter().map(|t| t.name().to_string()).collect(),
+            obs_dim: OBS_DIM,
+            action_dim: ACTION_DIM,
+            tokens: default_tokens(),
         }
     }
 }
@@ -219,7 +246,8 @@ impl ActModel {
         let small = |n: usize, rng: &mut dyn RngCore| -> Vec<f32> {
             (0..n).map(|_| 0.02 * randn(rng)).collect()
         };
-        let tok = TOKENS
+        let tok = net
+            .tokens
             .iter()
             .enumerate()
             .map(|(i, (a, b))| Dense::new(ps, &format!("tok{i}"), b - a, d, 1.0, rng, dev))
@@ -228,7 +256,7 @@ impl ActModel {
             "task_emb",
             Tensor::from_vec(small(net.tasks.len() * d, rng), (net.tasks.len(), d), dev)?,
         )?;
-        let n_tok = TOKENS.len() + 1;
+        let n_tok = net.tokens.len() + 1;
         let pos = ps.add(
             "pos",
             Tensor::from_vec(small(n_tok * d, rng), (1, n_tok, d), dev)?,
@@ -249,7 +277,7 @@ impl ActModel {
             ps,
             "head",
             d,
-            net.modes * (1 + 2 * ACTION_DIM),
+            net.modes * (1 + 2 * net.action_dim),
             0.5,
             rng,
             dev,
@@ -267,14 +295,15 @@ impl ActModel {
         })
     }
 
-    /// Encoder memory `[B, 6, d]` for observations `[B, 39]` and task indices `[B]` (u32).
-    fn encode(&self, obs: &Tensor, task_idx: &Tensor) -> Result<Tensor> {
+    /// Encoder memory `[B, tokens + 1, d]` for observations `[B, obs_dim]` and task indices `[B]`
+    /// (u32).
+    fn encode(&self, obs: &Tensor, task_idx: &Tensor, net: &ActNet) -> Result<Tensor> {
         let mut toks = vec![self
             .task_emb
             .as_tensor()
             .index_select(task_idx, 0)?
             .unsqueeze(1)?];
-        for (i, (a, b)) in TOKENS.iter().enumerate() {
+        for (i, (a, b)) in net.tokens.iter().enumerate() {
             toks.push(
                 self.tok[i]
                     .forward(&obs.narrow(1, *a, b - a)?)?
@@ -299,14 +328,12 @@ impl ActModel {
             x = blk.forward(&x, Some(memory))?;
         }
         let h = self.head.forward3(&self.dec_ln.forward(&x)?)?; // [B, T, M*(1+2A)]
-        let m = net.modes;
+        let (m, a) = (net.modes, net.action_dim);
         let logits = h.narrow(2, 0, m)?;
-        let mean = h
-            .narrow(2, m, m * ACTION_DIM)?
-            .reshape((b, net.chunk, m, ACTION_DIM))?;
+        let mean = h.narrow(2, m, m * a)?.reshape((b, net.chunk, m, a))?;
         let log_std = h
-            .narrow(2, m + m * ACTION_DIM, m * ACTION_DIM)?
-            .reshape((b, net.chunk, m, ACTION_DIM))?
+            .narrow(2, m + m * a, m * a)?
+            .reshape((b, net.chunk, m, a))?
             .clamp(-7.0f32, 2.0f32)?;
         Ok(Mixture {
             logits,
@@ -334,6 +361,10 @@ impl ActPolicy {
             || net.chunk == 0
             || net.modes == 0
             || net.tasks.is_empty()
+            || net.obs_dim == 0
+            || net.action_dim == 0
+            || net.tokens.is_empty()
+            || net.tokens.iter().any(|&(a, b)| a >= b || b > net.obs_dim)
         {
             return Err(PolicyError::InvalidConfig(format!(
                 "invalid ACT network: {net:?}"
@@ -345,7 +376,7 @@ impl ActPolicy {
         let meta = PolicyMeta::untrained(
             Algo::Act,
             net.tasks.clone(),
-            (OBS_DIM, ACTION_DIM, net.chunk, net.embed),
+            (net.obs_dim, net.action_dim, net.chunk, net.embed),
             serde_json::to_value(&net)?,
         );
         Ok(Self {
@@ -381,30 +412,35 @@ impl ActPolicy {
         Ok(p)
     }
 
-    fn task_index(&self, task: Task) -> Result<u32> {
+    /// The network shape.
+    pub fn net(&self) -> &ActNet {
+        &self.net
+    }
+
+    fn task_index(&self, task: &str) -> Result<u32> {
         self.net
             .tasks
             .iter()
-            .position(|&t| t == task)
+            .position(|t| t == task)
             .map(|i| i as u32)
             .ok_or_else(|| {
                 PolicyError::InvalidInput(format!("this ACT policy was not trained on {task}"))
             })
     }
 
-    fn memory(&self, task: Task, obs: &[f64]) -> Result<Tensor> {
-        validate_obs(obs, OBS_DIM)?;
+    fn memory(&self, task: &str, obs: &[f64]) -> Result<Tensor> {
+        validate_obs(obs, self.net.obs_dim)?;
         let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
-        let o = Tensor::from_vec(o, (1, OBS_DIM), &self.dev)?;
+        let o = Tensor::from_vec(o, (1, self.net.obs_dim), &self.dev)?;
         let ti = Tensor::new(&[self.task_index(task)?], &self.dev)?;
-        self.model.encode(&o, &ti)
+        self.model.encode(&o, &ti, &self.net)
     }
 
     /// Mixture parameters for one observation: (weights [T][M], means [T][M][A], stds [T][M][A]).
     #[allow(clippy::type_complexity)]
     fn mixture(
         &self,
-        task: Task,
+        task: &str,
         obs: &[f64],
     ) -> Result<(Vec<Vec<f32>>, Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> {
         let mix = self.model.decode(&self.memory(task, obs)?, &self.net)?;
@@ -426,7 +462,7 @@ impl ActPolicy {
     ) -> Result<Tensor> {
         let mix = self
             .model
-            .decode(&self.model.encode(obs, task_idx)?, &self.net)?;
+            .decode(&self.model.encode(obs, task_idx, &self.net)?, &self.net)?;
         let x = target.unsqueeze(2)?; // [B, T, 1, A]
         let z = x
             .broadcast_sub(&mix.mean)?
@@ -451,7 +487,7 @@ impl Policy for ActPolicy {
         &mut self.meta
     }
 
-    fn encode(&self, task: Task, obs: &[f64]) -> Result<Latent> {
+    fn encode(&self, task: &str, obs: &[f64]) -> Result<Latent> {
         let z = self.memory(task, obs)?.mean(1)?;
         Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
     }
@@ -459,7 +495,7 @@ impl Policy for ActPolicy {
     fn propose(
         &self,
         latent: &Latent,
-        task: Task,
+        task: &str,
         obs: &[f64],
         n: usize,
         rng: &mut dyn RngCore,
@@ -470,7 +506,7 @@ impl Policy for ActPolicy {
     fn propose_tempered(
         &self,
         latent: &Latent,
-        task: Task,
+        task: &str,
         obs: &[f64],
         n: usize,
         temperature: f64,
@@ -480,9 +516,10 @@ impl Policy for ActPolicy {
         crate::check_temperature(temperature)?;
         let temp = temperature as f32;
         let (w, mean, sd) = self.mixture(task, obs)?;
+        let action_dim = self.net.action_dim;
         (0..n)
             .map(|_| {
-                let mut v = Vec::with_capacity(self.net.chunk * ACTION_DIM);
+                let mut v = Vec::with_capacity(self.net.chunk * action_dim);
                 for t in 0..self.net.chunk {
                     let u: f32 = rng.gen();
                     let mut acc = 0.0;
@@ -494,24 +531,24 @@ impl Policy for ActPolicy {
                             break;
                         }
                     }
-                    for a in 0..ACTION_DIM {
+                    for a in 0..action_dim {
                         v.push((mean[t][m][a] + temp * sd[t][m][a] * randn(rng)).clamp(-1.0, 1.0));
                     }
                 }
-                ActionChunk::new(self.net.chunk, ACTION_DIM, v)
+                ActionChunk::new(self.net.chunk, action_dim, v)
             })
             .collect()
     }
 
-    fn act(&self, latent: &Latent, task: Task, obs: &[f64]) -> Result<ActionChunk> {
+    fn act(&self, latent: &Latent, task: &str, obs: &[f64]) -> Result<ActionChunk> {
         latent.expect_dim(self.net.embed)?;
         let (w, mean, _) = self.mixture(task, obs)?;
-        let mut v = Vec::with_capacity(self.net.chunk * ACTION_DIM);
+        let mut v = Vec::with_capacity(self.net.chunk * self.net.action_dim);
         for t in 0..self.net.chunk {
             let m = (0..w[t].len()).fold(0, |b, i| if w[t][i] > w[t][b] { i } else { b });
             v.extend(mean[t][m].iter().map(|x| x.clamp(-1.0, 1.0)));
         }
-        ActionChunk::new(self.net.chunk, ACTION_DIM, v)
+        ActionChunk::new(self.net.chunk, self.net.action_dim, v)
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
@@ -524,8 +561,11 @@ impl Policy for ActPolicy {
 }
 
 /// Demonstrations: per sample an observation, a task index, a target chunk and its mask.
-#[derive(Default)]
+#[derive(Debug, Clone, Default)]
 pub struct Demos {
+    obs_dim: usize,
+    action_dim: usize,
+    chunk: usize,
     obs: Vec<f32>,
     task: Vec<u32>,
     target: Vec<f32>,
@@ -537,6 +577,69 @@ pub struct Demos {
 }
 
 impl Demos {
+    /// An empty set for observations of `obs_dim`, actions of `action_dim` and target chunks of
+    /// `chunk` steps.
+    pub fn new(obs_dim: usize, action_dim: usize, chunk: usize) -> Self {
+        Self {
+            obs_dim,
+            action_dim,
+            chunk,
+            ..Self::default()
+        }
+    }
+
+    /// An empty set shaped for `net`.
+    pub fn for_net(net: &ActNet) -> Self {
+        Self::new(net.obs_dim, net.action_dim, net.chunk)
+    }
+
+    /// Add one successful episode of task `task_index` (its place in [`ActNet::tasks`]): the
+    /// observation before every step and the (clean) action label of that step. Every step becomes
+    /// a sample whose target is the next `chunk` labels, masked past the episode's end.
+    pub fn add_episode(
+        &mut self,
+        task_index: u32,
+        obs: &[Vec<f64>],
+        labels: &[Vec<f32>],
+    ) -> Result<()> {
+        if obs.len() != labels.len() {
+            return Err(PolicyError::InvalidInput(format!(
+                "an episode of {} observations has {} action labels",
+                obs.len(),
+                labels.len()
+            )));
+        }
+        for (t, (o, a)) in obs.iter().zip(labels).enumerate() {
+            validate_obs(o, self.obs_dim)?;
+            if a.len() != self.action_dim || a.iter().any(|v| !v.is_finite()) {
+                return Err(PolicyError::InvalidInput(format!(
+                    "action label {t} has {} values (expected {} finite ones)",
+                    a.len(),
+                    self.action_dim
+                )));
+            }
+        }
+        self.episodes += 1;
+        for (t, o) in obs.iter().enumerate() {
+            self.obs.extend(o.iter().map(|&x| x as f32));
+            self.task.push(task_index);
+            for j in 0..self.chunk {
+                match labels.get(t + j) {
+                    Some(a) => {
+                        self.target.extend(a.iter().map(|v| v.clamp(-1.0, 1.0)));
+                        self.mask.push(1.0);
+                    }
+                    None => {
+                        self.target
+                            .extend(std::iter::repeat(0.0).take(self.action_dim));
+                        self.mask.push(0.0);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Samples held.
     pub fn len(&self) -> usize {
         self.task.len()
@@ -610,10 +713,11 @@ impl Default for ActConfig {
 /// Roll out the scripted experts with noisy execution on training variants (MT1 seed
 /// `variant_seed`) and keep the successful episodes, labelled with the clean expert actions.
 pub fn collect_demos(cfg: &ActConfig, variant_seed: u32) -> Result<Demos> {
-    let mut d = Demos::default();
+    let mut d = Demos::for_net(&cfg.net);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde30);
     let k = cfg.net.chunk;
-    for (ti, &task) in cfg.net.tasks.iter().enumerate() {
+    for (ti, name) in cfg.net.tasks.iter().enumerate() {
+        let task: Task = name.parse()?;
         let mut env = MetaWorldEnv::new(task)?;
         let variants = TaskVariant::mt1_all(task, variant_seed);
         let expert = ScriptedExpert::new(task);
@@ -643,25 +747,8 @@ pub fn collect_demos(cfg: &ActConfig, variant_seed: u32) -> Result<Demos> {
                     break;
                 }
             }
-            if success_at.is_none() {
-                continue;
-            }
-            d.episodes += 1;
-            for (t, o) in seen.iter().enumerate() {
-                d.obs.extend(o.iter().map(|&x| x as f32));
-                d.task.push(ti as u32);
-                for j in 0..k {
-                    match labels.get(t + j) {
-                        Some(a) => {
-                            d.target.extend_from_slice(a);
-                            d.mask.push(1.0);
-                        }
-                        None => {
-                            d.target.extend_from_slice(&[0.0; ACTION_DIM]);
-                            d.mask.push(0.0);
-                        }
-                    }
-                }
+            if success_at.is_some() {
+                d.add_episode(ti as u32, &seen, &labels)?;
             }
         }
     }
@@ -710,23 +797,40 @@ impl ActTrainer {
                 "no demonstrations to train on".into(),
             ));
         }
-        let (b, k) = (
+        let net = &self.cfg.net;
+        if (demos.obs_dim, demos.action_dim, demos.chunk)
+            != (net.obs_dim, net.action_dim, net.chunk)
+        {
+            return Err(PolicyError::InvalidInput(format!(
+                "demonstrations of {}-value observations, {}-value actions and {}-step chunks \
+                 do not fit a network of {}, {} and {}",
+                demos.obs_dim,
+                demos.action_dim,
+                demos.chunk,
+                net.obs_dim,
+                net.action_dim,
+                net.chunk
+            )));
+        }
+        let (b, k, od, ad) = (
             self.cfg.batch_size.min(demos.len()).max(1),
-            self.cfg.net.chunk,
+            net.chunk,
+            net.obs_dim,
+            net.action_dim,
         );
         let (mut o, mut ti, mut tg, mut mk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..b {
             let i = self.rng.gen_range(0..demos.len());
-            o.extend_from_slice(&demos.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            o.extend_from_slice(&demos.obs[i * od..(i + 1) * od]);
             ti.push(demos.task[i]);
-            tg.extend_from_slice(&demos.target[i * k * ACTION_DIM..(i + 1) * k * ACTION_DIM]);
+            tg.extend_from_slice(&demos.target[i * k * ad..(i + 1) * k * ad]);
             mk.extend_from_slice(&demos.mask[i * k..(i + 1) * k]);
         }
         let dev = self.policy.dev.clone();
         let loss = self.policy.nll(
-            &Tensor::from_vec(o, (b, OBS_DIM), &dev)?,
+            &Tensor::from_vec(o, (b, od), &dev)?,
             &Tensor::from_vec(ti, b, &dev)?,
-            &Tensor::from_vec(tg, (b, k, ACTION_DIM), &dev)?,
+            &Tensor::from_vec(tg, (b, k, ad), &dev)?,
             &Tensor::from_vec(mk, (b, k), &dev)?,
         )?;
         let l = loss.to_scalar::<f32>()?;
@@ -735,24 +839,6 @@ impl ActTrainer {
             .backward_step_clipped(&self.policy.ps, &loss, self.cfg.grad_clip)?;
         self.updates += 1;
         Ok(l)
-    }
-
-    /// Every task of the policy on held-out variants, `episodes` each; returns per-task success
-    /// and the pooled success over all tasks.
-    fn evaluate_all(
-        &self,
-        episodes: usize,
-        variant_seed: u32,
-    ) -> Result<(Vec<(Task, SuccessStats)>, SuccessStats)> {
-        eval::evaluate_all_tasks(
-            &self.policy,
-            &EvalConfig {
-                episodes,
-                variant_seed,
-                seed: 7,
-                ..EvalConfig::default()
-            },
-        )
     }
 
     /// Save the current policy as a checkpoint labelled `label`, with its measured success.
@@ -822,14 +908,10 @@ impl ActTrainer {
         Ok(())
     }
 
-    /// Full run: collect demos; train with a progress bar; every `tc.eval_every` updates evaluate
-    /// every task on `tc.eval_episodes` held-out variants (a line of `evals.jsonl`, the weights under
-    /// `evals/`), saving `threshold-X.XX` when the pooled success first reaches each of
-    /// `tc.thresholds`; write `resume/` every `tc.resume_every` updates (a killed run continues
-    /// from there); finally evaluate on `tc.final_eval_episodes` per task and save `final`.
-    /// Returns the final per-task success.
-    pub fn train(&mut self, tc: &crate::sac::TrainConfig) -> Result<Vec<(Task, SuccessStats)>> {
-        let t0 = Instant::now();
+    /// Full MetaWorld run: collect the scripted experts' demonstrations on the training variants,
+    /// then [`ActTrainer::train_on`] them, evaluating on MetaWorld's held-out variants
+    /// (`tc.eval_variant_seed`). Returns the final per-task success.
+    pub fn train(&mut self, tc: &crate::sac::TrainConfig) -> Result<PerTaskSuccess> {
         std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
         let demos = collect_demos(&self.cfg, tc.train_variant_seed)?;
         eprintln!(
@@ -838,6 +920,35 @@ impl ActTrainer {
             demos.attempted,
             demos.len()
         );
+        let variant_seed = tc.eval_variant_seed;
+        self.train_on(tc, &demos, &mut |policy: &ActPolicy, episodes: usize| {
+            eval::evaluate_all_tasks(
+                policy,
+                &EvalConfig {
+                    episodes,
+                    variant_seed,
+                    seed: 7,
+                    ..EvalConfig::default()
+                },
+            )
+        })
+    }
+
+    /// Train on `demos` with a progress bar; every `tc.eval_every` updates `evaluate` every task
+    /// with `tc.eval_episodes` episodes each (a line of `evals.jsonl`, the weights under `evals/`),
+    /// saving `threshold-X.XX` when the pooled success first reaches each of `tc.thresholds`;
+    /// write `resume/` every `tc.resume_every` updates (a killed run continues from there); finally
+    /// evaluate with `tc.final_eval_episodes` per task and save `final`. `evaluate` is how the
+    /// environment measures the policy (MetaWorld in-process, LIBERO through the bridge). Returns
+    /// the final per-task success.
+    pub fn train_on(
+        &mut self,
+        tc: &crate::sac::TrainConfig,
+        demos: &Demos,
+        evaluate: &mut ActEvaluator<'_>,
+    ) -> Result<PerTaskSuccess> {
+        let t0 = Instant::now();
+        std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
         let resume = tc.resume_dir();
         if resume.join(checkpoint::META).is_file() {
             self.load_resume(&resume)?;
@@ -860,7 +971,7 @@ impl ActTrainer {
         // Exponential moving average of the loss, started at the first update of this run.
         let mut ema: Option<f32> = None;
         while (self.updates as usize) < self.cfg.updates {
-            let l = self.step(&demos)?;
+            let l = self.step(demos)?;
             let recent = *ema.insert(ema.map_or(l, |r| 0.98 * r + 0.02 * l));
             pb.inc(1);
             if self.updates % 50 == 0 {
@@ -868,8 +979,7 @@ impl ActTrainer {
             }
             self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
             if tc.eval_every > 0 && self.updates % tc.eval_every == 0 {
-                let (per_task, pooled) =
-                    self.evaluate_all(tc.eval_episodes, tc.eval_variant_seed)?;
+                let (per_task, pooled) = evaluate(&self.policy, tc.eval_episodes)?;
                 let rec = ActEvalRecord {
                     updates: self.updates,
                     wall_s: self.progress.wall_s,
@@ -883,7 +993,7 @@ impl ActTrainer {
                     .map_err(|e| PolicyError::io(&evals_path, e))?;
                 let detail: Vec<String> = per_task
                     .iter()
-                    .map(|(t, s)| format!("{} {:.0} %", t.name(), 100.0 * s.rate))
+                    .map(|(t, s)| format!("{t} {:.0} %", 100.0 * s.rate))
                     .collect();
                 log(format!(
                     "[update {:>6}, {:>5.0} s] nll {recent:.3}; success {:.0} % ({})",
@@ -897,13 +1007,13 @@ impl ActTrainer {
                         .out
                         .join("evals")
                         .join(format!("step-{:09}", self.updates));
-                    self.save_snapshot(&dir, "periodic-eval", tc, &demos, Some(pooled))?;
+                    self.save_snapshot(&dir, "periodic-eval", tc, demos, Some(pooled))?;
                 }
                 for &th in &tc.thresholds {
                     if pooled.rate >= th && !self.progress.thresholds_hit.contains(&th) {
                         self.progress.thresholds_hit.push(th);
                         let label = format!("threshold-{th:.2}");
-                        self.save_snapshot(&tc.out.join(&label), &label, tc, &demos, Some(pooled))?;
+                        self.save_snapshot(&tc.out.join(&label), &label, tc, demos, Some(pooled))?;
                         log(format!("saved {label} ({pooled})"));
                     }
                 }
@@ -914,15 +1024,15 @@ impl ActTrainer {
         }
         pb.finish_and_clear();
         self.progress.wall_s = wall_base + t0.elapsed().as_secs_f64();
-        let (out, pooled) = self.evaluate_all(tc.final_eval_episodes, tc.eval_variant_seed)?;
+        let (out, pooled) = evaluate(&self.policy, tc.final_eval_episodes)?;
         for (task, st) in &out {
             eprintln!("ACT {task}: {st}");
         }
-        self.save_snapshot(&tc.out.join("final"), "final", tc, &demos, Some(pooled))?;
+        self.save_snapshot(&tc.out.join("final"), "final", tc, demos, Some(pooled))?;
         self.save_resume(tc)?;
         crate::checkpoint::write_json_atomically(
             &tc.out.join("per_task_success.json"),
-            &serde_json::to_value(out.iter().map(|(t, s)| (t.name(), *s)).collect::<Vec<_>>())?,
+            &serde_json::to_value(&out)?,
         )?;
         Ok(out)
     }
@@ -949,5 +1059,10 @@ pub struct ActEvalRecord {
     /// Success pooled over all tasks.
     pub success: SuccessStats,
     /// Success per task.
-    pub per_task: Vec<(Task, SuccessStats)>,
+    pub per_task: PerTaskSuccess,
 }
+
+/// How [`ActTrainer::train_on`] measures a policy: `(policy, episodes per task)` -> per-task and
+/// pooled success.
+pub type ActEvaluator<'a> =
+    dyn FnMut(&ActPolicy, usize) -> Result<(PerTaskSuccess, SuccessStats)> + 'a;

@@ -115,7 +115,7 @@ pub fn run_episode(
     cfg: &EvalConfig,
     rng: &mut dyn RngCore,
 ) -> Result<EpisodeOutcome> {
-    let task = env.task();
+    let task = env.task().name();
     let mut obs = env.reset(variant)?;
     let mut out = EpisodeOutcome {
         success: false,
@@ -175,23 +175,35 @@ pub fn evaluate_task(policy: &dyn Policy, task: Task, cfg: &EvalConfig) -> Resul
     evaluate(policy, &mut env, cfg)
 }
 
+/// Success per task, by task name, in the policy's task order.
+pub type PerTaskSuccess = Vec<(String, SuccessStats)>;
+
 /// [`evaluate_task`] on every task of the policy's metadata with `cfg`; returns per-task success
-/// and the success pooled over all tasks' episodes.
+/// and the success pooled over all tasks' episodes. Every task must be a MetaWorld task (a policy
+/// of a bridged environment is evaluated through that environment).
 pub fn evaluate_all_tasks(
     policy: &dyn Policy,
     cfg: &EvalConfig,
-) -> Result<(Vec<(Task, SuccessStats)>, SuccessStats)> {
+) -> Result<(PerTaskSuccess, SuccessStats)> {
     let mut per_task = Vec::new();
-    for &task in &policy.meta().tasks {
-        per_task.push((task, evaluate_task(policy, task, cfg)?));
+    for name in &policy.meta().tasks {
+        let task: Task = name.parse()?;
+        per_task.push((name.clone(), evaluate_task(policy, task, cfg)?));
     }
+    Ok(pool_success(per_task, cfg.obs_noise, cfg.variant_seed))
+}
+
+/// The success pooled over every task's episodes, returned beside the per-task figures.
+pub fn pool_success(
+    per_task: PerTaskSuccess,
+    obs_noise: f64,
+    variant_seed: u32,
+) -> (PerTaskSuccess, SuccessStats) {
     let (s, n) = per_task.iter().fold((0, 0), |(s, n), (_, st)| {
         (s + st.successes, n + st.episodes)
     });
-    Ok((
-        per_task,
-        success_stats(s, n, cfg.obs_noise, cfg.variant_seed),
-    ))
+    let pooled = success_stats(s, n, obs_noise, variant_seed);
+    (per_task, pooled)
 }
 
 #[cfg(test)]

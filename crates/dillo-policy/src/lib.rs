@@ -16,9 +16,9 @@
 //! let policy = checkpoint::load_any("runs/sac-drawer/threshold-0.50".as_ref(), &dev)?;
 //! let mut env = MetaWorldEnv::new(Task::DrawerOpen)?;
 //! let obs = env.reset(&TaskVariant::mt1(Task::DrawerOpen, 1042, 0)?)?;
-//! let z = policy.encode(Task::DrawerOpen, &obs)?;           // D_z = policy.meta().latent_dim
+//! let z = policy.encode("drawer-open-v3", &obs)?;           // D_z = policy.meta().latent_dim
 //! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-//! let chunks = policy.propose(&z, Task::DrawerOpen, &obs, 5, &mut rng)?; // 5 x [k, 4]
+//! let chunks = policy.propose(&z, "drawer-open-v3", &obs, 5, &mut rng)?; // 5 x [k, 4]
 //! for a in chunks[0].actions() { env.step(a)?; }
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
@@ -36,7 +36,6 @@ pub mod types;
 
 use std::path::Path;
 
-use dillo_sim::Task;
 use rand::RngCore;
 
 pub use candle_core::Device;
@@ -48,21 +47,22 @@ pub use types::{validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMe
 /// `encode` computes z_t = E(o_t) once per decision; `propose` draws chunks from the policy's action
 /// distribution given that latent (and the observation, which ACT's decoder attends to); `act` is the
 /// deterministic chunk (the distribution's mode or mean).
-pub trait Policy: Send {
+pub trait Policy: Send + Sync {
     /// What the policy is: D_z, k, action_dim, tasks, training step, measured success, ...
     fn meta(&self) -> &PolicyMeta;
 
     /// Mutable metadata (e.g. to record a fresh success measurement before saving).
     fn meta_mut(&mut self) -> &mut PolicyMeta;
 
-    /// The latent z_t of observation `obs` (39 values) for `task`; deterministic.
-    fn encode(&self, task: Task, obs: &[f64]) -> Result<Latent>;
+    /// The latent z_t of observation `obs` (`obs_dim` values) for the task named `task` (one of
+    /// [`PolicyMeta::tasks`], e.g. `drawer-open-v3`); deterministic.
+    fn encode(&self, task: &str, obs: &[f64]) -> Result<Latent>;
 
     /// `n` independent samples of a `k x action_dim` chunk.
     fn propose(
         &self,
         latent: &Latent,
-        task: Task,
+        task: &str,
         obs: &[f64],
         n: usize,
         rng: &mut dyn RngCore,
@@ -74,7 +74,7 @@ pub trait Policy: Send {
     fn propose_tempered(
         &self,
         latent: &Latent,
-        task: Task,
+        task: &str,
         obs: &[f64],
         n: usize,
         temperature: f64,
@@ -91,7 +91,7 @@ pub trait Policy: Send {
     }
 
     /// The deterministic chunk.
-    fn act(&self, latent: &Latent, task: Task, obs: &[f64]) -> Result<ActionChunk>;
+    fn act(&self, latent: &Latent, task: &str, obs: &[f64]) -> Result<ActionChunk>;
 
     /// Write the policy as a checkpoint folder (atomically).
     fn save(&self, dir: &Path) -> Result<()>;
@@ -143,12 +143,11 @@ pub(crate) fn check_temperature(t: f64) -> Result<()> {
 }
 
 /// Check that `task` is one the policy was trained on.
-pub(crate) fn check_task(meta: &PolicyMeta, task: Task) -> Result<()> {
-    if !meta.tasks.contains(&task) {
+pub(crate) fn check_task(meta: &PolicyMeta, task: &str) -> Result<()> {
+    if !meta.tasks.iter().any(|t| t == task) {
         return Err(PolicyError::InvalidInput(format!(
             "this {} policy was trained on {:?}, not {task}",
-            meta.algo,
-            meta.tasks.iter().map(|t| t.name()).collect::<Vec<_>>()
+            meta.algo, meta.tasks
         )));
     }
     Ok(())

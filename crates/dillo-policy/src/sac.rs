@@ -182,8 +182,8 @@ pub struct SacPolicy {
 }
 
 impl SacPolicy {
-    /// A freshly initialised actor for `task`.
-    pub fn new(task: Task, net: SacNet, seed: u64, dev: &Device) -> Result<Self> {
+    /// A freshly initialised actor for the task named `task`.
+    pub fn new(task: &str, net: SacNet, seed: u64, dev: &Device) -> Result<Self> {
         if net.k == 0 || net.hidden == 0 || net.obs_dim == 0 || net.action_dim == 0 {
             return Err(PolicyError::InvalidConfig(format!(
                 "SAC network sizes must be positive: {net:?}"
@@ -194,7 +194,7 @@ impl SacPolicy {
         let actor = Actor::new(&mut ps, &net, &mut rng, dev)?;
         let meta = PolicyMeta::untrained(
             Algo::Sac,
-            vec![task],
+            vec![task.to_string()],
             (net.obs_dim, net.action_dim, net.k, net.hidden),
             serde_json::to_value(&net)?,
         );
@@ -231,7 +231,7 @@ impl SacPolicy {
                 "meta.json disagrees with its own 'net' section",
             ));
         }
-        let task = *meta
+        let task = meta
             .tasks
             .first()
             .ok_or_else(|| PolicyError::ckpt(dir, "meta.json names no task"))?;
@@ -284,7 +284,7 @@ impl Policy for SacPolicy {
         &mut self.meta
     }
 
-    fn encode(&self, task: Task, obs: &[f64]) -> Result<Latent> {
+    fn encode(&self, task: &str, obs: &[f64]) -> Result<Latent> {
         crate::check_task(&self.meta, task)?;
         let z = self.actor.trunk(&self.obs_tensor(obs)?)?;
         Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
@@ -293,7 +293,7 @@ impl Policy for SacPolicy {
     fn propose(
         &self,
         latent: &Latent,
-        task: Task,
+        task: &str,
         obs: &[f64],
         n: usize,
         rng: &mut dyn RngCore,
@@ -304,7 +304,7 @@ impl Policy for SacPolicy {
     fn propose_tempered(
         &self,
         latent: &Latent,
-        task: Task,
+        task: &str,
         _obs: &[f64],
         n: usize,
         temperature: f64,
@@ -333,7 +333,7 @@ impl Policy for SacPolicy {
             .collect()
     }
 
-    fn act(&self, latent: &Latent, task: Task, _obs: &[f64]) -> Result<ActionChunk> {
+    fn act(&self, latent: &Latent, task: &str, _obs: &[f64]) -> Result<ActionChunk> {
         crate::check_task(&self.meta, task)?;
         let (mu, _) = self.actor.heads(&self.latent_tensor(latent)?)?;
         self.chunk(mu.tanh()?.flatten_all()?.to_vec1::<f32>()?)
@@ -598,7 +598,7 @@ impl SacTrainer {
             k: cfg.k,
             hidden: cfg.hidden,
         };
-        let policy = SacPolicy::new(task, net.clone(), cfg.seed, dev)?;
+        let policy = SacPolicy::new(task.name(), net.clone(), cfg.seed, dev)?;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_c417);
         let mut critic_ps = ParamSet::default();
         let critic = Critic::new(&mut critic_ps, &net, &mut rng, dev)?;
@@ -798,7 +798,7 @@ impl SacTrainer {
         tc: &TrainConfig,
         success: Option<SuccessStats>,
     ) -> Result<SacPolicy> {
-        let mut p = SacPolicy::new(self.task, self.policy.net.clone(), 0, &self.dev)?;
+        let mut p = SacPolicy::new(self.task.name(), self.policy.net.clone(), 0, &self.dev)?;
         p.ps.soft_update_from(&self.policy.ps, 1.0)?;
         p.meta.train_env_steps = self.progress.env_steps;
         p.meta.train_updates = self.progress.updates;

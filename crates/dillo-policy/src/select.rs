@@ -74,7 +74,7 @@ pub struct Selection {
     /// The winner's held-out success, pooled over tasks.
     pub held_out: SuccessStats,
     /// The winner's held-out success per task.
-    pub held_out_per_task: Vec<(dillo_sim::Task, SuccessStats)>,
+    pub held_out_per_task: eval::PerTaskSuccess,
     /// Where the winner was copied (`RUN/best`).
     pub best_dir: PathBuf,
 }
@@ -84,7 +84,7 @@ fn measure(
     policy: &dyn crate::Policy,
     episodes: usize,
     variant_seed: u32,
-) -> Result<(Vec<(dillo_sim::Task, SuccessStats)>, SuccessStats)> {
+) -> Result<(eval::PerTaskSuccess, SuccessStats)> {
     eval::evaluate_all_tasks(
         policy,
         &EvalConfig {

@@ -1,5 +1,4 @@
 //! The data types the whole pipeline shares: latents, action chunks, policy metadata.
-use dillo_sim::Task;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
@@ -229,11 +228,13 @@ pub struct PolicyMeta {
     pub format: String,
     /// The algorithm.
     pub algo: Algo,
-    /// Tasks the policy was trained on (one for SAC, three for the multi-task ACT).
-    pub tasks: Vec<Task>,
-    /// Observation length (39).
+    /// Names of the tasks the policy was trained on, as the environment calls them (one MetaWorld
+    /// task such as `drawer-open-v3` for SAC; three for the MetaWorld ACT; LIBERO's
+    /// `"<suite>/<task>"` names for an ACT trained through the bridge).
+    pub tasks: Vec<String>,
+    /// Observation length (39 for MetaWorld, 24 for the LIBERO adapter).
     pub obs_dim: usize,
-    /// Values per action (4).
+    /// Values per action (4 for MetaWorld, 7 for LIBERO).
     pub action_dim: usize,
     /// Chunk length k.
     pub k: usize,
@@ -264,7 +265,7 @@ impl PolicyMeta {
     /// The metadata of a freshly initialised, untrained policy (label `init`, no training counts).
     pub fn untrained(
         algo: Algo,
-        tasks: Vec<Task>,
+        tasks: Vec<String>,
         shape: (usize, usize, usize, usize),
         net: serde_json::Value,
     ) -> Self {

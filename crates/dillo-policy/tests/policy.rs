@@ -26,14 +26,16 @@ fn first_obs(task: Task) -> Vec<f64> {
 #[test]
 fn propose_returns_n_distinct_chunks_and_encode_is_deterministic() {
     let obs = first_obs(Task::DrawerOpen);
-    let p = SacPolicy::new(Task::DrawerOpen, tiny_net(5), 3, &Device::Cpu).unwrap();
-    let z1 = p.encode(Task::DrawerOpen, &obs).unwrap();
-    let z2 = p.encode(Task::DrawerOpen, &obs).unwrap();
+    let p = SacPolicy::new(Task::DrawerOpen.name(), tiny_net(5), 3, &Device::Cpu).unwrap();
+    let z1 = p.encode(Task::DrawerOpen.name(), &obs).unwrap();
+    let z2 = p.encode(Task::DrawerOpen.name(), &obs).unwrap();
     assert_eq!(z1, z2);
     assert_eq!(z1.dim(), p.latent_dim());
     assert_eq!(p.latent_dim(), 16);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let chunks = p.propose(&z1, Task::DrawerOpen, &obs, 6, &mut rng).unwrap();
+    let chunks = p
+        .propose(&z1, Task::DrawerOpen.name(), &obs, 6, &mut rng)
+        .unwrap();
     assert_eq!(chunks.len(), 6);
     for c in &chunks {
         assert_eq!(c.shape(), [5, 4]);
@@ -47,20 +49,20 @@ fn propose_returns_n_distinct_chunks_and_encode_is_deterministic() {
     }
     // The deterministic chunk does not depend on any generator.
     assert_eq!(
-        p.act(&z1, Task::DrawerOpen, &obs).unwrap(),
-        p.act(&z2, Task::DrawerOpen, &obs).unwrap()
+        p.act(&z1, Task::DrawerOpen.name(), &obs).unwrap(),
+        p.act(&z2, Task::DrawerOpen.name(), &obs).unwrap()
     );
     // Wrong inputs are refused with clear errors.
-    let e = p.encode(Task::Soccer, &obs).unwrap_err().to_string();
+    let e = p.encode(Task::Soccer.name(), &obs).unwrap_err().to_string();
     assert!(e.contains("trained on") && e.contains("soccer-v3"), "{e}");
     let e = p
-        .encode(Task::DrawerOpen, &obs[..38])
+        .encode(Task::DrawerOpen.name(), &obs[..38])
         .unwrap_err()
         .to_string();
     assert!(e.contains("38 values, expected 39"), "{e}");
     let short = Latent::new(vec![0.0; 8]).unwrap();
     let e = p
-        .act(&short, Task::DrawerOpen, &obs)
+        .act(&short, Task::DrawerOpen.name(), &obs)
         .unwrap_err()
         .to_string();
     assert!(e.contains("D_z is 16"), "{e}");
@@ -90,7 +92,7 @@ fn checkpoint_round_trip_gives_identical_actions() {
     let obs = first_obs(Task::Soccer);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("ckpt");
-    let mut p = SacPolicy::new(Task::Soccer, tiny_net(4), 11, &Device::Cpu).unwrap();
+    let mut p = SacPolicy::new(Task::Soccer.name(), tiny_net(4), 11, &Device::Cpu).unwrap();
     p.meta_mut().label = "test".into();
     p.save(&path).unwrap();
     // Saving again over an existing checkpoint replaces it atomically and leaves no temp folders.
@@ -103,19 +105,21 @@ fn checkpoint_round_trip_gives_identical_actions() {
     let q = checkpoint::load_any(&path, &Device::Cpu).unwrap();
     assert_eq!(q.meta(), p.meta());
     let (zp, zq) = (
-        p.encode(Task::Soccer, &obs).unwrap(),
-        q.encode(Task::Soccer, &obs).unwrap(),
+        p.encode(Task::Soccer.name(), &obs).unwrap(),
+        q.encode(Task::Soccer.name(), &obs).unwrap(),
     );
     assert_eq!(zp, zq);
     assert_eq!(
-        p.act(&zp, Task::Soccer, &obs).unwrap(),
-        q.act(&zq, Task::Soccer, &obs).unwrap()
+        p.act(&zp, Task::Soccer.name(), &obs).unwrap(),
+        q.act(&zq, Task::Soccer.name(), &obs).unwrap()
     );
     let mut r1 = ChaCha8Rng::seed_from_u64(5);
     let mut r2 = ChaCha8Rng::seed_from_u64(5);
     assert_eq!(
-        p.propose(&zp, Task::Soccer, &obs, 3, &mut r1).unwrap(),
-        q.propose(&zq, Task::Soccer, &obs, 3, &mut r2).unwrap()
+        p.propose(&zp, Task::Soccer.name(), &obs, 3, &mut r1)
+            .unwrap(),
+        q.propose(&zq, Task::Soccer.name(), &obs, 3, &mut r2)
+            .unwrap()
     );
 }
 
@@ -133,7 +137,7 @@ fn load_err(path: &Path) -> String {
 fn corrupt_or_mismatched_checkpoints_give_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("good");
-    SacPolicy::new(Task::DrawerOpen, tiny_net(5), 1, &Device::Cpu)
+    SacPolicy::new(Task::DrawerOpen.name(), tiny_net(5), 1, &Device::Cpu)
         .unwrap()
         .save(&good)
         .unwrap();
@@ -216,13 +220,13 @@ fn sac_trains_end_to_end_saves_thresholds_and_resumes() {
     let mut t = SacTrainer::new(Task::DrawerOpen, tiny_sac(1), &Device::Cpu).unwrap();
     let before = t
         .policy()
-        .encode(Task::DrawerOpen, &first_obs(Task::DrawerOpen))
+        .encode(Task::DrawerOpen.name(), &first_obs(Task::DrawerOpen))
         .unwrap();
     let st = t.train(&tc).unwrap();
     assert_eq!(st.episodes, 2);
     let after = t
         .policy()
-        .encode(Task::DrawerOpen, &first_obs(Task::DrawerOpen))
+        .encode(Task::DrawerOpen.name(), &first_obs(Task::DrawerOpen))
         .unwrap();
     assert_ne!(before, after, "training changed nothing");
     assert!(
@@ -318,7 +322,7 @@ fn pure_sac_uses_no_expert_data() {
     t.train(&tc).unwrap();
     let fin = checkpoint::read_meta(&dir.path().join("final")).unwrap();
     assert!(fin.expert_seeding.is_none());
-    assert_eq!(fin.tasks, vec![Task::Soccer]);
+    assert_eq!(fin.tasks, vec![Task::Soccer.name()]);
 }
 
 #[test]
@@ -363,7 +367,8 @@ fn act_overfits_a_few_demos_and_round_trips() {
             ff: 32,
             chunk: 4,
             modes: 2,
-            tasks: vec![Task::DrawerOpen, Task::Soccer],
+            tasks: vec![Task::DrawerOpen.name().into(), Task::Soccer.name().into()],
+            ..ActNet::default()
         },
         demos_per_task: 1,
         action_noise: 0.05,
@@ -387,25 +392,27 @@ fn act_overfits_a_few_demos_and_round_trips() {
 
     let obs = first_obs(Task::Soccer);
     let p = t.policy();
-    let z = p.encode(Task::Soccer, &obs).unwrap();
+    let z = p.encode(Task::Soccer.name(), &obs).unwrap();
     assert_eq!(z.dim(), 16);
-    assert_eq!(z, p.encode(Task::Soccer, &obs).unwrap());
+    assert_eq!(z, p.encode(Task::Soccer.name(), &obs).unwrap());
     assert_ne!(
         z,
-        p.encode(Task::DrawerOpen, &obs).unwrap(),
+        p.encode(Task::DrawerOpen.name(), &obs).unwrap(),
         "the task embedding changes the latent"
     );
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let chunks = p.propose(&z, Task::Soccer, &obs, 4, &mut rng).unwrap();
+    let chunks = p
+        .propose(&z, Task::Soccer.name(), &obs, 4, &mut rng)
+        .unwrap();
     assert!(chunks.iter().all(|c| c.shape() == [4, 4]));
     assert_ne!(chunks[0], chunks[1]);
-    assert!(p.encode(Task::SweepInto, &obs).is_err());
+    assert!(p.encode(Task::SweepInto.name(), &obs).is_err());
     let dir = tempfile::tempdir().unwrap();
     p.save(&dir.path().join("act")).unwrap();
     let q = ActPolicy::load_act(&dir.path().join("act"), &Device::Cpu).unwrap();
     assert_eq!(
-        q.act(&z, Task::Soccer, &obs).unwrap(),
-        p.act(&z, Task::Soccer, &obs).unwrap()
+        q.act(&z, Task::Soccer.name(), &obs).unwrap(),
+        p.act(&z, Task::Soccer.name(), &obs).unwrap()
     );
 }
 
@@ -437,7 +444,8 @@ fn tiny_act() -> dillo_policy::act::ActConfig {
             ff: 32,
             chunk: 4,
             modes: 2,
-            tasks: vec![Task::DrawerOpen],
+            tasks: vec![Task::DrawerOpen.name().into()],
+            ..ActNet::default()
         },
         demos_per_task: 1,
         action_noise: 0.05,
@@ -586,24 +594,24 @@ fn selection_remeasures_candidates_on_validation_variants_and_copies_the_winner(
     let obs = first_obs(Task::DrawerOpen);
     let a = checkpoint::load_any(&dir.path().join("best"), &Device::Cpu).unwrap();
     let b = checkpoint::load_any(&sel.candidates[sel.winner].dir, &Device::Cpu).unwrap();
-    let z = a.encode(Task::DrawerOpen, &obs).unwrap();
+    let z = a.encode(Task::DrawerOpen.name(), &obs).unwrap();
     assert_eq!(
-        a.act(&z, Task::DrawerOpen, &obs).unwrap(),
-        b.act(&z, Task::DrawerOpen, &obs).unwrap()
+        a.act(&z, Task::DrawerOpen.name(), &obs).unwrap(),
+        b.act(&z, Task::DrawerOpen.name(), &obs).unwrap()
     );
 }
 
 #[test]
 fn tempered_proposals_spread_with_the_temperature() {
     let obs = first_obs(Task::DrawerOpen);
-    let p = SacPolicy::new(Task::DrawerOpen, tiny_net(5), 3, &Device::Cpu).unwrap();
-    let z = p.encode(Task::DrawerOpen, &obs).unwrap();
-    let mean = p.act(&z, Task::DrawerOpen, &obs).unwrap();
+    let p = SacPolicy::new(Task::DrawerOpen.name(), tiny_net(5), 3, &Device::Cpu).unwrap();
+    let z = p.encode(Task::DrawerOpen.name(), &obs).unwrap();
+    let mean = p.act(&z, Task::DrawerOpen.name(), &obs).unwrap();
     // Mean absolute distance of 40 samples from the deterministic chunk.
     let spread = |t: f64| {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let c = p
-            .propose_tempered(&z, Task::DrawerOpen, &obs, 40, t, &mut rng)
+            .propose_tempered(&z, Task::DrawerOpen.name(), &obs, 40, t, &mut rng)
             .unwrap();
         c.iter()
             .flat_map(|c| {
@@ -620,13 +628,14 @@ fn tempered_proposals_spread_with_the_temperature() {
     // Temperature 1 is exactly `propose` with the same generator.
     let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
     assert_eq!(
-        p.propose(&z, Task::DrawerOpen, &obs, 3, &mut r1).unwrap(),
-        p.propose_tempered(&z, Task::DrawerOpen, &obs, 3, 1.0, &mut r2)
+        p.propose(&z, Task::DrawerOpen.name(), &obs, 3, &mut r1)
+            .unwrap(),
+        p.propose_tempered(&z, Task::DrawerOpen.name(), &obs, 3, 1.0, &mut r2)
             .unwrap()
     );
     for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
         let e = p
-            .propose_tempered(&z, Task::DrawerOpen, &obs, 1, bad, &mut r1)
+            .propose_tempered(&z, Task::DrawerOpen.name(), &obs, 1, bad, &mut r1)
             .unwrap_err()
             .to_string();
         assert!(e.contains("temperature must be a finite value > 0"), "{e}");

@@ -320,7 +320,9 @@ fn verdict_batch(
         .iter()
         .map(|j| (j.data.latent.as_slice(), j.data.chunks.as_slice()))
         .collect();
-    let preds = judge.judge_many(task, &groups).map_err(|e| e.to_string())?;
+    let preds = judge
+        .judge_many(task.name(), &groups)
+        .map_err(|e| e.to_string())?;
     if preds.len() != jobs.len()
         || preds
             .iter()
@@ -356,7 +358,7 @@ fn describe_batch(
         .map(|(j, (c, p))| (j.data.latent.as_slice(), c.as_slice(), p.as_slice()))
         .collect();
     let texts = judge
-        .describe_many(task, &groups)
+        .describe_many(task.name(), &groups)
         .map_err(|e| e.to_string())?
         .ok_or_else(|| "this judge gives no descriptions".to_string())?;
     if texts.len() != jobs.len()
@@ -384,7 +386,7 @@ mod tests {
     }
 
     impl Judge for Recorder {
-        fn judge(&self, _: Task, z: &[f32], c: &[Vec<f32>]) -> Result<Vec<Prediction>, SteerError> {
+        fn judge(&self, _: &str, z: &[f32], c: &[Vec<f32>]) -> Result<Vec<Prediction>, SteerError> {
             Ok(c.iter()
                 .map(|_| Prediction {
                     positive: z[0] >= 0.5,
@@ -396,7 +398,7 @@ mod tests {
 
         fn judge_many(
             &self,
-            task: Task,
+            task: &str,
             groups: &[EvalGroup<'_>],
         ) -> Result<Vec<Vec<Prediction>>, SteerError> {
             std::thread::sleep(self.delay);

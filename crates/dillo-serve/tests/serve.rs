@@ -16,7 +16,6 @@ use dillo_serve::client::{evaluate_body, Client};
 use dillo_serve::engine::SharedJudge;
 use dillo_serve::student::{student_info, PolicyShape};
 use dillo_serve::{RunningServer, ServeConfig, ServeError};
-use dillo_sim::Task;
 use dillo_steer::{Judge, SteerError};
 use serde_json::{json, Value};
 
@@ -206,7 +205,7 @@ struct SlowJudge {
 }
 
 impl Judge for SlowJudge {
-    fn judge(&self, _: Task, z: &[f32], c: &[Vec<f32>]) -> Result<Vec<Prediction>, SteerError> {
+    fn judge(&self, _: &str, z: &[f32], c: &[Vec<f32>]) -> Result<Vec<Prediction>, SteerError> {
         let p = ((z[0] as f64) + 1.0) / 2.0;
         Ok(c.iter()
             .map(|_| Prediction {
@@ -219,7 +218,7 @@ impl Judge for SlowJudge {
 
     fn judge_many(
         &self,
-        task: Task,
+        task: &str,
         groups: &[(&[f32], &[Vec<f32>])],
     ) -> Result<Vec<Vec<Prediction>>, SteerError> {
         std::thread::sleep(self.verdict_delay);
@@ -233,7 +232,7 @@ impl Judge for SlowJudge {
 
     fn describe(
         &self,
-        _: Task,
+        _: &str,
         _: &[f32],
         c: &[Vec<f32>],
         _: &[bool],

@@ -199,9 +199,145 @@ fn arm(successes: usize, episodes: usize, steps: usize) -> ArmReport {
     }
 }
 
-/// Run `variants.len()` paired episodes. Episode `i` of both arms uses variant `i` and the policy seed
-/// `seed + i`; the base arm executes the policy's first proposal, the steered arm the steerer's choice
-/// (every steered decision goes to `observer`).
+/// One paired episode: both arms from the same initial state and policy seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodePair {
+    /// Episode index within the evaluation.
+    pub index: usize,
+    /// Task name.
+    pub task: String,
+    /// Variant (initial-state) index.
+    pub variant_index: usize,
+    /// Whether the base arm succeeded.
+    pub base_success: bool,
+    /// Whether the steered arm succeeded.
+    pub steered_success: bool,
+    /// Environment steps of the base arm.
+    pub base_steps: usize,
+    /// Environment steps of the steered arm.
+    pub steered_steps: usize,
+    /// Every steered decision, in order.
+    #[serde(skip)]
+    pub decisions: Vec<DecisionRecord>,
+}
+
+/// Run both arms of episode `index` in any environment: reset to `variant` and seed the policy
+/// with `seed + index`; the base arm executes the policy's first proposal, the steered arm the
+/// steerer's choice. An arm ends at success, when the environment ends the episode, or at its step
+/// limit.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode_pair<E: Env>(
+    env: &mut E,
+    policy: &dyn Policy,
+    judge: &dyn Judge,
+    steerer: &Steerer,
+    task: &str,
+    variant: &TaskVariant,
+    index: usize,
+    seed: u64,
+) -> Result<EpisodePair, SteerError> {
+    let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
+    let max_steps = env.spec().max_episode_steps;
+    let mut pair = EpisodePair {
+        index,
+        task: task.to_string(),
+        variant_index: variant.index,
+        base_success: false,
+        steered_success: false,
+        base_steps: 0,
+        steered_steps: 0,
+        decisions: Vec::new(),
+    };
+    for steered in [false, true] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(index as u64));
+        let mut obs = env.reset(variant).map_err(sim)?;
+        let (mut t, mut success) = (0, false);
+        'episode: while t < max_steps {
+            let chunk: Vec<f32> = if steered {
+                judge.observe(&*env)?;
+                let d = steerer.decide(policy, judge, task, &obs, &mut rng)?;
+                let chunk = d.chunk().to_vec();
+                pair.decisions.push(DecisionRecord {
+                    episode: index,
+                    arm: "steered".into(),
+                    step: t,
+                    decision: d,
+                });
+                chunk
+            } else {
+                let z = policy.encode(task, &obs)?;
+                policy
+                    .propose(&z, task, &obs, 1, &mut rng)?
+                    .swap_remove(0)
+                    .into_vec()
+            };
+            for a in chunk.chunks(policy.action_dim()) {
+                let s = env.step(a).map_err(sim)?;
+                t += 1;
+                obs = s.obs;
+                if s.success {
+                    success = true;
+                    break 'episode;
+                }
+                if s.truncated || s.terminated {
+                    break 'episode;
+                }
+            }
+        }
+        if steered {
+            (pair.steered_success, pair.steered_steps) = (success, t);
+        } else {
+            (pair.base_success, pair.base_steps) = (success, t);
+        }
+    }
+    Ok(pair)
+}
+
+/// The paired comparison over finished episode pairs (in any order of tasks and variants).
+pub fn summarize_pairs(task: &str, steerer: &Steerer, pairs: &[EpisodePair]) -> PairedReport {
+    let mut report = PairedReport {
+        task: task.into(),
+        describe: steerer.config.describe,
+        proposal_temperature: steerer.config.proposal_temperature,
+        ..PairedReport::default()
+    };
+    let (mut policy_ms, mut judge_ms, mut describe_ms, mut decision_ms) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut refused = 0usize;
+    for d in pairs.iter().flat_map(|p| &p.decisions).map(|r| &r.decision) {
+        report.decisions += 1;
+        refused += d.refused;
+        report.fallbacks += d.fallback as usize;
+        report.deadline_misses += d.deadline_missed as usize;
+        policy_ms.push(d.policy_ms);
+        judge_ms.push(d.judge_ms);
+        decision_ms.push(d.policy_ms + d.judge_ms);
+        describe_ms.extend(d.describe_ms);
+        report.descriptions += d
+            .candidates
+            .iter()
+            .filter(|c| c.description.is_some())
+            .count();
+    }
+    let count = |f: fn(&EpisodePair) -> bool| pairs.iter().filter(|p| f(p)).count();
+    let steps = |f: fn(&EpisodePair) -> usize| pairs.iter().map(f).sum::<usize>();
+    let n = pairs.len();
+    report.base = arm(count(|p| p.base_success), n, steps(|p| p.base_steps));
+    report.steered = arm(count(|p| p.steered_success), n, steps(|p| p.steered_steps));
+    report.steered_only = count(|p| p.steered_success && !p.base_success);
+    report.base_only = count(|p| p.base_success && !p.steered_success);
+    report.mcnemar_p = mcnemar_exact(report.steered_only, report.base_only);
+    report.refusals_per_decision = refused as f64 / report.decisions.max(1) as f64;
+    report.policy_ms = Latency::of(&policy_ms).unwrap_or_default();
+    report.judge_ms = Latency::of(&judge_ms).unwrap_or_default();
+    report.describe_ms = Latency::of(&describe_ms);
+    report.decision_ms = Latency::of(&decision_ms).unwrap_or_default();
+    report
+}
+
+/// Run `variants.len()` paired MetaWorld episodes ([`run_episode_pair`]); episode `i` uses
+/// variant `i` and the policy seed `seed + i`. Every steered decision goes to `observer`, episode
+/// by episode.
 pub fn paired_eval(
     policy: &dyn Policy,
     judge: &dyn Judge,
@@ -212,99 +348,16 @@ pub fn paired_eval(
     observer: &mut dyn EvalObserver,
 ) -> Result<PairedReport, SteerError> {
     let mut env = MetaWorldEnv::new(task).map_err(|e| SteerError::Config(e.to_string()))?;
-    let max_steps = env.spec().max_episode_steps;
-    let mut report = PairedReport {
-        task: task.name().into(),
-        ..PairedReport::default()
-    };
-    let (mut base_s, mut steer_s, mut base_steps, mut steer_steps) = (0, 0, 0, 0);
-    let (mut refused, mut policy_ms, mut judge_ms) = (0usize, Vec::new(), Vec::new());
-    let mut describe_ms = Vec::new();
-    let mut decision_ms = Vec::new();
-    report.describe = steerer.config.describe;
-    report.proposal_temperature = steerer.config.proposal_temperature;
-    let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
+    let mut pairs = Vec::with_capacity(variants.len());
     for (i, v) in variants.iter().enumerate() {
-        let mut outcome = [false; 2];
-        for steered in [false, true] {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(i as u64));
-            let mut obs = env.reset(v).map_err(sim)?;
-            let mut t = 0;
-            'episode: while t < max_steps {
-                let chunk: Vec<f32> = if steered {
-                    judge.observe(&env)?;
-                    let d = steerer.decide(policy, judge, task, &obs, &mut rng)?;
-                    report.decisions += 1;
-                    refused += d.refused;
-                    report.fallbacks += d.fallback as usize;
-                    report.deadline_misses += d.deadline_missed as usize;
-                    policy_ms.push(d.policy_ms);
-                    judge_ms.push(d.judge_ms);
-                    decision_ms.push(d.policy_ms + d.judge_ms);
-                    if let Some(ms) = d.describe_ms {
-                        describe_ms.push(ms);
-                    }
-                    report.descriptions += d
-                        .candidates
-                        .iter()
-                        .filter(|c| c.description.is_some())
-                        .count();
-                    let chunk = d.chunk().to_vec();
-                    observer.decision(&DecisionRecord {
-                        episode: i,
-                        arm: "steered".into(),
-                        step: t,
-                        decision: d,
-                    })?;
-                    chunk
-                } else {
-                    let z = policy.encode(task, &obs)?;
-                    policy
-                        .propose(&z, task, &obs, 1, &mut rng)?
-                        .swap_remove(0)
-                        .into_vec()
-                };
-                for a in chunk.chunks(policy.action_dim()) {
-                    let s = env.step(a).map_err(sim)?;
-                    t += 1;
-                    obs = s.obs;
-                    if s.success {
-                        outcome[steered as usize] = true;
-                        break 'episode;
-                    }
-                    if s.truncated {
-                        break 'episode;
-                    }
-                }
-            }
-            if steered {
-                steer_steps += t;
-            } else {
-                base_steps += t;
-            }
+        let pair = run_episode_pair(&mut env, policy, judge, steerer, task.name(), v, i, seed)?;
+        for record in &pair.decisions {
+            observer.decision(record)?;
         }
-        base_s += outcome[0] as usize;
-        steer_s += outcome[1] as usize;
-        report.steered_only += (outcome[1] && !outcome[0]) as usize;
-        report.base_only += (outcome[0] && !outcome[1]) as usize;
         observer.episode_done(i + 1);
+        pairs.push(pair);
     }
-    let n = variants.len();
-    report.base = arm(base_s, n, base_steps);
-    report.steered = arm(steer_s, n, steer_steps);
-    report.mcnemar_p = mcnemar_exact(report.steered_only, report.base_only);
-    report.refusals_per_decision = refused as f64 / report.decisions.max(1) as f64;
-    report.policy_ms = Latency {
-        p50: percentile(&mut policy_ms.clone(), 0.5),
-        p95: percentile(&mut policy_ms, 0.95),
-    };
-    report.judge_ms = Latency {
-        p50: percentile(&mut judge_ms.clone(), 0.5),
-        p95: percentile(&mut judge_ms, 0.95),
-    };
-    report.describe_ms = Latency::of(&describe_ms);
-    report.decision_ms = Latency::of(&decision_ms).unwrap_or_default();
-    Ok(report)
+    Ok(summarize_pairs(task.name(), steerer, &pairs))
 }
 
 #[cfg(test)]

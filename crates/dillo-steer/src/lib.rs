@@ -13,9 +13,10 @@ pub mod records;
 use std::time::{Duration, Instant};
 
 use dillo_model::student::EvalOptions;
-use dillo_model::{DescribeGroup, EvalGroup, Prediction, Student};
+/// What a judge says about one candidate (re-exported: it is the [`Judge`] trait's answer).
+pub use dillo_model::Prediction;
+use dillo_model::{DescribeGroup, EvalGroup, Student};
 use dillo_policy::{ActionChunk, Policy, PolicyError};
-use dillo_sim::Task;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -56,14 +57,14 @@ pub trait Judge {
     /// One prediction per chunk (flattened `k x action_dim`), in order.
     fn judge(
         &self,
-        task: Task,
+        task: &str,
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError>;
 
     /// Shown the simulator before each decision of a closed-loop evaluation. Deployed judges ignore it
     /// (the default); the diagnostic [`oracle::OracleJudge`] reads the state from it.
-    fn observe(&self, _env: &dillo_sim::MetaWorldEnv) -> Result<(), SteerError> {
+    fn observe(&self, _env: &dyn dillo_sim::Env) -> Result<(), SteerError> {
         Ok(())
     }
 
@@ -76,7 +77,7 @@ pub trait Judge {
     /// judge has no descriptions (the default).
     fn describe(
         &self,
-        _task: Task,
+        _task: &str,
         _latent: &[f32],
         _chunks: &[Vec<f32>],
         _positive: &[bool],
@@ -89,7 +90,7 @@ pub trait Judge {
     /// can share one batched pass override it.
     fn judge_many(
         &self,
-        task: Task,
+        task: &str,
         groups: &[EvalGroup<'_>],
     ) -> Result<Vec<Vec<Prediction>>, SteerError> {
         groups.iter().map(|(z, c)| self.judge(task, z, c)).collect()
@@ -99,7 +100,7 @@ pub trait Judge {
     /// `Ok(None)` when this judge has no descriptions. The default calls [`Judge::describe`] per group.
     fn describe_many(
         &self,
-        task: Task,
+        task: &str,
         groups: &[DescribeGroup<'_>],
     ) -> Result<Option<Vec<Vec<String>>>, SteerError> {
         let mut out = Vec::with_capacity(groups.len());
@@ -116,7 +117,7 @@ pub trait Judge {
 impl Judge for dillo_model::critic::MlpCritic {
     fn judge(
         &self,
-        _task: Task,
+        _task: &str,
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError> {
@@ -136,11 +137,11 @@ impl Judge for dillo_model::critic::MlpCritic {
 impl Judge for Student {
     fn judge(
         &self,
-        task: Task,
+        task: &str,
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError> {
-        self.evaluate(task.name(), latent, chunks, &EvalOptions::default())
+        self.evaluate(task, latent, chunks, &EvalOptions::default())
             .map_err(|e| SteerError::Judge(e.to_string()))
     }
 
@@ -150,37 +151,31 @@ impl Judge for Student {
 
     fn describe(
         &self,
-        task: Task,
+        task: &str,
         latent: &[f32],
         chunks: &[Vec<f32>],
         positive: &[bool],
     ) -> Result<Option<Vec<String>>, SteerError> {
-        self.describe_candidates(
-            task.name(),
-            latent,
-            chunks,
-            positive,
-            &EvalOptions::default(),
-        )
-        .map(Some)
-        .map_err(|e| SteerError::Judge(e.to_string()))
+        self.describe_candidates(task, latent, chunks, positive, &EvalOptions::default())
+            .map(Some)
+            .map_err(|e| SteerError::Judge(e.to_string()))
     }
 
     fn judge_many(
         &self,
-        task: Task,
+        task: &str,
         groups: &[EvalGroup<'_>],
     ) -> Result<Vec<Vec<Prediction>>, SteerError> {
-        self.evaluate_many(task.name(), groups, &EvalOptions::default())
+        self.evaluate_many(task, groups, &EvalOptions::default())
             .map_err(|e| SteerError::Judge(e.to_string()))
     }
 
     fn describe_many(
         &self,
-        task: Task,
+        task: &str,
         groups: &[DescribeGroup<'_>],
     ) -> Result<Option<Vec<Vec<String>>>, SteerError> {
-        Student::describe_many(self, task.name(), groups, &EvalOptions::default())
+        Student::describe_many(self, task, groups, &EvalOptions::default())
             .map(Some)
             .map_err(|e| SteerError::Judge(e.to_string()))
     }
@@ -422,7 +417,7 @@ impl Steerer {
         &self,
         policy: &dyn Policy,
         judge: &dyn Judge,
-        task: Task,
+        task: &str,
         obs: &[f64],
         rng: &mut dyn RngCore,
     ) -> Result<Decision, SteerError> {
@@ -461,7 +456,7 @@ impl Steerer {
         &self,
         policy: &dyn Policy,
         judge: &dyn Judge,
-        task: Task,
+        task: &str,
         obs: &[f64],
         rng: &mut dyn RngCore,
     ) -> Result<(Decision, Vec<f32>), SteerError> {

@@ -42,14 +42,14 @@ fn sim(e: impl std::fmt::Display) -> SteerError {
 }
 
 impl Judge for OracleJudge {
-    fn observe(&self, env: &MetaWorldEnv) -> Result<(), SteerError> {
+    fn observe(&self, env: &dyn Env) -> Result<(), SteerError> {
         *self.state.lock().expect("oracle state") = Some(env.snapshot().map_err(sim)?);
         Ok(())
     }
 
     fn judge(
         &self,
-        task: Task,
+        task: &str,
         latent: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError> {
@@ -63,12 +63,12 @@ impl Judge for OracleJudge {
             env.restore(state).map_err(sim)?;
             let chunk = ActionChunk::new(self.k, self.action_dim, c.clone()).map_err(sim)?;
             let obs_t = env.privileged_state().map_err(sim)?;
-            let run = dillo_collect::run_chunk(&mut env, &chunk, self.k).map_err(sim)?;
+            let run = dillo_collect::run_chunk(&mut *env, &chunk, self.k).map_err(sim)?;
             let step = dillo_data::DecisionStep {
                 episode_id: 0,
                 decision_index: 0,
                 env_step: obs_t.step as u32,
-                task: task.name().into(),
+                task: task.into(),
                 variant_index: 0,
                 variant_seed: 0,
                 policy_id: String::new(),

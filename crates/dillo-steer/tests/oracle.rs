@@ -13,7 +13,7 @@ fn the_oracle_accepts_progress_and_refuses_standing_still() {
     let obs = env.reset(&TaskVariant::mt1(task, 42, 3).unwrap()).unwrap();
     let oracle = OracleJudge::new(task, 5, 4).unwrap();
     assert!(
-        oracle.judge(task, &[0.0], &[vec![0.0; 20]]).is_err(),
+        oracle.judge(task.name(), &[0.0], &[vec![0.0; 20]]).is_err(),
         "no state shown yet"
     );
     oracle.observe(&env).unwrap();
@@ -22,7 +22,7 @@ fn the_oracle_accepts_progress_and_refuses_standing_still() {
     let toward: Vec<f32> = (0..5).flat_map(|_| a.iter().copied()).collect();
     let still = vec![0.0f32; 20];
     let before = env.privileged_state().unwrap();
-    let v = oracle.judge(task, &[0.0], &[toward, still]).unwrap();
+    let v = oracle.judge(task.name(), &[0.0], &[toward, still]).unwrap();
     assert!(v[0].positive && v[0].p_positive == 1.0, "{v:?}");
     assert!(!v[1].positive && v[1].p_positive == 0.0, "{v:?}");
     assert_eq!(

@@ -19,7 +19,7 @@ struct Scripted {
 impl Judge for Scripted {
     fn judge(
         &self,
-        _: Task,
+        _: &str,
         _: &[f32],
         chunks: &[Vec<f32>],
     ) -> Result<Vec<Prediction>, SteerError> {
@@ -50,7 +50,7 @@ fn setup() -> (SacPolicy, Vec<f64>) {
         k: 5,
         hidden: 16,
     };
-    let policy = SacPolicy::new(Task::DrawerOpen, net, 3, &Device::Cpu).unwrap();
+    let policy = SacPolicy::new(Task::DrawerOpen.name(), net, 3, &Device::Cpu).unwrap();
     let mut env = MetaWorldEnv::new(Task::DrawerOpen).unwrap();
     let obs = env
         .reset(&TaskVariant::mt1(Task::DrawerOpen, 42, 0).unwrap())
@@ -73,7 +73,7 @@ fn first_positive_is_executed_and_refusals_counted() {
     let s = Steerer::new(SteerConfig::default()).unwrap();
     let j = judge(0.0);
     let d = s
-        .decide(&policy, &j, Task::DrawerOpen, &obs, &mut rng)
+        .decide(&policy, &j, Task::DrawerOpen.name(), &obs, &mut rng)
         .unwrap();
     assert_eq!(d.candidates.len(), 5);
     assert_eq!(j.calls.get(), 1, "all N candidates are judged in one call");
@@ -98,7 +98,13 @@ fn max_p_selection_takes_the_most_confident_positive() {
     })
     .unwrap();
     let d = s
-        .decide(&policy, &judge(-1.0), Task::DrawerOpen, &obs, &mut rng)
+        .decide(
+            &policy,
+            &judge(-1.0),
+            Task::DrawerOpen.name(),
+            &obs,
+            &mut rng,
+        )
         .unwrap();
     let best = d
         .candidates
@@ -124,7 +130,7 @@ fn nothing_accepted_falls_back_after_all_rounds() {
         .unwrap();
         let j = judge(2.0); // actions are in [-1, 1]: nothing passes
         let d = s
-            .decide(&policy, &j, Task::DrawerOpen, &obs, &mut rng)
+            .decide(&policy, &j, Task::DrawerOpen.name(), &obs, &mut rng)
             .unwrap();
         assert!(d.fallback && !d.deadline_missed);
         assert_eq!(
@@ -151,7 +157,7 @@ fn a_deadline_stops_resampling_and_falls_back_at_once() {
         sleep: Duration::from_millis(20),
     };
     let d = s
-        .decide(&policy, &j, Task::DrawerOpen, &obs, &mut rng)
+        .decide(&policy, &j, Task::DrawerOpen.name(), &obs, &mut rng)
         .unwrap();
     assert!(d.fallback && d.deadline_missed, "{d:?}");
     assert!(d.rounds < 10 && j.calls.get() == d.rounds);

@@ -22,7 +22,7 @@ fn policy() -> SacPolicy {
         k: 5,
         hidden: 16,
     };
-    SacPolicy::new(Task::DrawerOpen, net, 3, &PolicyDevice::Cpu).unwrap()
+    SacPolicy::new(Task::DrawerOpen.name(), net, 3, &PolicyDevice::Cpu).unwrap()
 }
 
 fn obs() -> Vec<f64> {
@@ -32,7 +32,7 @@ fn obs() -> Vec<f64> {
 }
 
 fn student(p: &SacPolicy) -> Student {
-    let dz = p.encode(Task::DrawerOpen, &obs()).unwrap().dim();
+    let dz = p.encode(Task::DrawerOpen.name(), &obs()).unwrap().dim();
     let bb = random_backbone(&GemmaConfig::tiny(), 7, DType::F32, &Device::Cpu).unwrap();
     let vocab = Student::description_vocab(&bb, ["the arm goes left".to_string()].into_iter());
     let cfg = StudentConfig {
@@ -61,7 +61,7 @@ fn describe_chosen_gives_exactly_one_description_per_decision() {
         .unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let d = steerer
-            .decide(&p, &s, Task::DrawerOpen, &o, &mut rng)
+            .decide(&p, &s, Task::DrawerOpen.name(), &o, &mut rng)
             .unwrap();
         let described: Vec<usize> = (0..d.candidates.len())
             .filter(|&i| d.candidates[i].description.is_some())
@@ -82,7 +82,7 @@ fn the_chosen_description_equals_the_batched_one() {
     // describe_candidates with the verdict evaluate found gives evaluate's own description
     let p = policy();
     let s = student(&p);
-    let z = p.encode(Task::DrawerOpen, &obs()).unwrap();
+    let z = p.encode(Task::DrawerOpen.name(), &obs()).unwrap();
     let chunks: Vec<Vec<f32>> = (0..3)
         .map(|i| (0..20).map(|j| ((i * 20 + j) as f32 * 0.3).sin()).collect())
         .collect();
@@ -173,7 +173,7 @@ fn paired_eval_records_every_decision_with_its_description() {
 fn the_mlp_critic_judges_without_descriptions() {
     let p = policy();
     let o = obs();
-    let dz = p.encode(Task::DrawerOpen, &o).unwrap().dim();
+    let dz = p.encode(Task::DrawerOpen.name(), &o).unwrap().dim();
     let ex: Vec<Example> = (0..16)
         .map(|i| Example {
             task: "drawer-open-v3".into(),
@@ -201,7 +201,7 @@ fn the_mlp_critic_judges_without_descriptions() {
     .unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let d = steerer
-        .decide(&p, &critic, Task::DrawerOpen, &o, &mut rng)
+        .decide(&p, &critic, Task::DrawerOpen.name(), &o, &mut rng)
         .unwrap();
     assert!(d.candidates.iter().all(|c| c.description.is_none()));
     assert!(d.describe_ms.is_none());

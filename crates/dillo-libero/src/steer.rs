@@ -1,0 +1,42 @@
+//! Paired steering on LIBERO: base and steered arms of every episode from the same initial state
+//! and policy seed, spread over a pool of environment processes.
+use dillo_bridge::BridgePool;
+use dillo_policy::Policy;
+use dillo_sim::TaskVariant;
+use dillo_steer::eval::{run_episode_pair, summarize_pairs, EpisodePair, PairedReport};
+use dillo_steer::{Judge, Steerer};
+
+use crate::suites::{by_suite, Episode};
+use crate::Result;
+
+/// Run both arms of every episode of `plan` (episode `i` seeds the policy with `seed + i`, so
+/// the pairs do not depend on the number of processes); pairs come back in plan order, and
+/// `on_pair` sees each as it finishes.
+pub fn paired(
+    pool: &mut BridgePool,
+    policy: &dyn Policy,
+    judge: &(dyn Judge + Sync),
+    steerer: &Steerer,
+    plan: &[Episode],
+    seed: u64,
+    on_pair: impl Fn(&EpisodePair) + Sync,
+) -> Result<Vec<EpisodePair>> {
+    let items: Vec<_> = plan.iter().cloned().enumerate().collect();
+    pool.map(items, |env, (i, ep)| -> Result<EpisodePair> {
+        env.set_task(&ep.task)?;
+        let variant = TaskVariant::from_params(ep.init_state, Vec::new());
+        let pair = run_episode_pair(env, policy, judge, steerer, &ep.task, &variant, i, seed)?;
+        on_pair(&pair);
+        Ok(pair)
+    })
+}
+
+/// One report per suite (named after it), then one over every pair (named `all`).
+pub fn reports_by_suite(steerer: &Steerer, pairs: &[EpisodePair]) -> Vec<PairedReport> {
+    let mut out: Vec<PairedReport> = by_suite(pairs.iter().map(|p| (p.task.clone(), p.clone())))
+        .into_iter()
+        .map(|(suite, of_suite)| summarize_pairs(&suite, steerer, &of_suite))
+        .collect();
+    out.push(summarize_pairs("all", steerer, pairs));
+    out
+}
