@@ -893,3 +893,18 @@ impl Student {
             .swap_remove(0))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::task_prompt_text;
+
+    #[test]
+    fn task_prompts_name_the_instruction() {
+        assert!(task_prompt_text("drawer-open-v3").starts_with("Task: open the drawer."));
+        assert!(
+            task_prompt_text("libero_object/pick_up_the_ketchup_and_place_it_in_the_basket")
+                .starts_with("Task: pick up the ketchup and place it in the basket.")
+        );
+        assert!(task_prompt_text("reach-far").starts_with("Task: reach-far."));
+    }
+}

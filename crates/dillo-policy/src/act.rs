@@ -631,7 +631,7 @@ impl Demos {
                     }
                     None => {
                         self.target
-                            .extend(std::iter::repeat(0.0).take(self.action_dim));
+                            .extend(std::iter::repeat_n(0.0, self.action_dim));
                         self.mask.push(0.0);
                     }
                 }
