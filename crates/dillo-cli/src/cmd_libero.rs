@@ -108,6 +108,10 @@ enum LiberoCommand {
         /// CPU threads for the network.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Feed the raw observations (default: normalised by the demonstrations' mean and std,
+        /// saved with the network).
+        #[arg(long)]
+        raw_obs: bool,
         /// No progress bar.
         #[arg(long)]
         no_progress: bool,
@@ -256,6 +260,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             resume_every,
             seed,
             threads,
+            raw_obs,
             no_progress,
             workers,
         } => {
@@ -271,7 +276,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             let index: dillo_bridge::demos::DemoIndex = serde_json::from_str(&index_text)
                 .with_context(|| format!("{}/demos.json", demos.display()))?;
             let tasks = act::demo_tasks(&index);
-            let cfg = ActConfig {
+            let mut cfg = ActConfig {
                 net: suites::act_net(tasks.clone()),
                 demos_per_task: index.config.episodes_per_task,
                 action_noise: index.config.action_noise,
@@ -282,6 +287,9 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 ..ActConfig::default()
             };
             let (demo_set, _) = act::load_demos(&demos, &cfg)?;
+            if !raw_obs {
+                cfg.net.obs_norm = demo_set.normalization();
+            }
             eprintln!(
                 "ACT on {} LIBERO tasks: {} demonstrations ({} attempted), {} samples; {updates} updates -> {}",
                 tasks.len(),

@@ -41,6 +41,7 @@ fn act_config() -> ActConfig {
             obs_dim: 4,
             action_dim: 2,
             tokens: vec![(0, 2), (2, 4)],
+            obs_norm: None,
         },
         updates: 40,
         batch_size: 32,
@@ -89,8 +90,11 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     demos::save(&demo_dir, &hello, &demo_cfg, &episodes, "test").unwrap();
 
     // ACT from them; a network that does not fit the demonstrations is refused by name
-    let cfg = act_config();
+    let mut cfg = act_config();
     let (demo_set, index) = act::load_demos(&demo_dir, &cfg).unwrap();
+    cfg.net.obs_norm = demo_set.normalization();
+    let (mean, std) = cfg.net.obs_norm.clone().unwrap();
+    assert!(mean.len() == 4 && std.iter().all(|&s| s > 0.0));
     assert_eq!(act::demo_tasks(&index), tasks());
     assert_eq!(demo_set.episodes, 8, "the expert solves every toy episode");
     let mut wrong = act_config();
@@ -120,6 +124,10 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     let policy = checkpoint::load_any(&run.join("final"), &Device::Cpu).unwrap();
     assert_eq!(policy.meta().tasks, tasks());
     assert_eq!((policy.meta().obs_dim, policy.meta().action_dim), (4, 2));
+    assert!(
+        policy.meta().net.get("obs_norm").is_some(),
+        "the normalisation is saved"
+    );
 
     // evaluation: the same outcomes whatever the number of processes
     let episodes = plan(&tasks(), 10, 2).unwrap();

@@ -299,9 +299,14 @@ mod tests {
         ))
         .unwrap();
         assert_eq!(main.max_train_examples, 960);
+        let libero =
+            TrainConfig::from_toml(include_str!("../../../configs/student-libero.toml")).unwrap();
+        assert_eq!(libero.student.verdict, VerdictMode::TokenFirst);
+        assert_eq!(libero.max_train_examples, 240);
         for cfg in [
             include_str!("../../../configs/student-sweep-head.toml"),
             include_str!("../../../configs/student-soccer-head.toml"),
+            include_str!("../../../configs/student-libero-head.toml"),
         ] {
             let c = TrainConfig::from_toml(cfg).unwrap();
             assert_eq!(c.student.verdict, VerdictMode::Head);

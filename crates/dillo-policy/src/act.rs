@@ -77,6 +77,22 @@ pub struct ActNet {
     /// Observation slices `[start, end)` that become one token each [MetaWorld's five].
     #[serde(default = "default_tokens")]
     pub tokens: Vec<(usize, usize)>,
+    /// Per-value observation normalisation `(mean, std)`, applied before the tokens [none: the
+    /// MetaWorld policies read raw observations]. [`Demos::normalization`] computes it from the
+    /// demonstrations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs_norm: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl ActNet {
+    /// Normalise one observation in place with [`ActNet::obs_norm`] (a no-op without it).
+    pub fn normalize(&self, obs: &mut [f32]) {
+        if let Some((mean, std)) = &self.obs_norm {
+            for ((x, m), s) in obs.iter_mut().zip(mean).zip(std) {
+                *x = (*x - m) / s;
+            }
+        }
+    }
 }
 
 impl Default for ActNet {
@@ -93,6 +109,7 @@ impl Default for ActNet {
             obs_dim: OBS_DIM,
             action_dim: ACTION_DIM,
             tokens: default_tokens(),
+            obs_norm: None,
         }
     }
 }
@@ -365,6 +382,12 @@ impl ActPolicy {
             || net.action_dim == 0
             || net.tokens.is_empty()
             || net.tokens.iter().any(|&(a, b)| a >= b || b > net.obs_dim)
+            || net.obs_norm.as_ref().is_some_and(|(m, s)| {
+                m.len() != net.obs_dim
+                    || s.len() != net.obs_dim
+                    || m.iter().chain(s).any(|v| !v.is_finite())
+                    || s.iter().any(|&v| v <= 0.0)
+            })
         {
             return Err(PolicyError::InvalidConfig(format!(
                 "invalid ACT network: {net:?}"
@@ -430,7 +453,8 @@ impl ActPolicy {
 
     fn memory(&self, task: &str, obs: &[f64]) -> Result<Tensor> {
         validate_obs(obs, self.net.obs_dim)?;
-        let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        let mut o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        self.net.normalize(&mut o);
         let o = Tensor::from_vec(o, (1, self.net.obs_dim), &self.dev)?;
         let ti = Tensor::new(&[self.task_index(task)?], &self.dev)?;
         self.model.encode(&o, &ti, &self.net)
@@ -640,6 +664,30 @@ impl Demos {
         Ok(())
     }
 
+    /// Per-value mean and standard deviation of the observations (a floor of 1e-3 on the std,
+    /// so constant values such as an unused articulation stay finite), for [`ActNet::obs_norm`].
+    pub fn normalization(&self) -> Option<(Vec<f32>, Vec<f32>)> {
+        let n = self.len();
+        if n == 0 || self.obs_dim == 0 {
+            return None;
+        }
+        let mut mean = vec![0f64; self.obs_dim];
+        let mut sq = vec![0f64; self.obs_dim];
+        for row in self.obs.chunks_exact(self.obs_dim) {
+            for (j, &x) in row.iter().enumerate() {
+                mean[j] += x as f64;
+                sq[j] += (x as f64).powi(2);
+            }
+        }
+        let mean: Vec<f64> = mean.iter().map(|m| m / n as f64).collect();
+        let std = sq
+            .iter()
+            .zip(&mean)
+            .map(|(s, m)| ((s / n as f64 - m * m).max(0.0).sqrt().max(1e-3)) as f32)
+            .collect();
+        Some((mean.into_iter().map(|m| m as f32).collect(), std))
+    }
+
     /// Samples held.
     pub fn len(&self) -> usize {
         self.task.len()
@@ -821,7 +869,9 @@ impl ActTrainer {
         let (mut o, mut ti, mut tg, mut mk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..b {
             let i = self.rng.gen_range(0..demos.len());
+            let first = o.len();
             o.extend_from_slice(&demos.obs[i * od..(i + 1) * od]);
+            net.normalize(&mut o[first..]);
             ti.push(demos.task[i]);
             tg.extend_from_slice(&demos.target[i * k * ad..(i + 1) * k * ad]);
             mk.extend_from_slice(&demos.mask[i * k..(i + 1) * k]);
