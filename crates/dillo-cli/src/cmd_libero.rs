@@ -213,6 +213,33 @@ enum LiberoCommand {
         #[command(flatten)]
         workers: Workers,
     },
+    /// The per-suite report (markdown and JSON) from what the other commands wrote.
+    Report {
+        /// Demonstration folder (`dillo bridge demos`).
+        #[arg(long)]
+        demos: Option<PathBuf>,
+        /// `dillo libero eval` output over the ACT checkpoints.
+        #[arg(long)]
+        act_eval: Option<PathBuf>,
+        /// The collected, annotated dataset.
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Annotation set verdicts are scored against.
+        #[arg(long, default_value = "geometric")]
+        annotations: String,
+        /// Predictions tables on the dataset's test split (comma-separated).
+        #[arg(long, value_delimiter = ',')]
+        predictions: Vec<PathBuf>,
+        /// `dillo libero steer` outputs (comma-separated).
+        #[arg(long, value_delimiter = ',')]
+        steer: Vec<PathBuf>,
+        /// `dillo bridge bench --libero --json` output.
+        #[arg(long)]
+        bench: Option<PathBuf>,
+        /// Output folder: report.md and report.json.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn progress(total: usize, what: &str) -> indicatif::ProgressBar {
@@ -353,21 +380,26 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 for (s, st) in &per_suite {
                     println!("  {s}: {st}");
                 }
-                results.push(serde_json::json!({
-                    "policy": path, "label": p.meta().label, "train_updates": p.meta().train_updates,
-                    "pooled": pooled, "per_suite": per_suite, "per_task": per_task,
-                    "episodes": outcomes, "wall_s": t0.elapsed().as_secs_f64(),
-                }));
+                results.push(rollout::CheckpointEval {
+                    policy: path.clone(),
+                    label: p.meta().label.clone(),
+                    train_updates: p.meta().train_updates,
+                    pooled,
+                    per_suite,
+                    per_task,
+                    episodes: outcomes,
+                    wall_s: t0.elapsed().as_secs_f64(),
+                });
             }
             ensure_parent(&out)?;
-            crate::write_json_atomically(
-                &out,
-                &serde_json::json!({
-                    "command": command, "first_init": first_init,
-                    "episodes_per_task": episodes_per_task, "obs_noise": obs_noise,
-                    "seed": seed, "results": results,
-                }),
-            )?;
+            let file = rollout::EvalFile {
+                command,
+                first_init,
+                episodes_per_task,
+                settings,
+                results,
+            };
+            crate::write_json_atomically(&out, &serde_json::to_value(&file)?)?;
             println!("-> {}", out.display());
             Ok(())
         }
@@ -412,6 +444,40 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 t0.elapsed().as_secs_f64(),
                 out.display()
             );
+            Ok(())
+        }
+        LiberoCommand::Report {
+            demos,
+            act_eval,
+            data,
+            annotations,
+            predictions,
+            steer,
+            bench,
+            out,
+        } => {
+            if data.is_none() && !predictions.is_empty() {
+                bail!("--predictions are scored against --data's annotations: give --data too");
+            }
+            let inputs = dillo_libero::report::ReportInputs {
+                demos,
+                act_eval,
+                data,
+                annotations,
+                predictions,
+                steer,
+                bench,
+            };
+            let report = dillo_libero::report::build(&inputs)?;
+            let md = dillo_libero::report::to_markdown(&report);
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            crate::write_atomic(&out.join("report.md"), md.as_bytes())?;
+            crate::write_json_atomically(
+                &out.join("report.json"),
+                &serde_json::to_value(&report)?,
+            )?;
+            println!("{md}");
+            println!("-> {}", out.join("report.md").display());
             Ok(())
         }
         LiberoCommand::Steer {
@@ -485,14 +551,17 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             }
             println!("{md}{:.0} s", t0.elapsed().as_secs_f64());
             ensure_parent(&out)?;
-            crate::write_json_atomically(
-                &out,
-                &serde_json::json!({
-                    "command": command, "judge": judge_name, "policy": policy,
-                    "first_init": first_init, "episodes_per_task": episodes_per_task,
-                    "reports": reports, "pairs": pairs,
-                }),
-            )?;
+            let file = steer::SteerFile {
+                command,
+                judge: judge_name,
+                policy,
+                first_init,
+                episodes_per_task,
+                steer: steerer.config.clone(),
+                reports,
+                pairs,
+            };
+            crate::write_json_atomically(&out, &serde_json::to_value(&file)?)?;
             crate::write_atomic(&out.with_extension("md"), md.as_bytes())?;
             Ok(())
         }

@@ -14,12 +14,14 @@
 //!   written as a [`dillo_data`] dataset (resumable, one shard per checkpoint, noise level and
 //!   task) that `dillo annotate`, `dillo train` and `dillo eval` read as they read MetaWorld's;
 //! - [`steer`]: paired base-versus-steered episodes with any [`dillo_steer::Judge`], one
-//!   [`dillo_steer::eval::PairedReport`] per suite.
+//!   [`dillo_steer::eval::PairedReport`] per suite;
+//! - [`report`]: the per-suite tables, read from what the stages wrote.
 //!
 //! Every episode is seeded from (seed, task, initial state) or its position in the plan, so the
 //! results do not depend on the number of worker processes.
 pub mod act;
 pub mod collect;
+pub mod report;
 pub mod rollout;
 pub mod steer;
 pub mod suites;

@@ -48,6 +48,42 @@ pub struct EpisodeOutcome {
     pub decisions: usize,
 }
 
+/// One checkpoint's evaluation (an entry of [`EvalFile`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointEval {
+    /// Checkpoint folder.
+    pub policy: std::path::PathBuf,
+    /// Its label (`periodic-eval`, `final`, `threshold-0.50`, ...).
+    pub label: String,
+    /// Gradient updates behind it.
+    pub train_updates: u64,
+    /// Success over every episode.
+    pub pooled: SuccessStats,
+    /// Success per suite.
+    pub per_suite: Vec<(String, SuccessStats)>,
+    /// Success per task.
+    pub per_task: PerTaskSuccess,
+    /// Every episode.
+    pub episodes: Vec<EpisodeOutcome>,
+    /// Wall time of the evaluation, seconds.
+    pub wall_s: f64,
+}
+
+/// What `dillo libero eval` writes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalFile {
+    /// The command line.
+    pub command: String,
+    /// First initial state of every task.
+    pub first_init: usize,
+    /// Episodes per task.
+    pub episodes_per_task: usize,
+    /// The settings.
+    pub settings: RolloutSettings,
+    /// One entry per checkpoint, in the order given.
+    pub results: Vec<CheckpointEval>,
+}
+
 /// Roll out one episode of `ep` on `env` and return its decision steps (one per chunk, every one
 /// kept). `episode_id` goes into the rows.
 pub fn episode_rows(

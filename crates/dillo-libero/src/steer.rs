@@ -6,8 +6,31 @@ use dillo_sim::TaskVariant;
 use dillo_steer::eval::{run_episode_pair, summarize_pairs, EpisodePair, PairedReport};
 use dillo_steer::{Judge, Steerer};
 
+use serde::{Deserialize, Serialize};
+
 use crate::suites::{by_suite, Episode};
 use crate::Result;
+
+/// What `dillo libero steer` writes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SteerFile {
+    /// The command line.
+    pub command: String,
+    /// Which judge steered (`student <path>`, `mlp critic on <data>`).
+    pub judge: String,
+    /// Policy checkpoint.
+    pub policy: std::path::PathBuf,
+    /// First initial state of every task.
+    pub first_init: usize,
+    /// Paired episodes per task.
+    pub episodes_per_task: usize,
+    /// Candidates per round, rounds, selection and fallback.
+    pub steer: dillo_steer::SteerConfig,
+    /// One report per suite, then one over all (`all`).
+    pub reports: Vec<PairedReport>,
+    /// Every pair (decisions not included).
+    pub pairs: Vec<EpisodePair>,
+}
 
 /// Run both arms of every episode of `plan` (episode `i` seeds the policy with `seed + i`, so
 /// the pairs do not depend on the number of processes); pairs come back in plan order, and

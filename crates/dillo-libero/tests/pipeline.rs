@@ -7,7 +7,10 @@ use std::time::Duration;
 
 use dillo_bridge::demos::{self, DemoConfig};
 use dillo_bridge::{BridgeCommand, BridgePool};
-use dillo_libero::rollout::{evaluate, success_by_task, RolloutSettings};
+use dillo_data::annotations::{annotation_shard_path, write_annotations};
+use dillo_data::{Annotation, AnnotationStatus, PredictionRow, Verdict};
+use dillo_libero::report::{build, to_markdown, ReportInputs, SuiteSuccess};
+use dillo_libero::rollout::{evaluate, success_by_task, CheckpointEval, EvalFile, RolloutSettings};
 use dillo_libero::suites::plan;
 use dillo_libero::{act, collect, steer};
 use dillo_policy::act::{ActConfig, ActNet};
@@ -199,4 +202,112 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     );
     assert_eq!(reports[2].base.episodes, 4);
     assert_eq!(reports[2].steered_only + reports[2].base_only, 0);
+
+    // the report reads what the stages wrote: evaluation and steering files, the demonstrations,
+    // the dataset with its annotations, a predictions table
+    let eval_path = dir.path().join("eval.json");
+    let eval_file = EvalFile {
+        command: "test".into(),
+        first_init: 10,
+        episodes_per_task: 2,
+        settings,
+        results: vec![CheckpointEval {
+            policy: run.join("final"),
+            label: "final".into(),
+            train_updates: 40,
+            pooled,
+            per_suite: vec![],
+            per_task: by_task,
+            episodes: two.clone(),
+            wall_s: 0.0,
+        }],
+    };
+    std::fs::write(&eval_path, serde_json::to_string(&eval_file).unwrap()).unwrap();
+    let steer_path = dir.path().join("steer.json");
+    let steer_file = steer::SteerFile {
+        command: "test".into(),
+        judge: "accept-all".into(),
+        policy: run.join("final"),
+        first_init: 10,
+        episodes_per_task: 2,
+        steer: steerer.config.clone(),
+        reports,
+        pairs,
+    };
+    std::fs::write(&steer_path, serde_json::to_string(&steer_file).unwrap()).unwrap();
+    // teacher verdicts: Positive on even decision indices; the method says Positive everywhere
+    let mut preds = Vec::new();
+    for shard in &ds.info().shards {
+        let rows = ds.read_shard(shard).unwrap();
+        let ann: Vec<Annotation> = rows
+            .iter()
+            .map(|s| Annotation {
+                episode_id: s.episode_id,
+                decision_index: s.decision_index,
+                description: "The arm moves.".into(),
+                verdict: if s.decision_index % 2 == 0 {
+                    Verdict::Positive
+                } else {
+                    Verdict::Negative
+                },
+                teacher: "test".into(),
+                status: AnnotationStatus::Ok,
+                attempts: 1,
+                error: String::new(),
+            })
+            .collect();
+        write_annotations(&annotation_shard_path(&ds, "geometric", shard), &ann).unwrap();
+        preds.extend(rows.iter().map(|s| PredictionRow {
+            episode_id: s.episode_id,
+            decision_index: s.decision_index,
+            method: "always-positive".into(),
+            positive: Some(true),
+            p_positive: Some(0.9),
+            description: None,
+        }));
+    }
+    let pred_path = dir.path().join("preds.parquet");
+    dillo_data::write_predictions(&pred_path, &preds).unwrap();
+    let report = build(&ReportInputs {
+        demos: Some(demo_dir),
+        act_eval: Some(eval_path),
+        data: Some(data.clone()),
+        annotations: "geometric".into(),
+        predictions: vec![pred_path],
+        steer: vec![steer_path],
+        bench: None,
+    })
+    .unwrap();
+    let all = |v: &[SuiteSuccess]| v.iter().find(|s| s.suite == "all").unwrap().success;
+    assert_eq!(
+        (
+            all(&report.experts).successes,
+            all(&report.experts).episodes
+        ),
+        (8, 8)
+    );
+    assert_eq!(all(&report.act[0].suites).episodes, 4);
+    let data_all = report.data.iter().find(|d| d.suite == "all").unwrap();
+    assert_eq!(data_all.tuples, rows.len());
+    let even = rows.iter().filter(|s| s.decision_index % 2 == 0).count();
+    assert!((data_all.positive_share - even as f64 / rows.len() as f64).abs() < 1e-12);
+    let v = report
+        .verdicts
+        .iter()
+        .find(|v| v.suite == "all" && v.method == "always-positive")
+        .unwrap();
+    assert_eq!(v.n as usize, rows.len());
+    assert!((v.accuracy.unwrap() - data_all.positive_share).abs() < 1e-12);
+    assert_eq!(report.steering.len(), 3);
+    let md = to_markdown(&report);
+    for heading in [
+        "## Scripted experts",
+        "## ACT per checkpoint",
+        "## Collected decision steps",
+        "## Verdicts against the teacher",
+        "## Steering",
+        "| reach-far |",
+    ] {
+        assert!(md.contains(heading), "{heading} missing from\n{md}");
+    }
 }

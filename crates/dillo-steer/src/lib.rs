@@ -268,6 +268,27 @@ pub enum Fallback {
     HighestP,
 }
 
+impl Selection {
+    /// The rule's name, as `--selection` takes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Selection::FirstPositive => "first-positive",
+            Selection::MaxPPositive => "max-p-positive",
+        }
+    }
+}
+
+impl Fallback {
+    /// The rule's name, as `--fallback` takes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Fallback::FirstCandidate => "first-candidate",
+            Fallback::LastRefused => "last-refused",
+            Fallback::HighestP => "highest-p",
+        }
+    }
+}
+
 /// The accepted candidate among one round's probabilities of Positive under `selection`, or None when
 /// none reaches `threshold`.
 pub fn select(p_positive: &[f64], threshold: f64, selection: Selection) -> Option<usize> {

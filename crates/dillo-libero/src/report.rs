@@ -1,0 +1,458 @@
+//! The LIBERO report: per suite, the scripted experts' success, ACT's success per checkpoint, the
+//! collected data, verdict accuracy against the teacher, base vs steered success and the bridge's
+//! overhead, read from the files the stages wrote (nothing is typed in by hand).
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use dillo_bridge::demos::DemoIndex;
+use dillo_data::annotations::load_annotations;
+use dillo_data::{read_predictions, Dataset};
+use dillo_eval::{VerdictMetrics, VerdictSample};
+use dillo_policy::eval::success_stats;
+use dillo_policy::SuccessStats;
+use serde::{Deserialize, Serialize};
+
+use crate::rollout::EvalFile;
+use crate::steer::SteerFile;
+use crate::suites::by_suite;
+use crate::{LiberoError, Result};
+
+/// Where the stages' outputs are; every part is optional and its table is left out without it.
+#[derive(Debug, Clone, Default)]
+pub struct ReportInputs {
+    /// A demonstration folder (`dillo bridge demos`).
+    pub demos: Option<PathBuf>,
+    /// `dillo libero eval` output over the ACT checkpoints.
+    pub act_eval: Option<PathBuf>,
+    /// The collected dataset (annotated).
+    pub data: Option<PathBuf>,
+    /// Annotation set the verdicts are scored against ["geometric"].
+    pub annotations: String,
+    /// Predictions tables (`dillo predict`, `dillo critic --out`) on the dataset's test split.
+    pub predictions: Vec<PathBuf>,
+    /// `dillo libero steer` outputs.
+    pub steer: Vec<PathBuf>,
+    /// `dillo bridge bench --libero --json` output.
+    pub bench: Option<PathBuf>,
+}
+
+/// A success rate of one suite.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SuiteSuccess {
+    /// Suite (`libero_object`, ...; `all` pools every suite).
+    pub suite: String,
+    /// The rate with its Wilson interval.
+    pub success: SuccessStats,
+}
+
+/// One ACT checkpoint's row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActRow {
+    /// Checkpoint label.
+    pub label: String,
+    /// Checkpoint folder.
+    pub policy: PathBuf,
+    /// Gradient updates behind it.
+    pub train_updates: u64,
+    /// Per suite, then `all`.
+    pub suites: Vec<SuiteSuccess>,
+}
+
+/// The collected data of one suite.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DataRow {
+    /// Suite, or `all`.
+    pub suite: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Successful episodes.
+    pub successful_episodes: usize,
+    /// Decision steps.
+    pub tuples: usize,
+    /// Share of decision steps the teacher calls Positive.
+    pub positive_share: f64,
+}
+
+/// Verdict accuracy of one method on one suite's test steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VerdictRow {
+    /// Method name in the predictions table.
+    pub method: String,
+    /// Suite, or `all`.
+    pub suite: String,
+    /// Steps scored.
+    pub n: u64,
+    /// Agreement with the teacher.
+    pub accuracy: Option<f64>,
+    /// Balanced accuracy.
+    pub balanced_accuracy: Option<f64>,
+    /// ROC-AUC of p(Positive).
+    pub roc_auc: Option<f64>,
+    /// Share of the teacher's Positive verdicts among these steps.
+    pub majority: f64,
+}
+
+/// Steering of one judge on one suite.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SteerRow {
+    /// The judge.
+    pub judge: String,
+    /// Selection rule and fallback.
+    pub rule: String,
+    /// The suite's paired report.
+    pub report: dillo_steer::eval::PairedReport,
+}
+
+/// Everything the report shows.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Scripted experts per suite (kept demonstrations / attempted).
+    pub experts: Vec<SuiteSuccess>,
+    /// ACT per checkpoint.
+    pub act: Vec<ActRow>,
+    /// The collected data per suite.
+    pub data: Vec<DataRow>,
+    /// Verdict accuracy per method and suite.
+    pub verdicts: Vec<VerdictRow>,
+    /// Steering per judge and suite.
+    pub steering: Vec<SteerRow>,
+    /// The bridge benchmark, as `dillo bridge bench --json` wrote it.
+    pub bridge: Option<serde_json::Value>,
+    /// The input files, for the record.
+    pub sources: Vec<String>,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| LiberoError::File {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    serde_json::from_str(&text).map_err(|e| LiberoError::File {
+        path: path.to_path_buf(),
+        message: format!("not the expected JSON: {e}"),
+    })
+}
+
+/// Suite rates of `(task, successes, episodes)` triples, then `all`.
+fn suite_rates(items: impl IntoIterator<Item = (String, usize, usize)>) -> Vec<SuiteSuccess> {
+    let items: Vec<_> = items.into_iter().collect();
+    let mut out: Vec<SuiteSuccess> = by_suite(items.iter().map(|(t, s, n)| (t.clone(), (*s, *n))))
+        .into_iter()
+        .map(|(suite, v)| {
+            let (s, n) = v.iter().fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+            SuiteSuccess {
+                suite,
+                success: success_stats(s, n, 0.0, 0),
+            }
+        })
+        .collect();
+    let (s, n) = items.iter().fold((0, 0), |a, b| (a.0 + b.1, a.1 + b.2));
+    out.push(SuiteSuccess {
+        suite: "all".into(),
+        success: success_stats(s, n, 0.0, 0),
+    });
+    out
+}
+
+/// Read every input and compute the tables.
+pub fn build(inputs: &ReportInputs) -> Result<Report> {
+    let mut r = Report::default();
+    if let Some(dir) = &inputs.demos {
+        let index: DemoIndex = read_json(&dir.join("demos.json"))?;
+        r.experts = suite_rates(index.per_task.iter().cloned());
+        r.sources.push(format!("demonstrations: {}", dir.display()));
+    }
+    if let Some(path) = &inputs.act_eval {
+        let file: EvalFile = read_json(path)?;
+        for c in &file.results {
+            let tasks = c
+                .episodes
+                .iter()
+                .map(|e| (e.task.clone(), e.success as usize, 1));
+            r.act.push(ActRow {
+                label: c.label.clone(),
+                policy: c.policy.clone(),
+                train_updates: c.train_updates,
+                suites: suite_rates(tasks),
+            });
+        }
+        r.sources
+            .push(format!("ACT evaluation: {}", path.display()));
+    }
+    if let Some(dir) = &inputs.data {
+        let ds = Dataset::open(dir)?;
+        let rows = ds.read_all()?;
+        let name = if inputs.annotations.is_empty() {
+            "geometric"
+        } else {
+            &inputs.annotations
+        };
+        let ann = load_annotations(&ds, name)?;
+        let task_of: HashMap<(u64, u32), String> = rows
+            .iter()
+            .map(|s| ((s.episode_id, s.decision_index), s.task.clone()))
+            .collect();
+        let positive = |k: &(u64, u32)| ann.get(k).is_some_and(|a| a.verdict.is_positive());
+        let mut groups: Vec<(String, Vec<&dillo_data::DecisionStep>)> =
+            by_suite(rows.iter().map(|s| (s.task.clone(), s)));
+        groups.push(("all".into(), rows.iter().collect()));
+        for (suite, steps) in &groups {
+            let mut episodes: Vec<(u64, bool)> = steps
+                .iter()
+                .map(|s| (s.episode_id, s.episode_success))
+                .collect();
+            episodes.sort_unstable();
+            episodes.dedup();
+            let pos = steps
+                .iter()
+                .filter(|s| positive(&(s.episode_id, s.decision_index)))
+                .count();
+            r.data.push(DataRow {
+                suite: suite.clone(),
+                episodes: episodes.len(),
+                successful_episodes: episodes.iter().filter(|e| e.1).count(),
+                tuples: steps.len(),
+                positive_share: pos as f64 / steps.len().max(1) as f64,
+            });
+        }
+        for path in &inputs.predictions {
+            let preds = read_predictions(path)?;
+            let mut by_method: Vec<(String, Vec<(String, VerdictSample)>)> = Vec::new();
+            for p in preds {
+                let key = (p.episode_id, p.decision_index);
+                let (Some(predicted), Some(a), Some(task)) =
+                    (p.positive, ann.get(&key), task_of.get(&key))
+                else {
+                    continue;
+                };
+                let sample = VerdictSample {
+                    truth: a.verdict.is_positive(),
+                    predicted,
+                    p_positive: p.p_positive,
+                };
+                match by_method.iter_mut().find(|(m, _)| *m == p.method) {
+                    Some((_, v)) => v.push((task.clone(), sample)),
+                    None => by_method.push((p.method.clone(), vec![(task.clone(), sample)])),
+                }
+            }
+            for (method, samples) in by_method {
+                let mut groups = by_suite(samples.iter().cloned());
+                groups.push(("all".into(), samples.into_iter().map(|(_, s)| s).collect()));
+                for (suite, s) in groups {
+                    let m = VerdictMetrics::compute(&s);
+                    r.verdicts.push(VerdictRow {
+                        method: method.clone(),
+                        suite,
+                        n: m.n,
+                        accuracy: m.accuracy,
+                        balanced_accuracy: m.balanced_accuracy,
+                        roc_auc: m.roc_auc,
+                        majority: m.truth_positive.max(m.truth_negative) as f64 / m.n.max(1) as f64,
+                    });
+                }
+            }
+            r.sources.push(format!("predictions: {}", path.display()));
+        }
+        r.sources
+            .push(format!("data: {} (annotations '{name}')", dir.display()));
+    }
+    for path in &inputs.steer {
+        let file: SteerFile = read_json(path)?;
+        let rule = format!(
+            "N = {}, R = {}, {}, fallback {}",
+            file.steer.n,
+            file.steer.rounds,
+            file.steer.selection.name(),
+            file.steer.fallback.name()
+        );
+        for rep in file.reports {
+            r.steering.push(SteerRow {
+                judge: file.judge.clone(),
+                rule: rule.clone(),
+                report: rep,
+            });
+        }
+        r.sources.push(format!("steering: {}", path.display()));
+    }
+    if let Some(path) = &inputs.bench {
+        r.bridge = Some(read_json(path)?);
+        r.sources
+            .push(format!("bridge benchmark: {}", path.display()));
+    }
+    Ok(r)
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1} %", 100.0 * x)
+}
+
+fn rate(s: &SuccessStats) -> String {
+    format!(
+        "{} ({}/{}) [{:.0}, {:.0}]",
+        pct(s.rate),
+        s.successes,
+        s.episodes,
+        100.0 * s.wilson_lo,
+        100.0 * s.wilson_hi
+    )
+}
+
+fn opt_pct(x: Option<f64>) -> String {
+    x.map_or("-".into(), pct)
+}
+
+/// Suite names in order of first appearance across the tables, `all` last.
+fn suites_of(r: &Report) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    let names = r
+        .experts
+        .iter()
+        .map(|s| &s.suite)
+        .chain(r.act.iter().flat_map(|a| a.suites.iter().map(|s| &s.suite)))
+        .chain(r.data.iter().map(|d| &d.suite))
+        .chain(r.steering.iter().map(|s| &s.report.task));
+    for n in names {
+        if n != "all" && !out.contains(n) {
+            out.push(n.clone());
+        }
+    }
+    out.push("all".into());
+    out
+}
+
+/// The report as markdown.
+pub fn to_markdown(r: &Report) -> String {
+    let suites = suites_of(r);
+    let mut md = String::from(
+        "# DILLO on LIBERO (Object, Spatial, Goal)\n\n\
+         Demonstrations are scripted (a privileged expert per task, success-filtered), not LIBERO's \
+         human demonstrations. Observations are the adapter's 24-value state, not images. Each \
+         stage starts from initial states no earlier stage used (demonstrations 0-9, ACT \
+         evaluation from 10, collection from 20, steering from 35). Intervals are 95 % Wilson.\n\n",
+    );
+    let header = |first: &str| {
+        let mut h = format!("| {first} |");
+        let mut sep = String::from("|---|");
+        for s in &suites {
+            h.push_str(&format!(" {s} |"));
+            sep.push_str("---|");
+        }
+        format!("{h}\n{sep}\n")
+    };
+    let cells = |get: &dyn Fn(&str) -> Option<String>| {
+        suites
+            .iter()
+            .map(|s| format!(" {} |", get(s).unwrap_or_else(|| "-".into())))
+            .collect::<String>()
+    };
+    if !r.experts.is_empty() {
+        md.push_str("## Scripted experts (kept / attempted demonstrations)\n\n");
+        md.push_str(&header("expert"));
+        md.push_str(&format!(
+            "| scripted |{}\n\n",
+            cells(&|s| r
+                .experts
+                .iter()
+                .find(|e| e.suite == s)
+                .map(|e| rate(&e.success)))
+        ));
+    }
+    if !r.act.is_empty() {
+        md.push_str("## ACT per checkpoint\n\n");
+        md.push_str(&header("checkpoint (updates)"));
+        for a in &r.act {
+            md.push_str(&format!(
+                "| {} ({}) |{}\n",
+                a.label,
+                a.train_updates,
+                cells(&|s| a
+                    .suites
+                    .iter()
+                    .find(|e| e.suite == s)
+                    .map(|e| rate(&e.success)))
+            ));
+        }
+        md.push('\n');
+    }
+    if !r.data.is_empty() {
+        md.push_str("## Collected decision steps\n\n");
+        md.push_str("| suite | episodes | successful | decision steps | teacher Positive |\n|---|---|---|---|---|\n");
+        for d in &r.data {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} |\n",
+                d.suite,
+                d.episodes,
+                d.successful_episodes,
+                d.tuples,
+                pct(d.positive_share)
+            ));
+        }
+        md.push('\n');
+    }
+    if !r.verdicts.is_empty() {
+        md.push_str("## Verdicts against the teacher (test split)\n\n");
+        md.push_str("| method | suite | steps | accuracy | balanced | ROC-AUC | majority class |\n|---|---|---|---|---|---|---|\n");
+        for v in &r.verdicts {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {} |\n",
+                v.method,
+                v.suite,
+                v.n,
+                opt_pct(v.accuracy),
+                opt_pct(v.balanced_accuracy),
+                v.roc_auc.map_or("-".into(), |a| format!("{a:.3}")),
+                pct(v.majority)
+            ));
+        }
+        md.push('\n');
+    }
+    if !r.steering.is_empty() {
+        md.push_str("## Steering (paired episodes: base vs steered)\n\n");
+        md.push_str("| judge | rule | suite | base | steered | steered-only / base-only | McNemar p | decision p50 ms |\n|---|---|---|---|---|---|---|---|\n");
+        for s in &r.steering {
+            let p = &s.report;
+            let arm = |a: &dillo_steer::eval::ArmReport| {
+                format!(
+                    "{} ({}/{}) [{:.0}, {:.0}]",
+                    pct(a.rate),
+                    a.successes,
+                    a.episodes,
+                    100.0 * a.wilson_lo,
+                    100.0 * a.wilson_hi
+                )
+            };
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} / {} | {:.2} | {:.1} |\n",
+                s.judge,
+                s.rule,
+                p.task,
+                arm(&p.base),
+                arm(&p.steered),
+                p.steered_only,
+                p.base_only,
+                p.mcnemar_p,
+                p.decision_ms.p50
+            ));
+        }
+        md.push('\n');
+    }
+    if let Some(b) = &r.bridge {
+        let f = |k: &str| b.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+        md.push_str(&format!(
+            "## The bridge\n\nOn `{}`, {} zero-action steps each way: {:.3} ms a step through the \
+             bridge, {:.3} ms stepping inside the Python process, so {:.3} ms of overhead a step \
+             ({:.1} %).\n\n",
+            b.get("task").and_then(|v| v.as_str()).unwrap_or("?"),
+            b.get("steps").and_then(|v| v.as_u64()).unwrap_or(0),
+            f("bridged_ms_per_step"),
+            f("in_process_ms_per_step"),
+            f("overhead_ms_per_step"),
+            100.0 * f("overhead_ms_per_step") / f("in_process_ms_per_step")
+        ));
+    }
+    md.push_str("## Sources\n\n");
+    for s in &r.sources {
+        md.push_str(&format!("- {s}\n"));
+    }
+    md
+}
