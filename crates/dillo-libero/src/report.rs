@@ -112,6 +112,9 @@ pub struct Report {
     pub act: Vec<ActRow>,
     /// The collected data per suite.
     pub data: Vec<DataRow>,
+    /// Success of each checkpoint over its collection episodes, per suite (`policy_id` of the
+    /// rows; the collection's initial states).
+    pub collected_success: Vec<(String, Vec<SuiteSuccess>)>,
     /// Verdict accuracy per method and suite.
     pub verdicts: Vec<VerdictRow>,
     /// Steering per judge and suite.
@@ -196,6 +199,20 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
         let mut groups: Vec<(String, Vec<&dillo_data::DecisionStep>)> =
             by_suite(rows.iter().map(|s| (s.task.clone(), s)));
         groups.push(("all".into(), rows.iter().collect()));
+        let mut policies: Vec<(String, Vec<(u64, String, bool)>)> = Vec::new();
+        for s in &rows {
+            let ep = (s.episode_id, s.task.clone(), s.episode_success);
+            match policies.iter_mut().find(|(p, _)| *p == s.policy_id) {
+                Some((_, eps)) => eps.push(ep),
+                None => policies.push((s.policy_id.clone(), vec![ep])),
+            }
+        }
+        for (policy, mut eps) in policies {
+            eps.sort_unstable();
+            eps.dedup();
+            let rates = suite_rates(eps.into_iter().map(|(_, t, ok)| (t, ok as usize, 1)));
+            r.collected_success.push((policy, rates));
+        }
         for (suite, steps) in &groups {
             let mut episodes: Vec<(u64, bool)> = steps
                 .iter()
@@ -367,6 +384,20 @@ pub fn to_markdown(r: &Report) -> String {
                 a.train_updates,
                 cells(&|s| a
                     .suites
+                    .iter()
+                    .find(|e| e.suite == s)
+                    .map(|e| rate(&e.success)))
+            ));
+        }
+        md.push('\n');
+    }
+    if !r.collected_success.is_empty() {
+        md.push_str("## ACT per checkpoint, on the collection's episodes\n\n");
+        md.push_str(&header("checkpoint"));
+        for (policy, rates) in &r.collected_success {
+            md.push_str(&format!(
+                "| {policy} |{}\n",
+                cells(&|s| rates
                     .iter()
                     .find(|e| e.suite == s)
                     .map(|e| rate(&e.success)))

@@ -299,11 +299,21 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     assert_eq!(v.n as usize, rows.len());
     assert!((v.accuracy.unwrap() - data_all.positive_share).abs() < 1e-12);
     assert_eq!(report.steering.len(), 3);
+    assert_eq!(
+        report.collected_success.len(),
+        1,
+        "one checkpoint collected"
+    );
+    let (policy_id, rates) = &report.collected_success[0];
+    assert!(policy_id.ends_with("final"), "{policy_id}");
+    assert_eq!(all(rates).episodes, r.episodes);
+    assert_eq!(all(rates).successes, r.successes);
     let md = to_markdown(&report);
     for heading in [
         "## Scripted experts",
         "## ACT per checkpoint",
         "## Collected decision steps",
+        "## ACT per checkpoint, on the collection's episodes",
         "## Verdicts against the teacher",
         "## Steering",
         "| reach-far |",
