@@ -44,18 +44,21 @@ impl Target {
         } else {
             bail!("say which environment: --libero or --cmd \"PROGRAM ARGS...\"");
         };
-        for (name, v) in [
-            ("--startup-timeout", self.startup_timeout),
-            ("--timeout", self.timeout),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                bail!("{name} must be a positive number of seconds, got {v}");
-            }
-        }
-        cmd.startup_timeout = std::time::Duration::from_secs_f64(self.startup_timeout);
-        cmd.timeout = std::time::Duration::from_secs_f64(self.timeout);
+        set_timeouts(&mut cmd, self.startup_timeout, self.timeout)?;
         Ok(cmd)
     }
+}
+
+/// Set a command's deadlines from `--startup-timeout` and `--timeout` (seconds, checked).
+pub(crate) fn set_timeouts(cmd: &mut BridgeCommand, startup: f64, timeout: f64) -> Result<()> {
+    for (name, v) in [("--startup-timeout", startup), ("--timeout", timeout)] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{name} must be a positive number of seconds, got {v}");
+        }
+    }
+    cmd.startup_timeout = std::time::Duration::from_secs_f64(startup);
+    cmd.timeout = std::time::Duration::from_secs_f64(timeout);
+    Ok(())
 }
 
 #[derive(Subcommand)]

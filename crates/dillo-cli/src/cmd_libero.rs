@@ -3,7 +3,7 @@
 //! steering. Annotation, student training and evaluation are the usual `dillo annotate`,
 //! `dillo train` and `dillo eval` on the collected dataset.
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
@@ -45,16 +45,7 @@ impl Workers {
         suites.sort_unstable();
         suites.dedup();
         let mut cmd: BridgeCommand = libero::libero_command(Some(&suites.join(",")))?;
-        for (name, v) in [
-            ("--startup-timeout", self.startup_timeout),
-            ("--timeout", self.timeout),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                bail!("{name} must be a positive number of seconds, got {v}");
-            }
-        }
-        cmd.startup_timeout = Duration::from_secs_f64(self.startup_timeout);
-        cmd.timeout = Duration::from_secs_f64(self.timeout);
+        crate::cmd_bridge::set_timeouts(&mut cmd, self.startup_timeout, self.timeout)?;
         let mut pool =
             BridgePool::spawn(&cmd, self.workers, None).with_context(|| cmd.display())?;
         // every worker runs the same command: the first one's HELLO speaks for all
