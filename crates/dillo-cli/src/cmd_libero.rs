@@ -13,7 +13,7 @@ use dillo_libero::{act, collect, rollout, steer};
 use dillo_policy::act::ActConfig;
 use dillo_policy::sac::TrainConfig;
 use dillo_policy::{checkpoint, Device, Policy};
-use dillo_steer::{Describe, Fallback, Judge, Selection, SteerConfig, Steerer};
+use dillo_steer::{Describe, Judge};
 
 #[derive(Args)]
 pub struct LiberoArgs {
@@ -186,18 +186,8 @@ enum LiberoCommand {
         /// Seed of the policy's sampling (episode i uses seed + i in both arms).
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Candidates per round.
-        #[arg(long, default_value_t = 5)]
-        n: usize,
-        /// Rounds.
-        #[arg(long, default_value_t = 1)]
-        rounds: usize,
-        /// Selection rule: first-positive or max-p-positive.
-        #[arg(long, default_value = "first-positive")]
-        selection: String,
-        /// Fallback: first-candidate, last-refused or highest-p.
-        #[arg(long, default_value = "first-candidate")]
-        fallback: String,
+        #[command(flatten)]
+        rule: crate::cmd_steer::RuleArgs,
         /// JSON report (a markdown table goes next to it, same path with .md).
         #[arg(long)]
         out: PathBuf,
@@ -479,24 +469,12 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             episodes_per_task,
             first_init,
             seed,
-            n,
-            rounds,
-            selection,
-            fallback,
+            rule,
             out,
             workers,
         } => {
             dillo_policy::set_threads(Some(1));
-            let selection: Selection = selection.parse()?;
-            let fallback: Fallback = fallback.parse()?;
-            let steerer = Steerer::new(SteerConfig {
-                n,
-                rounds,
-                selection,
-                fallback,
-                describe: Describe::None,
-                ..SteerConfig::default()
-            })?;
+            let steerer = rule.steerer(Describe::None)?;
             let tasks = tasks_or_policy(tasks, &policy)?;
             let episodes = plan(&tasks, first_init, episodes_per_task)?;
             let p: Box<dyn Policy> = checkpoint::load_any(&policy, &Device::Cpu)
@@ -537,7 +515,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             let mut md = String::new();
             for r in &reports {
                 md.push_str(&format!("## {}\n\n", r.task));
-                md.push_str(&r.to_markdown(&judge_name, n, rounds));
+                md.push_str(&r.to_markdown(&judge_name, rule.n, rule.rounds));
                 md.push('\n');
             }
             println!("{md}{:.0} s", t0.elapsed().as_secs_f64());

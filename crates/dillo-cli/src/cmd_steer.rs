@@ -51,12 +51,29 @@ struct EvalArgs {
     /// MT1 seed of the held-out variants (42 is the training list).
     #[arg(long, default_value_t = 1042)]
     variant_seed: u32,
+    #[command(flatten)]
+    rule: RuleArgs,
+    /// Describe candidates after each decision: none, chosen (the executed one) or all (timed apart
+    /// from the verdicts; the MLP critic has no descriptions).
+    #[arg(long, default_value = "none")]
+    describe: Describe,
+    /// Write every steered decision as JSONL here (written to a temporary file, renamed when done).
+    #[arg(long)]
+    records: Option<PathBuf>,
+    /// JSON report path (a markdown table goes next to it, same path with .md).
+    #[arg(long, default_value = "runs/steer-eval.json")]
+    out: PathBuf,
+}
+
+/// The steering rule, shared by `dillo steer eval` and `dillo libero steer`.
+#[derive(Args, Clone)]
+pub(crate) struct RuleArgs {
     /// Candidates per round.
     #[arg(long, default_value_t = 5)]
-    n: usize,
+    pub n: usize,
     /// Rounds.
     #[arg(long, default_value_t = 1)]
-    rounds: usize,
+    pub rounds: usize,
     /// Selection rule: first-positive or max-p-positive.
     #[arg(long, default_value = "first-positive")]
     selection: String,
@@ -70,16 +87,22 @@ struct EvalArgs {
     /// (1 = the policy's own samples, the paper; > 1 = more diverse candidates to choose from).
     #[arg(long, default_value_t = 1.0)]
     proposal_temperature: f64,
-    /// Describe candidates after each decision: none, chosen (the executed one) or all (timed apart
-    /// from the verdicts; the MLP critic has no descriptions).
-    #[arg(long, default_value = "none")]
-    describe: Describe,
-    /// Write every steered decision as JSONL here (written to a temporary file, renamed when done).
-    #[arg(long)]
-    records: Option<PathBuf>,
-    /// JSON report path (a markdown table goes next to it, same path with .md).
-    #[arg(long, default_value = "runs/steer-eval.json")]
-    out: PathBuf,
+}
+
+impl RuleArgs {
+    /// The steerer these settings (and `describe`) make; every value is checked.
+    pub(crate) fn steerer(&self, describe: Describe) -> Result<Steerer> {
+        Ok(Steerer::new(SteerConfig {
+            n: self.n,
+            rounds: self.rounds,
+            selection: self.selection.parse::<Selection>()?,
+            fallback: self.fallback.parse::<Fallback>()?,
+            deadline: self.deadline_ms.map(Duration::from_millis),
+            describe,
+            proposal_temperature: self.proposal_temperature,
+            ..SteerConfig::default()
+        })?)
+    }
 }
 
 /// Progress bar and decision records.
@@ -106,18 +129,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let selection: Selection = a.selection.parse()?;
-    let fallback: Fallback = a.fallback.parse()?;
-    let steerer = Steerer::new(SteerConfig {
-        n: a.n,
-        rounds: a.rounds,
-        selection,
-        fallback,
-        deadline: a.deadline_ms.map(Duration::from_millis),
-        describe: a.describe,
-        proposal_temperature: a.proposal_temperature,
-        ..SteerConfig::default()
-    })?;
+    let steerer = a.rule.steerer(a.describe)?;
     let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
     let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
         _ if a.oracle => (
@@ -173,7 +185,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         &mut obs,
     )?;
     obs.pb.finish_and_clear();
-    let table = r.to_markdown(&judge_name, a.n, a.rounds);
+    let table = r.to_markdown(&judge_name, a.rule.n, a.rule.rounds);
     println!("{table}");
     println!("{:.1} s", start.elapsed().as_secs_f64());
     if let (Some(w), Some(path)) = (obs.records.take(), &a.records) {
