@@ -74,8 +74,9 @@ fn policy_id(path: &Path) -> String {
 }
 
 /// Run (or resume) a collection into `out`: one shard per (checkpoint, noise level, task), each
-/// holding every decision step of its episodes. A killed run resumes with the same configuration
-/// and skips the shards already written. `on_unit` sees the progress after each shard.
+/// holding every decision step of its episodes, written task by task. A killed run resumes with
+/// the same configuration and skips the shards already written. The rows do not depend on the
+/// number of processes (every episode is seeded from its shard and initial state). `on_unit` sees the progress after each shard.
 pub fn collect(
     pool: &mut BridgePool,
     cfg: &CollectConfig,
@@ -136,48 +137,63 @@ pub fn collect(
         ..CollectReport::default()
     };
     let device = Device::Cpu;
-    for (p, path) in cfg.policies.iter().enumerate() {
-        let policy = checkpoint::load_any(path, &device)?;
-        let pid = policy_id(path);
-        for (n, &sigma) in cfg.obs_noise.iter().enumerate() {
-            for (t, task) in cfg.tasks.iter().enumerate() {
+    let policies: Vec<_> = cfg
+        .policies
+        .iter()
+        .map(|p| checkpoint::load_any(p, &device))
+        .collect::<Result<_, _>>()?;
+    let ids: Vec<String> = cfg.policies.iter().map(|p| policy_id(p)).collect();
+    // Task by task: every checkpoint and noise level of a task in one hand-out over the pool, so
+    // each process builds a task's scene once (LIBERO keeps a few scenes loaded) and no process
+    // idles while a shard's last episode runs; then that task's shards are written, in unit order.
+    for (t, task) in cfg.tasks.iter().enumerate() {
+        let episodes = plan(std::slice::from_ref(task), cfg.first_init, cfg.episodes_per_task)?;
+        let mut items = Vec::new();
+        for p in 0..cfg.policies.len() {
+            for n in 0..cfg.obs_noise.len() {
                 let unit = cfg.unit(p, n, t);
-                if done.contains(&unit) {
-                    continue;
+                if !done.contains(&unit) {
+                    items.extend(episodes.iter().cloned().enumerate().map(|(j, ep)| (unit, p, n, j, ep)));
                 }
-                let episodes = plan(
-                    std::slice::from_ref(task),
-                    cfg.first_init,
-                    cfg.episodes_per_task,
-                )?;
-                let settings = RolloutSettings {
-                    obs_noise: sigma,
-                    stochastic: cfg.stochastic,
-                    seed: cfg.seed ^ (unit as u64).wrapping_mul(0x9E37_79B9),
-                };
-                let items: Vec<_> = episodes.into_iter().enumerate().collect();
-                let policy = policy.as_ref();
-                let per_episode = pool.map(items, |env, (j, ep)| {
-                    let id = (unit * cfg.episodes_per_task + j) as u64;
-                    episode_rows(env, policy, &pid, &ep, id, &settings)
-                })?;
-                let successes = per_episode
-                    .iter()
-                    .filter(|rows| rows.first().is_some_and(|r| r.episode_success))
-                    .count();
-                let rows: Vec<_> = per_episode.into_iter().flatten().collect();
-                writer.write_shard(unit, &rows)?;
-                report.units_written += 1;
-                report.episodes += cfg.episodes_per_task;
-                report.successes += successes;
-                report.tuples += rows.len();
-                on_unit(UnitProgress {
-                    done: report.units_written + report.units_skipped,
-                    total,
-                    episodes: cfg.episodes_per_task,
-                    successes,
-                });
             }
+        }
+        if items.is_empty() {
+            continue;
+        }
+        let per_episode = pool.map(items, |env, (unit, p, n, j, ep)| {
+            let settings = RolloutSettings {
+                obs_noise: cfg.obs_noise[n],
+                stochastic: cfg.stochastic,
+                seed: cfg.seed ^ (unit as u64).wrapping_mul(0x9E37_79B9),
+            };
+            let id = (unit * cfg.episodes_per_task + j) as u64;
+            let rows = episode_rows(env, policies[p].as_ref(), &ids[p], &ep, id, &settings)?;
+            Ok::<_, LiberoError>((unit, rows))
+        })?;
+        let mut units: Vec<usize> = per_episode.iter().map(|(u, _)| *u).collect();
+        units.dedup();
+        for unit in units {
+            let of_unit: Vec<&Vec<_>> = per_episode
+                .iter()
+                .filter(|(u, _)| *u == unit)
+                .map(|(_, rows)| rows)
+                .collect();
+            let successes = of_unit
+                .iter()
+                .filter(|rows| rows.first().is_some_and(|r| r.episode_success))
+                .count();
+            let rows: Vec<_> = of_unit.into_iter().flatten().cloned().collect();
+            writer.write_shard(unit, &rows)?;
+            report.units_written += 1;
+            report.episodes += cfg.episodes_per_task;
+            report.successes += successes;
+            report.tuples += rows.len();
+            on_unit(UnitProgress {
+                done: report.units_written + report.units_skipped,
+                total,
+                episodes: cfg.episodes_per_task,
+                successes,
+            });
         }
     }
     writer.finish()?;
