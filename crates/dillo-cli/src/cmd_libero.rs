@@ -199,6 +199,9 @@ enum LiberoCommand {
         /// Demonstration folder (`dillo bridge demos`).
         #[arg(long)]
         demos: Option<PathBuf>,
+        /// ACT training folder (its periodic evaluations, `OUT/evals.jsonl`).
+        #[arg(long)]
+        act_run: Option<PathBuf>,
         /// `dillo libero eval` output over the ACT checkpoints.
         #[arg(long)]
         act_eval: Option<PathBuf>,
@@ -429,6 +432,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
         }
         LiberoCommand::Report {
             demos,
+            act_run,
             act_eval,
             data,
             annotations,
@@ -442,6 +446,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             }
             let inputs = dillo_libero::report::ReportInputs {
                 demos,
+                act_run,
                 act_eval,
                 data,
                 annotations,

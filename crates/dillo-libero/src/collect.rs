@@ -147,13 +147,23 @@ pub fn collect(
     // each process builds a task's scene once (LIBERO keeps a few scenes loaded) and no process
     // idles while a shard's last episode runs; then that task's shards are written, in unit order.
     for (t, task) in cfg.tasks.iter().enumerate() {
-        let episodes = plan(std::slice::from_ref(task), cfg.first_init, cfg.episodes_per_task)?;
+        let episodes = plan(
+            std::slice::from_ref(task),
+            cfg.first_init,
+            cfg.episodes_per_task,
+        )?;
         let mut items = Vec::new();
         for p in 0..cfg.policies.len() {
             for n in 0..cfg.obs_noise.len() {
                 let unit = cfg.unit(p, n, t);
                 if !done.contains(&unit) {
-                    items.extend(episodes.iter().cloned().enumerate().map(|(j, ep)| (unit, p, n, j, ep)));
+                    items.extend(
+                        episodes
+                            .iter()
+                            .cloned()
+                            .enumerate()
+                            .map(|(j, ep)| (unit, p, n, j, ep)),
+                    );
                 }
             }
         }

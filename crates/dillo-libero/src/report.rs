@@ -8,6 +8,7 @@ use dillo_bridge::demos::DemoIndex;
 use dillo_data::annotations::load_annotations;
 use dillo_data::{read_predictions, Dataset};
 use dillo_eval::{VerdictMetrics, VerdictSample};
+use dillo_policy::act::ActEvalRecord;
 use dillo_policy::eval::success_stats;
 use dillo_policy::SuccessStats;
 use serde::{Deserialize, Serialize};
@@ -22,6 +23,8 @@ use crate::{LiberoError, Result};
 pub struct ReportInputs {
     /// A demonstration folder (`dillo bridge demos`).
     pub demos: Option<PathBuf>,
+    /// An ACT training folder (`dillo libero train-act --out`): its periodic evaluations.
+    pub act_run: Option<PathBuf>,
     /// `dillo libero eval` output over the ACT checkpoints.
     pub act_eval: Option<PathBuf>,
     /// The collected dataset (annotated).
@@ -108,7 +111,9 @@ pub struct SteerRow {
 pub struct Report {
     /// Scripted experts per suite (kept demonstrations / attempted).
     pub experts: Vec<SuiteSuccess>,
-    /// ACT per checkpoint.
+    /// ACT at each periodic evaluation of its training run.
+    pub act_training: Vec<ActRow>,
+    /// ACT per checkpoint (`dillo libero eval`).
     pub act: Vec<ActRow>,
     /// The collected data per suite.
     pub data: Vec<DataRow>,
@@ -164,6 +169,31 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
         let index: DemoIndex = read_json(&dir.join("demos.json"))?;
         r.experts = suite_rates(index.per_task.iter().cloned());
         r.sources.push(format!("demonstrations: {}", dir.display()));
+    }
+    if let Some(dir) = &inputs.act_run {
+        let path = dir.join("evals.jsonl");
+        let text = std::fs::read_to_string(&path).map_err(|e| LiberoError::File {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        for (i, line) in text.lines().filter(|l| !l.trim().is_empty()).enumerate() {
+            let rec: ActEvalRecord = serde_json::from_str(line).map_err(|e| LiberoError::File {
+                path: path.clone(),
+                message: format!("line {}: not an evaluation record: {e}", i + 1),
+            })?;
+            let tasks = rec
+                .per_task
+                .iter()
+                .map(|(t, s)| (t.clone(), s.successes, s.episodes));
+            r.act_training.push(ActRow {
+                label: "periodic-eval".into(),
+                policy: dir.join("evals").join(format!("step-{:09}", rec.updates)),
+                train_updates: rec.updates,
+                suites: suite_rates(tasks),
+            });
+        }
+        r.sources
+            .push(format!("ACT training run: {}", dir.display()));
     }
     if let Some(path) = &inputs.act_eval {
         let file: EvalFile = read_json(path)?;
@@ -326,6 +356,11 @@ fn suites_of(r: &Report) -> Vec<String> {
         .iter()
         .map(|s| &s.suite)
         .chain(r.act.iter().flat_map(|a| a.suites.iter().map(|s| &s.suite)))
+        .chain(
+            r.act_training
+                .iter()
+                .flat_map(|a| a.suites.iter().map(|s| &s.suite)),
+        )
         .chain(r.data.iter().map(|d| &d.suite))
         .chain(r.steering.iter().map(|s| &s.report.task));
     for n in names {
@@ -373,6 +408,22 @@ pub fn to_markdown(r: &Report) -> String {
                 .find(|e| e.suite == s)
                 .map(|e| rate(&e.success)))
         ));
+    }
+    if !r.act_training.is_empty() {
+        md.push_str("## ACT while it trained (periodic evaluations from initial state 10)\n\n");
+        md.push_str(&header("updates"));
+        for a in &r.act_training {
+            md.push_str(&format!(
+                "| {} |{}\n",
+                a.train_updates,
+                cells(&|s| a
+                    .suites
+                    .iter()
+                    .find(|e| e.suite == s)
+                    .map(|e| rate(&e.success)))
+            ));
+        }
+        md.push('\n');
     }
     if !r.act.is_empty() {
         md.push_str("## ACT per checkpoint\n\n");

@@ -270,6 +270,7 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     dillo_data::write_predictions(&pred_path, &preds).unwrap();
     let report = build(&ReportInputs {
         demos: Some(demo_dir),
+        act_run: Some(run.clone()),
         act_eval: Some(eval_path),
         data: Some(data.clone()),
         annotations: "geometric".into(),
@@ -287,6 +288,17 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
         (8, 8)
     );
     assert_eq!(all(&report.act[0].suites).episodes, 4);
+    let steps: Vec<u64> = report
+        .act_training
+        .iter()
+        .map(|a| a.train_updates)
+        .collect();
+    assert_eq!(steps, [20, 40]);
+    assert_eq!(
+        all(&report.act_training[0].suites).episodes,
+        2,
+        "1 episode per task"
+    );
     let data_all = report.data.iter().find(|d| d.suite == "all").unwrap();
     assert_eq!(data_all.tuples, rows.len());
     let even = rows.iter().filter(|s| s.decision_index % 2 == 0).count();
@@ -312,6 +324,7 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     for heading in [
         "## Scripted experts",
         "## ACT per checkpoint",
+        "## ACT while it trained",
         "## Collected decision steps",
         "## ACT per checkpoint, on the collection's episodes",
         "## Verdicts against the teacher",
