@@ -162,6 +162,9 @@ fn suite_rates(items: impl IntoIterator<Item = (String, usize, usize)>) -> Vec<S
     out
 }
 
+/// An episode of the collection: (episode id, task, success).
+type EpisodeKey = (u64, String, bool);
+
 /// Read every input and compute the tables.
 pub fn build(inputs: &ReportInputs) -> Result<Report> {
     let mut r = Report::default();
@@ -229,7 +232,8 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
         let mut groups: Vec<(String, Vec<&dillo_data::DecisionStep>)> =
             by_suite(rows.iter().map(|s| (s.task.clone(), s)));
         groups.push(("all".into(), rows.iter().collect()));
-        let mut policies: Vec<(String, Vec<(u64, String, bool)>)> = Vec::new();
+        // per checkpoint: its episodes as (episode id, task, success)
+        let mut policies: Vec<(String, Vec<EpisodeKey>)> = Vec::new();
         for s in &rows {
             let ep = (s.episode_id, s.task.clone(), s.episode_success);
             match policies.iter_mut().find(|(p, _)| *p == s.policy_id) {
