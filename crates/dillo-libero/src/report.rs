@@ -401,31 +401,26 @@ pub fn to_markdown(r: &Report) -> String {
             .map(|s| format!(" {} |", get(s).unwrap_or_else(|| "-".into())))
             .collect::<String>()
     };
-    if !r.experts.is_empty() {
-        md.push_str("## Scripted experts (kept / attempted demonstrations)\n\n");
-        md.push_str(&header("expert"));
-        md.push_str(&format!(
-            "| scripted |{}\n\n",
-            cells(&|s| r
-                .experts
+    let row = |label: String, rates: &[SuiteSuccess]| {
+        format!(
+            "| {label} |{}\n",
+            cells(&|s| rates
                 .iter()
                 .find(|e| e.suite == s)
                 .map(|e| rate(&e.success)))
-        ));
+        )
+    };
+    if !r.experts.is_empty() {
+        md.push_str("## Scripted experts (kept / attempted demonstrations)\n\n");
+        md.push_str(&header("expert"));
+        md.push_str(&row("scripted".into(), &r.experts));
+        md.push('\n');
     }
     if !r.act_training.is_empty() {
         md.push_str("## ACT while it trained (periodic evaluations from initial state 10)\n\n");
         md.push_str(&header("updates"));
         for a in &r.act_training {
-            md.push_str(&format!(
-                "| {} |{}\n",
-                a.train_updates,
-                cells(&|s| a
-                    .suites
-                    .iter()
-                    .find(|e| e.suite == s)
-                    .map(|e| rate(&e.success)))
-            ));
+            md.push_str(&row(a.train_updates.to_string(), &a.suites));
         }
         md.push('\n');
     }
@@ -433,15 +428,9 @@ pub fn to_markdown(r: &Report) -> String {
         md.push_str("## ACT per checkpoint\n\n");
         md.push_str(&header("checkpoint (updates)"));
         for a in &r.act {
-            md.push_str(&format!(
-                "| {} ({}) |{}\n",
-                a.label,
-                a.train_updates,
-                cells(&|s| a
-                    .suites
-                    .iter()
-                    .find(|e| e.suite == s)
-                    .map(|e| rate(&e.success)))
+            md.push_str(&row(
+                format!("{} ({})", a.label, a.train_updates),
+                &a.suites,
             ));
         }
         md.push('\n');
@@ -450,13 +439,7 @@ pub fn to_markdown(r: &Report) -> String {
         md.push_str("## ACT per checkpoint, on the collection's episodes\n\n");
         md.push_str(&header("checkpoint"));
         for (policy, rates) in &r.collected_success {
-            md.push_str(&format!(
-                "| {policy} |{}\n",
-                cells(&|s| rates
-                    .iter()
-                    .find(|e| e.suite == s)
-                    .map(|e| rate(&e.success)))
-            ));
+            md.push_str(&row(policy.clone(), rates));
         }
         md.push('\n');
     }
