@@ -38,7 +38,7 @@ test: setup
 ## test-libero: the LIBERO bridge against the real LIBERO (sets up its 2.1 GB venv once; not in `make test`)
 test-libero: setup
 	scripts/setup.sh libero
-	$(CARGO) test -p dillo-bridge --test libero -- --ignored --test-threads 1
+	$(CARGO) test --workspace --test libero -- --ignored --test-threads 1
 
 lint:
 	$(CARGO) fmt --all -- --check
