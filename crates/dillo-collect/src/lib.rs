@@ -186,7 +186,8 @@ pub struct CollectReport {
     pub tuples: usize,
 }
 
-fn policy_id(path: &std::path::Path) -> String {
+/// The short id of a checkpoint folder in the rows (`policy_id`): its last two path components.
+pub fn policy_id(path: &std::path::Path) -> String {
     let mut parts: Vec<String> = path
         .components()
         .rev()

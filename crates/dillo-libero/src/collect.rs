@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use dillo_bridge::BridgePool;
-use dillo_collect::{CollectReport, UnitProgress};
+use dillo_collect::{policy_id, CollectReport, UnitProgress};
 use dillo_data::{DatasetWriter, Dims};
 use dillo_policy::{checkpoint, Device};
 use serde::{Deserialize, Serialize};
@@ -60,17 +60,6 @@ impl CollectConfig {
     fn unit(&self, policy: usize, noise: usize, task: usize) -> usize {
         (policy * self.obs_noise.len() + noise) * self.tasks.len() + task
     }
-}
-
-/// The short id of a checkpoint folder in the rows: its last two path components.
-fn policy_id(path: &Path) -> String {
-    let parts: Vec<String> = path
-        .components()
-        .rev()
-        .take(2)
-        .map(|c| c.as_os_str().to_string_lossy().into_owned())
-        .collect();
-    parts.into_iter().rev().collect::<Vec<_>>().join("/")
 }
 
 /// Run (or resume) a collection into `out`: one shard per (checkpoint, noise level, task), each
@@ -180,19 +169,20 @@ pub fn collect(
             let rows = episode_rows(env, policies[p].as_ref(), &ids[p], &ep, id, &settings)?;
             Ok::<_, LiberoError>((unit, rows))
         })?;
-        let mut units: Vec<usize> = per_episode.iter().map(|(u, _)| *u).collect();
-        units.dedup();
-        for unit in units {
-            let of_unit: Vec<&Vec<_>> = per_episode
-                .iter()
-                .filter(|(u, _)| *u == unit)
-                .map(|(_, rows)| rows)
-                .collect();
-            let successes = of_unit
+        // the results come back in plan order, so each unit's episodes are adjacent
+        let mut shards: Vec<(usize, Vec<Vec<dillo_data::DecisionStep>>)> = Vec::new();
+        for (unit, rows) in per_episode {
+            match shards.last_mut() {
+                Some((u, eps)) if *u == unit => eps.push(rows),
+                _ => shards.push((unit, vec![rows])),
+            }
+        }
+        for (unit, episodes) in shards {
+            let successes = episodes
                 .iter()
                 .filter(|rows| rows.first().is_some_and(|r| r.episode_success))
                 .count();
-            let rows: Vec<_> = of_unit.into_iter().flatten().cloned().collect();
+            let rows: Vec<_> = episodes.into_iter().flatten().collect();
             writer.write_shard(unit, &rows)?;
             report.units_written += 1;
             report.episodes += cfg.episodes_per_task;
