@@ -222,10 +222,12 @@ impl std::str::FromStr for Describe {
 impl std::str::FromStr for Selection {
     type Err = SteerError;
     fn from_str(s: &str) -> Result<Self, SteerError> {
-        match s {
-            "first-positive" => Ok(Selection::FirstPositive),
-            "max-p-positive" => Ok(Selection::MaxPPositive),
-            _ => Err(SteerError::Config(format!(
+        match [Selection::FirstPositive, Selection::MaxPPositive]
+            .into_iter()
+            .find(|v| v.name() == s)
+        {
+            Some(v) => Ok(v),
+            None => Err(SteerError::Config(format!(
                 "unknown selection '{s}' (first-positive or max-p-positive)"
             ))),
         }
@@ -235,11 +237,16 @@ impl std::str::FromStr for Selection {
 impl std::str::FromStr for Fallback {
     type Err = SteerError;
     fn from_str(s: &str) -> Result<Self, SteerError> {
-        match s {
-            "first-candidate" => Ok(Fallback::FirstCandidate),
-            "last-refused" => Ok(Fallback::LastRefused),
-            "highest-p" => Ok(Fallback::HighestP),
-            _ => Err(SteerError::Config(format!(
+        match [
+            Fallback::FirstCandidate,
+            Fallback::LastRefused,
+            Fallback::HighestP,
+        ]
+        .into_iter()
+        .find(|v| v.name() == s)
+        {
+            Some(v) => Ok(v),
+            None => Err(SteerError::Config(format!(
                 "unknown fallback '{s}' (first-candidate, last-refused or highest-p)"
             ))),
         }
