@@ -8,7 +8,7 @@ use dillo_data::{Dataset, Split};
 use dillo_model::example::load_examples;
 use dillo_policy::{checkpoint, Device};
 use dillo_sim::{Task, TaskVariant};
-use dillo_steer::eval::{paired_eval, EvalObserver};
+use dillo_steer::eval::{paired_eval, Control, EvalObserver, NamedControl};
 use dillo_steer::records::{DecisionRecord, RecordWriter};
 use dillo_steer::{Describe, Fallback, Judge, Selection, SteerConfig, SteerError, Steerer};
 
@@ -33,8 +33,12 @@ struct EvalArgs {
     #[arg(long)]
     policy: PathBuf,
     /// Student checkpoint (the DILLO judge).
-    #[arg(long, conflicts_with = "critic_data")]
+    #[arg(long, conflicts_with_all = ["critic_data", "critic"])]
     student: Option<PathBuf>,
+    /// A critic saved by `dillo counterfactual train-critic` (p = predicted q; steer it with
+    /// `--selection argmax`).
+    #[arg(long, conflicts_with_all = ["critic_data", "oracle"])]
+    critic: Option<PathBuf>,
     /// Instead of a student: train the MLP critic ablation on this dataset's train split and use it.
     #[arg(long, conflicts_with = "oracle")]
     critic_data: Option<PathBuf>,
@@ -53,6 +57,17 @@ struct EvalArgs {
     variant_seed: u32,
     #[command(flatten)]
     rule: RuleArgs,
+    /// Control arms on the same episodes and decision streams: deterministic (the mean action),
+    /// medoid, random, gripper (largest gripper command) and rollout-oracle (each candidate
+    /// simulated and finished by the base policy: the ceiling).
+    #[arg(long, value_delimiter = ',')]
+    controls: Vec<String>,
+    /// Base-policy finishes per candidate of the rollout-oracle control (M).
+    #[arg(long, default_value_t = 1)]
+    oracle_finishes: usize,
+    /// Steps a rollout-oracle finish may take after the candidate chunk.
+    #[arg(long, default_value_t = dillo_teacher::counterfactual::CounterfactualConfig::default().horizon)]
+    oracle_horizon: usize,
     /// Describe candidates after each decision: none, chosen (the executed one) or all (timed apart
     /// from the verdicts; the MLP critic has no descriptions).
     #[arg(long, default_value = "none")]
@@ -74,7 +89,8 @@ pub(crate) struct RuleArgs {
     /// Rounds.
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
-    /// Selection rule: first-positive or max-p-positive.
+    /// Selection rule: first-positive, max-p-positive or argmax (the highest p, no threshold, no
+    /// fallback: for critics whose p predicts q).
     #[arg(long, default_value = "first-positive")]
     selection: String,
     /// Fallback: first-candidate, last-refused or highest-p.
@@ -132,6 +148,20 @@ pub fn run(a: SteerArgs) -> Result<()> {
     let steerer = a.rule.steerer(a.describe)?;
     let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
     let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
+        _ if a.critic.is_some() => {
+            let path = a.critic.as_ref().expect("critic");
+            let critic = dillo_model::critic::MlpCritic::load(path)?;
+            let (dz, da) = critic.dims();
+            if dz != policy.latent_dim() || da != policy.k() * policy.action_dim() {
+                bail!(
+                    "the critic {} takes latents of {dz} and chunks of {da} values; the policy gives {} and {}",
+                    path.display(),
+                    policy.latent_dim(),
+                    policy.k() * policy.action_dim()
+                );
+            }
+            (Box::new(critic), format!("critic {}", path.display()))
+        }
         _ if a.oracle => (
             Box::new(dillo_steer::oracle::OracleJudge::new(
                 a.task,
@@ -157,7 +187,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
             );
             (Box::new(critic), format!("mlp critic on {}", d.display()))
         }
-        _ => bail!("give --student S, --critic-data DIR or --oracle"),
+        _ => bail!("give --student S, --critic C, --critic-data DIR or --oracle"),
     };
     if a.describe != Describe::None && !judge.describes() {
         eprintln!(
@@ -174,6 +204,39 @@ pub fn run(a: SteerArgs) -> Result<()> {
         pb: indicatif::ProgressBar::new(a.episodes as u64),
         records: a.records.as_deref().map(RecordWriter::create).transpose()?,
     };
+    let oracle_steerer = Steerer::new(SteerConfig {
+        selection: Selection::ArgMax,
+        ..steerer.config.clone()
+    })?;
+    let mut oracle = None;
+    let mut simple = Vec::new();
+    for name in &a.controls {
+        if name == "rollout-oracle" {
+            let env = dillo_sim::MetaWorldEnv::new(a.task)?;
+            oracle = Some(dillo_steer::oracle::RolloutOracle::new(
+                Box::new(env),
+                policy.as_ref(),
+                a.oracle_finishes,
+                a.oracle_horizon,
+                a.seed,
+            )?);
+        } else {
+            simple.push((name.as_str(), Control::simple(name)?));
+        }
+    }
+    let mut controls: Vec<NamedControl> = simple
+        .into_iter()
+        .map(|(name, control)| NamedControl { name, control })
+        .collect();
+    if let Some(o) = &oracle {
+        controls.push(NamedControl {
+            name: "rollout-oracle",
+            control: Control::Judged {
+                judge: o,
+                steerer: &oracle_steerer,
+            },
+        });
+    }
     let start = Instant::now();
     let r = paired_eval(
         policy.as_ref(),
@@ -182,6 +245,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         a.task,
         &variants,
         a.seed,
+        &controls,
         &mut obs,
     )?;
     obs.pb.finish_and_clear();

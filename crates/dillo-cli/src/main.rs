@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod cmd_bench;
 mod cmd_bridge;
+mod cmd_counterfactual;
 mod cmd_data;
 mod cmd_demo;
 mod cmd_eval;
@@ -48,6 +49,9 @@ enum Command {
     Critic(cmd_model::CriticArgs),
     /// Steering: paired base vs steered evaluation.
     Steer(cmd_steer::SteerArgs),
+    /// The counterfactual teacher: label the N candidates of a state with q (success when the chunk
+    /// runs and the base policy finishes), merge shards, train and score a critic on the groups.
+    Counterfactual(cmd_counterfactual::CounterfactualArgs),
     /// Evaluation metrics: parse descriptions into slots, fidelity.
     Eval(cmd_eval::EvalArgs),
     /// Policies with readable latents: train chunked SAC / ACT, evaluate checkpoints.
@@ -96,6 +100,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Predict(args) => cmd_model::run_predict(args),
         Command::Critic(args) => cmd_model::run_critic(args),
         Command::Steer(args) => cmd_steer::run(args),
+        Command::Counterfactual(args) => cmd_counterfactual::run(args),
         Command::Eval(args) => cmd_eval::run(args),
         Command::Policy(args) => cmd_policy::run(args),
         Command::Lm(args) => cmd_lm::run(args),

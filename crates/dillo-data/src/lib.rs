@@ -26,6 +26,7 @@ pub mod annotations;
 pub mod dataset;
 pub mod error;
 pub mod frames;
+pub mod groups;
 pub mod predictions;
 pub mod record;
 pub mod sampling;

@@ -19,6 +19,7 @@ pub mod markdown;
 pub mod parse;
 pub mod plots;
 pub mod preference;
+pub mod ranking;
 pub mod report;
 pub mod report_plots;
 pub mod slots;

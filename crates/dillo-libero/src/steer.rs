@@ -48,7 +48,17 @@ pub fn paired(
     pool.map(items, |env, (i, ep)| -> Result<EpisodePair> {
         env.set_task(&ep.task)?;
         let variant = TaskVariant::from_params(ep.init_state, Vec::new());
-        let pair = run_episode_pair(env, policy, judge, steerer, &ep.task, &variant, i, seed)?;
+        let pair = run_episode_pair(
+            env,
+            policy,
+            judge,
+            steerer,
+            &ep.task,
+            &variant,
+            i,
+            seed,
+            &[],
+        )?;
         on_pair(&pair);
         Ok(pair)
     })

@@ -38,8 +38,51 @@ impl Default for CriticConfig {
     }
 }
 
+/// What a critic's probability means, saved with it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticTarget {
+    /// p(Positive) of a teacher's binary verdict (the paper's ablation).
+    Verdict,
+    /// The predicted q(s, a): success of this chunk, then the base policy (counterfactual labels).
+    Q,
+}
+
+/// One labelled state for [`MlpCritic::train_on_groups`]: z_t, and each candidate's chunk with q.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QGroup {
+    pub latent: Vec<f32>,
+    pub chunks: Vec<Vec<f32>>,
+    pub q: Vec<f64>,
+}
+
+/// Settings of training on candidate groups.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroupTrainConfig {
+    /// The network and optimiser settings (epochs, lr, width, seed).
+    pub critic: CriticConfig,
+    /// Weight of the within-group pairwise ranking loss beside the soft-target BCE on q. Default 1.
+    pub rank_weight: f64,
+    /// Weight of the soft-target BCE on q. Default 1.
+    pub q_weight: f64,
+    /// States per batch (each with all its candidates). Default 16.
+    pub groups_per_batch: usize,
+}
+
+impl Default for GroupTrainConfig {
+    fn default() -> Self {
+        Self {
+            critic: CriticConfig::default(),
+            rank_weight: 1.0,
+            q_weight: 1.0,
+            groups_per_batch: 16,
+        }
+    }
+}
+
 /// A trained critic.
 pub struct MlpCritic {
+    target: CriticTarget,
     norm: Normalizer,
     params: Vec<Var>,
     device: Device,
@@ -53,7 +96,292 @@ fn init(rows: usize, cols: usize, rng: &mut ChaCha8Rng, dev: &Device) -> Result<
     Ok(Var::from_tensor(&Tensor::from_vec(v, (rows, cols), dev)?)?)
 }
 
+/// The ten parameters of the 2-layer network: (W, b, LayerNorm gain, bias) twice, then the output.
+fn init_params(d: usize, h: usize, rng: &mut ChaCha8Rng, dev: &Device) -> Result<Vec<Var>> {
+    let ones = |n| Var::from_tensor(&Tensor::ones(n, candle_core::DType::F32, dev)?);
+    let zeros = |n| Var::from_tensor(&Tensor::zeros(n, candle_core::DType::F32, dev)?);
+    Ok(vec![
+        init(h, d, rng, dev)?,
+        zeros(h)?,
+        ones(h)?,
+        zeros(h)?,
+        init(h, h, rng, dev)?,
+        zeros(h)?,
+        ones(h)?,
+        zeros(h)?,
+        init(1, h, rng, dev)?,
+        zeros(1)?,
+    ])
+}
+
+/// softplus(x) = log(1 + e^x), computed stably.
+fn softplus(t: &Tensor) -> Result<Tensor> {
+    Ok((t.relu()? + t.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?)
+}
+
+/// Parameter names in a saved critic.
+const PARAM_NAMES: [&str; 10] = [
+    "l1.weight",
+    "l1.bias",
+    "ln1.weight",
+    "ln1.bias",
+    "l2.weight",
+    "l2.bias",
+    "ln2.weight",
+    "ln2.bias",
+    "out.weight",
+    "out.bias",
+];
+
+/// `config.json` of a saved critic.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct SavedConfig {
+    format: String,
+    target: CriticTarget,
+    hidden: usize,
+    latent_dim: usize,
+    chunk_dim: usize,
+}
+
+const CRITIC_FORMAT: &str = "dillo-critic/1";
+
 impl MlpCritic {
+    /// What p means for this critic.
+    pub fn target(&self) -> CriticTarget {
+        self.target
+    }
+
+    /// D_z and the chunk length it takes.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.norm.latent_dim(), self.norm.chunk_dim())
+    }
+
+    /// Train on candidate groups: soft-target BCE on q (calibrated p ~ q) plus, with
+    /// `rank_weight > 0`, a pairwise logistic loss over the pairs of one state with different q
+    /// (what an argmax steerer needs). Returns the critic and the last epoch's mean loss.
+    pub fn train_on_groups(groups: &[QGroup], cfg: &GroupTrainConfig) -> Result<(Self, f64)> {
+        let n = groups.first().map(|g| g.chunks.len()).unwrap_or(0);
+        if n == 0 {
+            return Err(ModelError::Invalid(
+                "no candidate groups to train on".into(),
+            ));
+        }
+        for (i, g) in groups.iter().enumerate() {
+            if g.chunks.len() != n || g.q.len() != n {
+                return Err(ModelError::Invalid(format!(
+                    "group {i} has {} candidates and {} q values; every group needs {n}",
+                    g.chunks.len(),
+                    g.q.len()
+                )));
+            }
+            if g.q
+                .iter()
+                .any(|q| !(q.is_finite() && (0.0..=1.0).contains(q)))
+            {
+                return Err(ModelError::Invalid(format!("group {i}: q outside [0, 1]")));
+            }
+        }
+        let w = (cfg.rank_weight, cfg.q_weight);
+        if !(w.0.is_finite() && w.1.is_finite() && w.0 >= 0.0 && w.1 >= 0.0 && w.0 + w.1 > 0.0) {
+            return Err(ModelError::Invalid(format!(
+                "rank weight {} and q weight {} must be finite, >= 0 and not both 0",
+                w.0, w.1
+            )));
+        }
+        if cfg.critic.epochs == 0 || cfg.groups_per_batch == 0 || !(cfg.critic.lr > 0.0) {
+            return Err(ModelError::Invalid(
+                "epochs, groups per batch and the learning rate must be > 0".into(),
+            ));
+        }
+        let examples: Vec<Example> = groups
+            .iter()
+            .flat_map(|g| {
+                g.chunks.iter().map(|c| Example {
+                    task: String::new(),
+                    latent: g.latent.clone(),
+                    chunk: c.clone(),
+                    description: String::new(),
+                    positive: false,
+                    episode_id: 0,
+                    decision_index: 0,
+                })
+            })
+            .collect();
+        let dev = Device::Cpu;
+        let norm = Normalizer::fit(&examples)?;
+        let d = norm.latent_dim() + norm.chunk_dim();
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.critic.seed);
+        let critic = Self {
+            target: CriticTarget::Q,
+            params: init_params(d, cfg.critic.hidden, &mut rng, &dev)?,
+            norm,
+            device: dev.clone(),
+        };
+        let mut opt = AdamW::new(
+            critic.params.clone(),
+            ParamsAdamW {
+                lr: cfg.critic.lr,
+                ..ParamsAdamW::default()
+            },
+        )?;
+        let mut order: Vec<usize> = (0..groups.len()).collect();
+        let mut last = f64::NAN;
+        for _ in 0..cfg.critic.epochs {
+            order.shuffle(&mut rng);
+            let (mut sum, mut batches) = (0.0, 0);
+            for batch in order.chunks(cfg.groups_per_batch) {
+                let b = batch.len();
+                let rows: Vec<&Example> = batch
+                    .iter()
+                    .flat_map(|&g| examples[g * n..(g + 1) * n].iter())
+                    .collect();
+                let x = critic.inputs(&rows)?;
+                let q: Vec<f32> = batch
+                    .iter()
+                    .flat_map(|&g| groups[g].q.iter().map(|&v| v as f32))
+                    .collect();
+                let y = Tensor::from_vec(q.clone(), b * n, &dev)?;
+                let logit = critic.forward(&x)?;
+                // soft-target BCE with logits: softplus(x) - y x
+                let bce = (softplus(&logit)? - (&logit * &y)?)?.mean_all()?;
+                let mut loss = bce.affine(cfg.q_weight, 0.0)?;
+                if cfg.rank_weight > 0.0 {
+                    // sign[i, j] = sign(q_i - q_j) within each group, 0 on ties
+                    let mut sign = vec![0f32; b * n * n];
+                    for gi in 0..b {
+                        for i in 0..n {
+                            for j in 0..n {
+                                let dq = q[gi * n + i] - q[gi * n + j];
+                                sign[(gi * n + i) * n + j] = if dq > 0.0 {
+                                    1.0
+                                } else if dq < 0.0 {
+                                    -1.0
+                                } else {
+                                    0.0
+                                };
+                            }
+                        }
+                    }
+                    let pairs: f32 = sign.iter().map(|s| s.abs()).sum();
+                    if pairs > 0.0 {
+                        let s = Tensor::from_vec(sign, (b, n, n), &dev)?;
+                        let l = logit.reshape((b, n))?;
+                        let diff = l.unsqueeze(2)?.broadcast_sub(&l.unsqueeze(1)?)?;
+                        let rank = (softplus(&(diff * &s)?.neg()?)? * s.abs()?)?
+                            .sum_all()?
+                            .affine(1.0 / pairs as f64, 0.0)?;
+                        loss = (loss + rank.affine(cfg.rank_weight, 0.0)?)?;
+                    }
+                }
+                opt.backward_step(&loss)?;
+                sum += loss.to_scalar::<f32>()? as f64;
+                batches += 1;
+            }
+            last = sum / batches.max(1) as f64;
+        }
+        if !last.is_finite() {
+            return Err(ModelError::Invalid(format!(
+                "training diverged (final loss {last}); lower the learning rate"
+            )));
+        }
+        Ok((critic, last))
+    }
+
+    /// Save as a folder (`config.json`, `normalizer.json`, `weights.safetensors`), written to a
+    /// temporary folder and renamed into place.
+    pub fn save(&self, dir: &std::path::Path) -> Result<()> {
+        let io = |e: std::io::Error| ModelError::Invalid(format!("{}: {e}", dir.display()));
+        let tmp = dir.with_extension(format!("tmp.{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(io)?;
+        let cfg = SavedConfig {
+            format: CRITIC_FORMAT.into(),
+            target: self.target,
+            hidden: self.params[1].as_tensor().dims1()?,
+            latent_dim: self.norm.latent_dim(),
+            chunk_dim: self.norm.chunk_dim(),
+        };
+        let cfg_json = serde_json::to_vec_pretty(&cfg).expect("config serialises");
+        let norm_json = serde_json::to_vec_pretty(&self.norm).expect("normaliser serialises");
+        std::fs::write(tmp.join("config.json"), cfg_json).map_err(io)?;
+        std::fs::write(tmp.join("normalizer.json"), norm_json).map_err(io)?;
+        let tensors: std::collections::HashMap<String, Tensor> = PARAM_NAMES
+            .iter()
+            .zip(&self.params)
+            .map(|(n, v)| (n.to_string(), v.as_tensor().clone()))
+            .collect();
+        candle_core::safetensors::save(&tensors, tmp.join("weights.safetensors"))?;
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(io)?;
+        }
+        std::fs::rename(&tmp, dir).map_err(io)
+    }
+
+    /// Load a folder written by [`MlpCritic::save`], every shape checked.
+    pub fn load(dir: &std::path::Path) -> Result<Self> {
+        let bad = |m: String| ModelError::Invalid(format!("{}: {m}", dir.display()));
+        let read =
+            |name: &str| std::fs::read(dir.join(name)).map_err(|e| bad(format!("{name}: {e}")));
+        let cfg: SavedConfig = serde_json::from_slice(&read("config.json")?)
+            .map_err(|e| bad(format!("config.json: {e}")))?;
+        if cfg.format != CRITIC_FORMAT {
+            return Err(bad(format!(
+                "format '{}', expected '{CRITIC_FORMAT}'",
+                cfg.format
+            )));
+        }
+        let norm: Normalizer = serde_json::from_slice(&read("normalizer.json")?)
+            .map_err(|e| bad(format!("normalizer.json: {e}")))?;
+        if norm.latent_dim() != cfg.latent_dim || norm.chunk_dim() != cfg.chunk_dim {
+            return Err(bad(
+                "normaliser and config disagree on the input sizes".into()
+            ));
+        }
+        let dev = Device::Cpu;
+        let mut tensors = candle_core::safetensors::load(dir.join("weights.safetensors"), &dev)
+            .map_err(|e| bad(format!("weights.safetensors: {e}")))?;
+        let (h, d) = (cfg.hidden, cfg.latent_dim + cfg.chunk_dim);
+        let shapes: [&[usize]; 10] = [
+            &[h, d],
+            &[h],
+            &[h],
+            &[h],
+            &[h, h],
+            &[h],
+            &[h],
+            &[h],
+            &[1, h],
+            &[1],
+        ];
+        let mut params = Vec::with_capacity(10);
+        for (name, shape) in PARAM_NAMES.iter().zip(shapes) {
+            let t = tensors
+                .remove(*name)
+                .ok_or_else(|| bad(format!("weights.safetensors has no '{name}'")))?;
+            if t.dims() != shape {
+                return Err(bad(format!(
+                    "'{name}' has shape {:?}, expected {shape:?}",
+                    t.dims()
+                )));
+            }
+            let t = t.to_dtype(candle_core::DType::F32)?;
+            if t.flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .any(|v| !v.is_finite())
+            {
+                return Err(bad(format!("'{name}' holds a NaN or infinite value")));
+            }
+            params.push(Var::from_tensor(&t)?);
+        }
+        Ok(Self {
+            target: cfg.target,
+            norm,
+            params,
+            device: dev,
+        })
+    }
+
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let p = &self.params;
         let lin = |x: &Tensor, w: &Var, b: &Var| -> Result<Tensor> {
@@ -84,23 +412,10 @@ impl MlpCritic {
         let dev = Device::Cpu;
         let norm = Normalizer::fit(examples)?;
         let d = norm.latent_dim() + norm.chunk_dim();
-        let h = cfg.hidden;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let ones = |n| Var::from_tensor(&Tensor::ones(n, candle_core::DType::F32, &dev)?);
-        let zeros = |n| Var::from_tensor(&Tensor::zeros(n, candle_core::DType::F32, &dev)?);
-        let params = vec![
-            init(h, d, &mut rng, &dev)?,
-            zeros(h)?,
-            ones(h)?,
-            zeros(h)?,
-            init(h, h, &mut rng, &dev)?,
-            zeros(h)?,
-            ones(h)?,
-            zeros(h)?,
-            init(1, h, &mut rng, &dev)?,
-            zeros(1)?,
-        ];
+        let params = init_params(d, cfg.hidden, &mut rng, &dev)?;
         let critic = Self {
+            target: CriticTarget::Verdict,
             norm,
             params,
             device: dev.clone(),
@@ -126,9 +441,6 @@ impl MlpCritic {
                 let y = Tensor::from_vec(y, batch.len(), &dev)?;
                 let logit = critic.forward(&x)?;
                 // pos-weighted BCE with logits: w*y*softplus(-x) + (1-y)*softplus(x)
-                let softplus = |t: &Tensor| -> Result<Tensor> {
-                    Ok((t.relu()? + t.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?)
-                };
                 let lp = (softplus(&logit.neg()?)? * &y)?.affine(pos_weight, 0.0)?;
                 let ln = (softplus(&logit)? * y.affine(-1.0, 1.0)?)?;
                 let loss = (lp + ln)?.mean_all()?;
@@ -167,5 +479,89 @@ impl MlpCritic {
         let refs: Vec<&Example> = examples.iter().collect();
         let x = self.inputs(&refs)?;
         self.probabilities(&x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// States whose best candidate is the one with the largest first chunk value.
+    fn groups(count: usize, seed: u64) -> Vec<QGroup> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..count)
+            .map(|_| {
+                let latent: Vec<f32> = (0..3).map(|_| rng.gen_range(-1.0..1.0)).collect();
+                let chunks: Vec<Vec<f32>> = (0..4)
+                    .map(|_| (0..2).map(|_| rng.gen_range(-1.0f32..1.0)).collect())
+                    .collect();
+                let q = chunks
+                    .iter()
+                    .map(|c| if c[0] > 0.0 { 0.9 } else { 0.2 })
+                    .collect();
+                QGroup { latent, chunks, q }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn group_training_ranks_within_states_and_survives_a_save() {
+        let cfg = GroupTrainConfig {
+            critic: CriticConfig {
+                hidden: 32,
+                epochs: 15,
+                ..CriticConfig::default()
+            },
+            ..GroupTrainConfig::default()
+        };
+        let (critic, loss) = MlpCritic::train_on_groups(&groups(200, 1), &cfg).unwrap();
+        assert!(loss.is_finite());
+        assert_eq!(critic.target(), CriticTarget::Q);
+        let (mut right, mut pairs) = (0, 0);
+        for g in groups(50, 2) {
+            let p = critic.p_positive(&g.latent, &g.chunks).unwrap();
+            for i in 0..4 {
+                for j in 0..4 {
+                    if g.q[i] > g.q[j] {
+                        pairs += 1;
+                        right += (p[i] > p[j]) as usize;
+                    }
+                }
+            }
+        }
+        assert!(
+            right as f64 > 0.9 * pairs as f64,
+            "{right} of {pairs} pairs ranked right"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("critic");
+        critic.save(&path).unwrap();
+        let back = MlpCritic::load(&path).unwrap();
+        let g = &groups(1, 3)[0];
+        assert_eq!(
+            critic.p_positive(&g.latent, &g.chunks).unwrap(),
+            back.p_positive(&g.latent, &g.chunks).unwrap()
+        );
+        // a corrupt weights file is refused with its name
+        std::fs::write(path.join("weights.safetensors"), b"junk").unwrap();
+        let e = MlpCritic::load(&path).err().unwrap().to_string();
+        assert!(e.contains("weights.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn group_training_refuses_bad_input() {
+        let cfg = GroupTrainConfig::default();
+        assert!(MlpCritic::train_on_groups(&[], &cfg).is_err());
+        let mut g = groups(2, 1);
+        g[1].q[0] = f64::NAN;
+        assert!(MlpCritic::train_on_groups(&g, &cfg).is_err());
+        let mut g = groups(2, 1);
+        g[1].chunks.pop();
+        assert!(MlpCritic::train_on_groups(&g, &cfg).is_err());
+        let bad = GroupTrainConfig {
+            rank_weight: f64::INFINITY,
+            ..GroupTrainConfig::default()
+        };
+        assert!(MlpCritic::train_on_groups(&groups(2, 1), &bad).is_err());
     }
 }

@@ -452,6 +452,7 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
             cfg.task,
             &variants,
             cfg.seed,
+            &[],
             &mut EpisodeProgress(&mut *progress),
         )
         .map_err(|e| PipelineError::stage("steer", e))?;

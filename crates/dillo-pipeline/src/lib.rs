@@ -6,6 +6,7 @@
 //! - [`demo`]: the main job, describe-then-act on one task: a fresh held-out evaluation set, the
 //!   student's verdicts and descriptions scored against the geometric teacher and the simulator's
 //!   true transitions, then paired base vs steered episodes.
+pub mod counterfactual;
 pub mod demo;
 pub mod manifest;
 

@@ -152,3 +152,40 @@ pub(crate) fn check_task(meta: &PolicyMeta, task: &str) -> Result<()> {
     }
     Ok(())
 }
+
+/// The sampling stream of one decision: episode `episode`, decision `decision` under `seed`.
+///
+/// Steering arms that share these streams differ only by which candidate they execute (common
+/// random numbers): every arm draws its candidates of decision `j` of episode `i` from
+/// `decision_rng(seed, i, j)`, whatever earlier decisions drew.
+pub fn decision_rng(seed: u64, episode: u64, decision: u64) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    // SplitMix64 finalisers keep nearby (episode, decision) pairs far apart in seed space.
+    let mix = |mut x: u64| {
+        x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        x ^ (x >> 31)
+    };
+    rand_chacha::ChaCha8Rng::seed_from_u64(mix(mix(mix(seed) ^ episode) ^ decision))
+}
+
+#[cfg(test)]
+mod decision_rng_tests {
+    use super::decision_rng;
+    use rand::RngCore;
+
+    #[test]
+    fn streams_repeat_per_key_and_differ_across_keys() {
+        let a = decision_rng(7, 3, 11).next_u64();
+        assert_eq!(a, decision_rng(7, 3, 11).next_u64());
+        assert_ne!(a, decision_rng(7, 3, 12).next_u64());
+        assert_ne!(a, decision_rng(7, 4, 11).next_u64());
+        assert_ne!(a, decision_rng(8, 3, 11).next_u64());
+        // (episode, decision) pairs that sum alike are distinct streams too
+        assert_ne!(
+            decision_rng(0, 1, 2).next_u64(),
+            decision_rng(0, 2, 1).next_u64()
+        );
+    }
+}

@@ -2,8 +2,10 @@
 use dillo_policy::eval::wilson_interval;
 use dillo_policy::Policy;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+
+use dillo_policy::decision_rng;
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::records::DecisionRecord;
@@ -87,6 +89,27 @@ pub struct PairedReport {
     /// The steerer's proposal temperature (1 = the policy's own samples).
     #[serde(default = "crate::default_temperature")]
     pub proposal_temperature: f64,
+    /// The control arms on the same episodes and decision streams, by name.
+    #[serde(default)]
+    pub controls: BTreeMap<String, ControlReport>,
+    /// Whether the arms shared their decision streams (common random numbers; false in reports
+    /// written before they did).
+    #[serde(default)]
+    pub common_random_numbers: bool,
+}
+
+/// One control arm, compared with the base and the steered arm on the same episodes.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ControlReport {
+    #[serde(flatten)]
+    pub arm: ArmReport,
+    /// Exact McNemar p of this control against the base arm.
+    pub vs_base_p: f64,
+    /// Episodes only the steered arm / only this control solved.
+    pub steered_only: usize,
+    pub control_only: usize,
+    /// Exact McNemar p of the steered arm against this control.
+    pub steered_vs_p: f64,
 }
 
 impl PairedReport {
@@ -111,6 +134,22 @@ impl PairedReport {
             "| mean episode steps | {:.1} | {:.1} |\n\n",
             self.base.mean_steps, self.steered.mean_steps
         ));
+        if !self.controls.is_empty() {
+            s.push_str("| control (same episodes and streams) | success | McNemar p vs base | steered-only / control-only | McNemar p steered vs control |\n|---|---|---|---|---|\n");
+            for (name, c) in &self.controls {
+                s.push_str(&format!(
+                    "| {name} | {:.1} % [{:.1}, {:.1}] | {:.4} | {} / {} | {:.4} |\n",
+                    pct(c.arm.rate),
+                    pct(c.arm.wilson_lo),
+                    pct(c.arm.wilson_hi),
+                    c.vs_base_p,
+                    c.steered_only,
+                    c.control_only,
+                    c.steered_vs_p
+                ));
+            }
+            s.push('\n');
+        }
         s.push_str("| | value |\n|---|---|\n");
         let rows = [
             ("paired episodes", self.base.episodes.to_string()),
@@ -199,7 +238,57 @@ fn arm(successes: usize, episodes: usize, steps: usize) -> ArmReport {
     }
 }
 
-/// One paired episode: both arms from the same initial state and policy seed.
+/// A control arm: another way of choosing among the same candidates, run on the same episodes and
+/// decision streams as the base and steered arms. A steering gain that a control also gets is
+/// denoising, not foresight.
+#[derive(Clone, Copy)]
+pub enum Control<'a> {
+    /// The policy's deterministic chunk (its mean action).
+    Deterministic,
+    /// The candidate nearest the candidates' mean.
+    Medoid,
+    /// A uniformly random candidate.
+    Random,
+    /// The candidate with the largest mean gripper command (the last action value): a
+    /// one-dimensional heuristic that corrects a gripper-biased policy.
+    Gripper,
+    /// Another judge with its own steering rule (e.g. the rollout oracle, the ceiling).
+    Judged {
+        judge: &'a dyn Judge,
+        steerer: &'a Steerer,
+    },
+}
+
+impl Control<'_> {
+    /// The judge-free controls by name: `deterministic`, `medoid`, `random`, `gripper`.
+    pub fn simple(name: &str) -> Result<Control<'static>, SteerError> {
+        match name {
+            "deterministic" => Ok(Control::Deterministic),
+            "medoid" => Ok(Control::Medoid),
+            "random" => Ok(Control::Random),
+            "gripper" => Ok(Control::Gripper),
+            _ => Err(SteerError::Config(format!(
+                "unknown control '{name}' (deterministic, medoid, random, gripper, rollout-oracle)"
+            ))),
+        }
+    }
+}
+
+/// A control arm with its name in the report.
+#[derive(Clone, Copy)]
+pub struct NamedControl<'a> {
+    pub name: &'a str,
+    pub control: Control<'a>,
+}
+
+/// The outcome of one arm of one episode.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ArmOutcome {
+    pub success: bool,
+    pub steps: usize,
+}
+
+/// One paired episode: every arm from the same initial state and the same decision streams.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodePair {
     /// Episode index within the evaluation.
@@ -216,15 +305,139 @@ pub struct EpisodePair {
     pub base_steps: usize,
     /// Environment steps of the steered arm.
     pub steered_steps: usize,
+    /// The control arms, by name.
+    #[serde(default)]
+    pub controls: BTreeMap<String, ArmOutcome>,
     /// Every steered decision, in order.
     #[serde(skip)]
     pub decisions: Vec<DecisionRecord>,
 }
 
-/// Run both arms of episode `index` in any environment: reset to `variant` and seed the policy
-/// with `seed + index`; the base arm executes the policy's first proposal, the steered arm the
-/// steerer's choice. An arm ends at success, when the environment ends the episode, or at its step
-/// limit.
+/// The index of the candidate nearest (squared distance) the candidates' mean.
+pub fn medoid(chunks: &[Vec<f32>]) -> usize {
+    let n = chunks.len().max(1) as f32;
+    let dim = chunks.first().map_or(0, Vec::len);
+    let mean: Vec<f32> = (0..dim)
+        .map(|i| chunks.iter().map(|c| c[i]).sum::<f32>() / n)
+        .collect();
+    let dist = |c: &Vec<f32>| -> f32 { c.iter().zip(&mean).map(|(a, b)| (a - b) * (a - b)).sum() };
+    (0..chunks.len())
+        .min_by(|&a, &b| dist(&chunks[a]).total_cmp(&dist(&chunks[b])))
+        .unwrap_or(0)
+}
+
+/// The index of the candidate whose mean gripper command (value `action_dim - 1` of each action)
+/// is largest.
+pub fn max_gripper(chunks: &[Vec<f32>], action_dim: usize) -> usize {
+    let grip =
+        |c: &Vec<f32>| -> f32 { c.chunks(action_dim).map(|a| a[action_dim - 1]).sum::<f32>() };
+    (0..chunks.len())
+        .max_by(|&a, &b| grip(&chunks[a]).total_cmp(&grip(&chunks[b])))
+        .unwrap_or(0)
+}
+
+enum ArmKind<'a> {
+    Base,
+    Steered {
+        judge: &'a dyn Judge,
+        steerer: &'a Steerer,
+        record: bool,
+    },
+    Control(Control<'a>),
+}
+
+/// Run one arm of episode `index`: decision `j` draws from `decision_rng(seed, index, j)`, so
+/// arms that choose alike stay identical.
+#[allow(clippy::too_many_arguments)]
+fn run_arm<E: Env>(
+    env: &mut E,
+    policy: &dyn Policy,
+    steerer: &Steerer,
+    task: &str,
+    variant: &TaskVariant,
+    index: usize,
+    seed: u64,
+    arm: ArmKind<'_>,
+    records: &mut Vec<DecisionRecord>,
+) -> Result<ArmOutcome, SteerError> {
+    let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
+    let max_steps = env.spec().max_episode_steps;
+    let mut obs = env.reset(variant).map_err(sim)?;
+    let (mut t, mut decision) = (0usize, 0u64);
+    while t < max_steps {
+        let mut rng = decision_rng(seed, index as u64, decision);
+        decision += 1;
+        let chunk: Vec<f32> = match &arm {
+            ArmKind::Steered {
+                judge,
+                steerer,
+                record,
+            } => {
+                judge.observe(&*env)?;
+                let d = steerer.decide(policy, *judge, task, &obs, &mut rng)?;
+                let chunk = d.chunk().to_vec();
+                if *record {
+                    records.push(DecisionRecord {
+                        episode: index,
+                        arm: "steered".into(),
+                        step: t,
+                        decision: d,
+                    });
+                }
+                chunk
+            }
+            ArmKind::Control(Control::Judged { judge, steerer }) => {
+                judge.observe(&*env)?;
+                steerer
+                    .decide(policy, *judge, task, &obs, &mut rng)?
+                    .chunk()
+                    .to_vec()
+            }
+            ArmKind::Control(Control::Deterministic) => {
+                let z = policy.encode(task, &obs)?;
+                policy.act(&z, task, &obs)?.into_vec()
+            }
+            ArmKind::Base | ArmKind::Control(_) => {
+                let z = policy.encode(task, &obs)?;
+                let mut c = steerer.propose_round(policy, &z, task, &obs, &mut rng)?;
+                let i = match &arm {
+                    ArmKind::Control(Control::Medoid) => medoid(&c),
+                    ArmKind::Control(Control::Random) => rng.gen_range(0..c.len()),
+                    ArmKind::Control(Control::Gripper) => max_gripper(&c, policy.action_dim()),
+                    _ => 0,
+                };
+                c.swap_remove(i)
+            }
+        };
+        for a in chunk.chunks(policy.action_dim()) {
+            let s = env.step(a).map_err(sim)?;
+            t += 1;
+            obs = s.obs;
+            if s.success {
+                return Ok(ArmOutcome {
+                    success: true,
+                    steps: t,
+                });
+            }
+            if s.truncated || s.terminated {
+                return Ok(ArmOutcome {
+                    success: false,
+                    steps: t,
+                });
+            }
+        }
+    }
+    Ok(ArmOutcome {
+        success: false,
+        steps: t,
+    })
+}
+
+/// Run every arm of episode `index` in any environment, each reset to `variant`. Decision `j` of
+/// every arm draws its candidates from `dillo_policy::decision_rng(seed, index, j)` (common random
+/// numbers): the base arm executes candidate 1 of the steerer's first round, the steered arm the
+/// steerer's choice, each control its own choice among the same draw. An arm ends at success, when
+/// the environment ends the episode, or at its step limit.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode_pair<E: Env>(
     env: &mut E,
@@ -235,62 +448,61 @@ pub fn run_episode_pair<E: Env>(
     variant: &TaskVariant,
     index: usize,
     seed: u64,
+    controls: &[NamedControl<'_>],
 ) -> Result<EpisodePair, SteerError> {
-    let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
-    let max_steps = env.spec().max_episode_steps;
-    let mut pair = EpisodePair {
+    let mut decisions = Vec::new();
+    let base = run_arm(
+        env,
+        policy,
+        steerer,
+        task,
+        variant,
+        index,
+        seed,
+        ArmKind::Base,
+        &mut decisions,
+    )?;
+    let steered = run_arm(
+        env,
+        policy,
+        steerer,
+        task,
+        variant,
+        index,
+        seed,
+        ArmKind::Steered {
+            judge,
+            steerer,
+            record: true,
+        },
+        &mut decisions,
+    )?;
+    let mut out = BTreeMap::new();
+    for c in controls {
+        let o = run_arm(
+            env,
+            policy,
+            steerer,
+            task,
+            variant,
+            index,
+            seed,
+            ArmKind::Control(c.control),
+            &mut Vec::new(),
+        )?;
+        out.insert(c.name.to_string(), o);
+    }
+    Ok(EpisodePair {
         index,
         task: task.to_string(),
         variant_index: variant.index,
-        base_success: false,
-        steered_success: false,
-        base_steps: 0,
-        steered_steps: 0,
-        decisions: Vec::new(),
-    };
-    for steered in [false, true] {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(index as u64));
-        let mut obs = env.reset(variant).map_err(sim)?;
-        let (mut t, mut success) = (0, false);
-        'episode: while t < max_steps {
-            let chunk: Vec<f32> = if steered {
-                judge.observe(&*env)?;
-                let d = steerer.decide(policy, judge, task, &obs, &mut rng)?;
-                let chunk = d.chunk().to_vec();
-                pair.decisions.push(DecisionRecord {
-                    episode: index,
-                    arm: "steered".into(),
-                    step: t,
-                    decision: d,
-                });
-                chunk
-            } else {
-                let z = policy.encode(task, &obs)?;
-                policy
-                    .propose(&z, task, &obs, 1, &mut rng)?
-                    .swap_remove(0)
-                    .into_vec()
-            };
-            for a in chunk.chunks(policy.action_dim()) {
-                let s = env.step(a).map_err(sim)?;
-                t += 1;
-                obs = s.obs;
-                if s.success {
-                    success = true;
-                    break 'episode;
-                }
-                if s.truncated || s.terminated {
-                    break 'episode;
-                }
-            }
-        }
-        if steered {
-            (pair.steered_success, pair.steered_steps) = (success, t);
-        } else {
-            (pair.base_success, pair.base_steps) = (success, t);
-        }
-    }
-    Ok(pair)
+        base_success: base.success,
+        steered_success: steered.success,
+        base_steps: base.steps,
+        steered_steps: steered.steps,
+        controls: out,
+        decisions,
+    })
 }
 
 /// The paired comparison over finished episode pairs (in any order of tasks and variants).
@@ -327,6 +539,40 @@ pub fn summarize_pairs(task: &str, steerer: &Steerer, pairs: &[EpisodePair]) -> 
     report.steered_only = count(|p| p.steered_success && !p.base_success);
     report.base_only = count(|p| p.base_success && !p.steered_success);
     report.mcnemar_p = mcnemar_exact(report.steered_only, report.base_only);
+    report.common_random_numbers = true;
+    let names: std::collections::BTreeSet<&String> =
+        pairs.iter().flat_map(|p| p.controls.keys()).collect();
+    for name in names {
+        let of = |p: &EpisodePair| p.controls.get(name).copied().unwrap_or_default();
+        let wins = pairs.iter().filter(|p| of(p).success).count();
+        let steps: usize = pairs.iter().map(|p| of(p).steps).sum();
+        let c_only_b = pairs
+            .iter()
+            .filter(|p| of(p).success && !p.base_success)
+            .count();
+        let b_only_c = pairs
+            .iter()
+            .filter(|p| !of(p).success && p.base_success)
+            .count();
+        let s_only = pairs
+            .iter()
+            .filter(|p| p.steered_success && !of(p).success)
+            .count();
+        let c_only = pairs
+            .iter()
+            .filter(|p| !p.steered_success && of(p).success)
+            .count();
+        report.controls.insert(
+            name.clone(),
+            ControlReport {
+                arm: arm(wins, n, steps),
+                vs_base_p: mcnemar_exact(c_only_b, b_only_c),
+                steered_only: s_only,
+                control_only: c_only,
+                steered_vs_p: mcnemar_exact(s_only, c_only),
+            },
+        );
+    }
     report.refusals_per_decision = refused as f64 / report.decisions.max(1) as f64;
     report.policy_ms = Latency::of(&policy_ms).unwrap_or_default();
     report.judge_ms = Latency::of(&judge_ms).unwrap_or_default();
@@ -335,9 +581,9 @@ pub fn summarize_pairs(task: &str, steerer: &Steerer, pairs: &[EpisodePair]) -> 
     report
 }
 
-/// Run `variants.len()` paired MetaWorld episodes ([`run_episode_pair`]); episode `i` uses
-/// variant `i` and the policy seed `seed + i`. Every steered decision goes to `observer`, episode
-/// by episode.
+/// Run `variants.len()` paired MetaWorld episodes ([`run_episode_pair`], with `controls`); episode
+/// `i` uses variant `i` and the decision streams of `(seed, i)`. Every steered decision goes to
+/// `observer`, episode by episode.
 pub fn paired_eval(
     policy: &dyn Policy,
     judge: &dyn Judge,
@@ -345,12 +591,23 @@ pub fn paired_eval(
     task: Task,
     variants: &[TaskVariant],
     seed: u64,
+    controls: &[NamedControl<'_>],
     observer: &mut dyn EvalObserver,
 ) -> Result<PairedReport, SteerError> {
     let mut env = MetaWorldEnv::new(task).map_err(|e| SteerError::Config(e.to_string()))?;
     let mut pairs = Vec::with_capacity(variants.len());
     for (i, v) in variants.iter().enumerate() {
-        let pair = run_episode_pair(&mut env, policy, judge, steerer, task.name(), v, i, seed)?;
+        let pair = run_episode_pair(
+            &mut env,
+            policy,
+            judge,
+            steerer,
+            task.name(),
+            v,
+            i,
+            seed,
+            controls,
+        )?;
         for record in &pair.decisions {
             observer.decision(record)?;
         }

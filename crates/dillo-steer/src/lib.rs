@@ -222,13 +222,17 @@ impl std::str::FromStr for Describe {
 impl std::str::FromStr for Selection {
     type Err = SteerError;
     fn from_str(s: &str) -> Result<Self, SteerError> {
-        match [Selection::FirstPositive, Selection::MaxPPositive]
-            .into_iter()
-            .find(|v| v.name() == s)
+        match [
+            Selection::FirstPositive,
+            Selection::MaxPPositive,
+            Selection::ArgMax,
+        ]
+        .into_iter()
+        .find(|v| v.name() == s)
         {
             Some(v) => Ok(v),
             None => Err(SteerError::Config(format!(
-                "unknown selection '{s}' (first-positive or max-p-positive)"
+                "unknown selection '{s}' (first-positive, max-p-positive or argmax)"
             ))),
         }
     }
@@ -261,6 +265,9 @@ pub enum Selection {
     FirstPositive,
     /// The Positive with the highest p_positive.
     MaxPPositive,
+    /// The candidate with the highest p_positive, whatever the threshold: a ranking rule for
+    /// judges whose p estimates q(s, a) (the counterfactual critic); it never falls back.
+    ArgMax,
 }
 
 /// What runs when no candidate is accepted.
@@ -281,6 +288,7 @@ impl Selection {
         match self {
             Selection::FirstPositive => "first-positive",
             Selection::MaxPPositive => "max-p-positive",
+            Selection::ArgMax => "argmax",
         }
     }
 }
@@ -299,10 +307,20 @@ impl Fallback {
 /// The accepted candidate among one round's probabilities of Positive under `selection`, or None when
 /// none reaches `threshold`.
 pub fn select(p_positive: &[f64], threshold: f64, selection: Selection) -> Option<usize> {
+    if selection == Selection::ArgMax {
+        // ties go to the earliest candidate: with all equal, the base policy's own sample
+        return (0..p_positive.len()).reduce(|best, i| {
+            if p_positive[i].total_cmp(&p_positive[best]).is_gt() {
+                i
+            } else {
+                best
+            }
+        });
+    }
     let mut accepted = (0..p_positive.len()).filter(|&i| p_positive[i] >= threshold);
     match selection {
         Selection::FirstPositive => accepted.next(),
-        Selection::MaxPPositive => {
+        Selection::MaxPPositive | Selection::ArgMax => {
             accepted.max_by(|&a, &b| p_positive[a].total_cmp(&p_positive[b]))
         }
     }
@@ -479,6 +497,35 @@ impl Steerer {
         Ok(d)
     }
 
+    /// One round's N candidates (flattened): one sampling pass at the policy's own spread; with a
+    /// proposal temperature the first candidate keeps it and the other n - 1 (a second pass) are
+    /// spread wider. The base arm of a paired evaluation executes candidate 0 of the first round.
+    pub fn propose_round(
+        &self,
+        policy: &dyn Policy,
+        z: &dillo_policy::Latent,
+        task: &str,
+        obs: &[f64],
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<Vec<f32>>, SteerError> {
+        let c = &self.config;
+        let proposed = if c.proposal_temperature == 1.0 || c.n == 1 {
+            policy.propose(z, task, obs, c.n, rng)?
+        } else {
+            let mut v = policy.propose(z, task, obs, 1, rng)?;
+            v.extend(policy.propose_tempered(
+                z,
+                task,
+                obs,
+                c.n - 1,
+                c.proposal_temperature,
+                rng,
+            )?);
+            v
+        };
+        Ok(proposed.into_iter().map(ActionChunk::into_vec).collect())
+    }
+
     /// The decision rule alone; also returns the latent.
     fn decide_verdicts(
         &self,
@@ -507,23 +554,7 @@ impl Steerer {
             }
             let r0 = Instant::now();
             let t = Instant::now();
-            // One sampling pass at the policy's own spread; with a proposal temperature the first
-            // candidate keeps it and the other n - 1 (a second pass) are spread wider.
-            let proposed = if c.proposal_temperature == 1.0 || c.n == 1 {
-                policy.propose(&z, task, obs, c.n, rng)?
-            } else {
-                let mut v = policy.propose(&z, task, obs, 1, rng)?;
-                v.extend(policy.propose_tempered(
-                    &z,
-                    task,
-                    obs,
-                    c.n - 1,
-                    c.proposal_temperature,
-                    rng,
-                )?);
-                v
-            };
-            let chunks: Vec<Vec<f32>> = proposed.into_iter().map(ActionChunk::into_vec).collect();
+            let chunks = self.propose_round(policy, &z, task, obs, rng)?;
             policy_ms += t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             let preds = judge.judge(task, z.as_slice(), &chunks)?;
@@ -604,6 +635,9 @@ mod tests {
         assert_eq!(select(&p, 0.5, Selection::MaxPPositive), Some(3));
         assert_eq!(select(&p, 0.95, Selection::FirstPositive), None);
         assert_eq!(select(&[], 0.5, Selection::MaxPPositive), None);
+        assert_eq!(select(&p, 0.95, Selection::ArgMax), Some(3));
+        assert_eq!(select(&[0.1, 0.3, 0.3], 0.95, Selection::ArgMax), Some(1));
+        assert_eq!(select(&[], 0.5, Selection::ArgMax), None);
         assert_eq!(fall_back(&p, Fallback::FirstCandidate), 0);
         assert_eq!(fall_back(&p, Fallback::LastRefused), 4);
         assert_eq!(fall_back(&p, Fallback::HighestP), 3);

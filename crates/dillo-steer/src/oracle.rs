@@ -10,6 +10,7 @@ use std::sync::Mutex;
 use dillo_model::Prediction;
 use dillo_policy::ActionChunk;
 use dillo_sim::{Env, MetaWorldEnv, Snapshot, Task};
+use dillo_teacher::counterfactual::evaluate_candidates;
 use dillo_teacher::{GeometricTeacher, Teacher, VerdictRule};
 
 use crate::{Judge, SteerError};
@@ -95,5 +96,93 @@ impl Judge for OracleJudge {
         }
         env.restore(state).map_err(sim)?;
         Ok(out)
+    }
+}
+
+/// The rollout oracle, the ceiling of best-of-N steering: it looks at the simulator, and for each
+/// candidate restores the state, executes the chunk and lets the base policy finish `finishes`
+/// times (the counterfactual teacher's [`evaluate_candidates`]); p is the success fraction q. Steer
+/// with it under the `argmax` selection.
+pub struct RolloutOracle<'a> {
+    env: Mutex<Box<dyn Env + Send + 'a>>,
+    state: Mutex<Option<Snapshot>>,
+    policy: &'a dyn dillo_policy::Policy,
+    finishes: usize,
+    horizon: usize,
+    seed: u64,
+}
+
+impl<'a> RolloutOracle<'a> {
+    /// An oracle that simulates in `env` (its own copy of the task), finishing with `policy`.
+    pub fn new(
+        env: Box<dyn Env + Send + 'a>,
+        policy: &'a dyn dillo_policy::Policy,
+        finishes: usize,
+        horizon: usize,
+        seed: u64,
+    ) -> Result<Self, SteerError> {
+        if finishes == 0 || horizon == 0 {
+            return Err(SteerError::Config(
+                "the rollout oracle needs at least 1 finish and a horizon of at least 1 step"
+                    .into(),
+            ));
+        }
+        Ok(RolloutOracle {
+            env: Mutex::new(env),
+            state: Mutex::new(None),
+            policy,
+            finishes,
+            horizon,
+            seed,
+        })
+    }
+}
+
+impl Judge for RolloutOracle<'_> {
+    fn observe(&self, env: &dyn Env) -> Result<(), SteerError> {
+        *self.state.lock().expect("oracle state") = Some(env.snapshot().map_err(sim)?);
+        Ok(())
+    }
+
+    fn judge(
+        &self,
+        task: &str,
+        _latent: &[f32],
+        chunks: &[Vec<f32>],
+    ) -> Result<Vec<Prediction>, SteerError> {
+        let state = self.state.lock().expect("oracle state");
+        let state = state.as_ref().ok_or_else(|| {
+            SteerError::Judge("the rollout oracle was not shown the simulator state".into())
+        })?;
+        // The finishes' streams follow from the candidates themselves (which follow from the
+        // decision's stream), so a rerun of the same evaluation simulates the same finishes.
+        let key = chunks
+            .iter()
+            .flatten()
+            .fold(0xCBF2_9CE4_8422_2325u64, |h, v| {
+                (h ^ v.to_bits() as u64).wrapping_mul(0x0100_0000_01B3)
+            });
+        let mut rng = dillo_policy::decision_rng(self.seed, u64::MAX, key);
+        let seed = rand::RngCore::next_u64(&mut rng);
+        let mut env = self.env.lock().expect("oracle env");
+        let outcomes = evaluate_candidates(
+            &mut **env,
+            state,
+            self.policy,
+            task,
+            chunks,
+            self.finishes,
+            self.horizon,
+            seed,
+        )
+        .map_err(sim)?;
+        Ok(outcomes
+            .into_iter()
+            .map(|o| Prediction {
+                positive: o.q() >= 0.5,
+                p_positive: o.q(),
+                description: None,
+            })
+            .collect())
     }
 }

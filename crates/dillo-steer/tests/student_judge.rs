@@ -147,7 +147,17 @@ fn paired_eval_records_every_decision_with_its_description() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("records.jsonl");
     let mut obs = Collect(RecordWriter::create(&path).unwrap(), 0);
-    let r = paired_eval(&p, &s, &steerer, Task::DrawerOpen, &variants, 0, &mut obs).unwrap();
+    let r = paired_eval(
+        &p,
+        &s,
+        &steerer,
+        Task::DrawerOpen,
+        &variants,
+        0,
+        &[],
+        &mut obs,
+    )
+    .unwrap();
     assert_eq!(obs.0.finish().unwrap(), r.decisions);
     let recs = read_records(&path).unwrap();
     assert_eq!(recs.len(), r.decisions);

@@ -9,9 +9,14 @@
 //!   privileged geometry with the paper's direction words;
 //! - [`OpenAiTeacher`]: any OpenAI-compatible chat-completions server (vLLM, llama.cpp, `dillo lm serve`,
 //!   a hosted API), prompted with the schema of the paper's appendix, cached on disk.
+//!
+//! Beside them, the [`counterfactual`] teacher ranks the N candidates of one state by simulating
+//! each and letting the base policy finish: q(s, a_j), the signal steering needs.
 
 pub mod annotate;
+pub mod counterfactual;
 pub mod geometric;
+pub mod labelling;
 pub mod motion;
 pub mod openai;
 pub mod task_info;

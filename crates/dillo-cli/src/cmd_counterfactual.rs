@@ -1,0 +1,323 @@
+//! `dillo counterfactual`: label candidate groups with the counterfactual teacher (q under the base
+//! policy), merge shards, train and score a critic on them.
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use dillo_model::critic::{CriticConfig, GroupTrainConfig, MlpCritic};
+use dillo_policy::{checkpoint, Device};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_teacher::counterfactual::{CounterfactualConfig, VerdictRule};
+use dillo_teacher::labelling::{label_run, merge, LabelRunConfig, Shard};
+use dillo_teacher::TeacherError;
+
+#[derive(Args)]
+pub struct CounterfactualArgs {
+    #[command(subcommand)]
+    command: CfCommand,
+}
+
+#[derive(Subcommand)]
+enum CfCommand {
+    /// Roll out the base policy and label the N candidates of its states with q (success fraction of
+    /// M base-policy finishes after each candidate). Resumable; parallel with --workers; one part of
+    /// a bigger run with --shard i/n or a Slurm / Kubernetes array index.
+    Label(LabelArgs),
+    /// Join the groups folders of one run's shards into one folder.
+    Merge(MergeArgs),
+    /// Train the MLP critic on candidate groups (soft-target BCE on q + within-state ranking).
+    TrainCritic(TrainCriticArgs),
+    /// Within-state AUC, regret and calibration of a saved critic on candidate groups.
+    EvalCritic(EvalCriticArgs),
+}
+
+#[derive(Args)]
+struct LabelArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// The base policy's checkpoint.
+    #[arg(long)]
+    policy: PathBuf,
+    /// Episodes of the run (episode i runs on variant i of the list).
+    #[arg(long, default_value_t = LabelRunConfig::default().episodes)]
+    episodes: usize,
+    /// MT1 seed of the variant list (42 is the training list; held-out lists are for evaluation).
+    #[arg(long, default_value_t = 42)]
+    variant_seed: u32,
+    /// Candidates per state (steering's N).
+    #[arg(long, default_value_t = CounterfactualConfig::default().n)]
+    n: usize,
+    /// Base-policy finishes per candidate (M).
+    #[arg(long, default_value_t = CounterfactualConfig::default().finishes)]
+    finishes: usize,
+    /// Steps a finish may take after the candidate chunk.
+    #[arg(long, default_value_t = CounterfactualConfig::default().horizon)]
+    horizon: usize,
+    /// Label one decision in this many.
+    #[arg(long, default_value_t = CounterfactualConfig::default().stride)]
+    stride: usize,
+    /// Seed of every random stream (base episodes, candidates, finishes).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Verdict rule: Positive when q beats the group's mean by this margin...
+    #[arg(long, default_value_t = VerdictRule::default().margin)]
+    margin: f64,
+    /// ... or reaches this value while not below the mean.
+    #[arg(long, default_value_t = VerdictRule::default().high)]
+    high: f64,
+    /// Episodes per output file (the unit of resumption and of sharding).
+    #[arg(long, default_value_t = LabelRunConfig::default().episodes_per_unit)]
+    episodes_per_unit: usize,
+    /// Worker threads, each with its own simulator.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// This process's part of the run, `i/n` (units i, i+n, ...). Without it, a Slurm array task or
+    /// a Kubernetes Indexed Job (with --shard-count) gives the part; otherwise the whole run.
+    #[arg(long)]
+    shard: Option<Shard>,
+    /// Number of shards when the index comes from the scheduler (required for Kubernetes).
+    #[arg(long)]
+    shard_count: Option<usize>,
+    /// Output groups folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
+}
+
+#[derive(Args)]
+struct MergeArgs {
+    /// The shards' groups folders.
+    #[arg(required = true)]
+    parts: Vec<PathBuf>,
+    /// The merged folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct TrainCriticArgs {
+    /// Groups folders to train on.
+    #[arg(long, required = true, value_delimiter = ',')]
+    groups: Vec<PathBuf>,
+    /// Groups folders to score the critic on after training (held-out variants).
+    #[arg(long, value_delimiter = ',')]
+    validation: Vec<PathBuf>,
+    /// Weight of the within-state pairwise ranking loss (0: the plain soft-target loss).
+    #[arg(long, default_value_t = GroupTrainConfig::default().rank_weight)]
+    rank_weight: f64,
+    /// Epochs.
+    #[arg(long, default_value_t = CriticConfig::default().epochs)]
+    epochs: usize,
+    /// Hidden width.
+    #[arg(long, default_value_t = CriticConfig::default().hidden)]
+    hidden: usize,
+    /// Learning rate.
+    #[arg(long, default_value_t = CriticConfig::default().lr)]
+    lr: f64,
+    /// Seed of initialisation and batch order.
+    #[arg(long, default_value_t = CriticConfig::default().seed)]
+    seed: u64,
+    /// The saved critic's folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct EvalCriticArgs {
+    /// A critic saved by `train-critic`.
+    #[arg(long)]
+    critic: PathBuf,
+    /// Groups folders to score on.
+    #[arg(long, required = true, value_delimiter = ',')]
+    groups: Vec<PathBuf>,
+    /// Write the metrics as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn run(a: CounterfactualArgs) -> Result<()> {
+    match a.command {
+        CfCommand::Label(a) => run_label(a),
+        CfCommand::Merge(a) => {
+            let parts: Vec<&std::path::Path> = a.parts.iter().map(PathBuf::as_path).collect();
+            let units = merge(&parts, &a.out)?;
+            println!("{units} units -> {}", a.out.display());
+            Ok(())
+        }
+        CfCommand::TrainCritic(a) => run_train(a),
+        CfCommand::EvalCritic(a) => {
+            let critic = MlpCritic::load(&a.critic)?;
+            let dirs: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
+            let m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &dirs)?;
+            print_metrics(&m);
+            if let Some(out) = &a.out {
+                crate::write_json_atomically(out, &serde_json::to_value(&m)?)?;
+            }
+            Ok(())
+        }
+    }
+}
+
+fn print_metrics(m: &dillo_eval::ranking::RankingMetrics) {
+    println!(
+        "{} states ({} with differing q, {} pairs): within-state AUC {:.3}; regret {:.3} \
+         (candidate 1: {:.3}, random: {:.3}); q best {:.3} / chosen {:.3} / candidate 1 {:.3}; \
+         calibration error {:.3}",
+        m.groups,
+        m.groups_with_spread,
+        m.pairs,
+        m.within_state_auc,
+        m.regret,
+        m.regret_first,
+        m.regret_random,
+        m.q_best,
+        m.q_chosen,
+        m.q_first,
+        m.calibration_error
+    );
+}
+
+fn run_label(a: LabelArgs) -> Result<()> {
+    dillo_policy::set_threads(Some(1));
+    let shard = match a.shard {
+        Some(s) => s,
+        None => {
+            Shard::from_scheduler(|k| std::env::var(k).ok(), a.shard_count)?.unwrap_or_default()
+        }
+    };
+    let cfg = LabelRunConfig {
+        teacher: CounterfactualConfig {
+            n: a.n,
+            finishes: a.finishes,
+            horizon: a.horizon,
+            stride: a.stride,
+            seed: a.seed,
+            rule: VerdictRule {
+                margin: a.margin,
+                high: a.high,
+            },
+        },
+        episodes: a.episodes,
+        episodes_per_unit: a.episodes_per_unit,
+        workers: a.workers,
+        shard,
+    };
+    let policy = checkpoint::load_any(&a.policy, &Device::Cpu)
+        .with_context(|| format!("loading the policy {}", a.policy.display()))?;
+    if !policy.meta().tasks.iter().any(|t| t == a.task.name()) {
+        bail!(
+            "the policy {} was trained on {:?}, not {}",
+            a.policy.display(),
+            policy.meta().tasks,
+            a.task.name()
+        );
+    }
+    let variants = TaskVariant::mt1_all(a.task, a.variant_seed);
+    let task = a.task;
+    let make_env = move || -> Result<Box<dyn Env>, TeacherError> {
+        MetaWorldEnv::new(task)
+            .map(|e| Box::new(e) as Box<dyn Env>)
+            .map_err(|e| TeacherError::Config(e.to_string()))
+    };
+    let provenance = serde_json::json!({
+        "policy": dillo_collect::policy_id(&a.policy),
+        "variant_seed": a.variant_seed,
+    });
+    let pb = if a.no_progress {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(0)
+    };
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} units {elapsed} (eta {eta})")
+            .expect("progress template"),
+    );
+    let progress = |done: usize, total: usize| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    };
+    println!(
+        "labelling shard {}/{} of {} episodes ({} per unit), {} worker(s), N = {}, M = {}, horizon {}, stride {}",
+        shard.index, shard.count, a.episodes, a.episodes_per_unit, a.workers, a.n, a.finishes, a.horizon, a.stride
+    );
+    let r = label_run(
+        &a.out,
+        &make_env,
+        policy.as_ref(),
+        task.name(),
+        &variants,
+        provenance,
+        &cfg,
+        &progress,
+    )?;
+    pb.finish_and_clear();
+    println!(
+        "{} units labelled, {} already there, of {}; {} states, {} candidates; base policy {}/{} episodes; \
+         {} of the states have candidates with different q",
+        r.units_labelled,
+        r.units_skipped,
+        r.units_total,
+        r.groups,
+        r.candidates,
+        r.base_successes,
+        r.episodes,
+        r.groups_with_spread
+    );
+    println!(
+        "cost: {:.0} env steps per labelled state ({} base + {} finish steps), {:.3} s per state, {:.1} s wall with {} worker(s)",
+        r.steps_per_group(),
+        r.base_steps,
+        r.finish_steps,
+        r.seconds_per_group(),
+        r.wall_s,
+        a.workers
+    );
+    crate::write_json_atomically(
+        &a.out.join(format!(
+            "meta/run-shard-{}-of-{}.json",
+            shard.index, shard.count
+        )),
+        &serde_json::to_value(&r)?,
+    )?;
+    Ok(())
+}
+
+fn run_train(a: TrainCriticArgs) -> Result<()> {
+    dillo_policy::set_threads(None);
+    let cfg = GroupTrainConfig {
+        critic: CriticConfig {
+            hidden: a.hidden,
+            epochs: a.epochs,
+            lr: a.lr,
+            seed: a.seed,
+            ..CriticConfig::default()
+        },
+        rank_weight: a.rank_weight,
+        ..GroupTrainConfig::default()
+    };
+    let t = std::time::Instant::now();
+    let train: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
+    let (critic, loss, n) = dillo_pipeline::counterfactual::train_critic(&train, &cfg, &a.out)?;
+    println!(
+        "critic trained on {n} states in {:.1} s (final loss {loss:.4}) -> {}",
+        t.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    let train_m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &train)?;
+    print!("train: ");
+    print_metrics(&train_m);
+    if !a.validation.is_empty() {
+        let val: Vec<&std::path::Path> = a.validation.iter().map(PathBuf::as_path).collect();
+        let m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &val)?;
+        print!("validation: ");
+        print_metrics(&m);
+        crate::write_json_atomically(
+            &a.out.join("validation.json"),
+            &serde_json::json!({"train": train_m, "validation": m, "rank_weight": a.rank_weight}),
+        )?;
+    }
+    Ok(())
+}
