@@ -29,6 +29,30 @@ enum CfCommand {
     TrainCritic(TrainCriticArgs),
     /// Within-state AUC, regret and calibration of a saved critic on candidate groups.
     EvalCritic(EvalCriticArgs),
+    /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
+    Ship(ShipCriticArgs),
+}
+
+#[derive(Args)]
+struct ShipCriticArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// The critic folder written by `train-critic`.
+    #[arg(long)]
+    critic: PathBuf,
+    /// The command that trained it (recorded in the manifest).
+    #[arg(long)]
+    command: String,
+    /// What it was trained on (recorded in the manifest).
+    #[arg(long)]
+    data: String,
+    /// Training wall time in seconds (recorded in the manifest).
+    #[arg(long)]
+    wall_s: f64,
+    /// The shipped folder (default shipped/<task>).
+    #[arg(long)]
+    shipped: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -148,6 +172,24 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             Ok(())
         }
         CfCommand::TrainCritic(a) => run_train(a),
+        CfCommand::Ship(a) => {
+            let shipped = a
+                .shipped
+                .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
+            let m = dillo_pipeline::manifest::ship_critic(
+                &shipped,
+                &a.critic,
+                dillo_pipeline::manifest::Provenance {
+                    command: a.command,
+                    commit: crate::cmd_demo::git_commit(),
+                    data: a.data,
+                    wall_s: a.wall_s,
+                    source: a.critic.display().to_string(),
+                },
+            )?;
+            println!("{} files verified in {}", m.files.len(), shipped.display());
+            Ok(())
+        }
         CfCommand::EvalCritic(a) => {
             let critic = MlpCritic::load(&a.critic)?;
             let dirs: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();

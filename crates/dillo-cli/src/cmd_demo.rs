@@ -27,20 +27,34 @@ pub struct DemoArgs {
     /// Evaluation steps that also get a description.
     #[arg(long, default_value_t = 48)]
     described: usize,
-    /// Paired base vs steered episodes.
-    #[arg(long, default_value_t = 50)]
+    /// Paired episodes (base, steered and every control on each).
+    #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).steer_episodes)]
     steer_episodes: usize,
+    /// The judge that steers: critic (the shipped counterfactual critic) or student.
+    #[arg(long, default_value = "critic")]
+    steer_judge: String,
+    /// Judge-free control arms on the same episodes (deterministic, medoid, random, gripper).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "deterministic,medoid,random"
+    )]
+    controls: Vec<String>,
+    /// Held-out episodes labelled by the counterfactual teacher to score the critic's ranking.
+    #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).rank_episodes)]
+    rank_episodes: usize,
     /// Candidates per decision.
     #[arg(long, default_value_t = 5)]
     n: usize,
     /// Resampling rounds.
     #[arg(long, default_value_t = 1)]
     rounds: usize,
-    /// Selection rule: first-positive (the paper) or max-p-positive.
-    #[arg(long, default_value = "max-p-positive")]
+    /// Selection rule: argmax (the highest p, for the critic), first-positive (the paper) or
+    /// max-p-positive.
+    #[arg(long, default_value = "argmax")]
     selection: String,
     /// Fallback when every candidate is refused: first-candidate (the paper), last-refused or highest-p.
-    #[arg(long, default_value = "highest-p")]
+    #[arg(long, default_value = "first-candidate")]
     fallback: String,
     /// MT1 seed of the demo's task variants (training data uses 42, the steering studies 1042).
     #[arg(long, default_value_t = 2042)]
@@ -133,9 +147,29 @@ fn print_report(r: &DemoReport, wall_s: f64) {
         );
     }
     println!(
-        "| paired test | steered-only {} / base-only {}, exact McNemar p = {:.3} |",
-        s.steered_only, s.base_only, s.mcnemar_p
+        "| gain | {:+.1} pp; steered-only {} / base-only {}, exact McNemar p = {:.2e} |",
+        100.0 * (s.steered.rate - s.base.rate),
+        s.steered_only,
+        s.base_only,
+        s.mcnemar_p
     );
+    for (name, c) in &s.controls {
+        println!(
+            "| control: {name} (same episodes) | {} [{}, {}]; steered beats it {} / {}, p = {:.2e} |",
+            pct(c.arm.rate),
+            pct(c.arm.wilson_lo),
+            pct(c.arm.wilson_hi),
+            c.steered_only,
+            c.control_only,
+            c.steered_vs_p
+        );
+    }
+    if let Some(m) = &r.ranking {
+        println!(
+            "| critic ranking (held-out states vs the counterfactual teacher) | within-state AUC {:.3} over {} pairs; regret {:.3} (candidate 1: {:.3}); calibration error {:.3} |",
+            m.within_state_auc, m.pairs, m.regret, m.regret_first, m.calibration_error
+        );
+    }
     println!(
         "| verdict accuracy (vs teacher) | {} (balanced {}; majority class {}) over {} steps |",
         pct(r.verdict_acc),
@@ -151,8 +185,10 @@ fn print_report(r: &DemoReport, wall_s: f64) {
     );
     println!("| T2T (vs teacher text) | {} |", opt_pct(r.t2t));
     println!(
-        "| latency per decision (p50 / p95) | {:.1} / {:.1} ms (policy {:.1} / {:.1} ms, student verdicts {:.1} / {:.1} ms) |",
-        s.decision_ms.p50, s.decision_ms.p95, s.policy_ms.p50, s.policy_ms.p95, s.judge_ms.p50, s.judge_ms.p95
+        "| latency per decision (p50 / p95) | {:.2} / {:.2} ms (policy {:.2} / {:.2} ms, {} verdicts {:.2} / {:.2} ms) |",
+        s.decision_ms.p50, s.decision_ms.p95, s.policy_ms.p50, s.policy_ms.p95,
+        match r.steer_judge { dillo_pipeline::demo::SteerJudge::Critic => "critic", dillo_pipeline::demo::SteerJudge::Student => "student" },
+        s.judge_ms.p50, s.judge_ms.p95
     );
     println!(
         "| student, one candidate | verdict {:.1} ms, verdict + description {:.0} ms |",
@@ -191,9 +227,17 @@ fn print_report(r: &DemoReport, wall_s: f64) {
         })
         .collect();
     println!("time: {} ; total {:.1} s", times.join(", "), wall_s);
+    let controls: serde_json::Map<String, serde_json::Value> = s
+        .controls
+        .iter()
+        .map(|(k, c)| (k.clone(), serde_json::json!(c.arm.rate)))
+        .collect();
     let line = serde_json::json!({
         "task": r.task, "episodes": s.base.episodes, "base_sr": s.base.rate,
-        "steered_sr": s.steered.rate, "verdict_acc": r.verdict_acc, "t2o": r.t2o,
+        "steered_sr": s.steered.rate, "p_value": s.mcnemar_p, "steer_episodes": s.base.episodes,
+        "controls": controls,
+        "within_state_auc": r.ranking.as_ref().map(|m| m.within_state_auc),
+        "verdict_acc": r.verdict_acc, "t2o": r.t2o,
         "decision_ms_p50": s.decision_ms.p50, "wall_s": wall_s,
     });
     println!("DEMO_RESULT {line}");
@@ -214,6 +258,9 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     cfg.eval_episodes = a.eval_episodes;
     cfg.described = a.described;
     cfg.steer_episodes = a.steer_episodes;
+    cfg.steer_judge = a.steer_judge.parse()?;
+    cfg.controls = a.controls.clone();
+    cfg.rank_episodes = a.rank_episodes;
     cfg.seed = a.seed;
     cfg.steer.n = a.n;
     cfg.steer.rounds = a.rounds;

@@ -9,19 +9,26 @@
 //!    states;
 //! 5. `predict`: the student's verdict for every step and its description for a sample of them;
 //!    scored as verdict accuracy (vs the teacher) and T2O (parsed description vs the true transition);
-//! 6. `steer`: paired base vs steered episodes on held-out variants.
+//! 6. `steer`: paired episodes on held-out variants: the base policy, the steered policy and the
+//!    judge-free controls, all on the same decision streams. The judge is the shipped
+//!    counterfactual critic (argmax of its predicted q) when the folder ships one, else the student;
+//! 7. `rank`: the critic's within-state AUC, regret and calibration on freshly labelled held-out
+//!    states (the counterfactual teacher on a few base-policy episodes).
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dillo_collect::{collect, CollectConfig};
 use dillo_data::{Dataset, DecisionStep, PredictionRow};
+use dillo_eval::ranking::RankingMetrics;
 use dillo_eval::report::true_slots;
 use dillo_eval::{g_parse, FidelityAccumulator, ParseMode, Slots, VerdictMetrics, VerdictSample};
+use dillo_model::critic::MlpCritic;
 use dillo_model::student::{DescribeWhich, EvalOptions};
 use dillo_model::Student;
 use dillo_policy::{checkpoint, Device, Policy};
 use dillo_sim::{Task, TaskVariant};
-use dillo_steer::eval::{paired_eval, PairedReport};
+use dillo_steer::eval::{paired_eval, Control, NamedControl, PairedReport};
+use dillo_steer::Judge;
 use dillo_steer::{Fallback, Selection, SteerConfig, Steerer};
 use dillo_teacher::{annotate_dataset, GeometricTeacher, VerdictRule};
 use serde::{Deserialize, Serialize};
@@ -34,6 +41,29 @@ const CACHE_VERSION: u32 = 3;
 
 /// Annotation set written into the evaluation dataset.
 const TEACHER_SET: &str = "geometric";
+
+/// Which shipped judge steers the demo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SteerJudge {
+    /// `critic/`: the counterfactual critic (p = predicted q), under the argmax rule.
+    Critic,
+    /// `student/`: the DILLO student's verdicts.
+    Student,
+}
+
+impl std::str::FromStr for SteerJudge {
+    type Err = PipelineError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "critic" => Ok(SteerJudge::Critic),
+            "student" => Ok(SteerJudge::Student),
+            _ => Err(PipelineError::Config(format!(
+                "unknown steering judge '{s}' (critic or student)"
+            ))),
+        }
+    }
+}
 
 /// Settings of the demo. Every field has a documented default in [`DemoConfig::new`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,16 +78,23 @@ pub struct DemoConfig {
     pub eval_episodes: usize,
     /// Decision steps of the evaluation set that also get a description (evenly spread). Default 48.
     pub described: usize,
-    /// Paired base vs steered episodes. Default 50.
+    /// Paired episodes (every arm runs each). Default 200: enough to resolve a 20-point gain.
     pub steer_episodes: usize,
+    /// The judge that steers. Default the critic.
+    pub steer_judge: SteerJudge,
+    /// Judge-free control arms on the same episodes (see `dillo_steer::eval::Control::simple`).
+    /// Default deterministic, medoid, random.
+    pub controls: Vec<String>,
+    /// Held-out base-policy episodes labelled by the counterfactual teacher to score the critic's
+    /// ranking (0: skip). Default 6.
+    pub rank_episodes: usize,
     /// MT1 seed of the held-out variants (the training data uses 42, the steering studies that chose
     /// the default rule 1042). Default 2042.
     pub variant_seed: u32,
     /// Seed of the policy's sampling. Default 0.
     pub seed: u64,
-    /// Steering settings. Default: N = 5, R = 1, the Positive with the highest p, else the highest p
-    /// (with the shipped head-verdict student this beat the paper's first-positive rule on 50 paired
-    /// episodes of MT1 seed 1042; see the README).
+    /// Steering settings. Default: N = 5, R = 1, argmax of p (chosen for the critic on the
+    /// validation variants, MT1 seed 2042: it beat the paper's first-positive rule; see the README).
     pub steer: SteerConfig,
 }
 
@@ -70,14 +107,17 @@ impl DemoConfig {
             run_dir: PathBuf::from("runs/demo").join(task.name()),
             eval_episodes: 20,
             described: 48,
-            steer_episodes: 50,
+            steer_episodes: 200,
+            steer_judge: SteerJudge::Critic,
+            controls: vec!["deterministic".into(), "medoid".into(), "random".into()],
+            rank_episodes: 6,
             variant_seed: 2042,
             seed: 0,
             steer: SteerConfig {
                 n: 5,
                 rounds: 1,
-                selection: Selection::MaxPPositive,
-                fallback: Fallback::HighestP,
+                selection: Selection::ArgMax,
+                fallback: Fallback::FirstCandidate,
                 ..SteerConfig::default()
             },
         }
@@ -91,6 +131,10 @@ impl DemoConfig {
             ));
         }
         Steerer::new(self.steer.clone()).map_err(|e| PipelineError::Config(e.to_string()))?;
+        for c in &self.controls {
+            dillo_steer::eval::Control::simple(c)
+                .map_err(|e| PipelineError::Config(e.to_string()))?;
+        }
         Ok(())
     }
 }
@@ -160,6 +204,10 @@ pub struct DemoReport {
     pub describe_ms_mean: f64,
     pub steering: PairedReport,
     pub steer_config: SteerConfig,
+    /// The judge that steered (`critic` or `student`).
+    pub steer_judge: SteerJudge,
+    /// The critic's ranking of held-out candidates against the counterfactual teacher.
+    pub ranking: Option<RankingMetrics>,
     pub examples: Vec<ExamplePrediction>,
     pub stages: Vec<StageTime>,
     pub wall_s: f64,
@@ -243,6 +291,86 @@ pub fn load_saved_student(dir: &Path) -> Result<Student> {
     }
     .map_err(|e| PipelineError::stage("load", format!("backbone: {e} (run `make setup`)")))?;
     Student::load(dir, backbone).map_err(|e| PipelineError::artifact(dir, e))
+}
+
+/// Load the shipped critic for `policy` (its input sizes checked).
+pub fn load_critic(dir: &Path, policy: &dyn Policy) -> Result<MlpCritic> {
+    if !dir.is_dir() {
+        return Err(PipelineError::artifact(
+            dir,
+            "no critic shipped here: steer with the student (--steer-judge student) or ship one \
+             (dillo counterfactual ship)",
+        ));
+    }
+    let c = MlpCritic::load(dir).map_err(|e| PipelineError::artifact(dir, e))?;
+    let (dz, da) = c.dims();
+    if dz != policy.latent_dim() || da != policy.k() * policy.action_dim() {
+        return Err(PipelineError::artifact(
+            dir,
+            format!(
+                "critic takes D_z={dz} and chunks of {da} values, the policy gives {} and {}",
+                policy.latent_dim(),
+                policy.k() * policy.action_dim()
+            ),
+        ));
+    }
+    Ok(c)
+}
+
+/// Label `cfg.rank_episodes` held-out base episodes with the counterfactual teacher (cached in the
+/// run folder) and score the critic's ranking on them.
+fn rank_critic(
+    cfg: &DemoConfig,
+    critic: &MlpCritic,
+    policy: &dyn Policy,
+    shipped_key: &serde_json::Value,
+) -> Result<(RankingMetrics, bool)> {
+    use dillo_teacher::counterfactual::CounterfactualConfig;
+    use dillo_teacher::labelling::{label_run, LabelRunConfig};
+    let dir = cfg.run_dir.join("rank-groups");
+    let run = LabelRunConfig {
+        teacher: CounterfactualConfig {
+            n: cfg.steer.n,
+            // a seed apart from the steering episodes' streams
+            seed: cfg.seed.wrapping_add(1),
+            ..CounterfactualConfig::default()
+        },
+        episodes: cfg.rank_episodes,
+        episodes_per_unit: 1,
+        workers: 2,
+        ..LabelRunConfig::default()
+    };
+    let task = cfg.task;
+    let make_env =
+        move || -> std::result::Result<Box<dyn dillo_sim::Env>, dillo_teacher::TeacherError> {
+            dillo_sim::MetaWorldEnv::new(task)
+                .map(|e| Box::new(e) as Box<dyn dillo_sim::Env>)
+                .map_err(|e| dillo_teacher::TeacherError::Config(e.to_string()))
+        };
+    let variants = TaskVariant::mt1_all(cfg.task, cfg.variant_seed);
+    let provenance = serde_json::json!({"version": CACHE_VERSION, "shipped": shipped_key, "variant_seed": cfg.variant_seed});
+    // labels of other shipped checkpoints or settings are stale: label again
+    if let Ok(old) = dillo_data::groups::GroupsDir::open(&dir) {
+        if old.info().config["inputs"] != provenance
+            || old.info().config["teacher"] != serde_json::to_value(&run.teacher).expect("json")
+            || old.info().config["episodes"] != run.episodes
+        {
+            std::fs::remove_dir_all(&dir).map_err(|e| PipelineError::io(&dir, e))?;
+        }
+    }
+    let r = label_run(
+        &dir,
+        &make_env,
+        policy,
+        cfg.task.name(),
+        &variants,
+        provenance,
+        &run,
+        &|_, _| {},
+    )
+    .map_err(|e| PipelineError::stage("rank", e))?;
+    let m = crate::counterfactual::evaluate_critic(critic, &[dir.as_path()])?;
+    Ok((m, r.units_labelled == 0))
 }
 
 /// Run the demo.
@@ -429,8 +557,16 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
     let steer_path = cfg.run_dir.join("steering.json");
     let steer_key = serde_json::json!({
         "version": CACHE_VERSION, "shipped": shipped_key, "episodes": cfg.steer_episodes, "variant_seed": cfg.variant_seed,
-        "seed": cfg.seed, "steer": cfg.steer,
+        "seed": cfg.seed, "steer": cfg.steer, "judge": cfg.steer_judge, "controls": cfg.controls,
     });
+    let critic = match cfg.steer_judge {
+        SteerJudge::Student => None,
+        SteerJudge::Critic => Some(load_critic(&cfg.shipped.join("critic"), policy.as_ref())?),
+    };
+    let judge: &dyn Judge = match &critic {
+        Some(c) => c,
+        None => &student,
+    };
     progress.start("steer", cfg.steer_episodes as u64);
     let steering: PairedReport = timer.run("steer", || {
         if let Some(v) = read_cached(&steer_path, &steer_key) {
@@ -445,14 +581,24 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
             .skip(cfg.eval_episodes)
             .take(cfg.steer_episodes)
             .collect();
+        let simple: Vec<(&str, Control)> = cfg
+            .controls
+            .iter()
+            .map(|c| Ok((c.as_str(), Control::simple(c)?)))
+            .collect::<std::result::Result<_, dillo_steer::SteerError>>()
+            .map_err(|e| PipelineError::Config(e.to_string()))?;
+        let controls: Vec<NamedControl> = simple
+            .into_iter()
+            .map(|(name, control)| NamedControl { name, control })
+            .collect();
         let r = paired_eval(
             policy.as_ref(),
-            &student,
+            judge,
             &steerer,
             cfg.task,
             &variants,
             cfg.seed,
-            &[],
+            &controls,
             &mut EpisodeProgress(&mut *progress),
         )
         .map_err(|e| PipelineError::stage("steer", e))?;
@@ -466,6 +612,23 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         steering.steered.successes,
         steering.steered.episodes
     ));
+
+    // --- rank: the critic against the counterfactual teacher on fresh held-out states ------
+    let ranking = match (&critic, cfg.rank_episodes) {
+        (Some(c), n) if n > 0 => {
+            progress.start("rank", 0);
+            let m = timer.run("rank", || {
+                let (m, cached) = rank_critic(cfg, c, policy.as_ref(), &shipped_key)?;
+                Ok((m, cached))
+            })?;
+            progress.finish(&format!(
+                "{} held-out states: within-state AUC {:.3}",
+                m.groups, m.within_state_auc
+            ));
+            Some(m)
+        }
+        _ => None,
+    };
 
     // Three examples with distinct descriptions: a right Positive, a wrong verdict, a right Negative
     // (when the set has them), then whatever comes first.
@@ -506,6 +669,8 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         describe_ms_mean: describe_ms,
         steering,
         steer_config: cfg.steer.clone(),
+        steer_judge: cfg.steer_judge,
+        ranking,
         examples: examples_out,
         stages,
         wall_s: start.elapsed().as_secs_f64(),

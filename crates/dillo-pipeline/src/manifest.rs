@@ -9,6 +9,8 @@
 //!   MANIFEST.json
 //!   policy/   meta.json, weights.safetensors              (dillo-policy checkpoint, f16)
 //!   student/  config.json, normalizer.json, weights.safetensors, lora/...   (dillo-model, f16)
+//!   critic/   config.json, normalizer.json, weights.safetensors  (optional: the counterfactual
+//!             critic, f32, added by `dillo ship-critic`; steering's default judge when present)
 //! ```
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -54,6 +56,9 @@ pub struct Manifest {
     pub policy: Provenance,
     /// Provenance of `student/`.
     pub student: Provenance,
+    /// Provenance of `critic/`, when the folder ships one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic: Option<Provenance>,
 }
 
 /// SHA-256 of a file, hex.
@@ -159,6 +164,7 @@ pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
         files,
         policy: req.policy.clone(),
         student: req.student.clone(),
+        critic: None,
     };
     let text = serde_json::to_string_pretty(&manifest).expect("serialisable manifest");
     let mp = tmp.join(MANIFEST_FILE);
@@ -168,6 +174,39 @@ pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
     }
     std::fs::rename(&tmp, out).map_err(|e| PipelineError::io(out, e))?;
     Ok(manifest)
+}
+
+/// Add (or replace) the counterfactual critic saved in `critic_dir` to the verified shipped folder
+/// `shipped`, as `critic/` (copied as saved, f32), and rewrite the manifest with its checksums and
+/// `provenance`. The critic is loaded first, so a broken one is refused before anything changes.
+pub fn ship_critic(shipped: &Path, critic_dir: &Path, provenance: Provenance) -> Result<Manifest> {
+    let mut m = verify(shipped)?;
+    dillo_model::critic::MlpCritic::load(critic_dir)
+        .map_err(|e| PipelineError::artifact(critic_dir, e))?;
+    let tmp = shipped.join("critic.tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
+    for name in ["config.json", "normalizer.json", "weights.safetensors"] {
+        let from = critic_dir.join(name);
+        std::fs::copy(&from, tmp.join(name)).map_err(|e| PipelineError::io(&from, e))?;
+    }
+    m.files.retain(|k, _| !k.starts_with("critic/"));
+    for rel in list_files(&tmp)? {
+        m.files
+            .insert(format!("critic/{rel}"), sha256_file(&tmp.join(&rel))?);
+    }
+    m.critic = Some(provenance);
+    let dst = shipped.join("critic");
+    if dst.exists() {
+        std::fs::remove_dir_all(&dst).map_err(|e| PipelineError::io(&dst, e))?;
+    }
+    std::fs::rename(&tmp, &dst).map_err(|e| PipelineError::io(&dst, e))?;
+    let text = serde_json::to_string_pretty(&m).expect("serialisable manifest");
+    dillo_data::dataset::write_atomic(&shipped.join(MANIFEST_FILE), text.as_bytes())
+        .map_err(|e| PipelineError::artifact(shipped, e))?;
+    verify(shipped)
 }
 
 /// Read `dir/MANIFEST.json` and check every listed file's SHA-256; files that are present but not
