@@ -31,6 +31,18 @@ enum CfCommand {
     EvalCritic(EvalCriticArgs),
     /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
     Ship(ShipCriticArgs),
+    /// The markdown table of steering runs (`dillo steer eval` JSON files), arms and controls.
+    Report(ReportArgs),
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// `LABEL=PATH` of each steering JSON (the label names its variant set).
+    #[arg(long = "run", required = true)]
+    runs: Vec<String>,
+    /// Markdown output (written atomically); printed too.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -172,6 +184,21 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             Ok(())
         }
         CfCommand::TrainCritic(a) => run_train(a),
+        CfCommand::Report(a) => {
+            let mut runs = Vec::new();
+            for r in &a.runs {
+                let Some((label, path)) = r.split_once('=') else {
+                    bail!("--run '{r}': expected LABEL=PATH");
+                };
+                runs.push(dillo_pipeline::counterfactual::read_steering(
+                    label,
+                    std::path::Path::new(path),
+                )?);
+            }
+            let table = dillo_pipeline::counterfactual::steering_table(&runs);
+            print!("{table}");
+            crate::write_atomic(&a.out, table.as_bytes())
+        }
         CfCommand::Ship(a) => {
             let shipped = a
                 .shipped

@@ -56,8 +56,9 @@ pub struct DemoArgs {
     /// Fallback when every candidate is refused: first-candidate (the paper), last-refused or highest-p.
     #[arg(long, default_value = "first-candidate")]
     fallback: String,
-    /// MT1 seed of the demo's task variants (training data uses 42, the steering studies 1042).
-    #[arg(long, default_value_t = 2042)]
+    /// MT1 seed of the demo's task variants (training data uses 42, setting choices 2042, the
+    /// steering reports 1042 and 3042).
+    #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).variant_seed)]
     variant_seed: u32,
     /// Seed of the policy's sampling.
     #[arg(long, default_value_t = 0)]

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use dillo_serve::api::{Defaults, Descriptions, Limits, ServiceInfo};
 use dillo_serve::engine::{EngineConfig, SharedJudge};
-use dillo_serve::student::{student_info, PolicyShape};
+use dillo_serve::student::{critic_info, student_info, PolicyShape};
 use dillo_serve::ServeConfig;
 use dillo_steer::{Fallback, Selection};
 
@@ -28,12 +28,18 @@ pub struct ServiceArgs {
     /// The policy the student was distilled from (its k, action_dim and tasks; optional with --student).
     #[arg(long, requires = "student")]
     policy: Option<PathBuf>,
-    /// Default selection rule of a request that names none: first-positive or max-p-positive.
-    #[arg(long, default_value = "max-p-positive")]
-    selection: Selection,
-    /// Default fallback rule: first-candidate, last-refused or highest-p.
-    #[arg(long, default_value = "highest-p")]
-    fallback: Fallback,
+    /// The judge of a shipped folder: critic (the counterfactual critic, p = predicted q) or
+    /// student. Default: the critic when the folder ships one, else the student.
+    #[arg(long)]
+    judge: Option<String>,
+    /// Default selection rule of a request that names none: argmax, first-positive or
+    /// max-p-positive. Default argmax for the critic, max-p-positive for a student.
+    #[arg(long)]
+    selection: Option<Selection>,
+    /// Default fallback rule: first-candidate, last-refused or highest-p. Default first-candidate
+    /// for the critic (argmax never falls back), highest-p for a student.
+    #[arg(long)]
+    fallback: Option<Fallback>,
     /// Default verdict threshold on p_positive.
     #[arg(long, default_value_t = 0.5)]
     threshold: f64,
@@ -112,10 +118,28 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
             )
         }
     };
+    let critic_dir = a.shipped.join("critic");
+    let use_critic = match a.judge.as_deref() {
+        Some("critic") if a.student.is_some() => {
+            bail!("--judge critic serves a shipped folder's critic: leave out --student")
+        }
+        Some("critic") => true,
+        Some("student") => false,
+        Some(other) => bail!("unknown --judge '{other}' (critic or student)"),
+        None => a.student.is_none() && critic_dir.is_dir(),
+    };
     let defaults = Defaults {
         threshold: a.threshold,
-        selection: a.selection,
-        fallback: a.fallback,
+        selection: a.selection.unwrap_or(if use_critic {
+            Selection::ArgMax
+        } else {
+            Selection::MaxPPositive
+        }),
+        fallback: a.fallback.unwrap_or(if use_critic {
+            Fallback::FirstCandidate
+        } else {
+            Fallback::HighestP
+        }),
         descriptions: Descriptions::None,
         deadline_ms: a.deadline_ms,
     };
@@ -124,11 +148,19 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
         max_body_bytes: a.max_body_kib * 1024,
         ..Limits::default()
     };
-    let info = student_info(&student_dir, shape, defaults, limits)?;
-    let student = dillo_pipeline::demo::load_saved_student(&student_dir)
-        .with_context(|| format!("loading the student {}", student_dir.display()))?;
+    let (judge, info): (SharedJudge, ServiceInfo) = if use_critic {
+        let critic = dillo_model::critic::MlpCritic::load(&critic_dir)
+            .with_context(|| format!("loading the critic {}", critic_dir.display()))?;
+        let info = critic_info(&critic_dir, &critic, shape, defaults, limits)?;
+        (Arc::new(critic), info)
+    } else {
+        let info = student_info(&student_dir, shape, defaults, limits)?;
+        let student = dillo_pipeline::demo::load_saved_student(&student_dir)
+            .with_context(|| format!("loading the student {}", student_dir.display()))?;
+        (Arc::new(student), info)
+    };
     Ok(Service {
-        judge: Arc::new(student),
+        judge,
         info,
         engine: EngineConfig {
             max_batch_candidates: a.max_batch_candidates,

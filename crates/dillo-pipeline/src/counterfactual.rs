@@ -60,3 +60,82 @@ pub fn evaluate_critic(critic: &MlpCritic, dirs: &[&Path]) -> Result<RankingMetr
     }
     Ok(ranking_metrics(&ranked))
 }
+
+/// One steering evaluation for [`steering_table`]: its label (e.g. the variant set) and the report
+/// `dillo steer eval` wrote.
+#[derive(Debug, Clone)]
+pub struct SteeringRun {
+    pub label: String,
+    pub judge: String,
+    pub report: dillo_steer::eval::PairedReport,
+}
+
+/// Read a `dillo steer eval` JSON file (`{"judge": ..., "report": PairedReport}`).
+pub fn read_steering(label: &str, path: &Path) -> Result<SteeringRun> {
+    #[derive(serde::Deserialize)]
+    struct File {
+        judge: String,
+        report: dillo_steer::eval::PairedReport,
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| PipelineError::io(path, e))?;
+    let f: File = serde_json::from_str(&text)
+        .map_err(|e| PipelineError::artifact(path, format!("not a steering report: {e}")))?;
+    Ok(SteeringRun {
+        label: label.into(),
+        judge: f.judge,
+        report: f.report,
+    })
+}
+
+fn pct_ci(a: &dillo_steer::eval::ArmReport) -> String {
+    format!(
+        "{:.1} % [{:.1}, {:.1}] ({}/{})",
+        100.0 * a.rate,
+        100.0 * a.wilson_lo,
+        100.0 * a.wilson_hi,
+        a.successes,
+        a.episodes
+    )
+}
+
+/// The markdown table of several steering runs: base, steered (gain, exact McNemar p), then every
+/// control with the p of steered against it; each run's arms share its episodes and streams.
+pub fn steering_table(runs: &[SteeringRun]) -> String {
+    let mut s = String::from(
+        "| task | variants | judge | base | steered | gain, steered-only / base-only, p | control: success (steered vs control: p) |\n|---|---|---|---|---|---|---|\n",
+    );
+    for r in runs {
+        let p = &r.report;
+        let controls: Vec<String> = p
+            .controls
+            .iter()
+            .map(|(name, c)| {
+                format!(
+                    "{name} {:.1} % [{:.1}, {:.1}] ({:.1e})",
+                    100.0 * c.arm.rate,
+                    100.0 * c.arm.wilson_lo,
+                    100.0 * c.arm.wilson_hi,
+                    c.steered_vs_p
+                )
+            })
+            .collect();
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:+.1} pp, {} / {}, {:.1e} | {} |\n",
+            p.task,
+            r.label,
+            r.judge,
+            pct_ci(&p.base),
+            pct_ci(&p.steered),
+            100.0 * (p.steered.rate - p.base.rate),
+            p.steered_only,
+            p.base_only,
+            p.mcnemar_p,
+            if controls.is_empty() {
+                "–".to_string()
+            } else {
+                controls.join("; ")
+            }
+        ));
+    }
+    s
+}

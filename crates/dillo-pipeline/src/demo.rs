@@ -3,7 +3,7 @@
 //! Stages (each cached in the run folder; a second run reuses what is still valid):
 //! 1. `verify`: the shipped policy and student are checked against their manifest;
 //! 2. `load`: policy, Gemma-3 backbone, student (their shapes must agree);
-//! 3. `collect`: a fresh evaluation set from held-out task variants (MT1 seed 2042 by default;
+//! 3. `collect`: a fresh evaluation set from held-out task variants (MT1 seed 4042 by default;
 //!    training data uses 42), rolled out by the shipped policy;
 //! 4. `annotate`: the geometric teacher describes and judges every decision step from privileged
 //!    states;
@@ -88,8 +88,9 @@ pub struct DemoConfig {
     /// Held-out base-policy episodes labelled by the counterfactual teacher to score the critic's
     /// ranking (0: skip). Default 6.
     pub rank_episodes: usize,
-    /// MT1 seed of the held-out variants (the training data uses 42, the steering studies that chose
-    /// the default rule 1042). Default 2042.
+    /// MT1 seed of the held-out variants: the training data uses 42, the counterfactual critic's
+    /// settings were chosen on 2042, the steering reports use 1042 and 3042, so the demo's 4042 is
+    /// a set no training run or setting choice saw. Default 4042.
     pub variant_seed: u32,
     /// Seed of the policy's sampling. Default 0.
     pub seed: u64,
@@ -111,7 +112,7 @@ impl DemoConfig {
             steer_judge: SteerJudge::Critic,
             controls: vec!["deterministic".into(), "medoid".into(), "random".into()],
             rank_episodes: 6,
-            variant_seed: 2042,
+            variant_seed: 4042,
             seed: 0,
             steer: SteerConfig {
                 n: 5,

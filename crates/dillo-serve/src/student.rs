@@ -61,3 +61,38 @@ pub fn student_info(
         limits,
     })
 }
+
+/// What `/v1/info` says about the counterfactual critic saved in `dir` (no descriptions; its p is
+/// the predicted q(s, a), ranked by the `argmax` selection).
+pub fn critic_info(
+    dir: &Path,
+    critic: &dillo_model::critic::MlpCritic,
+    shape: PolicyShape,
+    defaults: Defaults,
+    limits: Limits,
+) -> Result<ServiceInfo> {
+    let (latent_dim, chunk_dim) = critic.dims();
+    if let (Some(k), Some(a)) = (shape.k, shape.action_dim) {
+        if k * a != chunk_dim {
+            return Err(ServeError::Invalid(format!(
+                "{}: the critic takes chunks of {chunk_dim} values, not k={k} x action_dim={a}",
+                dir.display()
+            )));
+        }
+    }
+    let sha = dillo_model::checkpoint::sha256_file(&dir.join("weights.safetensors"))
+        .map_err(|e| ServeError::Invalid(e.to_string()))?;
+    Ok(ServiceInfo {
+        student_id: format!("critic-{}", &sha[..12]),
+        backbone: "none (MLP critic)".into(),
+        verdict_mode: "critic-q".into(),
+        latent_dim,
+        chunk_dim,
+        k: shape.k,
+        action_dim: shape.action_dim,
+        tasks: shape.tasks,
+        describes: false,
+        defaults,
+        limits,
+    })
+}
