@@ -30,9 +30,10 @@ pub struct DemoArgs {
     /// Paired episodes (base, steered and every control on each).
     #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).steer_episodes)]
     steer_episodes: usize,
-    /// The judge that steers: critic (the shipped counterfactual critic) or student.
-    #[arg(long, default_value = "critic")]
-    steer_judge: String,
+    /// The judge that steers: critic (the shipped counterfactual critic) or student. Default: the
+    /// critic when the shipped folder has one, else the student.
+    #[arg(long)]
+    steer_judge: Option<String>,
     /// Judge-free control arms on the same episodes (deterministic, medoid, random, gripper).
     #[arg(
         long,
@@ -259,7 +260,7 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     cfg.eval_episodes = a.eval_episodes;
     cfg.described = a.described;
     cfg.steer_episodes = a.steer_episodes;
-    cfg.steer_judge = a.steer_judge.parse()?;
+    cfg.steer_judge = a.steer_judge.as_deref().map(str::parse).transpose()?;
     cfg.controls = a.controls.clone();
     cfg.rank_episodes = a.rank_episodes;
     cfg.seed = a.seed;

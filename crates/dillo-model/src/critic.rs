@@ -188,7 +188,12 @@ impl MlpCritic {
                 w.0, w.1
             )));
         }
-        if cfg.critic.epochs == 0 || cfg.groups_per_batch == 0 || !(cfg.critic.lr > 0.0) {
+        if cfg.critic.epochs == 0
+            || cfg.groups_per_batch == 0
+            || !(cfg.critic.lr.is_finite()
+                && cfg.critic.lr.is_sign_positive()
+                && cfg.critic.lr != 0.0)
+        {
             return Err(ModelError::Invalid(
                 "epochs, groups per batch and the learning rate must be > 0".into(),
             ));

@@ -80,8 +80,9 @@ pub struct DemoConfig {
     pub described: usize,
     /// Paired episodes (every arm runs each). Default 200: enough to resolve a 20-point gain.
     pub steer_episodes: usize,
-    /// The judge that steers. Default the critic.
-    pub steer_judge: SteerJudge,
+    /// The judge that steers. Default none: the critic when the shipped folder has one, else the
+    /// student.
+    pub steer_judge: Option<SteerJudge>,
     /// Judge-free control arms on the same episodes (see `dillo_steer::eval::Control::simple`).
     /// Default deterministic, medoid, random.
     pub controls: Vec<String>,
@@ -109,7 +110,7 @@ impl DemoConfig {
             eval_episodes: 20,
             described: 48,
             steer_episodes: 200,
-            steer_judge: SteerJudge::Critic,
+            steer_judge: None,
             controls: vec!["deterministic".into(), "medoid".into(), "random".into()],
             rank_episodes: 6,
             variant_seed: 4042,
@@ -559,8 +560,16 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
     let steer_key = serde_json::json!({
         "version": CACHE_VERSION, "shipped": shipped_key, "episodes": cfg.steer_episodes, "variant_seed": cfg.variant_seed,
         "seed": cfg.seed, "steer": cfg.steer, "judge": cfg.steer_judge, "controls": cfg.controls,
+        "shipped_critic": cfg.shipped.join("critic").is_dir(),
     });
-    let critic = match cfg.steer_judge {
+    let steer_judge = cfg
+        .steer_judge
+        .unwrap_or(if cfg.shipped.join("critic").is_dir() {
+            SteerJudge::Critic
+        } else {
+            SteerJudge::Student
+        });
+    let critic = match steer_judge {
         SteerJudge::Student => None,
         SteerJudge::Critic => Some(load_critic(&cfg.shipped.join("critic"), policy.as_ref())?),
     };
@@ -670,7 +679,7 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         describe_ms_mean: describe_ms,
         steering,
         steer_config: cfg.steer.clone(),
-        steer_judge: cfg.steer_judge,
+        steer_judge,
         ranking,
         examples: examples_out,
         stages,

@@ -584,6 +584,7 @@ pub fn summarize_pairs(task: &str, steerer: &Steerer, pairs: &[EpisodePair]) -> 
 /// Run `variants.len()` paired MetaWorld episodes ([`run_episode_pair`], with `controls`); episode
 /// `i` uses variant `i` and the decision streams of `(seed, i)`. Every steered decision goes to
 /// `observer`, episode by episode.
+#[allow(clippy::too_many_arguments)]
 pub fn paired_eval(
     policy: &dyn Policy,
     judge: &dyn Judge,
