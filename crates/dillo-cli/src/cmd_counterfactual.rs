@@ -43,6 +43,12 @@ struct ReportArgs {
     /// Markdown output (written atomically); printed too.
     #[arg(long)]
     out: PathBuf,
+    /// Also draw the runs' arms as an SVG bar chart here (groups: the labels).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Title of the plot.
+    #[arg(long, default_value = "steering")]
+    title: String,
 }
 
 #[derive(Args)]
@@ -187,7 +193,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
         CfCommand::Report(a) => {
             let mut runs = Vec::new();
             for r in &a.runs {
-                let Some((label, path)) = r.split_once('=') else {
+                let Some((label, path)) = r.rsplit_once('=') else {
                     bail!("--run '{r}': expected LABEL=PATH");
                 };
                 runs.push(dillo_pipeline::counterfactual::read_steering(
@@ -197,6 +203,10 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             }
             let table = dillo_pipeline::counterfactual::steering_table(&runs);
             print!("{table}");
+            if let Some(p) = &a.plot {
+                let svg = dillo_pipeline::counterfactual::steering_svg(&a.title, &runs)?;
+                crate::write_atomic(p, svg.as_bytes())?;
+            }
             crate::write_atomic(&a.out, table.as_bytes())
         }
         CfCommand::Ship(a) => {

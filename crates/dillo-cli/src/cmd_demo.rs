@@ -172,36 +172,49 @@ fn print_report(r: &DemoReport, wall_s: f64) {
             m.within_state_auc, m.pairs, m.regret, m.regret_first, m.calibration_error
         );
     }
-    println!(
-        "| verdict accuracy (vs teacher) | {} (balanced {}; majority class {}) over {} steps |",
-        pct(r.verdict_acc),
-        pct(r.verdict_balanced_acc),
-        pct(r.teacher_positive_share.max(1.0 - r.teacher_positive_share)),
-        r.eval_steps
-    );
-    println!(
-        "| T2O (improved / reference parser) | {} / {} over {} descriptions |",
-        opt_pct(r.t2o),
-        opt_pct(r.t2o_reference),
-        r.described_steps
-    );
-    println!("| T2T (vs teacher text) | {} |", opt_pct(r.t2t));
+    if let Some(st) = &r.student {
+        println!(
+            "| verdict accuracy (vs teacher) | {} (balanced {}; majority class {}) over {} steps |",
+            pct(st.verdict_acc),
+            pct(st.verdict_balanced_acc),
+            pct(st
+                .teacher_positive_share
+                .max(1.0 - st.teacher_positive_share)),
+            st.eval_steps
+        );
+        println!(
+            "| T2O (improved / reference parser) | {} / {} over {} descriptions |",
+            opt_pct(st.t2o),
+            opt_pct(st.t2o_reference),
+            st.described_steps
+        );
+        println!("| T2T (vs teacher text) | {} |", opt_pct(st.t2t));
+    } else {
+        println!("| student | none shipped for this task: no verdict accuracy, T2O or T2T |");
+    }
     println!(
         "| latency per decision (p50 / p95) | {:.2} / {:.2} ms (policy {:.2} / {:.2} ms, {} verdicts {:.2} / {:.2} ms) |",
         s.decision_ms.p50, s.decision_ms.p95, s.policy_ms.p50, s.policy_ms.p95,
         match r.steer_judge { dillo_pipeline::demo::SteerJudge::Critic => "critic", dillo_pipeline::demo::SteerJudge::Student => "student" },
         s.judge_ms.p50, s.judge_ms.p95
     );
-    println!(
-        "| student, one candidate | verdict {:.1} ms, verdict + description {:.0} ms |",
-        r.verdict_ms_mean, r.describe_ms_mean
-    );
+    if let Some(st) = &r.student {
+        println!(
+            "| student, one candidate | verdict {:.1} ms, verdict + description {:.0} ms |",
+            st.verdict_ms_mean, st.describe_ms_mean
+        );
+    }
     println!(
         "| steering | {} decisions, {:.2} refusals/decision, {} fallbacks, {} deadline misses |",
         s.decisions, s.refusals_per_decision, s.fallbacks, s.deadline_misses
     );
     println!();
-    for (i, x) in r.examples.iter().enumerate() {
+    let examples = r
+        .student
+        .as_ref()
+        .map(|st| st.examples.as_slice())
+        .unwrap_or(&[]);
+    for (i, x) in examples.iter().enumerate() {
         println!(
             "example {} (episode {}, decision {}):\n  student: [{} p={:.2}] {}\n  teacher: [{}] {}\n  T2O of the student's description vs the simulator: {}",
             i + 1,
@@ -239,7 +252,8 @@ fn print_report(r: &DemoReport, wall_s: f64) {
         "steered_sr": s.steered.rate, "p_value": s.mcnemar_p, "steer_episodes": s.base.episodes,
         "controls": controls,
         "within_state_auc": r.ranking.as_ref().map(|m| m.within_state_auc),
-        "verdict_acc": r.verdict_acc, "t2o": r.t2o,
+        "verdict_acc": r.student.as_ref().map(|st| st.verdict_acc),
+        "t2o": r.student.as_ref().and_then(|st| st.t2o),
         "decision_ms_p50": s.decision_ms.p50, "wall_s": wall_s,
     });
     println!("DEMO_RESULT {line}");
@@ -420,12 +434,12 @@ pub struct ShipArgs {
     /// Policy checkpoint folder.
     #[arg(long)]
     policy: PathBuf,
-    /// Student checkpoint folder.
+    /// Student checkpoint folder (leave out for a policy-only folder that a critic joins later).
     #[arg(long)]
-    student: PathBuf,
-    /// The command that trained the student (recorded in the manifest).
+    student: Option<PathBuf>,
+    /// The command that trained the student (recorded in the manifest; required with --student).
     #[arg(long)]
-    student_command: String,
+    student_command: Option<String>,
     /// Total training wall time of the student in seconds, when it ran in several resumed parts
     /// (default: the last part's, from its config.json).
     #[arg(long)]
@@ -447,16 +461,43 @@ pub(crate) fn git_commit() -> String {
 
 pub fn run_ship(a: ShipArgs) -> Result<()> {
     let pmeta = dillo_policy::checkpoint::read_meta(&a.policy)?;
-    let smeta = dillo_model::Student::read_meta(&a.student)?;
-    let sjson = &smeta.provenance;
     let commit = git_commit();
+    let student = match &a.student {
+        None => None,
+        Some(dir) => {
+            let smeta = dillo_model::Student::read_meta(dir)?;
+            let sjson = &smeta.provenance;
+            let Some(command) = a.student_command.clone() else {
+                bail!("--student needs --student-command (the command that trained it)");
+            };
+            Some((
+                dir.clone(),
+                Provenance {
+                    command,
+                    commit: commit.clone(),
+                    data: format!(
+                        "{} (annotations {}, {} train examples)",
+                        sjson["provenance"]["data"].as_str().unwrap_or_default(),
+                        sjson["provenance"]["annotations"]
+                            .as_str()
+                            .unwrap_or_default(),
+                        sjson["provenance"]["train_examples"]
+                    ),
+                    wall_s: a
+                        .student_wall_s
+                        .unwrap_or_else(|| sjson["wall_s"].as_f64().unwrap_or(f64::NAN)),
+                    source: dir.display().to_string(),
+                },
+            ))
+        }
+    };
     let req = ShipRequest {
         task: a.task.name().into(),
         policy_dir: a.policy.clone(),
-        student_dir: a.student.clone(),
+        student,
         policy: Provenance {
             command: pmeta.command.clone(),
-            commit: commit.clone(),
+            commit,
             data: format!(
                 "online RL on {} ({} env steps{})",
                 a.task,
@@ -469,22 +510,6 @@ pub fn run_ship(a: ShipArgs) -> Result<()> {
             ),
             wall_s: pmeta.train_wall_s,
             source: a.policy.display().to_string(),
-        },
-        student: Provenance {
-            command: a.student_command.clone(),
-            commit,
-            data: format!(
-                "{} (annotations {}, {} train examples)",
-                sjson["provenance"]["data"].as_str().unwrap_or_default(),
-                sjson["provenance"]["annotations"]
-                    .as_str()
-                    .unwrap_or_default(),
-                sjson["provenance"]["train_examples"]
-            ),
-            wall_s: a
-                .student_wall_s
-                .unwrap_or_else(|| sjson["wall_s"].as_f64().unwrap_or(f64::NAN)),
-            source: a.student.display().to_string(),
         },
     };
     let out = a

@@ -139,3 +139,28 @@ pub fn steering_table(runs: &[SteeringRun]) -> String {
     }
     s
 }
+
+/// Success with Wilson intervals of every run's base, steered and control arms, grouped by run
+/// label (e.g. `N=5`), as an SVG bar chart.
+pub fn steering_svg(title: &str, runs: &[SteeringRun]) -> Result<String> {
+    use dillo_eval::plots::{interval_bars_svg, IntervalBar};
+    let mut bars = Vec::new();
+    for r in runs {
+        let mut push = |series: &str, a: &dillo_steer::eval::ArmReport| {
+            bars.push(IntervalBar {
+                group: r.label.clone(),
+                series: series.to_string(),
+                value: a.rate,
+                lo: a.wilson_lo,
+                hi: a.wilson_hi,
+            })
+        };
+        push("base", &r.report.base);
+        push("steered", &r.report.steered);
+        for (name, c) in &r.report.controls {
+            push(name, &c.arm);
+        }
+    }
+    interval_bars_svg(title, "success rate (Wilson 95 %)", &bars)
+        .map_err(|e| PipelineError::stage("plot", e.to_string()))
+}

@@ -183,11 +183,9 @@ pub struct StageTime {
     pub cached: bool,
 }
 
-/// Everything the demo measured.
+/// What the demo measured of the student (when the shipped folder has one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DemoReport {
-    pub task: String,
-    pub manifest: Manifest,
+pub struct StudentEval {
     /// Decision steps in the evaluation set, and how many got a description.
     pub eval_steps: usize,
     pub described_steps: usize,
@@ -204,13 +202,22 @@ pub struct DemoReport {
     /// Mean milliseconds per student verdict call (one candidate) and per description.
     pub verdict_ms_mean: f64,
     pub describe_ms_mean: f64,
+    pub examples: Vec<ExamplePrediction>,
+}
+
+/// Everything the demo measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoReport {
+    pub task: String,
+    pub manifest: Manifest,
+    /// The student's verdicts and descriptions (None when the folder ships no student).
+    pub student: Option<StudentEval>,
     pub steering: PairedReport,
     pub steer_config: SteerConfig,
     /// The judge that steered (`critic` or `student`).
     pub steer_judge: SteerJudge,
     /// The critic's ranking of held-out candidates against the counterfactual teacher.
     pub ranking: Option<RankingMetrics>,
-    pub examples: Vec<ExamplePrediction>,
     pub stages: Vec<StageTime>,
     pub wall_s: f64,
 }
@@ -375,42 +382,20 @@ fn rank_critic(
     Ok((m, r.units_labelled == 0))
 }
 
-/// Run the demo.
-pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoReport> {
-    cfg.validate()?;
-    let start = Instant::now();
-    let mut stages = Vec::new();
-    let mut timer = Timer {
-        stages: &mut stages,
-    };
-    std::fs::create_dir_all(&cfg.run_dir).map_err(|e| PipelineError::io(&cfg.run_dir, e))?;
-
-    progress.start("verify", 0);
-    let manifest = timer.run("verify", || Ok((verify(&cfg.shipped)?, false)))?;
-    if manifest.task != cfg.task.name() {
-        return Err(PipelineError::artifact(
-            &cfg.shipped,
-            format!("shipped for {}, not {}", manifest.task, cfg.task),
-        ));
-    }
-    progress.finish(&format!("{} files verified", manifest.files.len()));
-    let policy_dir = cfg.shipped.join("policy");
-    let student_dir = cfg.shipped.join("student");
-    // Every cached artifact depends on exactly these shipped bytes.
-    let shipped_key = serde_json::to_value(&manifest.files).expect("serialisable");
-
-    progress.start("load", 0);
-    let (policy, student) = timer.run("load", || {
-        let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
-            .map_err(|e| PipelineError::artifact(&policy_dir, e))?;
-        let student = load_student(&student_dir, policy.as_ref())?;
-        Ok(((policy, student), false))
-    })?;
-    progress.finish("policy, backbone and student loaded");
-
+/// The student's part of the demo: a fresh held-out evaluation set (collect, annotate), its
+/// verdicts for every step and descriptions for a sample, scored against the teacher and the
+/// simulator.
+fn evaluate_student(
+    cfg: &DemoConfig,
+    student: &Student,
+    policy_dir: &Path,
+    shipped_key: &serde_json::Value,
+    timer: &mut Timer<'_>,
+    progress: &mut dyn Progress,
+) -> Result<StudentEval> {
     // --- collect + annotate: a fresh held-out evaluation set -----------------------------
     let data_dir = cfg.run_dir.join("eval-data");
-    let mut ccfg = CollectConfig::new(cfg.task, vec![policy_dir.clone()], cfg.eval_episodes);
+    let mut ccfg = CollectConfig::new(cfg.task, vec![policy_dir.to_path_buf()], cfg.eval_episodes);
     ccfg.variant_seed = cfg.variant_seed;
     ccfg.seed = cfg.seed;
     ccfg.episodes_per_shard = 2;
@@ -555,6 +540,98 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         100.0 * verdict_acc
     ));
 
+    // Three examples with distinct descriptions: a right Positive, a wrong verdict, a right Negative
+    // (when the set has them), then whatever comes first.
+    let mut examples_out: Vec<ExamplePrediction> = Vec::new();
+    let wanted: [&dyn Fn(&ExamplePrediction) -> bool; 4] = [
+        &|x| x.positive && x.teacher_positive,
+        &|x| x.positive != x.teacher_positive,
+        &|x| !x.positive && !x.teacher_positive,
+        &|_| true,
+    ];
+    for (i, want) in wanted.iter().enumerate() {
+        // one example from each of the first three kinds, then fill up from any
+        let room = if i < 3 { 1 } else { 3 };
+        let mut taken = 0;
+        for x in &scored {
+            if taken == room || examples_out.len() == 3 {
+                break;
+            }
+            if want(x) && !examples_out.iter().any(|y| y.description == x.description) {
+                examples_out.push(x.clone());
+                taken += 1;
+            }
+        }
+    }
+    let positives = examples.iter().filter(|e| e.positive).count() as f64;
+    Ok(StudentEval {
+        eval_steps: examples.len(),
+        described_steps: described.len(),
+        verdict_acc,
+        verdict_balanced_acc: metrics.balanced_accuracy.unwrap_or(f64::NAN),
+        teacher_positive_share: positives / n,
+        t2o: t2o.overall(),
+        t2o_reference: t2o_ref.overall(),
+        t2t: t2t.overall(),
+        verdict_ms_mean: verdict_ms,
+        describe_ms_mean: describe_ms,
+        examples: examples_out,
+    })
+}
+
+/// Run the demo.
+pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoReport> {
+    cfg.validate()?;
+    let start = Instant::now();
+    let mut stages = Vec::new();
+    let mut timer = Timer {
+        stages: &mut stages,
+    };
+    std::fs::create_dir_all(&cfg.run_dir).map_err(|e| PipelineError::io(&cfg.run_dir, e))?;
+
+    progress.start("verify", 0);
+    let manifest = timer.run("verify", || Ok((verify(&cfg.shipped)?, false)))?;
+    if manifest.task != cfg.task.name() {
+        return Err(PipelineError::artifact(
+            &cfg.shipped,
+            format!("shipped for {}, not {}", manifest.task, cfg.task),
+        ));
+    }
+    progress.finish(&format!("{} files verified", manifest.files.len()));
+    let policy_dir = cfg.shipped.join("policy");
+    let student_dir = cfg.shipped.join("student");
+    // Every cached artifact depends on exactly these shipped bytes.
+    let shipped_key = serde_json::to_value(&manifest.files).expect("serialisable");
+
+    progress.start("load", 0);
+    let has_student = student_dir.is_dir();
+    let (policy, student) = timer.run("load", || {
+        let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
+            .map_err(|e| PipelineError::artifact(&policy_dir, e))?;
+        let student = if has_student {
+            Some(load_student(&student_dir, policy.as_ref())?)
+        } else {
+            None
+        };
+        Ok(((policy, student), false))
+    })?;
+    progress.finish(if has_student {
+        "policy, backbone and student loaded"
+    } else {
+        "policy loaded; no student shipped: no descriptions or verdict accuracy"
+    });
+    let student_eval = match &student {
+        Some(s) => Some(evaluate_student(
+            cfg,
+            s,
+            &policy_dir,
+            &shipped_key,
+            &mut timer,
+            progress,
+        )?),
+        None => None,
+    };
+
     // --- steer: paired base vs steered episodes ---------------------------------------------
     let steer_path = cfg.run_dir.join("steering.json");
     let steer_key = serde_json::json!({
@@ -573,9 +650,15 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         SteerJudge::Student => None,
         SteerJudge::Critic => Some(load_critic(&cfg.shipped.join("critic"), policy.as_ref())?),
     };
-    let judge: &dyn Judge = match &critic {
-        Some(c) => c,
-        None => &student,
+    let judge: &dyn Judge = match (&critic, &student) {
+        (Some(c), _) => c,
+        (None, Some(s)) => s,
+        (None, None) => {
+            return Err(PipelineError::artifact(
+                &cfg.shipped,
+                "ships neither a critic nor a student: nothing to steer with",
+            ))
+        }
     };
     progress.start("steer", cfg.steer_episodes as u64);
     let steering: PairedReport = timer.run("steer", || {
@@ -640,48 +723,14 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         _ => None,
     };
 
-    // Three examples with distinct descriptions: a right Positive, a wrong verdict, a right Negative
-    // (when the set has them), then whatever comes first.
-    let mut examples_out: Vec<ExamplePrediction> = Vec::new();
-    let wanted: [&dyn Fn(&ExamplePrediction) -> bool; 4] = [
-        &|x| x.positive && x.teacher_positive,
-        &|x| x.positive != x.teacher_positive,
-        &|x| !x.positive && !x.teacher_positive,
-        &|_| true,
-    ];
-    for (i, want) in wanted.iter().enumerate() {
-        // one example from each of the first three kinds, then fill up from any
-        let room = if i < 3 { 1 } else { 3 };
-        let mut taken = 0;
-        for x in &scored {
-            if taken == room || examples_out.len() == 3 {
-                break;
-            }
-            if want(x) && !examples_out.iter().any(|y| y.description == x.description) {
-                examples_out.push(x.clone());
-                taken += 1;
-            }
-        }
-    }
-    let positives = examples.iter().filter(|e| e.positive).count() as f64;
     let report = DemoReport {
         task: cfg.task.name().into(),
         manifest,
-        eval_steps: examples.len(),
-        described_steps: described.len(),
-        verdict_acc,
-        verdict_balanced_acc: metrics.balanced_accuracy.unwrap_or(f64::NAN),
-        teacher_positive_share: positives / n,
-        t2o: t2o.overall(),
-        t2o_reference: t2o_ref.overall(),
-        t2t: t2t.overall(),
-        verdict_ms_mean: verdict_ms,
-        describe_ms_mean: describe_ms,
+        student: student_eval,
         steering,
         steer_config: cfg.steer.clone(),
         steer_judge,
         ranking,
-        examples: examples_out,
         stages,
         wall_s: start.elapsed().as_secs_f64(),
     };

@@ -54,8 +54,10 @@ pub struct Manifest {
     pub files: BTreeMap<String, String>,
     /// Provenance of `policy/`.
     pub policy: Provenance,
-    /// Provenance of `student/`.
-    pub student: Provenance,
+    /// Provenance of `student/` (None when the folder ships no student: the demo then steers with
+    /// the critic and measures no verdicts or descriptions).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub student: Option<Provenance>,
     /// Provenance of `critic/`, when the folder ships one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub critic: Option<Provenance>,
@@ -124,16 +126,20 @@ fn copy_converted(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
 pub struct ShipRequest {
     pub task: String,
     pub policy_dir: PathBuf,
-    pub student_dir: PathBuf,
+    /// The student checkpoint with its provenance (None: a policy-only folder, for a critic).
+    pub student: Option<(PathBuf, Provenance)>,
     pub policy: Provenance,
-    pub student: Provenance,
 }
 
 /// Pack a policy and a student checkpoint into `out` (replaced atomically): weights in f16, the
 /// manifest with checksums and provenance. Training-only files (`train_log.jsonl`, resume state)
 /// are not shipped.
 pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
-    for (what, dir) in [("policy", &req.policy_dir), ("student", &req.student_dir)] {
+    let mut dirs = vec![("policy", &req.policy_dir)];
+    if let Some((dir, _)) = &req.student {
+        dirs.push(("student", dir));
+    }
+    for (what, dir) in dirs {
         if !dir.is_dir() {
             return Err(PipelineError::artifact(
                 dir,
@@ -146,7 +152,9 @@ pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
         std::fs::remove_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
     }
     copy_converted(&req.policy_dir, &tmp.join("policy"), DType::F16)?;
-    copy_converted(&req.student_dir, &tmp.join("student"), DType::F16)?;
+    if let Some((dir, _)) = &req.student {
+        copy_converted(dir, &tmp.join("student"), DType::F16)?;
+    }
     for junk in ["student/train_log.jsonl", "policy/resume.json"] {
         let p = tmp.join(junk);
         if p.exists() {
@@ -163,7 +171,7 @@ pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
         dtype: "f16".into(),
         files,
         policy: req.policy.clone(),
-        student: req.student.clone(),
+        student: req.student.as_ref().map(|(_, p)| p.clone()),
         critic: None,
     };
     let text = serde_json::to_string_pretty(&manifest).expect("serialisable manifest");
@@ -270,12 +278,14 @@ mod tests {
         ShipRequest {
             task: "drawer-open-v3".into(),
             policy_dir: root.join("p"),
-            student_dir: root.join("s"),
+            student: Some((
+                root.join("s"),
+                Provenance {
+                    command: "dillo train --config x.toml".into(),
+                    ..Provenance::default()
+                },
+            )),
             policy: Provenance::default(),
-            student: Provenance {
-                command: "dillo train --config x.toml".into(),
-                ..Provenance::default()
-            },
         }
     }
 

@@ -63,9 +63,8 @@ fn a_shipped_f16_student_loads_and_predicts_like_the_original() {
         &ShipRequest {
             task: "drawer-open-v3".into(),
             policy_dir: root.path().join("policy"),
-            student_dir: root.path().join("student"),
+            student: Some((root.path().join("student"), Provenance::default())),
             policy: Provenance::default(),
-            student: Provenance::default(),
         },
         &out,
     )
