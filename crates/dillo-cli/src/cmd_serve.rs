@@ -49,6 +49,9 @@ pub struct ServiceArgs {
     /// Most candidates per request.
     #[arg(long, default_value_t = 64)]
     max_candidates: usize,
+    /// Largest |value| of a candidate's action; a chunk outside [-bound, bound] is refused.
+    #[arg(long, default_value_t = Limits::default().max_abs_action)]
+    max_abs_action: f64,
     /// Largest request body, KiB.
     #[arg(long, default_value_t = 1024)]
     max_body_kib: usize,
@@ -93,6 +96,12 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
         || a.batch_window_ms < 0.0
     {
         bail!("--deadline-ms must be positive and --batch-window-ms not negative");
+    }
+    if !(a.max_abs_action.is_finite() && a.max_abs_action > 0.0) {
+        bail!(
+            "--max-abs-action {} must be a finite value > 0",
+            a.max_abs_action
+        );
     }
     if a.max_candidates == 0 || a.max_batch_candidates == 0 || a.max_queue == 0 {
         bail!("--max-candidates, --max-batch-candidates and --max-queue must be at least 1");
@@ -146,6 +155,7 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
     let limits = Limits {
         max_candidates: a.max_candidates,
         max_body_bytes: a.max_body_kib * 1024,
+        max_abs_action: a.max_abs_action,
         ..Limits::default()
     };
     let (judge, info): (SharedJudge, ServiceInfo) = if use_critic {

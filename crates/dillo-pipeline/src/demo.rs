@@ -394,11 +394,16 @@ fn evaluate_student(
     progress: &mut dyn Progress,
 ) -> Result<StudentEval> {
     // --- collect + annotate: a fresh held-out evaluation set -----------------------------
-    let data_dir = cfg.run_dir.join("eval-data");
     let mut ccfg = CollectConfig::new(cfg.task, vec![policy_dir.to_path_buf()], cfg.eval_episodes);
     ccfg.variant_seed = cfg.variant_seed;
     ccfg.seed = cfg.seed;
     ccfg.episodes_per_shard = 2;
+    // one folder per collection configuration, so a changed setting collects anew instead of
+    // being refused by the earlier folder
+    let data_dir = cfg.run_dir.join(format!(
+        "eval-data-{}-{}-{}",
+        cfg.variant_seed, cfg.seed, cfg.eval_episodes
+    ));
     let units = ccfg.units().len() as u64;
     progress.start("collect", units);
     let dataset = timer.run("collect", || {

@@ -77,6 +77,15 @@ pub struct Limits {
     pub max_body_bytes: usize,
     /// Longest deadline a request may ask for. Default 60 000 ms.
     pub max_deadline_ms: f64,
+    /// Largest |value| of a candidate's action. Default 1: the action box of MetaWorld's and
+    /// LIBERO's (tanh-squashed) policies. A chunk outside it is refused, not judged: a judge's p
+    /// far outside its training distribution means nothing, and a safety layer must not select it.
+    #[serde(default = "default_max_abs_action")]
+    pub max_abs_action: f64,
+}
+
+fn default_max_abs_action() -> f64 {
+    1.0
 }
 
 impl Default for Limits {
@@ -85,6 +94,7 @@ impl Default for Limits {
             max_candidates: 64,
             max_body_bytes: 1 << 20,
             max_deadline_ms: 60_000.0,
+            max_abs_action: default_max_abs_action(),
         }
     }
 }
@@ -416,6 +426,13 @@ fn parse_candidate(v: &Value, i: usize, info: &ServiceInfo) -> Result<Vec<f32>, 
             Some("candidates"),
         ));
     }
+    let bound = info.limits.max_abs_action as f32;
+    if let Some((j, x)) = flat.iter().enumerate().find(|(_, x)| x.abs() > bound) {
+        return Err(ApiError::bad(
+            format!("`{field}` value {j} = {x} is outside the action box [-{bound}, {bound}]"),
+            Some("candidates"),
+        ));
+    }
     Ok(flat)
 }
 
@@ -526,6 +543,7 @@ mod tests {
             defaults: Defaults::default(),
             limits: Limits {
                 max_candidates: 3,
+                max_abs_action: 100.0,
                 ..Limits::default()
             },
         }
@@ -571,6 +589,10 @@ mod tests {
             ),
             ("[1]", "JSON object"),
             (r#"{"latent":[1,2],"candidates":[[1,2,3,4]]}"#, "D_z=3"),
+            (
+                r#"{"latent":[1,2,3],"candidates":[[1,2,3,4],[1,1e30,1,1]]}"#,
+                "`candidates[1]` value 1 = 1000000000000000000000000000000 is outside the action box",
+            ),
             (
                 r#"{"latent":[1,2,"x"],"candidates":[[1,2,3,4]]}"#,
                 "`latent[2]` is not a number",

@@ -451,25 +451,13 @@ pub fn run_episode_pair<E: Env>(
     controls: &[NamedControl<'_>],
 ) -> Result<EpisodePair, SteerError> {
     let mut decisions = Vec::new();
-    let base = run_arm(
-        env,
-        policy,
-        steerer,
-        task,
-        variant,
-        index,
-        seed,
-        ArmKind::Base,
-        &mut decisions,
-    )?;
-    let steered = run_arm(
-        env,
-        policy,
-        steerer,
-        task,
-        variant,
-        index,
-        seed,
+    let mut run = |arm: ArmKind<'_>, records: &mut Vec<DecisionRecord>| {
+        run_arm(
+            env, policy, steerer, task, variant, index, seed, arm, records,
+        )
+    };
+    let base = run(ArmKind::Base, &mut decisions)?;
+    let steered = run(
         ArmKind::Steered {
             judge,
             steerer,
@@ -479,17 +467,7 @@ pub fn run_episode_pair<E: Env>(
     )?;
     let mut out = BTreeMap::new();
     for c in controls {
-        let o = run_arm(
-            env,
-            policy,
-            steerer,
-            task,
-            variant,
-            index,
-            seed,
-            ArmKind::Control(c.control),
-            &mut Vec::new(),
-        )?;
+        let o = run(ArmKind::Control(c.control), &mut Vec::new())?;
         out.insert(c.name.to_string(), o);
     }
     Ok(EpisodePair {

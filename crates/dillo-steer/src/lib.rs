@@ -267,6 +267,7 @@ pub enum Selection {
     MaxPPositive,
     /// The candidate with the highest p_positive, whatever the threshold: a ranking rule for
     /// judges whose p estimates q(s, a) (the counterfactual critic); it never falls back.
+    #[serde(rename = "argmax")]
     ArgMax,
 }
 
