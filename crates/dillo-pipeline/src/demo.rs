@@ -87,7 +87,7 @@ pub struct DemoConfig {
     /// Default deterministic, medoid, random.
     pub controls: Vec<String>,
     /// Held-out base-policy episodes labelled by the counterfactual teacher to score the critic's
-    /// ranking (0: skip). Default 6.
+    /// ranking (0: skip). Default 12.
     pub rank_episodes: usize,
     /// MT1 seed of the held-out variants: the training data uses 42, the counterfactual critic's
     /// settings were chosen on 2042, the steering reports use 1042 and 3042, so the demo's 4042 is
@@ -112,7 +112,7 @@ impl DemoConfig {
             steer_episodes: 200,
             steer_judge: None,
             controls: vec!["deterministic".into(), "medoid".into(), "random".into()],
-            rank_episodes: 6,
+            rank_episodes: 12,
             variant_seed: 4042,
             seed: 0,
             steer: SteerConfig {
