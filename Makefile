@@ -21,7 +21,7 @@ setup:
 build: setup
 	$(CARGO) build --release -p dillo-cli
 
-## demo: the main job: describe-then-act on $(TASK) with the shipped policy and student (dillo demo --help)
+## demo: the main job: describe-then-act on $(TASK) with the shipped policy, critic and student (dillo demo --help)
 TASK ?= drawer-open-v3
 demo: build
 	./target/release/dillo demo --task $(TASK) $(DEMO_ARGS)
