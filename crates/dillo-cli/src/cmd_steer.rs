@@ -2,7 +2,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use dillo_data::{Dataset, Split};
 use dillo_model::example::load_examples;
@@ -29,9 +29,9 @@ struct EvalArgs {
     /// Task.
     #[arg(long)]
     task: Task,
-    /// Policy checkpoint.
+    /// Policy checkpoint. Default shipped/<task>/policy.
     #[arg(long)]
-    policy: PathBuf,
+    policy: Option<PathBuf>,
     /// Student checkpoint (the DILLO judge).
     #[arg(long, conflicts_with_all = ["critic_data", "critic"])]
     student: Option<PathBuf>,
@@ -90,9 +90,10 @@ pub(crate) struct RuleArgs {
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
     /// Selection rule: first-positive, max-p-positive or argmax (the highest p, no threshold, no
-    /// fallback: for critics whose p predicts q).
-    #[arg(long, default_value = "first-positive")]
-    selection: String,
+    /// fallback: for critics whose p predicts q). Default argmax for a critic, else first-positive
+    /// (the paper).
+    #[arg(long)]
+    selection: Option<String>,
     /// Fallback: first-candidate, last-refused or highest-p.
     #[arg(long, default_value = "first-candidate")]
     fallback: String,
@@ -106,12 +107,20 @@ pub(crate) struct RuleArgs {
 }
 
 impl RuleArgs {
-    /// The steerer these settings (and `describe`) make; every value is checked.
-    pub(crate) fn steerer(&self, describe: Describe) -> Result<Steerer> {
+    /// The steerer these settings (and `describe`) make, `default_selection` when none is given;
+    /// every value is checked.
+    pub(crate) fn steerer(
+        &self,
+        describe: Describe,
+        default_selection: Selection,
+    ) -> Result<Steerer> {
         Ok(Steerer::new(SteerConfig {
             n: self.n,
             rounds: self.rounds,
-            selection: self.selection.parse::<Selection>()?,
+            selection: match &self.selection {
+                Some(s) => s.parse::<Selection>()?,
+                None => default_selection,
+            },
             fallback: self.fallback.parse::<Fallback>()?,
             deadline: self.deadline_ms.map(Duration::from_millis),
             describe,
@@ -145,12 +154,33 @@ pub fn run(a: SteerArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let steerer = a.rule.steerer(a.describe)?;
-    let policy = checkpoint::load_any(&a.policy, &Device::Cpu)?;
+    let shipped = PathBuf::from("shipped").join(a.task.name());
+    let policy_dir = a.policy.clone().unwrap_or_else(|| shipped.join("policy"));
+    let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
+        .with_context(|| format!("loading the policy {}", policy_dir.display()))?;
+    // No judge named: the task's shipped critic, the best measured judge.
+    let critic_path = match (&a.critic, &a.student, &a.critic_data, a.oracle) {
+        (Some(c), ..) => Some(c.clone()),
+        (None, None, None, false) => Some(shipped.join("critic")),
+        _ => None,
+    };
+    let steerer = a.rule.steerer(
+        a.describe,
+        if critic_path.is_some() {
+            Selection::ArgMax
+        } else {
+            Selection::FirstPositive
+        },
+    )?;
     let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
-        _ if a.critic.is_some() => {
-            let path = a.critic.as_ref().expect("critic");
-            let critic = dillo_model::critic::MlpCritic::load(path)?;
+        _ if critic_path.is_some() => {
+            let path = critic_path.as_ref().expect("critic");
+            let critic = dillo_model::critic::MlpCritic::load(path).with_context(|| {
+                format!(
+                    "no judge given (--critic, --student, --critic-data or --oracle), and the shipped critic {} does not load",
+                    path.display()
+                )
+            })?;
             let (dz, da) = critic.dims();
             if dz != policy.latent_dim() || da != policy.k() * policy.action_dim() {
                 bail!(
