@@ -379,13 +379,14 @@ fn run_train(a: TrainCriticArgs) -> Result<()> {
     };
     let t = std::time::Instant::now();
     let train: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
-    let (critic, loss, n) = dillo_pipeline::counterfactual::train_critic(&train, &cfg, &a.out)?;
+    let (critic, loss, train_m) =
+        dillo_pipeline::counterfactual::train_critic(&train, &cfg, &a.out)?;
     println!(
-        "critic trained on {n} states in {:.1} s (final loss {loss:.4}) -> {}",
+        "critic trained on {} states in {:.1} s (final loss {loss:.4}) -> {}",
+        train_m.groups,
         t.elapsed().as_secs_f64(),
         a.out.display()
     );
-    let train_m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &train)?;
     print!("train: ");
     print_metrics(&train_m);
     if !a.validation.is_empty() {

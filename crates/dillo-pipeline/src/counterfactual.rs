@@ -33,24 +33,29 @@ pub fn load_groups(dirs: &[&Path]) -> Result<Vec<QGroup>> {
     Ok(out)
 }
 
-/// Train a critic on the groups of `train` and save it to `out`; returns it with its final loss.
+/// Train a critic on the groups of `train` and save it to `out`; returns it with its final loss and
+/// its ranking metrics on those same training groups (read once).
 pub fn train_critic(
     train: &[&Path],
     cfg: &GroupTrainConfig,
     out: &Path,
-) -> Result<(MlpCritic, f64, usize)> {
+) -> Result<(MlpCritic, f64, RankingMetrics)> {
     let groups = load_groups(train)?;
     let (critic, loss) = MlpCritic::train_on_groups(&groups, cfg)
         .map_err(|e| PipelineError::stage("train critic", e))?;
     critic
         .save(out)
         .map_err(|e| PipelineError::artifact(out, e))?;
-    Ok((critic, loss, groups.len()))
+    let metrics = rank_groups(&critic, groups)?;
+    Ok((critic, loss, metrics))
 }
 
 /// Within-state AUC, regret and calibration of `critic` on the groups of `dirs`.
 pub fn evaluate_critic(critic: &MlpCritic, dirs: &[&Path]) -> Result<RankingMetrics> {
-    let groups = load_groups(dirs)?;
+    rank_groups(critic, load_groups(dirs)?)
+}
+
+fn rank_groups(critic: &MlpCritic, groups: Vec<QGroup>) -> Result<RankingMetrics> {
     let mut ranked = Vec::with_capacity(groups.len());
     for g in groups {
         let p = critic

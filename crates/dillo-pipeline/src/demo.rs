@@ -642,7 +642,6 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
     let steer_key = serde_json::json!({
         "version": CACHE_VERSION, "shipped": shipped_key, "episodes": cfg.steer_episodes, "variant_seed": cfg.variant_seed,
         "seed": cfg.seed, "steer": cfg.steer, "judge": cfg.steer_judge, "controls": cfg.controls,
-        "shipped_critic": cfg.shipped.join("critic").is_dir(),
     });
     let steer_judge = cfg
         .steer_judge

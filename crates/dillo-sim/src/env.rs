@@ -121,6 +121,46 @@ pub trait Env {
     fn restore(&mut self, snapshot: &Snapshot) -> Result<(), SimError>;
 }
 
+/// How executing one action chunk ended ([`step_chunk`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkEnd {
+    /// Steps taken.
+    pub steps: usize,
+    /// The observation after the last step taken (empty when none was).
+    pub obs: Vec<f64>,
+    /// The task's success criterion held after the last step.
+    pub success: bool,
+    /// The episode ended (terminated or truncated) on the last step.
+    pub ended: bool,
+}
+
+/// Step `chunk` (`action_dim` values per action) until it is used up, the task succeeds, the
+/// episode ends, or `budget` steps are taken, whichever comes first.
+pub fn step_chunk(
+    env: &mut dyn Env,
+    chunk: &[f32],
+    action_dim: usize,
+    budget: usize,
+) -> Result<ChunkEnd, SimError> {
+    let mut end = ChunkEnd {
+        steps: 0,
+        obs: Vec::new(),
+        success: false,
+        ended: false,
+    };
+    for a in chunk.chunks(action_dim).take(budget) {
+        let s = env.step(a)?;
+        end.steps += 1;
+        end.obs = s.obs;
+        end.success = s.success;
+        end.ended = s.truncated || s.terminated;
+        if end.success || end.ended {
+            break;
+        }
+    }
+    Ok(end)
+}
+
 /// Check an action's length and values; shared by every implementation.
 pub fn validate_action(action: &[f32], action_dim: usize) -> Result<(), SimError> {
     if action.len() != action_dim {

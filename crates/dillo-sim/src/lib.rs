@@ -36,7 +36,7 @@ pub mod render;
 pub mod reward;
 pub mod variants;
 
-pub use env::{Env, EnvSpec, PrivilegedState, Snapshot, Step, StepInfo};
+pub use env::{step_chunk, ChunkEnd, Env, EnvSpec, PrivilegedState, Snapshot, Step, StepInfo};
 pub use error::SimError;
 pub use metaworld::{MetaWorldEnv, Task};
 pub use variants::TaskVariant;

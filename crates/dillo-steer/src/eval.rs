@@ -1,7 +1,7 @@
 //! Paired closed-loop evaluation: base and steered policy on the same task variants and seeds.
 use dillo_policy::eval::wilson_interval;
 use dillo_policy::Policy;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{step_chunk, Env, MetaWorldEnv, Task, TaskVariant};
 use std::collections::BTreeMap;
 
 use dillo_policy::decision_rng;
@@ -336,9 +336,11 @@ pub fn max_gripper(chunks: &[Vec<f32>], action_dim: usize) -> usize {
         .unwrap_or(0)
 }
 
+/// How one arm chooses: candidate 1, a judge under its steering rule (the steered arm, whose
+/// decisions are recorded, and judged controls), or a judge-free control.
 enum ArmKind<'a> {
     Base,
-    Steered {
+    Judged {
         judge: &'a dyn Judge,
         steerer: &'a Steerer,
         record: bool,
@@ -360,6 +362,15 @@ fn run_arm<E: Env>(
     arm: ArmKind<'_>,
     records: &mut Vec<DecisionRecord>,
 ) -> Result<ArmOutcome, SteerError> {
+    // a judged control runs exactly as the steered arm, unrecorded
+    let arm = match arm {
+        ArmKind::Control(Control::Judged { judge, steerer }) => ArmKind::Judged {
+            judge,
+            steerer,
+            record: false,
+        },
+        other => other,
+    };
     let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
     let max_steps = env.spec().max_episode_steps;
     let mut obs = env.reset(variant).map_err(sim)?;
@@ -368,7 +379,7 @@ fn run_arm<E: Env>(
         let mut rng = decision_rng(seed, index as u64, decision);
         decision += 1;
         let chunk: Vec<f32> = match &arm {
-            ArmKind::Steered {
+            ArmKind::Judged {
                 judge,
                 steerer,
                 record,
@@ -386,13 +397,6 @@ fn run_arm<E: Env>(
                 }
                 chunk
             }
-            ArmKind::Control(Control::Judged { judge, steerer }) => {
-                judge.observe(&*env)?;
-                steerer
-                    .decide(policy, *judge, task, &obs, &mut rng)?
-                    .chunk()
-                    .to_vec()
-            }
             ArmKind::Control(Control::Deterministic) => {
                 let z = policy.encode(task, &obs)?;
                 policy.act(&z, task, &obs)?.into_vec()
@@ -409,23 +413,15 @@ fn run_arm<E: Env>(
                 c.swap_remove(i)
             }
         };
-        for a in chunk.chunks(policy.action_dim()) {
-            let s = env.step(a).map_err(sim)?;
-            t += 1;
-            obs = s.obs;
-            if s.success {
-                return Ok(ArmOutcome {
-                    success: true,
-                    steps: t,
-                });
-            }
-            if s.truncated || s.terminated {
-                return Ok(ArmOutcome {
-                    success: false,
-                    steps: t,
-                });
-            }
+        let end = step_chunk(env, &chunk, policy.action_dim(), usize::MAX).map_err(sim)?;
+        t += end.steps;
+        if end.success || end.ended {
+            return Ok(ArmOutcome {
+                success: end.success,
+                steps: t,
+            });
         }
+        obs = end.obs;
     }
     Ok(ArmOutcome {
         success: false,
@@ -458,7 +454,7 @@ pub fn run_episode_pair<E: Env>(
     };
     let base = run(ArmKind::Base, &mut decisions)?;
     let steered = run(
-        ArmKind::Steered {
+        ArmKind::Judged {
             judge,
             steerer,
             record: true,
@@ -521,25 +517,22 @@ pub fn summarize_pairs(task: &str, steerer: &Steerer, pairs: &[EpisodePair]) -> 
     let names: std::collections::BTreeSet<&String> =
         pairs.iter().flat_map(|p| p.controls.keys()).collect();
     for name in names {
-        let of = |p: &EpisodePair| p.controls.get(name).copied().unwrap_or_default();
-        let wins = pairs.iter().filter(|p| of(p).success).count();
-        let steps: usize = pairs.iter().map(|p| of(p).steps).sum();
-        let c_only_b = pairs
+        let won = |p: &EpisodePair| p.controls.get(name).is_some_and(|o| o.success);
+        // pairs that arm `a` solved and arm `b` did not
+        let only = |a: &dyn Fn(&EpisodePair) -> bool, b: &dyn Fn(&EpisodePair) -> bool| {
+            pairs.iter().filter(|p| a(p) && !b(p)).count()
+        };
+        let (base, steered) = (
+            |p: &EpisodePair| p.base_success,
+            |p: &EpisodePair| p.steered_success,
+        );
+        let wins = pairs.iter().filter(|p| won(p)).count();
+        let steps: usize = pairs
             .iter()
-            .filter(|p| of(p).success && !p.base_success)
-            .count();
-        let b_only_c = pairs
-            .iter()
-            .filter(|p| !of(p).success && p.base_success)
-            .count();
-        let s_only = pairs
-            .iter()
-            .filter(|p| p.steered_success && !of(p).success)
-            .count();
-        let c_only = pairs
-            .iter()
-            .filter(|p| !p.steered_success && of(p).success)
-            .count();
+            .map(|p| p.controls.get(name).map_or(0, |o| o.steps))
+            .sum();
+        let (c_only_b, b_only_c) = (only(&won, &base), only(&base, &won));
+        let (s_only, c_only) = (only(&steered, &won), only(&won, &steered));
         report.controls.insert(
             name.clone(),
             ControlReport {

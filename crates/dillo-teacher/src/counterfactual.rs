@@ -9,7 +9,7 @@
 //! The raw counts are kept ([`CandidateOutcome`]), so a verdict rule ([`VerdictRule`]) can change
 //! without simulating again.
 use dillo_policy::{decision_rng, ActionChunk, Policy};
-use dillo_sim::{Env, Snapshot, TaskVariant};
+use dillo_sim::{step_chunk, Env, Snapshot, TaskVariant};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -161,23 +161,19 @@ fn finish_once(
     let k = chunk.len() / dim.max(1);
     let limit = k + horizon;
     let mut t = 0usize;
-    let mut obs;
     let mut next: Vec<f32> = chunk.to_vec();
     let mut decision = 0u64;
     loop {
-        obs = Vec::new();
-        for a in next.chunks(dim) {
-            let s = env.step(a).map_err(sim)?;
-            t += 1;
-            *steps += 1;
-            if s.success {
-                return Ok(Some(t));
-            }
-            if s.truncated || s.terminated || t >= limit {
-                return Ok(None);
-            }
-            obs = s.obs;
+        let end = step_chunk(env, &next, dim, limit - t).map_err(sim)?;
+        t += end.steps;
+        *steps += end.steps as u64;
+        if end.success {
+            return Ok(Some(t));
         }
+        if end.ended || t >= limit {
+            return Ok(None);
+        }
+        let obs = end.obs;
         let mut rng = decision_rng(finish_seed, 0, decision);
         decision += 1;
         let z = policy.encode(task, &obs).map_err(policy_err)?;
@@ -293,7 +289,7 @@ pub fn label_episode(
         finish_steps: 0,
     };
     let mut decision = 0u32;
-    'episode: while out.steps < max_steps {
+    while out.steps < max_steps {
         let mut rng = decision_rng(cfg.seed, episode, decision as u64);
         let z = policy.encode(task, &obs).map_err(policy_err)?;
         let chunks: Vec<Vec<f32>> = policy
@@ -327,18 +323,13 @@ pub fn label_episode(
             });
         }
         decision += 1;
-        for a in chunks[0].chunks(policy.action_dim()) {
-            let s = env.step(a).map_err(sim)?;
-            out.steps += 1;
-            obs = s.obs;
-            if s.success {
-                out.success = true;
-                break 'episode;
-            }
-            if s.truncated || s.terminated {
-                break 'episode;
-            }
+        let end = step_chunk(env, &chunks[0], policy.action_dim(), usize::MAX).map_err(sim)?;
+        out.steps += end.steps;
+        out.success = end.success;
+        if end.success || end.ended {
+            break;
         }
+        obs = end.obs;
     }
     Ok(out)
 }
