@@ -150,6 +150,10 @@ struct TrainCriticArgs {
     /// Weight of the within-state pairwise ranking loss (0: the plain soft-target loss).
     #[arg(long, default_value_t = GroupTrainConfig::default().rank_weight)]
     rank_weight: f64,
+    /// Discount per environment step to success of the training target, in (0, 1]: q times
+    /// discount^steps, so that among equally successful candidates the faster ranks higher (1: q).
+    #[arg(long, default_value_t = GroupTrainConfig::default().discount)]
+    discount: f64,
     /// Epochs.
     #[arg(long, default_value_t = CriticConfig::default().epochs)]
     epochs: usize,
@@ -375,6 +379,7 @@ fn run_train(a: TrainCriticArgs) -> Result<()> {
             ..CriticConfig::default()
         },
         rank_weight: a.rank_weight,
+        discount: a.discount,
         ..GroupTrainConfig::default()
     };
     let t = std::time::Instant::now();

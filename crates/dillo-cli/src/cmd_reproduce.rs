@@ -12,6 +12,9 @@
 //!   students describe an evenly spread sample); `baselines/`: ZS / FS / CAP on the same backbone;
 //! - `steer/`: paired base vs steered episodes on held-out variants with the multistage student, the
 //!   head (also with the max-p rule) and the MLP critic, and the oracle diagnostic;
+//! - `cf/`: the counterfactual teacher's candidate groups on the training variants (`cf/train`), the
+//!   critic trained on them (`cf/critic`), and `steer/counterfactual-critic.json`: argmax steering
+//!   with it beside the deterministic, medoid and random controls on the same episodes;
 //! - `report/`: `dillo eval report` over all of it.
 //!
 //! A stage folder may be a link to an earlier run of the same command; the report names such links.
@@ -85,6 +88,10 @@ struct Plan {
     /// Test steps of each ZS / FS / CAP baseline.
     baseline_limit: usize,
     steer_episodes: usize,
+    /// Base-policy episodes the counterfactual teacher labels (training variants, MT1 seed 42).
+    cf_episodes: usize,
+    /// Paired episodes of the counterfactual critic's steering run and its controls.
+    cf_steer_episodes: usize,
 }
 
 /// The budget of a generating (description + verdict) student's curriculum on this CPU.
@@ -116,6 +123,8 @@ impl Plan {
                 describe_limit: 8,
                 baseline_limit: 2,
                 steer_episodes: 6,
+                cf_episodes: 2,
+                cf_steer_episodes: 6,
             },
             // The curriculum is the budget of the drawer-open student (`runs/student-main.toml`):
             // 28 minutes on one core.
@@ -134,6 +143,9 @@ impl Plan {
                 describe_limit: 150,
                 baseline_limit: 40,
                 steer_episodes: 50,
+                // the shipped drawer-open critic's labels; 200 pairs resolve a 15-point gain
+                cf_episodes: 150,
+                cf_steer_episodes: 200,
             },
         }
     }
@@ -572,6 +584,7 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
         }
         dillo(&args)?;
     }
+    counterfactual_stages(task, dir, plan, &policy)?;
     let mut args = strings(&[
         "eval",
         "report",
@@ -590,6 +603,70 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
     dillo(&args)?;
     Ok(())
 }
+
+/// The counterfactual arm: label candidate groups with `policy` on the training variants, train the
+/// critic (ranking loss, the shipped settings), and steer with it (argmax) beside the controls.
+fn counterfactual_stages(task: Task, dir: &Path, plan: &Plan, policy: &str) -> Result<()> {
+    let groups = p(dir, "cf/train");
+    let critic = p(dir, "cf/critic");
+    // `label` resumes at the first missing unit and does nothing when the folder is complete.
+    dillo(&strings(&[
+        "counterfactual",
+        "label",
+        "--task",
+        task.name(),
+        "--policy",
+        policy,
+        "--episodes",
+        &plan.cf_episodes.to_string(),
+        "--finishes",
+        "2",
+        "--horizon",
+        "250",
+        "--stride",
+        "3",
+        "--variant-seed",
+        "42",
+        "--out",
+        &groups,
+        "--no-progress",
+    ]))?;
+    if !dir.join("cf/critic/config.json").is_file() {
+        dillo(&strings(&[
+            "counterfactual",
+            "train-critic",
+            "--groups",
+            &groups,
+            "--out",
+            &critic,
+        ]))?;
+    }
+    let out = dir.join(format!("steer/{COUNTERFACTUAL_STEER}.json"));
+    if !out.is_file() {
+        dillo(&strings(&[
+            "steer",
+            "eval",
+            "--task",
+            task.name(),
+            "--policy",
+            policy,
+            "--critic",
+            &critic,
+            "--selection",
+            "argmax",
+            "--episodes",
+            &plan.cf_steer_episodes.to_string(),
+            "--controls",
+            "deterministic,medoid,random",
+            "--out",
+            &out.display().to_string(),
+        ]))?;
+    }
+    Ok(())
+}
+
+/// The tag of the counterfactual critic's steering run under `steer/`.
+const COUNTERFACTUAL_STEER: &str = "counterfactual-critic";
 
 fn read_json(path: &Path) -> Option<Value> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
@@ -896,6 +973,18 @@ fn write_report(tasks: &[Task], runs: &Path, out: &Path, wall_s: f64) -> Result<
                 paper(r.task).steering
             ));
         }
+    }
+    let cf_runs: Vec<_> = all
+        .iter()
+        .filter_map(|r| {
+            let path = r.dir.join(format!("steer/{COUNTERFACTUAL_STEER}.json"));
+            path.is_file()
+                .then(|| dillo_pipeline::counterfactual::read_steering("MT1 1042", &path))
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    if !cf_runs.is_empty() {
+        s.push_str("\n## Steering with the counterfactual critic (every judge and control on the same episodes)\n\nThe critic is trained on the counterfactual teacher's candidate groups (`cf/train`: q of each of N = 5 candidates from 2 base-policy finishes, training variants MT1 seed 42) and steers by the argmax of its predicted q; the controls choose among the same candidates without a judge (`docs/counterfactual.md`).\n\n");
+        s.push_str(&dillo_pipeline::counterfactual::steering_table(&cf_runs));
     }
     s.push_str("\n## Ablations (the paper's ablation table: steered success with each judge, the paper's rule; verdict accuracy on the test split)\n\n| task | base | multistage | stage-3 only | verdict only (head) | MLP critic |\n|---|---|---|---|---|---|\n");
     for r in &all {

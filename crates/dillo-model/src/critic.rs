@@ -54,6 +54,29 @@ pub struct QGroup {
     pub latent: Vec<f32>,
     pub chunks: Vec<Vec<f32>>,
     pub q: Vec<f64>,
+    /// Per candidate, the mean environment steps from the decision to success over its successful
+    /// finishes (`None` where none succeeded); read only with a discount below 1.
+    pub steps_to_success: Vec<Option<f64>>,
+}
+
+impl QGroup {
+    /// Each candidate's training target: `q * discount^steps_to_success`, the discounted success of
+    /// the chunk followed by the base policy (with `discount = 1`, q itself). Among candidates that
+    /// succeed equally often, the faster one scores higher, so states whose candidates all succeed
+    /// (or all fail at the same rate) still say which chunk made more progress.
+    pub fn targets(&self, discount: f64) -> Vec<f64> {
+        if discount >= 1.0 {
+            return self.q.clone();
+        }
+        self.q
+            .iter()
+            .zip(&self.steps_to_success)
+            .map(|(&q, s)| match s {
+                Some(steps) if q > 0.0 => q * discount.powf(*steps),
+                _ => q,
+            })
+            .collect()
+    }
 }
 
 /// Settings of training on candidate groups.
@@ -67,6 +90,10 @@ pub struct GroupTrainConfig {
     pub q_weight: f64,
     /// States per batch (each with all its candidates). Default 16.
     pub groups_per_batch: usize,
+    /// Discount of the target per environment step to success ([`QGroup::targets`]), in (0, 1].
+    /// Below 1 the ranking loss weighs each pair by its difference in target. Default 1: the
+    /// success fraction q alone.
+    pub discount: f64,
 }
 
 impl Default for GroupTrainConfig {
@@ -76,6 +103,7 @@ impl Default for GroupTrainConfig {
             rank_weight: 1.0,
             q_weight: 1.0,
             groups_per_batch: 16,
+            discount: 1.0,
         }
     }
 }
@@ -83,6 +111,7 @@ impl Default for GroupTrainConfig {
 /// A trained critic.
 pub struct MlpCritic {
     target: CriticTarget,
+    discount: f64,
     norm: Normalizer,
     params: Vec<Var>,
     device: Device,
@@ -141,6 +170,13 @@ struct SavedConfig {
     hidden: usize,
     latent_dim: usize,
     chunk_dim: usize,
+    /// The target's discount per step ([`GroupTrainConfig::discount`]); 1 in critics saved before it.
+    #[serde(default = "no_discount")]
+    discount: f64,
+}
+
+fn no_discount() -> f64 {
+    1.0
 }
 
 const CRITIC_FORMAT: &str = "dillo-critic/1";
@@ -149,6 +185,11 @@ impl MlpCritic {
     /// What p means for this critic.
     pub fn target(&self) -> CriticTarget {
         self.target
+    }
+
+    /// The discount of the targets it was trained on (1: p estimates q itself).
+    pub fn discount(&self) -> f64 {
+        self.discount
     }
 
     /// D_z and the chunk length it takes.
@@ -167,11 +208,21 @@ impl MlpCritic {
             ));
         }
         for (i, g) in groups.iter().enumerate() {
-            if g.chunks.len() != n || g.q.len() != n {
+            if g.chunks.len() != n || g.q.len() != n || g.steps_to_success.len() != n {
                 return Err(ModelError::Invalid(format!(
-                    "group {i} has {} candidates and {} q values; every group needs {n}",
+                    "group {i} has {} candidates, {} q values and {} step counts; every group needs {n}",
                     g.chunks.len(),
-                    g.q.len()
+                    g.q.len(),
+                    g.steps_to_success.len()
+                )));
+            }
+            if g.steps_to_success
+                .iter()
+                .flatten()
+                .any(|s| !(s.is_finite() && *s >= 0.0))
+            {
+                return Err(ModelError::Invalid(format!(
+                    "group {i}: steps to success must be finite and >= 0"
                 )));
             }
             if g.q
@@ -186,6 +237,12 @@ impl MlpCritic {
             return Err(ModelError::Invalid(format!(
                 "rank weight {} and q weight {} must be finite, >= 0 and not both 0",
                 w.0, w.1
+            )));
+        }
+        if !(cfg.discount.is_finite() && cfg.discount > 0.0 && cfg.discount <= 1.0) {
+            return Err(ModelError::Invalid(format!(
+                "discount {} must lie in (0, 1]",
+                cfg.discount
             )));
         }
         if cfg.critic.epochs == 0
@@ -218,6 +275,7 @@ impl MlpCritic {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.critic.seed);
         let critic = Self {
             target: CriticTarget::Q,
+            discount: cfg.discount,
             params: init_params(d, cfg.critic.hidden, &mut rng, &dev)?,
             norm,
             device: dev.clone(),
@@ -229,6 +287,8 @@ impl MlpCritic {
                 ..ParamsAdamW::default()
             },
         )?;
+        let targets: Vec<Vec<f64>> = groups.iter().map(|g| g.targets(cfg.discount)).collect();
+        let weighted_pairs = cfg.discount < 1.0;
         let mut order: Vec<usize> = (0..groups.len()).collect();
         let mut last = f64::NAN;
         for _ in 0..cfg.critic.epochs {
@@ -243,7 +303,7 @@ impl MlpCritic {
                 let x = critic.inputs(&rows)?;
                 let q: Vec<f32> = batch
                     .iter()
-                    .flat_map(|&g| groups[g].q.iter().map(|&v| v as f32))
+                    .flat_map(|&g| targets[g].iter().map(|&v| v as f32))
                     .collect();
                 let y = Tensor::from_vec(q.clone(), b * n, &dev)?;
                 let logit = critic.forward(&x)?;
@@ -251,28 +311,38 @@ impl MlpCritic {
                 let bce = (softplus(&logit)? - (&logit * &y)?)?.mean_all()?;
                 let mut loss = bce.affine(cfg.q_weight, 0.0)?;
                 if cfg.rank_weight > 0.0 {
-                    // sign[i, j] = sign(q_i - q_j) within each group, 0 on ties
+                    // sign[i, j] = sign(q_i - q_j) within each group (0 on ties), each pair
+                    // weighing 1, or with a discount |q_i - q_j| (a pair that differs by a step or
+                    // two weighs little beside one that differs in success)
                     let mut sign = vec![0f32; b * n * n];
+                    let mut weight = vec![0f32; b * n * n];
                     for gi in 0..b {
                         for i in 0..n {
                             for j in 0..n {
                                 let dq = q[gi * n + i] - q[gi * n + j];
-                                sign[(gi * n + i) * n + j] = if dq > 0.0 {
+                                let at = (gi * n + i) * n + j;
+                                sign[at] = if dq > 0.0 {
                                     1.0
                                 } else if dq < 0.0 {
                                     -1.0
                                 } else {
                                     0.0
                                 };
+                                weight[at] = if weighted_pairs {
+                                    dq.abs()
+                                } else {
+                                    sign[at].abs()
+                                };
                             }
                         }
                     }
-                    let pairs: f32 = sign.iter().map(|s| s.abs()).sum();
+                    let pairs: f32 = weight.iter().sum();
                     if pairs > 0.0 {
                         let s = Tensor::from_vec(sign, (b, n, n), &dev)?;
+                        let w = Tensor::from_vec(weight, (b, n, n), &dev)?;
                         let l = logit.reshape((b, n))?;
                         let diff = l.unsqueeze(2)?.broadcast_sub(&l.unsqueeze(1)?)?;
-                        let rank = (softplus(&(diff * &s)?.neg()?)? * s.abs()?)?
+                        let rank = (softplus(&(diff * &s)?.neg()?)? * w)?
                             .sum_all()?
                             .affine(1.0 / pairs as f64, 0.0)?;
                         loss = (loss + rank.affine(cfg.rank_weight, 0.0)?)?;
@@ -305,6 +375,7 @@ impl MlpCritic {
             hidden: self.params[1].as_tensor().dims1()?,
             latent_dim: self.norm.latent_dim(),
             chunk_dim: self.norm.chunk_dim(),
+            discount: self.discount,
         };
         let cfg_json = serde_json::to_vec_pretty(&cfg).expect("config serialises");
         let norm_json = serde_json::to_vec_pretty(&self.norm).expect("normaliser serialises");
@@ -379,8 +450,12 @@ impl MlpCritic {
             }
             params.push(Var::from_tensor(&t)?);
         }
+        if !(cfg.discount.is_finite() && cfg.discount > 0.0 && cfg.discount <= 1.0) {
+            return Err(bad(format!("discount {} outside (0, 1]", cfg.discount)));
+        }
         Ok(Self {
             target: cfg.target,
+            discount: cfg.discount,
             norm,
             params,
             device: dev,
@@ -421,6 +496,7 @@ impl MlpCritic {
         let params = init_params(d, cfg.hidden, &mut rng, &dev)?;
         let critic = Self {
             target: CriticTarget::Verdict,
+            discount: 1.0,
             norm,
             params,
             device: dev.clone(),
@@ -504,9 +580,80 @@ mod tests {
                     .iter()
                     .map(|c| if c[0] > 0.0 { 0.9 } else { 0.2 })
                     .collect();
-                QGroup { latent, chunks, q }
+                QGroup {
+                    latent,
+                    chunks,
+                    q,
+                    steps_to_success: vec![Some(50.0); 4],
+                }
             })
             .collect()
+    }
+
+    #[test]
+    fn discounted_targets_rank_the_faster_of_equal_successes() {
+        let g = QGroup {
+            latent: vec![0.0],
+            chunks: vec![vec![0.0]; 3],
+            q: vec![1.0, 1.0, 0.0],
+            steps_to_success: vec![Some(10.0), Some(20.0), None],
+        };
+        assert_eq!(g.targets(1.0), vec![1.0, 1.0, 0.0]);
+        let t = g.targets(0.9);
+        assert!((t[0] - 0.9f64.powi(10)).abs() < 1e-12 && t[0] > t[1] && t[2] == 0.0);
+
+        // every candidate succeeds; the one with the larger first value does so sooner
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let sooner = |count: usize, rng: &mut ChaCha8Rng| -> Vec<QGroup> {
+            (0..count)
+                .map(|_| {
+                    let chunks: Vec<Vec<f32>> = (0..4)
+                        .map(|_| vec![rng.gen_range(-1.0f32..1.0), rng.gen_range(-1.0..1.0)])
+                        .collect();
+                    let steps = chunks
+                        .iter()
+                        .map(|c| Some(if c[0] > 0.0 { 40.0 } else { 80.0 }))
+                        .collect();
+                    QGroup {
+                        latent: vec![rng.gen_range(-1.0..1.0)],
+                        chunks,
+                        q: vec![1.0; 4],
+                        steps_to_success: steps,
+                    }
+                })
+                .collect()
+        };
+        let train = sooner(200, &mut rng);
+        let cfg = |discount| GroupTrainConfig {
+            critic: CriticConfig {
+                hidden: 32,
+                epochs: 15,
+                ..CriticConfig::default()
+            },
+            discount,
+            ..GroupTrainConfig::default()
+        };
+        let (critic, _) = MlpCritic::train_on_groups(&train, &cfg(0.99)).unwrap();
+        assert_eq!(critic.discount(), 0.99);
+        let (mut right, mut pairs) = (0, 0);
+        for g in sooner(50, &mut rng) {
+            let p = critic.p_positive(&g.latent, &g.chunks).unwrap();
+            for i in 0..4 {
+                for j in 0..4 {
+                    if g.chunks[i][0] > 0.0 && g.chunks[j][0] <= 0.0 {
+                        pairs += 1;
+                        right += (p[i] > p[j]) as usize;
+                    }
+                }
+            }
+        }
+        assert!(
+            right as f64 > 0.9 * pairs as f64,
+            "{right} of {pairs} pairs ranked right"
+        );
+        for bad in [0.0, 1.5, f64::NAN] {
+            assert!(MlpCritic::train_on_groups(&train, &cfg(bad)).is_err());
+        }
     }
 
     #[test]
@@ -562,6 +709,9 @@ mod tests {
         assert!(MlpCritic::train_on_groups(&g, &cfg).is_err());
         let mut g = groups(2, 1);
         g[1].chunks.pop();
+        assert!(MlpCritic::train_on_groups(&g, &cfg).is_err());
+        let mut g = groups(2, 1);
+        g[0].steps_to_success[2] = Some(f64::INFINITY);
         assert!(MlpCritic::train_on_groups(&g, &cfg).is_err());
         let bad = GroupTrainConfig {
             rank_weight: f64::INFINITY,

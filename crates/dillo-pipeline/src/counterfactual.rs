@@ -27,6 +27,7 @@ pub fn load_groups(dirs: &[&Path]) -> Result<Vec<QGroup>> {
                 latent: group[0].latent.clone(),
                 chunks: group.iter().map(|r| r.chunk.clone()).collect(),
                 q: group.iter().map(|r| r.q).collect(),
+                steps_to_success: group.iter().map(|r| r.mean_steps_to_success).collect(),
             });
         }
     }
