@@ -99,6 +99,10 @@ struct LabelArgs {
     /// Label one decision in this many.
     #[arg(long, default_value_t = CounterfactualConfig::default().stride)]
     stride: usize,
+    /// Label only decisions before this environment step (the base episode still runs to its end);
+    /// default: every decision.
+    #[arg(long)]
+    label_until_step: Option<usize>,
     /// Seed of every random stream (base episodes, candidates, finishes).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -154,6 +158,9 @@ struct TrainCriticArgs {
     /// discount^steps, so that among equally successful candidates the faster ranks higher (1: q).
     #[arg(long, default_value_t = GroupTrainConfig::default().discount)]
     discount: f64,
+    /// Networks in the critic's ensemble (seeds `seed, seed + 1, ...`; p from their mean logit).
+    #[arg(long, default_value_t = GroupTrainConfig::default().members)]
+    members: usize,
     /// Epochs.
     #[arg(long, default_value_t = CriticConfig::default().epochs)]
     epochs: usize,
@@ -277,6 +284,7 @@ fn run_label(a: LabelArgs) -> Result<()> {
             finishes: a.finishes,
             horizon: a.horizon,
             stride: a.stride,
+            label_until_step: a.label_until_step,
             seed: a.seed,
             rule: VerdictRule {
                 margin: a.margin,
@@ -323,8 +331,9 @@ fn run_label(a: LabelArgs) -> Result<()> {
         pb.set_position(done as u64);
     };
     println!(
-        "labelling shard {}/{} of {} episodes ({} per unit), {} worker(s), N = {}, M = {}, horizon {}, stride {}",
-        shard.index, shard.count, a.episodes, a.episodes_per_unit, a.workers, a.n, a.finishes, a.horizon, a.stride
+        "labelling shard {}/{} of {} episodes ({} per unit), {} worker(s), N = {}, M = {}, horizon {}, stride {}{}",
+        shard.index, shard.count, a.episodes, a.episodes_per_unit, a.workers, a.n, a.finishes, a.horizon, a.stride,
+        a.label_until_step.map_or(String::new(), |s| format!(", decisions before step {s}"))
     );
     let r = label_run(
         &a.out,
@@ -380,6 +389,7 @@ fn run_train(a: TrainCriticArgs) -> Result<()> {
         },
         rank_weight: a.rank_weight,
         discount: a.discount,
+        members: a.members,
         ..GroupTrainConfig::default()
     };
     let t = std::time::Instant::now();

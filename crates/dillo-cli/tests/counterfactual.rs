@@ -138,4 +138,15 @@ fn shards_in_separate_processes_merge_into_the_single_process_run() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("another configuration"));
+
+    // labelling only the start of each episode gives the same rows there, and none after
+    let early = t.path().join("early");
+    label(&early, &["--label-until-step", "100"], &[]);
+    let want: Vec<_> = expect
+        .iter()
+        .filter(|r| r.env_step < 100)
+        .cloned()
+        .collect();
+    assert!(!want.is_empty() && want.len() < expect.len());
+    assert_eq!(rows(&early), want);
 }

@@ -90,6 +90,10 @@ pub struct GroupTrainConfig {
     pub q_weight: f64,
     /// States per batch (each with all its candidates). Default 16.
     pub groups_per_batch: usize,
+    /// Networks trained from seeds `seed, seed + 1, ...` (initialisation and batch order); the
+    /// critic's logit is their mean, which steadies an argmax over candidates that differ little.
+    /// Default 1.
+    pub members: usize,
     /// Discount of the target per environment step to success ([`QGroup::targets`]), in (0, 1].
     /// Below 1 the ranking loss weighs each pair by its difference in target. Default 1: the
     /// success fraction q alone.
@@ -104,15 +108,17 @@ impl Default for GroupTrainConfig {
             q_weight: 1.0,
             groups_per_batch: 16,
             discount: 1.0,
+            members: 1,
         }
     }
 }
 
-/// A trained critic.
+/// A trained critic: one network, or the mean logit of an ensemble of them.
 pub struct MlpCritic {
     target: CriticTarget,
     discount: f64,
     norm: Normalizer,
+    /// [`PARAMS_PER_NET`] parameters per member network, member after member.
     params: Vec<Var>,
     device: Device,
 }
@@ -148,6 +154,19 @@ fn softplus(t: &Tensor) -> Result<Tensor> {
     Ok((t.relu()? + t.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?)
 }
 
+/// Parameters of one member network.
+const PARAMS_PER_NET: usize = 10;
+
+/// The saved name of parameter `name` of member `m` (member 0 keeps the bare names, so a
+/// one-network critic reads as before).
+fn member_param_name(m: usize, name: &str) -> String {
+    if m == 0 {
+        name.to_string()
+    } else {
+        format!("member{m}.{name}")
+    }
+}
+
 /// Parameter names in a saved critic.
 const PARAM_NAMES: [&str; 10] = [
     "l1.weight",
@@ -173,10 +192,17 @@ struct SavedConfig {
     /// The target's discount per step ([`GroupTrainConfig::discount`]); 1 in critics saved before it.
     #[serde(default = "no_discount")]
     discount: f64,
+    /// Member networks ([`GroupTrainConfig::members`]); 1 in critics saved before it.
+    #[serde(default = "one_member")]
+    members: usize,
 }
 
 fn no_discount() -> f64 {
     1.0
+}
+
+fn one_member() -> usize {
+    1
 }
 
 const CRITIC_FORMAT: &str = "dillo-critic/1";
@@ -246,13 +272,14 @@ impl MlpCritic {
             )));
         }
         if cfg.critic.epochs == 0
+            || cfg.members == 0
             || cfg.groups_per_batch == 0
             || !(cfg.critic.lr.is_finite()
                 && cfg.critic.lr.is_sign_positive()
                 && cfg.critic.lr != 0.0)
         {
             return Err(ModelError::Invalid(
-                "epochs, groups per batch and the learning rate must be > 0".into(),
+                "epochs, members, groups per batch and the learning rate must be > 0".into(),
             ));
         }
         let examples: Vec<Example> = groups
@@ -272,87 +299,91 @@ impl MlpCritic {
         let dev = Device::Cpu;
         let norm = Normalizer::fit(&examples)?;
         let d = norm.latent_dim() + norm.chunk_dim();
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.critic.seed);
-        let critic = Self {
+        let mut critic = Self {
             target: CriticTarget::Q,
             discount: cfg.discount,
-            params: init_params(d, cfg.critic.hidden, &mut rng, &dev)?,
+            params: Vec::with_capacity(cfg.members * PARAMS_PER_NET),
             norm,
             device: dev.clone(),
         };
-        let mut opt = AdamW::new(
-            critic.params.clone(),
-            ParamsAdamW {
-                lr: cfg.critic.lr,
-                ..ParamsAdamW::default()
-            },
-        )?;
         let targets: Vec<Vec<f64>> = groups.iter().map(|g| g.targets(cfg.discount)).collect();
         let weighted_pairs = cfg.discount < 1.0;
-        let mut order: Vec<usize> = (0..groups.len()).collect();
         let mut last = f64::NAN;
-        for _ in 0..cfg.critic.epochs {
-            order.shuffle(&mut rng);
-            let (mut sum, mut batches) = (0.0, 0);
-            for batch in order.chunks(cfg.groups_per_batch) {
-                let b = batch.len();
-                let rows: Vec<&Example> = batch
-                    .iter()
-                    .flat_map(|&g| examples[g * n..(g + 1) * n].iter())
-                    .collect();
-                let x = critic.inputs(&rows)?;
-                let q: Vec<f32> = batch
-                    .iter()
-                    .flat_map(|&g| targets[g].iter().map(|&v| v as f32))
-                    .collect();
-                let y = Tensor::from_vec(q.clone(), b * n, &dev)?;
-                let logit = critic.forward(&x)?;
-                // soft-target BCE with logits: softplus(x) - y x
-                let bce = (softplus(&logit)? - (&logit * &y)?)?.mean_all()?;
-                let mut loss = bce.affine(cfg.q_weight, 0.0)?;
-                if cfg.rank_weight > 0.0 {
-                    // sign[i, j] = sign(q_i - q_j) within each group (0 on ties), each pair
-                    // weighing 1, or with a discount |q_i - q_j| (a pair that differs by a step or
-                    // two weighs little beside one that differs in success)
-                    let mut sign = vec![0f32; b * n * n];
-                    let mut weight = vec![0f32; b * n * n];
-                    for gi in 0..b {
-                        for i in 0..n {
-                            for j in 0..n {
-                                let dq = q[gi * n + i] - q[gi * n + j];
-                                let at = (gi * n + i) * n + j;
-                                sign[at] = if dq > 0.0 {
-                                    1.0
-                                } else if dq < 0.0 {
-                                    -1.0
-                                } else {
-                                    0.0
-                                };
-                                weight[at] = if weighted_pairs {
-                                    dq.abs()
-                                } else {
-                                    sign[at].abs()
-                                };
+        for member in 0..cfg.members {
+            let mut rng = ChaCha8Rng::seed_from_u64(cfg.critic.seed.wrapping_add(member as u64));
+            let params = init_params(d, cfg.critic.hidden, &mut rng, &dev)?;
+            critic.params.extend(params.iter().cloned());
+            let mut opt = AdamW::new(
+                params,
+                ParamsAdamW {
+                    lr: cfg.critic.lr,
+                    ..ParamsAdamW::default()
+                },
+            )?;
+            let mut order: Vec<usize> = (0..groups.len()).collect();
+            for _ in 0..cfg.critic.epochs {
+                order.shuffle(&mut rng);
+                let (mut sum, mut batches) = (0.0, 0);
+                for batch in order.chunks(cfg.groups_per_batch) {
+                    let b = batch.len();
+                    let rows: Vec<&Example> = batch
+                        .iter()
+                        .flat_map(|&g| examples[g * n..(g + 1) * n].iter())
+                        .collect();
+                    let x = critic.inputs(&rows)?;
+                    let q: Vec<f32> = batch
+                        .iter()
+                        .flat_map(|&g| targets[g].iter().map(|&v| v as f32))
+                        .collect();
+                    let y = Tensor::from_vec(q.clone(), b * n, &dev)?;
+                    let logit = critic.forward_member(&x, member)?;
+                    // soft-target BCE with logits: softplus(x) - y x
+                    let bce = (softplus(&logit)? - (&logit * &y)?)?.mean_all()?;
+                    let mut loss = bce.affine(cfg.q_weight, 0.0)?;
+                    if cfg.rank_weight > 0.0 {
+                        // sign[i, j] = sign(q_i - q_j) within each group (0 on ties), each pair
+                        // weighing 1, or with a discount |q_i - q_j| (a pair that differs by a step or
+                        // two weighs little beside one that differs in success)
+                        let mut sign = vec![0f32; b * n * n];
+                        let mut weight = vec![0f32; b * n * n];
+                        for gi in 0..b {
+                            for i in 0..n {
+                                for j in 0..n {
+                                    let dq = q[gi * n + i] - q[gi * n + j];
+                                    let at = (gi * n + i) * n + j;
+                                    sign[at] = if dq > 0.0 {
+                                        1.0
+                                    } else if dq < 0.0 {
+                                        -1.0
+                                    } else {
+                                        0.0
+                                    };
+                                    weight[at] = if weighted_pairs {
+                                        dq.abs()
+                                    } else {
+                                        sign[at].abs()
+                                    };
+                                }
                             }
                         }
+                        let pairs: f32 = weight.iter().sum();
+                        if pairs > 0.0 {
+                            let s = Tensor::from_vec(sign, (b, n, n), &dev)?;
+                            let w = Tensor::from_vec(weight, (b, n, n), &dev)?;
+                            let l = logit.reshape((b, n))?;
+                            let diff = l.unsqueeze(2)?.broadcast_sub(&l.unsqueeze(1)?)?;
+                            let rank = (softplus(&(diff * &s)?.neg()?)? * w)?
+                                .sum_all()?
+                                .affine(1.0 / pairs as f64, 0.0)?;
+                            loss = (loss + rank.affine(cfg.rank_weight, 0.0)?)?;
+                        }
                     }
-                    let pairs: f32 = weight.iter().sum();
-                    if pairs > 0.0 {
-                        let s = Tensor::from_vec(sign, (b, n, n), &dev)?;
-                        let w = Tensor::from_vec(weight, (b, n, n), &dev)?;
-                        let l = logit.reshape((b, n))?;
-                        let diff = l.unsqueeze(2)?.broadcast_sub(&l.unsqueeze(1)?)?;
-                        let rank = (softplus(&(diff * &s)?.neg()?)? * w)?
-                            .sum_all()?
-                            .affine(1.0 / pairs as f64, 0.0)?;
-                        loss = (loss + rank.affine(cfg.rank_weight, 0.0)?)?;
-                    }
+                    opt.backward_step(&loss)?;
+                    sum += loss.to_scalar::<f32>()? as f64;
+                    batches += 1;
                 }
-                opt.backward_step(&loss)?;
-                sum += loss.to_scalar::<f32>()? as f64;
-                batches += 1;
+                last = sum / batches.max(1) as f64;
             }
-            last = sum / batches.max(1) as f64;
         }
         if !last.is_finite() {
             return Err(ModelError::Invalid(format!(
@@ -376,15 +407,22 @@ impl MlpCritic {
             latent_dim: self.norm.latent_dim(),
             chunk_dim: self.norm.chunk_dim(),
             discount: self.discount,
+            members: self.params.len() / PARAMS_PER_NET,
         };
         let cfg_json = serde_json::to_vec_pretty(&cfg).expect("config serialises");
         let norm_json = serde_json::to_vec_pretty(&self.norm).expect("normaliser serialises");
         std::fs::write(tmp.join("config.json"), cfg_json).map_err(io)?;
         std::fs::write(tmp.join("normalizer.json"), norm_json).map_err(io)?;
-        let tensors: std::collections::HashMap<String, Tensor> = PARAM_NAMES
-            .iter()
-            .zip(&self.params)
-            .map(|(n, v)| (n.to_string(), v.as_tensor().clone()))
+        let tensors: std::collections::HashMap<String, Tensor> = self
+            .params
+            .chunks(PARAMS_PER_NET)
+            .enumerate()
+            .flat_map(|(m, net)| {
+                PARAM_NAMES
+                    .iter()
+                    .zip(net)
+                    .map(move |(n, v)| (member_param_name(m, n), v.as_tensor().clone()))
+            })
             .collect();
         candle_core::safetensors::save(&tensors, tmp.join("weights.safetensors"))?;
         if dir.exists() {
@@ -429,10 +467,19 @@ impl MlpCritic {
             &[1, h],
             &[1],
         ];
-        let mut params = Vec::with_capacity(10);
-        for (name, shape) in PARAM_NAMES.iter().zip(shapes) {
+        if cfg.members == 0 {
+            return Err(bad("config.json: members must be at least 1".into()));
+        }
+        let mut params = Vec::with_capacity(cfg.members * PARAMS_PER_NET);
+        let names = (0..cfg.members).flat_map(|m| {
+            PARAM_NAMES
+                .iter()
+                .zip(shapes)
+                .map(move |(n, shape)| (member_param_name(m, n), shape))
+        });
+        for (name, shape) in names {
             let t = tensors
-                .remove(*name)
+                .remove(&name)
                 .ok_or_else(|| bad(format!("weights.safetensors has no '{name}'")))?;
             if t.dims() != shape {
                 return Err(bad(format!(
@@ -462,8 +509,23 @@ impl MlpCritic {
         })
     }
 
+    /// The mean logit of the member networks.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let p = &self.params;
+        let members = self.params.len() / PARAMS_PER_NET;
+        let mut sum = self.forward_member(x, 0)?;
+        for m in 1..members {
+            sum = (sum + self.forward_member(x, m)?)?;
+        }
+        Ok(if members > 1 {
+            sum.affine(1.0 / members as f64, 0.0)?
+        } else {
+            sum
+        })
+    }
+
+    /// The logit of member network `m`.
+    fn forward_member(&self, x: &Tensor, m: usize) -> Result<Tensor> {
+        let p = &self.params[m * PARAMS_PER_NET..(m + 1) * PARAMS_PER_NET];
         let lin = |x: &Tensor, w: &Var, b: &Var| -> Result<Tensor> {
             Ok(x.matmul(&w.as_tensor().t()?)?
                 .broadcast_add(b.as_tensor())?)
@@ -698,6 +760,45 @@ mod tests {
         std::fs::write(path.join("weights.safetensors"), b"junk").unwrap();
         let e = MlpCritic::load(&path).err().unwrap().to_string();
         assert!(e.contains("weights.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn an_ensemble_averages_its_members_and_survives_a_save() {
+        let cfg = |members| GroupTrainConfig {
+            critic: CriticConfig {
+                hidden: 16,
+                epochs: 3,
+                ..CriticConfig::default()
+            },
+            members,
+            ..GroupTrainConfig::default()
+        };
+        let train = groups(60, 1);
+        let (one, _) = MlpCritic::train_on_groups(&train, &cfg(1)).unwrap();
+        let (three, _) = MlpCritic::train_on_groups(&train, &cfg(3)).unwrap();
+        let g = &groups(1, 9)[0];
+        // member 0 of the ensemble is the one-network critic of the same seed
+        let p1 = one.p_positive(&g.latent, &g.chunks).unwrap();
+        let p3 = three.p_positive(&g.latent, &g.chunks).unwrap();
+        assert_ne!(p1, p3);
+        let rows: Vec<f32> = g
+            .chunks
+            .iter()
+            .flat_map(|c| {
+                let mut r = three.norm.latent(&g.latent).unwrap();
+                r.extend(three.norm.chunk(c).unwrap());
+                r
+            })
+            .collect();
+        let x = Tensor::from_vec(rows, (g.chunks.len(), 5), &Device::Cpu).unwrap();
+        let member0: Vec<f32> = three.forward_member(&x, 0).unwrap().to_vec1().unwrap();
+        let solo: Vec<f32> = one.forward(&x).unwrap().to_vec1().unwrap();
+        assert_eq!(member0, solo);
+        let dir = tempfile::tempdir().unwrap();
+        three.save(dir.path().join("c").as_path()).unwrap();
+        let back = MlpCritic::load(dir.path().join("c").as_path()).unwrap();
+        assert_eq!(back.p_positive(&g.latent, &g.chunks).unwrap(), p3);
+        assert!(MlpCritic::train_on_groups(&train, &cfg(0)).is_err());
     }
 
     #[test]

@@ -29,6 +29,12 @@ pub struct CounterfactualConfig {
     pub horizon: usize,
     /// Label one decision in `stride` (the others are executed, not labelled). Default 2.
     pub stride: usize,
+    /// Label only decisions taken before this environment step (the base episode still runs to
+    /// its end). Where a task is decided early, as sweep-into is in its first few chunks, the
+    /// later states of a failing episode are stuck (no candidate succeeds from them) and cost the
+    /// most finish steps. Default `None`: every decision.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label_until_step: Option<usize>,
     /// Seed of every random stream (the base episode, the candidates, the finishes). Default 0.
     pub seed: u64,
     /// The verdict rule over a group of q values.
@@ -42,6 +48,7 @@ impl Default for CounterfactualConfig {
             finishes: 2,
             horizon: 300,
             stride: 2,
+            label_until_step: None,
             seed: 0,
             rule: VerdictRule::default(),
         }
@@ -52,6 +59,9 @@ impl CounterfactualConfig {
     /// Check every field (a clear error naming the bad one).
     pub fn validate(&self) -> Result<(), TeacherError> {
         let bad = |m: String| Err(TeacherError::Config(m));
+        if self.label_until_step == Some(0) {
+            return bad("label_until_step must be at least 1 (or unset: every decision)".into());
+        }
         if self.n == 0 || self.finishes == 0 || self.horizon == 0 || self.stride == 0 {
             return bad(format!(
                 "n ({}), finishes ({}), horizon ({}) and stride ({}) must each be at least 1",
@@ -298,7 +308,8 @@ pub fn label_episode(
             .into_iter()
             .map(ActionChunk::into_vec)
             .collect();
-        if decision as usize % cfg.stride == 0 {
+        let in_window = cfg.label_until_step.is_none_or(|until| out.steps < until);
+        if in_window && decision as usize % cfg.stride == 0 {
             let start = env.snapshot().map_err(sim)?;
             let finish_seed = rng.next_u64();
             let outcomes = evaluate_candidates(
