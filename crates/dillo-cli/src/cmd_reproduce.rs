@@ -604,8 +604,9 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
     Ok(())
 }
 
-/// The counterfactual arm: label candidate groups with `policy` on the training variants, train the
-/// critic (ranking loss, the shipped settings), and steer with it (argmax) beside the controls.
+/// The counterfactual arm: label candidate groups with `policy` on the training variants (whole
+/// episodes, every third decision: the shipped drawer-open critic's recipe), train the critic
+/// (ranking loss), and steer with it (argmax) beside the controls.
 fn counterfactual_stages(task: Task, dir: &Path, plan: &Plan, policy: &str) -> Result<()> {
     let groups = p(dir, "cf/train");
     let critic = p(dir, "cf/critic");

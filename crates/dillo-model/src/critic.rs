@@ -154,6 +154,32 @@ fn softplus(t: &Tensor) -> Result<Tensor> {
     Ok((t.relu()? + t.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?)
 }
 
+/// For the `b` groups of `n` targets in `q`, the pairwise ranking loss's `sign[g, i, j]` =
+/// sign(q_i - q_j) (0 on ties) and each pair's weight: 1 for every pair with different targets, or
+/// with `weighted` |q_i - q_j| (under a discount, a pair that differs by a step or two weighs little
+/// beside one that differs in success).
+fn pair_signs(q: &[f32], b: usize, n: usize, weighted: bool) -> (Vec<f32>, Vec<f32>) {
+    let mut sign = vec![0f32; b * n * n];
+    let mut weight = vec![0f32; b * n * n];
+    for g in 0..b {
+        for i in 0..n {
+            for j in 0..n {
+                let dq = q[g * n + i] - q[g * n + j];
+                let at = (g * n + i) * n + j;
+                sign[at] = if dq > 0.0 {
+                    1.0
+                } else if dq < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                };
+                weight[at] = if weighted { dq.abs() } else { sign[at].abs() };
+            }
+        }
+    }
+    (sign, weight)
+}
+
 /// Parameters of one member network.
 const PARAMS_PER_NET: usize = 10;
 
@@ -203,6 +229,11 @@ fn no_discount() -> f64 {
 
 fn one_member() -> usize {
     1
+}
+
+/// Whether `d` is a usable target discount: finite, in (0, 1].
+fn discount_in_range(d: f64) -> bool {
+    d.is_finite() && d > 0.0 && d <= 1.0
 }
 
 const CRITIC_FORMAT: &str = "dillo-critic/1";
@@ -265,7 +296,7 @@ impl MlpCritic {
                 w.0, w.1
             )));
         }
-        if !(cfg.discount.is_finite() && cfg.discount > 0.0 && cfg.discount <= 1.0) {
+        if !discount_in_range(cfg.discount) {
             return Err(ModelError::Invalid(format!(
                 "discount {} must lie in (0, 1]",
                 cfg.discount
@@ -341,31 +372,7 @@ impl MlpCritic {
                     let bce = (softplus(&logit)? - (&logit * &y)?)?.mean_all()?;
                     let mut loss = bce.affine(cfg.q_weight, 0.0)?;
                     if cfg.rank_weight > 0.0 {
-                        // sign[i, j] = sign(q_i - q_j) within each group (0 on ties), each pair
-                        // weighing 1, or with a discount |q_i - q_j| (a pair that differs by a step or
-                        // two weighs little beside one that differs in success)
-                        let mut sign = vec![0f32; b * n * n];
-                        let mut weight = vec![0f32; b * n * n];
-                        for gi in 0..b {
-                            for i in 0..n {
-                                for j in 0..n {
-                                    let dq = q[gi * n + i] - q[gi * n + j];
-                                    let at = (gi * n + i) * n + j;
-                                    sign[at] = if dq > 0.0 {
-                                        1.0
-                                    } else if dq < 0.0 {
-                                        -1.0
-                                    } else {
-                                        0.0
-                                    };
-                                    weight[at] = if weighted_pairs {
-                                        dq.abs()
-                                    } else {
-                                        sign[at].abs()
-                                    };
-                                }
-                            }
-                        }
+                        let (sign, weight) = pair_signs(&q, b, n, weighted_pairs);
                         let pairs: f32 = weight.iter().sum();
                         if pairs > 0.0 {
                             let s = Tensor::from_vec(sign, (b, n, n), &dev)?;
@@ -470,6 +477,9 @@ impl MlpCritic {
         if cfg.members == 0 {
             return Err(bad("config.json: members must be at least 1".into()));
         }
+        if !discount_in_range(cfg.discount) {
+            return Err(bad(format!("discount {} outside (0, 1]", cfg.discount)));
+        }
         let mut params = Vec::with_capacity(cfg.members * PARAMS_PER_NET);
         let names = (0..cfg.members).flat_map(|m| {
             PARAM_NAMES
@@ -496,9 +506,6 @@ impl MlpCritic {
                 return Err(bad(format!("'{name}' holds a NaN or infinite value")));
             }
             params.push(Var::from_tensor(&t)?);
-        }
-        if !(cfg.discount.is_finite() && cfg.discount > 0.0 && cfg.discount <= 1.0) {
-            return Err(bad(format!("discount {} outside (0, 1]", cfg.discount)));
         }
         Ok(Self {
             target: cfg.target,
@@ -598,6 +605,11 @@ impl MlpCritic {
 
     /// p(Positive) of N chunks for one latent (the steering call).
     pub fn p_positive(&self, latent: &[f32], chunks: &[Vec<f32>]) -> Result<Vec<f64>> {
+        self.probabilities(&self.candidate_inputs(latent, chunks)?)
+    }
+
+    /// The normalised input rows of one state's candidates: z_t beside each chunk.
+    fn candidate_inputs(&self, latent: &[f32], chunks: &[Vec<f32>]) -> Result<Tensor> {
         let z = self.norm.latent(latent)?;
         let mut rows = Vec::with_capacity(chunks.len() * (z.len() + self.norm.chunk_dim()));
         for c in chunks {
@@ -605,8 +617,7 @@ impl MlpCritic {
             rows.extend(self.norm.chunk(c)?);
         }
         let d = self.norm.latent_dim() + self.norm.chunk_dim();
-        let x = Tensor::from_vec(rows, (chunks.len(), d), &self.device)?;
-        self.probabilities(&x)
+        Ok(Tensor::from_vec(rows, (chunks.len(), d), &self.device)?)
     }
 
     fn probabilities(&self, x: &Tensor) -> Result<Vec<f64>> {
@@ -781,16 +792,7 @@ mod tests {
         let p1 = one.p_positive(&g.latent, &g.chunks).unwrap();
         let p3 = three.p_positive(&g.latent, &g.chunks).unwrap();
         assert_ne!(p1, p3);
-        let rows: Vec<f32> = g
-            .chunks
-            .iter()
-            .flat_map(|c| {
-                let mut r = three.norm.latent(&g.latent).unwrap();
-                r.extend(three.norm.chunk(c).unwrap());
-                r
-            })
-            .collect();
-        let x = Tensor::from_vec(rows, (g.chunks.len(), 5), &Device::Cpu).unwrap();
+        let x = three.candidate_inputs(&g.latent, &g.chunks).unwrap();
         let member0: Vec<f32> = three.forward_member(&x, 0).unwrap().to_vec1().unwrap();
         let solo: Vec<f32> = one.forward(&x).unwrap().to_vec1().unwrap();
         assert_eq!(member0, solo);
