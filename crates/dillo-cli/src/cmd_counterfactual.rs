@@ -5,6 +5,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use dillo_model::critic::{CriticConfig, GroupTrainConfig, MlpCritic};
+use dillo_model::groups::GroupLoss;
+use dillo_model::student_groups::StudentGroupConfig;
+use dillo_model::VerdictMode;
 use dillo_policy::{checkpoint, Device};
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use dillo_teacher::counterfactual::{CounterfactualConfig, VerdictRule};
@@ -27,7 +30,11 @@ enum CfCommand {
     Merge(MergeArgs),
     /// Train the MLP critic on candidate groups (soft-target BCE on q + within-state ranking).
     TrainCritic(TrainCriticArgs),
-    /// Within-state AUC, regret and calibration of a saved critic on candidate groups.
+    /// Train the student's verdict (head, or the token-first verdict over the task prompt) on
+    /// candidate groups with the critic's loss; steer with it by `dillo steer eval --student OUT
+    /// --selection argmax`.
+    TrainStudent(TrainStudentArgs),
+    /// Within-state AUC, regret and calibration of a saved critic (or student) on candidate groups.
     EvalCritic(EvalCriticArgs),
     /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
     Ship(ShipCriticArgs),
@@ -152,11 +159,11 @@ struct TrainCriticArgs {
     #[arg(long, value_delimiter = ',')]
     validation: Vec<PathBuf>,
     /// Weight of the within-state pairwise ranking loss (0: the plain soft-target loss).
-    #[arg(long, default_value_t = GroupTrainConfig::default().rank_weight)]
+    #[arg(long, default_value_t = GroupLoss::default().rank_weight)]
     rank_weight: f64,
     /// Discount per environment step to success of the training target, in (0, 1]: q times
     /// discount^steps, so that among equally successful candidates the faster ranks higher (1: q).
-    #[arg(long, default_value_t = GroupTrainConfig::default().discount)]
+    #[arg(long, default_value_t = GroupLoss::default().discount)]
     discount: f64,
     /// Networks in the critic's ensemble (seeds `seed, seed + 1, ...`; p from their mean logit).
     #[arg(long, default_value_t = GroupTrainConfig::default().members)]
@@ -178,11 +185,73 @@ struct TrainCriticArgs {
     out: PathBuf,
 }
 
+/// The verdict modes that train on groups without a description.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum GroupVerdict {
+    /// The verdict head on the projector output (no LLM pass).
+    Head,
+    /// The LLM's verdict token right after the prefix, over the task prompt's KV cache.
+    TokenFirst,
+}
+
+impl From<GroupVerdict> for VerdictMode {
+    fn from(v: GroupVerdict) -> Self {
+        match v {
+            GroupVerdict::Head => VerdictMode::Head,
+            GroupVerdict::TokenFirst => VerdictMode::TokenFirst,
+        }
+    }
+}
+
+#[derive(Args)]
+struct TrainStudentArgs {
+    /// Groups folders to train on (one task).
+    #[arg(long, required = true, value_delimiter = ',')]
+    groups: Vec<PathBuf>,
+    /// Groups folders to score the student on after training (held-out variants).
+    #[arg(long, value_delimiter = ',')]
+    validation: Vec<PathBuf>,
+    /// Verdict mode.
+    #[arg(long, value_enum, default_value_t = GroupVerdict::Head)]
+    verdict: GroupVerdict,
+    /// Start from this saved student (its projectors, adapters and normaliser); default a fresh
+    /// student on the cached Gemma-3 270M.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Weight of the within-state pairwise ranking loss (0: the plain soft-target loss).
+    #[arg(long, default_value_t = GroupLoss::default().rank_weight)]
+    rank_weight: f64,
+    /// Discount per environment step to success of the training target, in (0, 1].
+    #[arg(long, default_value_t = GroupLoss::default().discount)]
+    discount: f64,
+    /// Epochs.
+    #[arg(long, default_value_t = StudentGroupConfig::default().epochs)]
+    epochs: usize,
+    /// Peak learning rate.
+    #[arg(long, default_value_t = StudentGroupConfig::default().lr)]
+    lr: f64,
+    /// Seed of the batch order.
+    #[arg(long, default_value_t = StudentGroupConfig::default().seed)]
+    seed: u64,
+    /// Threads of the backbone's matrix products (default: DILLO_THREADS, else 2).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// The saved student's folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
+}
+
 #[derive(Args)]
 struct EvalCriticArgs {
     /// A critic saved by `train-critic`.
+    #[arg(long, required_unless_present = "student", conflicts_with = "student")]
+    critic: Option<PathBuf>,
+    /// Or a student saved by `train-student` (or any student: its p is scored against q).
     #[arg(long)]
-    critic: PathBuf,
+    student: Option<PathBuf>,
     /// Groups folders to score on.
     #[arg(long, required = true, value_delimiter = ',')]
     groups: Vec<PathBuf>,
@@ -238,10 +307,20 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             println!("{} files verified in {}", m.files.len(), shipped.display());
             Ok(())
         }
+        CfCommand::TrainStudent(a) => run_train_student(a),
         CfCommand::EvalCritic(a) => {
-            let critic = MlpCritic::load(&a.critic)?;
             let dirs: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
-            let m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &dirs)?;
+            let m = match (&a.critic, &a.student) {
+                (Some(c), _) => {
+                    dillo_pipeline::counterfactual::evaluate_critic(&MlpCritic::load(c)?, &dirs)?
+                }
+                (None, Some(s)) => {
+                    dillo_lm::set_threads(dillo_lm::load::threads_from_env(2));
+                    let student = dillo_pipeline::demo::load_saved_student(s)?;
+                    dillo_pipeline::counterfactual::evaluate_student(&student, &dirs)?
+                }
+                (None, None) => bail!("name --critic or --student"),
+            };
             print_metrics(&m);
             if let Some(out) = &a.out {
                 crate::write_json_atomically(out, &serde_json::to_value(&m)?)?;
@@ -387,8 +466,11 @@ fn run_train(a: TrainCriticArgs) -> Result<()> {
             seed: a.seed,
             ..CriticConfig::default()
         },
-        rank_weight: a.rank_weight,
-        discount: a.discount,
+        loss: GroupLoss {
+            rank_weight: a.rank_weight,
+            discount: a.discount,
+            ..GroupLoss::default()
+        },
         members: a.members,
         ..GroupTrainConfig::default()
     };
@@ -407,6 +489,88 @@ fn run_train(a: TrainCriticArgs) -> Result<()> {
     if !a.validation.is_empty() {
         let val: Vec<&std::path::Path> = a.validation.iter().map(PathBuf::as_path).collect();
         let m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &val)?;
+        print!("validation: ");
+        print_metrics(&m);
+        crate::write_json_atomically(
+            &a.out.join("validation.json"),
+            &serde_json::json!({"train": train_m, "validation": m, "rank_weight": a.rank_weight}),
+        )?;
+    }
+    Ok(())
+}
+
+fn run_train_student(a: TrainStudentArgs) -> Result<()> {
+    dillo_lm::set_threads(
+        a.threads
+            .unwrap_or_else(|| dillo_lm::load::threads_from_env(2)),
+    );
+    let cfg = StudentGroupConfig {
+        loss: GroupLoss {
+            rank_weight: a.rank_weight,
+            discount: a.discount,
+            ..GroupLoss::default()
+        },
+        epochs: a.epochs,
+        lr: a.lr,
+        seed: a.seed,
+        ..StudentGroupConfig::default()
+    };
+    let start = match &a.init {
+        Some(p) => dillo_pipeline::counterfactual::StudentStart::From(p.clone()),
+        None => dillo_pipeline::counterfactual::StudentStart::Fresh,
+    };
+    let t = std::time::Instant::now();
+    let train: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
+    let bar = if a.no_progress {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(0)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} steps {msg} {elapsed} (eta {eta})",
+        )
+        .expect("progress template"),
+    );
+    let (student, loss, train_m) = dillo_pipeline::counterfactual::train_student(
+        &train,
+        &start,
+        a.verdict.into(),
+        &cfg,
+        &a.out,
+        |st| {
+            bar.set_length(st.steps as u64);
+            bar.set_position(st.step as u64);
+            bar.set_message(format!("epoch {} loss {:.4}", st.epoch + 1, st.loss));
+            // One line per tenth of the run too, for logs (the bar draws only on a terminal).
+            let tenth = st.steps.div_ceil(10).max(1);
+            if st.step % tenth == 0 || st.step == st.steps {
+                bar.suspend(|| {
+                    eprintln!(
+                        "step {}/{} (epoch {}): loss {:.4}, {:.0} s",
+                        st.step,
+                        st.steps,
+                        st.epoch + 1,
+                        st.loss,
+                        st.elapsed_s
+                    )
+                });
+            }
+        },
+    )?;
+    bar.finish_and_clear();
+    println!(
+        "student ({:?} verdict) trained on {} states in {:.1} s (final loss {loss:.4}) -> {}",
+        VerdictMode::from(a.verdict),
+        train_m.groups,
+        t.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    print!("train: ");
+    print_metrics(&train_m);
+    if !a.validation.is_empty() {
+        let val: Vec<&std::path::Path> = a.validation.iter().map(PathBuf::as_path).collect();
+        let m = dillo_pipeline::counterfactual::evaluate_student(&student, &val)?;
         print!("validation: ");
         print_metrics(&m);
         crate::write_json_atomically(

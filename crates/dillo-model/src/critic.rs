@@ -7,6 +7,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::example::Example;
+pub use crate::groups::QGroup;
+use crate::groups::{check_groups, discount_in_range, softplus, GroupLoss};
 use crate::normalize::Normalizer;
 use crate::projector::layer_norm;
 use crate::{ModelError, Result};
@@ -48,66 +50,27 @@ pub enum CriticTarget {
     Q,
 }
 
-/// One labelled state for [`MlpCritic::train_on_groups`]: z_t, and each candidate's chunk with q.
-#[derive(Debug, Clone, PartialEq)]
-pub struct QGroup {
-    pub latent: Vec<f32>,
-    pub chunks: Vec<Vec<f32>>,
-    pub q: Vec<f64>,
-    /// Per candidate, the mean environment steps from the decision to success over its successful
-    /// finishes (`None` where none succeeded); read only with a discount below 1.
-    pub steps_to_success: Vec<Option<f64>>,
-}
-
-impl QGroup {
-    /// Each candidate's training target: `q * discount^steps_to_success`, the discounted success of
-    /// the chunk followed by the base policy (with `discount = 1`, q itself). Among candidates that
-    /// succeed equally often, the faster one scores higher, so states whose candidates all succeed
-    /// (or all fail at the same rate) still say which chunk made more progress.
-    pub fn targets(&self, discount: f64) -> Vec<f64> {
-        if discount >= 1.0 {
-            return self.q.clone();
-        }
-        self.q
-            .iter()
-            .zip(&self.steps_to_success)
-            .map(|(&q, s)| match s {
-                Some(steps) if q > 0.0 => q * discount.powf(*steps),
-                _ => q,
-            })
-            .collect()
-    }
-}
-
 /// Settings of training on candidate groups.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroupTrainConfig {
     /// The network and optimiser settings (epochs, lr, width, seed).
     pub critic: CriticConfig,
-    /// Weight of the within-group pairwise ranking loss beside the soft-target BCE on q. Default 1.
-    pub rank_weight: f64,
-    /// Weight of the soft-target BCE on q. Default 1.
-    pub q_weight: f64,
+    /// The loss: soft-target BCE on q, the within-state ranking term, the target's discount.
+    pub loss: GroupLoss,
     /// States per batch (each with all its candidates). Default 16.
     pub groups_per_batch: usize,
     /// Networks trained from seeds `seed, seed + 1, ...` (initialisation and batch order); the
     /// critic's logit is their mean, which steadies an argmax over candidates that differ little.
     /// Default 1.
     pub members: usize,
-    /// Discount of the target per environment step to success ([`QGroup::targets`]), in (0, 1].
-    /// Below 1 the ranking loss weighs each pair by its difference in target. Default 1: the
-    /// success fraction q alone.
-    pub discount: f64,
 }
 
 impl Default for GroupTrainConfig {
     fn default() -> Self {
         Self {
             critic: CriticConfig::default(),
-            rank_weight: 1.0,
-            q_weight: 1.0,
+            loss: GroupLoss::default(),
             groups_per_batch: 16,
-            discount: 1.0,
             members: 1,
         }
     }
@@ -149,37 +112,6 @@ fn init_params(d: usize, h: usize, rng: &mut ChaCha8Rng, dev: &Device) -> Result
     ])
 }
 
-/// softplus(x) = log(1 + e^x), computed stably.
-fn softplus(t: &Tensor) -> Result<Tensor> {
-    Ok((t.relu()? + t.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?)
-}
-
-/// For the `b` groups of `n` targets in `q`, the pairwise ranking loss's `sign[g, i, j]` =
-/// sign(q_i - q_j) (0 on ties) and each pair's weight: 1 for every pair with different targets, or
-/// with `weighted` |q_i - q_j| (under a discount, a pair that differs by a step or two weighs little
-/// beside one that differs in success).
-fn pair_signs(q: &[f32], b: usize, n: usize, weighted: bool) -> (Vec<f32>, Vec<f32>) {
-    let mut sign = vec![0f32; b * n * n];
-    let mut weight = vec![0f32; b * n * n];
-    for g in 0..b {
-        for i in 0..n {
-            for j in 0..n {
-                let dq = q[g * n + i] - q[g * n + j];
-                let at = (g * n + i) * n + j;
-                sign[at] = if dq > 0.0 {
-                    1.0
-                } else if dq < 0.0 {
-                    -1.0
-                } else {
-                    0.0
-                };
-                weight[at] = if weighted { dq.abs() } else { sign[at].abs() };
-            }
-        }
-    }
-    (sign, weight)
-}
-
 /// Parameters of one member network.
 const PARAMS_PER_NET: usize = 10;
 
@@ -215,7 +147,7 @@ struct SavedConfig {
     hidden: usize,
     latent_dim: usize,
     chunk_dim: usize,
-    /// The target's discount per step ([`GroupTrainConfig::discount`]); 1 in critics saved before it.
+    /// The target's discount per step ([`GroupLoss::discount`]); 1 in critics saved before it.
     #[serde(default = "no_discount")]
     discount: f64,
     /// Member networks ([`GroupTrainConfig::members`]); 1 in critics saved before it.
@@ -229,11 +161,6 @@ fn no_discount() -> f64 {
 
 fn one_member() -> usize {
     1
-}
-
-/// Whether `d` is a usable target discount: finite, in (0, 1].
-fn discount_in_range(d: f64) -> bool {
-    d.is_finite() && d > 0.0 && d <= 1.0
 }
 
 const CRITIC_FORMAT: &str = "dillo-critic/1";
@@ -258,50 +185,8 @@ impl MlpCritic {
     /// `rank_weight > 0`, a pairwise logistic loss over the pairs of one state with different q
     /// (what an argmax steerer needs). Returns the critic and the last epoch's mean loss.
     pub fn train_on_groups(groups: &[QGroup], cfg: &GroupTrainConfig) -> Result<(Self, f64)> {
-        let n = groups.first().map(|g| g.chunks.len()).unwrap_or(0);
-        if n == 0 {
-            return Err(ModelError::Invalid(
-                "no candidate groups to train on".into(),
-            ));
-        }
-        for (i, g) in groups.iter().enumerate() {
-            if g.chunks.len() != n || g.q.len() != n || g.steps_to_success.len() != n {
-                return Err(ModelError::Invalid(format!(
-                    "group {i} has {} candidates, {} q values and {} step counts; every group needs {n}",
-                    g.chunks.len(),
-                    g.q.len(),
-                    g.steps_to_success.len()
-                )));
-            }
-            if g.steps_to_success
-                .iter()
-                .flatten()
-                .any(|s| !(s.is_finite() && *s >= 0.0))
-            {
-                return Err(ModelError::Invalid(format!(
-                    "group {i}: steps to success must be finite and >= 0"
-                )));
-            }
-            if g.q
-                .iter()
-                .any(|q| !(q.is_finite() && (0.0..=1.0).contains(q)))
-            {
-                return Err(ModelError::Invalid(format!("group {i}: q outside [0, 1]")));
-            }
-        }
-        let w = (cfg.rank_weight, cfg.q_weight);
-        if !(w.0.is_finite() && w.1.is_finite() && w.0 >= 0.0 && w.1 >= 0.0 && w.0 + w.1 > 0.0) {
-            return Err(ModelError::Invalid(format!(
-                "rank weight {} and q weight {} must be finite, >= 0 and not both 0",
-                w.0, w.1
-            )));
-        }
-        if !discount_in_range(cfg.discount) {
-            return Err(ModelError::Invalid(format!(
-                "discount {} must lie in (0, 1]",
-                cfg.discount
-            )));
-        }
+        let n = check_groups(groups)?;
+        cfg.loss.validate()?;
         if cfg.critic.epochs == 0
             || cfg.members == 0
             || cfg.groups_per_batch == 0
@@ -332,13 +217,15 @@ impl MlpCritic {
         let d = norm.latent_dim() + norm.chunk_dim();
         let mut critic = Self {
             target: CriticTarget::Q,
-            discount: cfg.discount,
+            discount: cfg.loss.discount,
             params: Vec::with_capacity(cfg.members * PARAMS_PER_NET),
             norm,
             device: dev.clone(),
         };
-        let targets: Vec<Vec<f64>> = groups.iter().map(|g| g.targets(cfg.discount)).collect();
-        let weighted_pairs = cfg.discount < 1.0;
+        let targets: Vec<Vec<f64>> = groups
+            .iter()
+            .map(|g| g.targets(cfg.loss.discount))
+            .collect();
         let mut last = f64::NAN;
         for member in 0..cfg.members {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.critic.seed.wrapping_add(member as u64));
@@ -366,25 +253,8 @@ impl MlpCritic {
                         .iter()
                         .flat_map(|&g| targets[g].iter().map(|&v| v as f32))
                         .collect();
-                    let y = Tensor::from_vec(q.clone(), b * n, &dev)?;
                     let logit = critic.forward_member(&x, member)?;
-                    // soft-target BCE with logits: softplus(x) - y x
-                    let bce = (softplus(&logit)? - (&logit * &y)?)?.mean_all()?;
-                    let mut loss = bce.affine(cfg.q_weight, 0.0)?;
-                    if cfg.rank_weight > 0.0 {
-                        let (sign, weight) = pair_signs(&q, b, n, weighted_pairs);
-                        let pairs: f32 = weight.iter().sum();
-                        if pairs > 0.0 {
-                            let s = Tensor::from_vec(sign, (b, n, n), &dev)?;
-                            let w = Tensor::from_vec(weight, (b, n, n), &dev)?;
-                            let l = logit.reshape((b, n))?;
-                            let diff = l.unsqueeze(2)?.broadcast_sub(&l.unsqueeze(1)?)?;
-                            let rank = (softplus(&(diff * &s)?.neg()?)? * w)?
-                                .sum_all()?
-                                .affine(1.0 / pairs as f64, 0.0)?;
-                            loss = (loss + rank.affine(cfg.rank_weight, 0.0)?)?;
-                        }
-                    }
+                    let loss = cfg.loss.loss(&logit, &q, b, n, &dev)?;
                     opt.backward_step(&loss)?;
                     sum += loss.to_scalar::<f32>()? as f64;
                     batches += 1;
@@ -703,7 +573,10 @@ mod tests {
                 epochs: 15,
                 ..CriticConfig::default()
             },
-            discount,
+            loss: GroupLoss {
+                discount,
+                ..GroupLoss::default()
+            },
             ..GroupTrainConfig::default()
         };
         let (critic, _) = MlpCritic::train_on_groups(&train, &cfg(0.99)).unwrap();
@@ -817,7 +690,10 @@ mod tests {
         g[0].steps_to_success[2] = Some(f64::INFINITY);
         assert!(MlpCritic::train_on_groups(&g, &cfg).is_err());
         let bad = GroupTrainConfig {
-            rank_weight: f64::INFINITY,
+            loss: GroupLoss {
+                rank_weight: f64::INFINITY,
+                ..GroupLoss::default()
+            },
             ..GroupTrainConfig::default()
         };
         assert!(MlpCritic::train_on_groups(&groups(2, 1), &bad).is_err());

@@ -19,9 +19,11 @@ pub mod config;
 pub mod critic;
 pub mod error;
 pub mod example;
+pub mod groups;
 pub mod normalize;
 pub mod projector;
 pub mod student;
+pub mod student_groups;
 pub mod train;
 
 pub use config::{Fusion, Placement, ProjectorKind, StudentConfig, TrainConfig, VerdictMode};

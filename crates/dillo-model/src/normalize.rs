@@ -36,13 +36,20 @@ fn mean_std(rows: &[&[f32]], dim: usize) -> (Vec<f32>, Vec<f32>) {
 impl Normalizer {
     /// Statistics of the training examples.
     pub fn fit(examples: &[Example]) -> Result<Self> {
-        let first = examples.first().ok_or_else(|| {
-            ModelError::Invalid("no training examples to fit the normaliser on".into())
-        })?;
         let z: Vec<&[f32]> = examples.iter().map(|e| e.latent.as_slice()).collect();
         let a: Vec<&[f32]> = examples.iter().map(|e| e.chunk.as_slice()).collect();
-        let (latent_mean, latent_std) = mean_std(&z, first.latent.len());
-        let (chunk_mean, chunk_std) = mean_std(&a, first.chunk.len());
+        Self::fit_rows(&z, &a)
+    }
+
+    /// Statistics of latent rows and chunk rows (one latent may stand for several chunks).
+    pub fn fit_rows(latents: &[&[f32]], chunks: &[&[f32]]) -> Result<Self> {
+        let (Some(z0), Some(a0)) = (latents.first(), chunks.first()) else {
+            return Err(ModelError::Invalid(
+                "no training examples to fit the normaliser on".into(),
+            ));
+        };
+        let (latent_mean, latent_std) = mean_std(latents, z0.len());
+        let (chunk_mean, chunk_std) = mean_std(chunks, a0.len());
         Ok(Self {
             latent_mean,
             latent_std,

@@ -221,6 +221,11 @@ impl Student {
         &self.cfg
     }
 
+    /// The device its tensors live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// The backbone.
     pub fn backbone(&self) -> &Backbone {
         &self.backbone
@@ -316,6 +321,50 @@ impl Student {
             Fusion::Sum => (pz + pa)?.unsqueeze(1)?,
             Fusion::Concat => Tensor::stack(&[&pz, &pa], 1)?,
         })
+    }
+
+    /// The verdict logit (log-odds of Positive) of n normalised (latent, chunk) pairs, with the
+    /// autograd graph through the projectors, the head and the added verdict-token rows: the head's
+    /// logit, or with a token-first verdict `l(<success>) - l(<failure>)` at the first position after
+    /// the prefix, read over the task prompt's KV cache (so the prompt runs once, and the LoRA
+    /// adapters, which that cache was computed with, must stay fixed while these logits train).
+    pub(crate) fn verdict_logits(
+        &self,
+        task: &str,
+        latents: &[Vec<f32>],
+        chunks: &[Vec<f32>],
+    ) -> Result<Tensor> {
+        let prefix = self.prefix(latents, chunks)?;
+        match (&self.head, self.cfg.verdict, self.cfg.placement) {
+            (Some(head), _, _) => head.forward(&prefix),
+            (None, VerdictMode::TokenFirst, Placement::PromptFirst) => {
+                let (_, cache) = self.prompt(task)?;
+                let cache = cache.ok_or_else(|| {
+                    ModelError::Invalid("prompt-first placement keeps a prompt cache".into())
+                })?;
+                let mut kv = cache.expand(prefix.dim(0)?)?;
+                let h = self.backbone.forward_embeds(&prefix, Some(&mut kv))?;
+                let last = h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)?;
+                let sub = self.backbone.vocab_subset(&self.verdict_ids)?;
+                let two = self.backbone.logits(&last, Some(&sub))?;
+                Ok((two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?)
+            }
+            (None, mode, placement) => Err(ModelError::Config(format!(
+                "verdict logits without a description need the verdict head, or a token-first \
+                 verdict after the prompt (prompt-first); this student has {mode:?} with {placement:?}"
+            ))),
+        }
+    }
+
+    /// The variables [`Student::verdict_logits`] trains: the projectors, and the head or the added
+    /// verdict-token rows.
+    pub(crate) fn verdict_vars(&self) -> Vec<Var> {
+        let mut vars = self.projector_vars();
+        match &self.head {
+            Some(h) => vars.extend(h.vars()),
+            None => vars.extend(self.backbone.added_embeddings().cloned()),
+        }
+        vars
     }
 
     /// Tokenise an example for this student's verdict mode.

@@ -1,10 +1,15 @@
-//! The counterfactual stages after labelling: a critic trained on candidate groups, and its
-//! ranking metrics on held-out groups.
-use std::path::Path;
+//! The counterfactual stages after labelling: a critic, or a student's verdict, trained on
+//! candidate groups, and their ranking metrics on held-out groups.
+use std::path::{Path, PathBuf};
 
 use dillo_data::groups::{by_group, GroupsDir};
 use dillo_eval::ranking::{ranking_metrics, RankedGroup, RankingMetrics};
 use dillo_model::critic::{GroupTrainConfig, MlpCritic, QGroup};
+use dillo_model::student::EvalOptions;
+use dillo_model::student_groups::{
+    normalizer_for_groups, train_on_groups, GroupStep, StudentGroupConfig,
+};
+use dillo_model::{Student, StudentConfig, VerdictMode};
 
 use crate::{PipelineError, Result};
 
@@ -47,22 +52,134 @@ pub fn train_critic(
     critic
         .save(out)
         .map_err(|e| PipelineError::artifact(out, e))?;
-    let metrics = rank_groups(&critic, groups)?;
+    let metrics = rank_groups(&groups, |g| critic.p_positive(&g.latent, &g.chunks))?;
     Ok((critic, loss, metrics))
 }
 
 /// Within-state AUC, regret and calibration of `critic` on the groups of `dirs`.
 pub fn evaluate_critic(critic: &MlpCritic, dirs: &[&Path]) -> Result<RankingMetrics> {
-    rank_groups(critic, load_groups(dirs)?)
+    rank_groups(&load_groups(dirs)?, |g| {
+        critic.p_positive(&g.latent, &g.chunks)
+    })
 }
 
-fn rank_groups(critic: &MlpCritic, groups: Vec<QGroup>) -> Result<RankingMetrics> {
+/// Where a student trained on groups starts.
+#[derive(Debug, Clone)]
+pub enum StudentStart {
+    /// A saved student (its projectors, adapters and normaliser; a head is kept only when the
+    /// verdict mode stays `head`).
+    From(PathBuf),
+    /// A fresh student on the cached Gemma-3 270M, its normaliser fitted on the groups.
+    Fresh,
+}
+
+/// Train a student's verdict (`head` or `token-first`) on the groups of `train` (one task) and save
+/// it to `out`; returns it with its final loss and its ranking metrics on the training groups.
+pub fn train_student(
+    train: &[&Path],
+    start: &StudentStart,
+    verdict: VerdictMode,
+    cfg: &StudentGroupConfig,
+    out: &Path,
+    on_step: impl FnMut(&GroupStep),
+) -> Result<(Student, f64, RankingMetrics)> {
+    let task = groups_task(train)?;
+    let groups = load_groups(train)?;
+    let started = std::time::Instant::now();
+    let mut student = match start {
+        StudentStart::From(dir) => {
+            let meta = Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
+            Student::load_as(
+                dir,
+                crate::demo::backbone_for(&meta.student.backbone)?,
+                Some(verdict),
+            )
+            .map_err(|e| PipelineError::artifact(dir, e))?
+        }
+        StudentStart::Fresh => {
+            let norm = normalizer_for_groups(&groups)
+                .map_err(|e| PipelineError::stage("train student", e))?;
+            let cfg = StudentConfig {
+                verdict,
+                ..StudentConfig::default()
+            };
+            Student::new(crate::demo::backbone_for("")?, cfg, norm, Vec::new())
+                .map_err(|e| PipelineError::stage("train student", e))?
+        }
+    };
+    let loss = train_on_groups(&mut student, &task, &groups, cfg, on_step)
+        .map_err(|e| PipelineError::stage("train student", e))?;
+    let provenance = serde_json::json!({
+        "trained_on": "candidate groups (counterfactual q)",
+        "groups": train.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "states": groups.len(),
+        "start": match start {
+            StudentStart::From(d) => d.display().to_string(),
+            StudentStart::Fresh => "fresh".to_string(),
+        },
+        "epochs": cfg.epochs,
+        "lr": cfg.lr,
+        "rank_weight": cfg.loss.rank_weight,
+        "q_weight": cfg.loss.q_weight,
+        "discount": cfg.loss.discount,
+        "wall_s": started.elapsed().as_secs_f64(),
+    });
+    student
+        .save(out, provenance)
+        .map_err(|e| PipelineError::artifact(out, e))?;
+    let metrics = evaluate_student_groups(&student, &task, &groups)?;
+    Ok((student, loss, metrics))
+}
+
+/// Within-state AUC, regret and calibration of a student's p on the groups of `dirs`.
+pub fn evaluate_student(student: &Student, dirs: &[&Path]) -> Result<RankingMetrics> {
+    let task = groups_task(dirs)?;
+    evaluate_student_groups(student, &task, &load_groups(dirs)?)
+}
+
+fn evaluate_student_groups(
+    student: &Student,
+    task: &str,
+    groups: &[QGroup],
+) -> Result<RankingMetrics> {
+    let opts = EvalOptions::default();
+    rank_groups(groups, |g| {
+        Ok(student
+            .evaluate(task, &g.latent, &g.chunks, &opts)?
+            .iter()
+            .map(|p| p.p_positive)
+            .collect())
+    })
+}
+
+/// The one task of the groups folders `dirs`.
+fn groups_task(dirs: &[&Path]) -> Result<String> {
+    let mut task: Option<String> = None;
+    for d in dirs {
+        let g = GroupsDir::open(d).map_err(|e| PipelineError::artifact(d, e))?;
+        let t = g.info().task.clone();
+        match &task {
+            Some(first) if *first != t => {
+                return Err(PipelineError::artifact(
+                    d,
+                    format!("task {t}, the first folder's is {first}: train one task at a time"),
+                ))
+            }
+            _ => task = Some(t),
+        }
+    }
+    task.ok_or_else(|| PipelineError::stage("groups", "no groups folder given"))
+}
+
+/// Ranking metrics of the probabilities `score` gives each group's candidates.
+fn rank_groups(
+    groups: &[QGroup],
+    score: impl Fn(&QGroup) -> dillo_model::Result<Vec<f64>>,
+) -> Result<RankingMetrics> {
     let mut ranked = Vec::with_capacity(groups.len());
     for g in groups {
-        let p = critic
-            .p_positive(&g.latent, &g.chunks)
-            .map_err(|e| PipelineError::stage("evaluate critic", e))?;
-        ranked.push(RankedGroup { p, q: g.q });
+        let p = score(g).map_err(|e| PipelineError::stage("evaluate judge", e))?;
+        ranked.push(RankedGroup { p, q: g.q.clone() });
     }
     Ok(ranking_metrics(&ranked))
 }

@@ -292,14 +292,20 @@ pub fn load_student(dir: &Path, policy: &dyn Policy) -> Result<Student> {
 /// when it names none).
 pub fn load_saved_student(dir: &Path) -> Result<Student> {
     let meta = Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
+    Student::load(dir, backbone_for(&meta.student.backbone)?)
+        .map_err(|e| PipelineError::artifact(dir, e))
+}
+
+/// The backbone a student configuration names: a `.gguf` file or a Hugging Face folder, or the
+/// cached Gemma-3 270M when it names none.
+pub fn backbone_for(name: &str) -> Result<dillo_lm::Backbone> {
     let opts = dillo_lm::LoadOptions::default();
-    let backbone = if meta.student.backbone.is_empty() {
+    if name.is_empty() {
         dillo_lm::load_default(&opts)
     } else {
-        dillo_lm::load_backbone(Path::new(&meta.student.backbone), &opts)
+        dillo_lm::load_backbone(Path::new(name), &opts)
     }
-    .map_err(|e| PipelineError::stage("load", format!("backbone: {e} (run `make setup`)")))?;
-    Student::load(dir, backbone).map_err(|e| PipelineError::artifact(dir, e))
+    .map_err(|e| PipelineError::stage("load", format!("backbone: {e} (run `make setup`)")))
 }
 
 /// Load the shipped critic for `policy` (its input sizes checked).
