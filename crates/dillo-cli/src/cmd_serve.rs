@@ -154,7 +154,17 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
     };
     let limits = Limits {
         max_candidates: a.max_candidates,
-        max_body_bytes: a.max_body_kib * 1024,
+        max_body_bytes: a
+            .max_body_kib
+            .checked_mul(1024)
+            .filter(|&b| b > 0)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--max-body-kib {}: must be at least 1 and at most {} KiB",
+                    a.max_body_kib,
+                    usize::MAX / 1024
+                )
+            })?,
         max_abs_action: a.max_abs_action,
         ..Limits::default()
     };

@@ -74,7 +74,18 @@ enum Command {
     Libero(cmd_libero::LiberoArgs),
 }
 
+/// Let a closed pipe end the process quietly, as it ends `cat` or `grep` (`dillo ... | head`):
+/// Rust ignores SIGPIPE, so without this a print to a closed stdout panics with a backtrace.
+fn die_quietly_on_closed_pipes() {
+    #[cfg(unix)]
+    // SAFETY: resetting one signal's disposition to the default, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    die_quietly_on_closed_pipes();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -223,15 +223,51 @@ impl TrainConfig {
             ("stage2", &self.stage2),
             ("stage3", &self.stage3),
         ] {
-            if !(s.epochs >= 0.0 && s.lr > 0.0 && s.lr.is_finite()) {
-                return bad(format!("{name}: epochs must be >= 0 and lr > 0"));
+            if !(s.epochs.is_finite() && s.epochs >= 0.0) {
+                return bad(format!(
+                    "{name}.epochs = {}: must be finite and >= 0",
+                    s.epochs
+                ));
+            }
+            if !(s.lr.is_finite() && s.lr > 0.0) {
+                return bad(format!("{name}.lr = {}: must be finite and > 0", s.lr));
             }
         }
-        if !(0.0..1.0).contains(&self.warmup_ratio) {
-            return bad("warmup_ratio must be in [0, 1)".into());
+        for (name, w) in [
+            ("desc_weight", self.desc_weight),
+            ("verdict_weight", self.verdict_weight),
+            ("weight_decay", self.weight_decay),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                return bad(format!("{name} = {w}: must be finite and >= 0"));
+            }
         }
-        if self.student.lora_r == 0 {
+        if self.stage3.epochs > 0.0 && self.desc_weight + self.verdict_weight == 0.0 {
+            return bad(
+                "desc_weight and verdict_weight are both 0: stage 3 would learn nothing".into(),
+            );
+        }
+        if !(0.0..1.0).contains(&self.warmup_ratio) {
+            return bad(format!(
+                "warmup_ratio = {}: must be in [0, 1)",
+                self.warmup_ratio
+            ));
+        }
+        let st = &self.student;
+        if st.lora_r == 0 {
             return bad("lora_r must be at least 1".into());
+        }
+        if !(st.lora_alpha.is_finite() && st.lora_alpha > 0.0) {
+            return bad(format!(
+                "lora_alpha = {}: must be finite and > 0",
+                st.lora_alpha
+            ));
+        }
+        if !(0.0..1.0).contains(&st.lora_dropout) {
+            return bad(format!(
+                "lora_dropout = {}: must be in [0, 1)",
+                st.lora_dropout
+            ));
         }
         Ok(())
     }
@@ -254,6 +290,25 @@ mod tests {
         assert_eq!(cfg.stage2.epochs, 1.5);
         assert_eq!(cfg.stage2.lr, 2e-4);
         assert_eq!(cfg.stage1.lr, 1e-3);
+    }
+
+    #[test]
+    fn non_finite_and_out_of_range_values_are_refused_before_any_work() {
+        for (toml, field) in [
+            ("verdict_weight = nan\n", "verdict_weight"),
+            ("desc_weight = -1.0\n", "desc_weight"),
+            ("weight_decay = inf\n", "weight_decay"),
+            ("[stage3]\nepochs = inf\n", "stage3.epochs"),
+            ("[stage1]\nepochs = nan\n", "stage1.epochs"),
+            ("[stage2]\nlr = inf\n", "stage2.lr"),
+            ("warmup_ratio = nan\n", "warmup_ratio"),
+            ("[student]\nlora_dropout = 1.0\n", "lora_dropout"),
+            ("[student]\nlora_alpha = nan\n", "lora_alpha"),
+            ("desc_weight = 0.0\nverdict_weight = 0.0\n", "both 0"),
+        ] {
+            let e = TrainConfig::from_toml(toml).unwrap_err().to_string();
+            assert!(e.contains(field), "{toml:?}: {e}");
+        }
     }
 
     #[test]

@@ -108,6 +108,9 @@ pub(crate) struct Encoded {
     pub verdict_at: Option<usize>,
     pub positive: bool,
     pub task: String,
+    /// Where the example came from (named when its loss is not finite).
+    pub episode_id: u64,
+    pub decision_index: u32,
 }
 
 /// Loss terms of a batch.
@@ -393,6 +396,8 @@ impl Student {
             verdict_at,
             positive: e.positive,
             task: e.task.clone(),
+            episode_id: e.episode_id,
+            decision_index: e.decision_index,
         })
     }
 

@@ -141,9 +141,16 @@ pub fn train_on_groups(
                 .collect();
             let logit = student.verdict_logits(task, &z, &a)?;
             let loss = cfg.loss.loss(&logit, &y, b, n, student.device())?;
+            let l = loss.to_scalar::<f32>()? as f64;
+            if !l.is_finite() {
+                return Err(ModelError::Invalid(format!(
+                    "step {}: non-finite loss {l} on the groups {:?}; lower the learning rate",
+                    step + 1,
+                    &batch[..batch.len().min(8)]
+                )));
+            }
             opt.set_learning_rate(crate::train::lr_at(cfg.lr, step, steps, 0.05));
             opt.backward_step(&loss)?;
-            let l = loss.to_scalar::<f32>()? as f64;
             sum += l;
             batches += 1;
             step += 1;
@@ -156,11 +163,6 @@ pub fn train_on_groups(
             });
         }
         last = sum / batches.max(1) as f64;
-    }
-    if !last.is_finite() {
-        return Err(ModelError::Invalid(format!(
-            "training diverged (final loss {last}); lower the learning rate"
-        )));
     }
     Ok(last)
 }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{TrainConfig, VerdictMode};
 use crate::example::Example;
-use crate::student::{Encoded, EvalOptions, Student};
+use crate::student::{Encoded, EvalOptions, LossParts, Student};
 use crate::{ModelError, Result};
 
 /// One line of the JSONL training log.
@@ -78,6 +78,29 @@ fn add_grads(acc: &mut Option<GradStore>, grads: GradStore, vars: &[Var]) -> Res
         }
     }
     Ok(())
+}
+
+/// Stop on a non-finite loss, naming the stage, the step and the examples of the micro-batch, so
+/// that nothing trained on it is saved as final.
+fn check_finite(parts: &LossParts, stage: u8, step: usize, batch: &[&Encoded]) -> Result<()> {
+    let total = parts.total.to_scalar::<f32>()?;
+    if total.is_finite() && parts.description.is_finite() && parts.verdict.is_finite() {
+        return Ok(());
+    }
+    let examples: Vec<String> = batch
+        .iter()
+        .take(8)
+        .map(|e| format!("episode {} decision {}", e.episode_id, e.decision_index))
+        .collect();
+    Err(ModelError::Invalid(format!(
+        "stage {stage}, step {}: non-finite loss (total {total}, description {}, verdict {}) on \
+         the batch of {}{}; nothing from this step is saved",
+        step + 1,
+        parts.description,
+        parts.verdict,
+        examples.join(", "),
+        if batch.len() > 8 { ", ..." } else { "" }
+    )))
 }
 
 /// Batches of one task each, shuffled.
@@ -202,6 +225,7 @@ pub fn train(
                 let n_micro = batch.len().div_ceil(micro.max(1));
                 for mb in batch.chunks(micro.max(1)) {
                     let parts = student.loss(mb, desc_w, verdict_w)?;
+                    check_finite(&parts, stage, step, mb)?;
                     let scaled = (parts.total.clone() / n_micro as f64)?;
                     let grads = scaled.backward()?;
                     add_grads(&mut acc, grads, &vars)?;
@@ -294,6 +318,33 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_non_finite_loss_names_the_stage_step_and_examples() {
+        let dev = candle_core::Device::Cpu;
+        let parts = |v: f32| LossParts {
+            total: candle_core::Tensor::new(v, &dev).unwrap(),
+            description: v as f64,
+            verdict: 0.0,
+            tokens: 1,
+        };
+        let e = Encoded {
+            latent: vec![],
+            chunk: vec![],
+            targets: vec![],
+            verdict_at: None,
+            positive: true,
+            task: "t".into(),
+            episode_id: 7,
+            decision_index: 3,
+        };
+        check_finite(&parts(0.5), 3, 0, &[&e]).unwrap();
+        let msg = check_finite(&parts(f32::NAN), 3, 41, &[&e])
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("stage 3, step 42"), "{msg}");
+        assert!(msg.contains("episode 7 decision 3"), "{msg}");
+    }
 
     #[test]
     fn schedule_warms_up_then_decays_to_zero() {

@@ -219,14 +219,15 @@ fn submit<T>(
 }
 
 /// The values of one task's jobs, or the judge's error.
-type GroupResult<T> = Result<Vec<T>, String>;
+/// A batch's answers, one per job (a job's own error fails only that job), or the batch's error.
+type GroupResult<T> = Result<Vec<Result<T, String>>, String>;
 
 /// A lane: wait for a job, gather a batch, judge it per task, answer, repeat until the engine stops.
 fn run_lane<T>(
     rx: Receiver<Job<T>>,
     cfg: &EngineConfig,
     queued: &AtomicUsize,
-    judge_group: impl Fn(Task, &[Job<T>]) -> Result<Vec<T>, String>,
+    judge_group: impl Fn(Task, &[Job<T>]) -> GroupResult<T>,
 ) {
     while let Ok(first) = rx.recv() {
         let mut size = first.size();
@@ -258,7 +259,7 @@ fn run_lane<T>(
 fn process<T>(
     batch: Vec<Job<T>>,
     queued: &AtomicUsize,
-    judge_group: &impl Fn(Task, &[Job<T>]) -> Result<Vec<T>, String>,
+    judge_group: &impl Fn(Task, &[Job<T>]) -> GroupResult<T>,
 ) {
     let now = Instant::now();
     let n_jobs = batch.len();
@@ -293,7 +294,7 @@ fn process<T>(
         match result {
             Ok(values) => {
                 for (job, value) in jobs.into_iter().zip(values) {
-                    let _ = job.reply.send(Ok(BatchOutcome {
+                    let _ = job.reply.send(value.map(|value| BatchOutcome {
                         value,
                         queued: start.saturating_duration_since(job.enqueued),
                         compute,
@@ -315,7 +316,7 @@ fn verdict_batch(
     judge: &(dyn Judge + Send + Sync),
     task: Task,
     jobs: &[Job<Vec<f64>>],
-) -> Result<Vec<Vec<f64>>, String> {
+) -> GroupResult<Vec<f64>> {
     let groups: Vec<EvalGroup<'_>> = jobs
         .iter()
         .map(|j| (j.data.latent.as_slice(), j.data.chunks.as_slice()))
@@ -331,9 +332,23 @@ fn verdict_batch(
     {
         return Err("the judge returned the wrong number of verdicts".into());
     }
+    // A verdict is a probability or nothing: a NaN or infinite p is the judge's failure on that
+    // request (a 500), never an answer a caller could select by.
     Ok(preds
         .into_iter()
-        .map(|p| p.into_iter().map(|x| x.p_positive).collect())
+        .map(|p| {
+            let p: Vec<f64> = p.into_iter().map(|x| x.p_positive).collect();
+            match p
+                .iter()
+                .position(|x| !(x.is_finite() && (0.0..=1.0).contains(x)))
+            {
+                Some(i) => Err(format!(
+                    "the judge gave candidate {i} p = {}, not a probability",
+                    p[i]
+                )),
+                None => Ok(p),
+            }
+        })
         .collect())
 }
 
@@ -341,7 +356,7 @@ fn describe_batch(
     judge: &(dyn Judge + Send + Sync),
     task: Task,
     jobs: &[Job<Vec<String>>],
-) -> Result<Vec<Vec<String>>, String> {
+) -> GroupResult<Vec<String>> {
     // The described chunks are copied once here (the judge takes contiguous slices per group).
     let picked: Vec<(Vec<Vec<f32>>, Vec<bool>)> = jobs
         .iter()
@@ -369,7 +384,7 @@ fn describe_batch(
     {
         return Err("the judge returned the wrong number of descriptions".into());
     }
-    Ok(texts)
+    Ok(texts.into_iter().map(Ok).collect())
 }
 
 #[cfg(test)]
@@ -480,6 +495,36 @@ mod tests {
         drop(engine);
         // The expired job was not judged: one call for the first, one for the waiting one.
         assert_eq!(*judge.calls.lock().unwrap(), vec![1, 1]);
+    }
+
+    #[test]
+    fn a_non_finite_or_out_of_range_p_is_an_error_never_a_verdict() {
+        let judge = Arc::new(Recorder {
+            calls: Mutex::new(Vec::new()),
+            delay: Duration::ZERO,
+        });
+        let engine = Engine::start(judge, EngineConfig::default());
+        for bad in [f32::NAN, f32::INFINITY, 1.5] {
+            let rx = engine.submit_verdicts(data(bad, 2), None).unwrap();
+            let e = rx.blocking_recv().unwrap().unwrap_err();
+            assert!(e.contains("not a probability"), "{e}");
+        }
+        let ok = engine.submit_verdicts(data(0.25, 2), None).unwrap();
+        assert_eq!(ok.blocking_recv().unwrap().unwrap().value, vec![0.25; 2]);
+        // In one batch with a sane request, the bad one fails alone.
+        let slow = Arc::new(Recorder {
+            calls: Mutex::new(Vec::new()),
+            delay: Duration::from_millis(60),
+        });
+        let engine = Engine::start(slow.clone(), EngineConfig::default());
+        let first = engine.submit_verdicts(data(0.5, 1), None).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        let bad = engine.submit_verdicts(data(f32::NAN, 2), None).unwrap();
+        let good = engine.submit_verdicts(data(0.75, 2), None).unwrap();
+        assert!(first.blocking_recv().unwrap().is_ok());
+        assert!(bad.blocking_recv().unwrap().is_err());
+        let g = good.blocking_recv().unwrap().unwrap();
+        assert_eq!((g.value, g.batch_requests), (vec![0.75; 2], 2));
     }
 
     #[test]
