@@ -56,15 +56,18 @@ setup_metaworld() {
   info "MetaWorld 3.1.1 assets ready in $dir/metaworld/assets"
 }
 
-# A Python venv with pyarrow, so the tests check that the field's tools read our datasets.
+# A Python venv with pyarrow and pandas, so the tests check that the field's tools read our
+# datasets (and the README's `pd.read_parquet` line runs in it).
 setup_pytools() {
-  local dir="$cache/pyvenv" stamp="$cache/pyvenv/.ok-pyarrow-26.0.1"
+  local pkgs="pyarrow==26.0.1 pandas==2.3.3"
+  local dir="$cache/pyvenv" stamp="$cache/pyvenv/.ok-pyarrow-26.0.1-pandas-2.3.3"
   [[ -f "$stamp" ]] && return 0
-  info "creating $dir with pyarrow (for the dataset interoperability test)"
+  info "creating $dir with $pkgs (for the dataset interoperability tests)"
   rm -rf "$dir"
   "$PYTHON" -m venv "$dir" || die "python3 -m venv failed (install python3-venv)"
-  "$dir/bin/python" -m pip install --quiet --disable-pip-version-check pyarrow==26.0.1 \
-    || die "pip could not install pyarrow==26.0.1 (is the package registry reachable?)"
+  # shellcheck disable=SC2086
+  "$dir/bin/python" -m pip install --quiet --disable-pip-version-check $pkgs \
+    || die "pip could not install $pkgs (is the package registry reachable?)"
   touch "$stamp"
 }
 

@@ -90,11 +90,24 @@ fn main() -> std::process::ExitCode {
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            // `{:#}` prints the whole cause chain on one line, without a backtrace.
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_line(&e));
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// The whole cause chain on one line, without a backtrace, each message once: a library error
+/// that already quotes its cause (`{path}: {source}`) is not followed by that cause again.
+fn error_line(e: &anyhow::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if parts.iter().any(|p| p.contains(&text)) {
+            continue;
+        }
+        parts.push(text);
+    }
+    parts.join(": ")
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -131,4 +144,29 @@ pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
 /// [`write_atomic`] of pretty JSON.
 pub(crate) fn write_json_atomically(path: &std::path::Path, v: &serde_json::Value) -> Result<()> {
     write_atomic(path, serde_json::to_string_pretty(v)?.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: {source}")]
+    struct QuotesItsCause {
+        path: String,
+        source: std::io::Error,
+    }
+
+    #[test]
+    fn each_message_of_the_chain_appears_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file");
+        let e = anyhow::Error::new(QuotesItsCause {
+            path: "/x".into(),
+            source: io,
+        })
+        .context("loading the policy");
+        assert_eq!(error_line(&e), "loading the policy: /x: No such file");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_line(&plain), "outer: inner");
+    }
 }

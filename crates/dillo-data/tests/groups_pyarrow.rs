@@ -1,4 +1,4 @@
-//! pyarrow reads a candidate-groups folder: one row per candidate, the documented columns, the
+//! pyarrow (and pandas) read a candidate-groups folder: one row per candidate, the documented columns, the
 //! fixed-size lists. `make test` sets DILLO_PYTHON to the set-up's venv; without it this test fails
 //! and says how to run it.
 use dillo_data::groups::{documented_columns, CandidateRow, GroupsDir, GroupsInfo, GROUPS_FORMAT};
@@ -7,7 +7,7 @@ use dillo_data::groups::{documented_columns, CandidateRow, GroupsDir, GroupsInfo
 fn pyarrow_reads_candidate_groups() {
     let python = std::env::var_os("DILLO_PYTHON")
         .filter(|p| std::path::Path::new(p).exists())
-        .expect("DILLO_PYTHON must name a Python with pyarrow: run `make test` (scripts/setup.sh makes the venv)");
+        .expect("DILLO_PYTHON must name a Python with pyarrow and pandas: run `make test` (scripts/setup.sh makes the venv)");
     let dir = tempfile::tempdir().unwrap();
     let info = GroupsInfo {
         format: GROUPS_FORMAT.into(),
@@ -46,6 +46,9 @@ fn pyarrow_reads_candidate_groups() {
         assert t.column('chunk').type.list_size == 4\n\
         r = t.to_pylist()\n\
         assert r[1]['q'] == 0.5 and r[1]['group_id'] == (2 << 16 | 7) and r[0]['mean_steps_to_success'] is None\n\
+        import pandas as pd\n\
+        df = pd.read_parquet(sys.argv[1] + '/groups')\n\
+        assert df['q'].tolist() == [0.0, 0.5] and list(df['chunk'].iloc[1]) == [1.0] * 4\n\
         print('pyarrow ok', t.num_rows)\n";
     let out = std::process::Command::new(python)
         .arg("-c")
