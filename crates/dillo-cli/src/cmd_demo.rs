@@ -45,7 +45,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).rank_episodes)]
     rank_episodes: usize,
     /// Candidates per decision.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).steer.n)]
     n: usize,
     /// Resampling rounds.
     #[arg(long, default_value_t = 1)]

@@ -520,7 +520,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             let mut md = String::new();
             for r in &reports {
                 md.push_str(&format!("## {}\n\n", r.task));
-                md.push_str(&r.to_markdown(&judge_name, rule.n, rule.rounds));
+                md.push_str(&r.to_markdown(&judge_name, steerer.config.n, rule.rounds));
                 md.push('\n');
             }
             println!("{md}{:.0} s", t0.elapsed().as_secs_f64());

@@ -83,9 +83,10 @@ struct EvalArgs {
 /// The steering rule, shared by `dillo steer eval` and `dillo libero steer`.
 #[derive(Args, Clone)]
 pub(crate) struct RuleArgs {
-    /// Candidates per round.
-    #[arg(long, default_value_t = 5)]
-    pub n: usize,
+    /// Candidates per round. Default 10 with the argmax selection (chosen on validation
+    /// variants), else 5 (the paper).
+    #[arg(long)]
+    pub n: Option<usize>,
     /// Rounds.
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
@@ -114,13 +115,14 @@ impl RuleArgs {
         describe: Describe,
         default_selection: Selection,
     ) -> Result<Steerer> {
+        let selection = match &self.selection {
+            Some(s) => s.parse::<Selection>()?,
+            None => default_selection,
+        };
         Ok(Steerer::new(SteerConfig {
-            n: self.n,
+            n: self.n.unwrap_or(SteerConfig::default_n(selection)),
             rounds: self.rounds,
-            selection: match &self.selection {
-                Some(s) => s.parse::<Selection>()?,
-                None => default_selection,
-            },
+            selection,
             fallback: self.fallback.parse::<Fallback>()?,
             deadline: self.deadline_ms.map(Duration::from_millis),
             describe,
@@ -279,7 +281,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         &mut obs,
     )?;
     obs.pb.finish_and_clear();
-    let table = r.to_markdown(&judge_name, a.rule.n, a.rule.rounds);
+    let table = r.to_markdown(&judge_name, steerer.config.n, a.rule.rounds);
     println!("{table}");
     println!("{:.1} s", start.elapsed().as_secs_f64());
     if let (Some(w), Some(path)) = (obs.records.take(), &a.records) {

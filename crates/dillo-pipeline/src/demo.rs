@@ -95,8 +95,9 @@ pub struct DemoConfig {
     pub variant_seed: u32,
     /// Seed of the policy's sampling. Default 0.
     pub seed: u64,
-    /// Steering settings. Default: N = 5, R = 1, argmax of p (chosen for the critic on the
-    /// validation variants, MT1 seed 2042: it beat the paper's first-positive rule; see the README).
+    /// Steering settings. Default: N = [`dillo_steer::ARGMAX_CANDIDATES`], R = 1, argmax of p
+    /// (chosen for the critic on the validation variants, MT1 seed 2042: it beat the paper's
+    /// first-positive rule, and N = 10 beat 5; see the README).
     pub steer: SteerConfig,
 }
 
@@ -116,7 +117,7 @@ impl DemoConfig {
             variant_seed: 4042,
             seed: 0,
             steer: SteerConfig {
-                n: 5,
+                n: dillo_steer::ARGMAX_CANDIDATES,
                 rounds: 1,
                 selection: Selection::ArgMax,
                 fallback: Fallback::FirstCandidate,

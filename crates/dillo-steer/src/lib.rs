@@ -339,6 +339,21 @@ pub fn fall_back(p_positive: &[f64], fallback: Fallback) -> usize {
     }
 }
 
+/// Candidates per round when steering by the argmax of a q critic. The argmax has no threshold
+/// to pass, so more candidates only give it more to choose from; N = 10 was chosen over 5 on the
+/// validation variants (MT1 seed 2042) of every task (`results/counterfactual/validation/`).
+pub const ARGMAX_CANDIDATES: usize = 10;
+
+impl SteerConfig {
+    /// The default N for `selection`: [`ARGMAX_CANDIDATES`] for argmax, else the paper's 5.
+    pub fn default_n(selection: Selection) -> usize {
+        match selection {
+            Selection::ArgMax => ARGMAX_CANDIDATES,
+            _ => Self::default().n,
+        }
+    }
+}
+
 /// Steering settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SteerConfig {
