@@ -8,14 +8,17 @@
 
 `latent` is a sequence of D_z floats; `candidates` a sequence of N chunks, each k*action_dim floats
 (flat) or k rows of action_dim floats. NumPy arrays are accepted (anything with `.tolist()`).
-Errors from the service raise `DilloError` with its message, HTTP status and the field at fault.
+Errors from the service raise `DilloError` with its message, HTTP status and the field at fault;
+a request that takes longer than `timeout` raises `DilloTimeout` (a `DilloError`). A service started
+with a bearer token (`dillo serve --token-file`) needs `DilloClient(url, token=...)`.
 """
 import json
 import math
+import socket
 import urllib.error
 import urllib.request
 
-__all__ = ["DilloClient", "DilloError"]
+__all__ = ["DilloClient", "DilloError", "DilloTimeout"]
 
 
 class DilloError(Exception):
@@ -26,6 +29,10 @@ class DilloError(Exception):
         self.message = message
         self.status = status
         self.param = param
+
+
+class DilloTimeout(DilloError):
+    """The service did not answer within the client's timeout."""
 
 
 def _plain(x):
@@ -43,20 +50,28 @@ def _plain(x):
 class DilloClient:
     """A blocking client; one instance may be used from one thread at a time."""
 
-    def __init__(self, base_url="http://127.0.0.1:8090", timeout=30.0):
+    def __init__(self, base_url="http://127.0.0.1:8090", timeout=30.0, token=None):
         if not base_url.startswith(("http://", "https://")):
             raise DilloError(f"base URL {base_url!r} must start with http:// or https://")
+        if not (isinstance(timeout, (int, float)) and math.isfinite(timeout) and timeout > 0):
+            raise DilloError(f"timeout {timeout!r} must be a finite number of seconds > 0")
+        if token is not None and (not token.strip() or any(ch.isspace() for ch in token.strip())):
+            raise DilloError("the token is empty or holds whitespace")
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
+        self.token = None if token is None else token.strip()
 
     def _call(self, method, path, body=None):
         data = None if body is None else json.dumps(body, allow_nan=False).encode()
-        req = urllib.request.Request(
-            self.base_url + path, data=data, method=method,
-            headers={"Content-Type": "application/json"} if data is not None else {})
+        headers = {"Content-Type": "application/json"} if data is not None else {}
+        if self.token is not None:
+            headers["Authorization"] = f"Bearer {self.token}"
+        req = urllib.request.Request(self.base_url + path, data=data, method=method, headers=headers)
         try:
             with urllib.request.urlopen(req, timeout=self.timeout) as resp:
                 return json.loads(resp.read())
+        except (TimeoutError, socket.timeout):
+            raise DilloTimeout(f"{self.base_url}{path}: no answer within {self.timeout} s") from None
         except urllib.error.HTTPError as e:
             raw = e.read()
             try:
@@ -65,6 +80,8 @@ class DilloClient:
             except (ValueError, KeyError, TypeError):
                 raise DilloError(raw.decode(errors="replace"), e.code) from None
         except urllib.error.URLError as e:
+            if isinstance(e.reason, (TimeoutError, socket.timeout)):
+                raise DilloTimeout(f"{self.base_url}{path}: no answer within {self.timeout} s") from None
             raise DilloError(f"cannot reach {self.base_url}: {e.reason}") from None
 
     def health(self):

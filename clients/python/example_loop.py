@@ -7,6 +7,7 @@ dimensions); put your own policy's encoder and chunk sampler in `encode` and `pr
     python3 clients/python/example_loop.py --url http://127.0.0.1:8090 --decisions 20
 """
 import argparse
+import os
 import random
 import time
 
@@ -16,6 +17,8 @@ from dillo_client import DilloClient
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="http://127.0.0.1:8090")
+    ap.add_argument("--token", default=os.environ.get("DILLO_SERVE_TOKEN"),
+                    help="bearer token of a protected service (default: $DILLO_SERVE_TOKEN)")
     ap.add_argument("--decisions", type=int, default=20)
     ap.add_argument("--n", type=int, default=5, help="candidates per decision")
     ap.add_argument("--deadline-ms", type=float, default=50.0)
@@ -23,7 +26,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
-    client = DilloClient(args.url)
+    client = DilloClient(args.url, token=args.token)
     info = client.info()
     print(f"student {info['student_id']} on {info['backbone']} ({info['verdict_mode']}): "
           f"D_z={info['latent_dim']}, chunk={info['chunk_dim']}, tasks={info['tasks']}")

@@ -5,17 +5,22 @@ import subprocess
 import sys
 import unittest
 
-from dillo_client import DilloClient, DilloError
+import socket
+import threading
+
+from dillo_client import DilloClient, DilloError, DilloTimeout
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 URL = os.environ.get("DILLO_SERVE_URL")
+# Set when the server under test was started with a bearer token.
+TOKEN = os.environ.get("DILLO_SERVE_TOKEN")
 
 
 @unittest.skipUnless(URL, "set DILLO_SERVE_URL to a running dillo serve")
 class ClientTest(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
-        cls.client = DilloClient(URL, timeout=60)
+        cls.client = DilloClient(URL, timeout=60, token=TOKEN)
         cls.info = cls.client.info()
 
     def request(self, n=3):
@@ -78,6 +83,33 @@ class ClientTest(unittest.TestCase):
         with self.assertRaises(DilloError) as e:
             DilloClient("http://127.0.0.1:9", timeout=2).health()
         self.assertIn("cannot reach", str(e.exception))
+
+    def test_the_token_is_required_exactly_when_the_server_has_one(self):
+        bare = DilloClient(URL, timeout=60)
+        self.assertEqual(bare.health()["status"], "ok")  # health is open either way
+        if TOKEN is None:
+            self.assertIn("latent_dim", bare.info())
+            return
+        with self.assertRaises(DilloError) as e:
+            bare.info()
+        self.assertEqual(e.exception.status, 401)
+        with self.assertRaises(DilloError) as e:
+            DilloClient(URL, timeout=60, token=TOKEN + "x").info()
+        self.assertEqual(e.exception.status, 401)
+
+    def test_a_silent_server_raises_dillo_timeout(self):
+        listener = socket.socket()
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(1)
+        port = listener.getsockname()[1]
+        accepted = []
+        t = threading.Thread(target=lambda: accepted.append(listener.accept()), daemon=True)
+        t.start()
+        with self.assertRaises(DilloTimeout):
+            DilloClient(f"http://127.0.0.1:{port}", timeout=0.5).health()
+        for conn, _ in accepted:
+            conn.close()
+        listener.close()
 
     def test_example_loop_runs(self):
         out = subprocess.run([sys.executable, os.path.join(HERE, "example_loop.py"), "--url", URL,

@@ -16,8 +16,11 @@ use dillo_model::{Normalizer, Student, TrainConfig};
 #[derive(Args)]
 pub struct TrainArgs {
     /// TOML configuration (every field is optional; see dillo_model::config for the defaults).
+    #[arg(long, required_unless_present = "print_default_config")]
+    config: Option<PathBuf>,
+    /// Print the full default configuration (every field with its default) as TOML, and exit.
     #[arg(long)]
-    config: PathBuf,
+    print_default_config: bool,
 }
 
 fn backbone(path: &str) -> Result<dillo_lm::Backbone> {
@@ -30,8 +33,15 @@ fn backbone(path: &str) -> Result<dillo_lm::Backbone> {
 }
 
 pub fn run_train(a: TrainArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&a.config)
-        .with_context(|| format!("reading {}", a.config.display()))?;
+    if a.print_default_config {
+        print!("{}", TrainConfig::default().to_toml()?);
+        return Ok(());
+    }
+    let Some(config) = a.config else {
+        bail!("--config FILE is required (or --print-default-config)");
+    };
+    let text = std::fs::read_to_string(&config)
+        .with_context(|| format!("reading {}", config.display()))?;
     let cfg = TrainConfig::from_toml(&text)?;
     if cfg.data.is_empty() {
         bail!("the configuration needs `data = \"DATASET_DIR\"`");

@@ -194,17 +194,43 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
 pub struct ServeArgs {
     #[command(flatten)]
     service: ServiceArgs,
-    /// Listen address (loopback by default; the service has no authentication).
+    /// Listen address (loopback by default). Any other address needs a bearer token.
     #[arg(long, default_value = "127.0.0.1:8090")]
     addr: std::net::SocketAddr,
+    /// File holding the bearer token that every request but /v1/health must carry
+    /// (`Authorization: Bearer TOKEN`). Default: the DILLO_SERVE_TOKEN variable, else none
+    /// (then only a loopback address is served).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+}
+
+/// The bearer token from `--token-file` or `DILLO_SERVE_TOKEN` (surrounding whitespace trimmed).
+fn bearer_token(file: Option<&std::path::Path>) -> Result<Option<String>> {
+    let token = match file {
+        Some(f) => Some(
+            std::fs::read_to_string(f)
+                .with_context(|| format!("reading the token file {}", f.display()))?,
+        ),
+        None => std::env::var("DILLO_SERVE_TOKEN").ok(),
+    };
+    Ok(token.map(|t| t.trim().to_string()))
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
+    let token = bearer_token(a.token_file.as_deref())?;
+    // Before the judge loads: a refused address or token should not wait for it.
+    ServeConfig {
+        addr: a.addr,
+        token: token.clone(),
+        ..ServeConfig::default()
+    }
+    .validate()?;
     let s = load_service(&a.service)?;
     let info = s.info.clone();
     let cfg = ServeConfig {
         addr: a.addr,
         engine: s.engine,
+        token,
     };
     dillo_serve::server::serve_blocking(s.judge, s.info, cfg, |addr| {
         println!(

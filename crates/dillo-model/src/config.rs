@@ -206,6 +206,12 @@ impl TrainConfig {
         Ok(cfg)
     }
 
+    /// The configuration as TOML (every field; `TrainConfig::default().to_toml()` is the full
+    /// default configuration, which [`TrainConfig::from_toml`] reads back unchanged).
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| ModelError::Config(e.to_string()))
+    }
+
     /// Check ranges.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(ModelError::Config(m));
@@ -290,6 +296,24 @@ mod tests {
         assert_eq!(cfg.stage2.epochs, 1.5);
         assert_eq!(cfg.stage2.lr, 2e-4);
         assert_eq!(cfg.stage1.lr, 1e-3);
+    }
+
+    #[test]
+    fn the_default_config_prints_every_field_and_reads_back_unchanged() {
+        let text = TrainConfig::default().to_toml().unwrap();
+        for field in [
+            "verdict_weight",
+            "[stage3]",
+            "[student]",
+            "lora_targets",
+            "seed",
+        ] {
+            assert!(text.contains(field), "{field} missing from:\n{text}");
+        }
+        assert_eq!(
+            TrainConfig::from_toml(&text).unwrap(),
+            TrainConfig::default()
+        );
     }
 
     #[test]

@@ -428,10 +428,15 @@ fn parse_candidate(v: &Value, i: usize, info: &ServiceInfo) -> Result<Vec<f32>, 
     }
     let bound = info.limits.max_abs_action as f32;
     if let Some((j, x)) = flat.iter().enumerate().find(|(_, x)| x.abs() > bound) {
-        return Err(ApiError::bad(
-            format!("`{field}` value {j} = {x} is outside the action box [-{bound}, {bound}]"),
-            Some("candidates"),
-        ));
+        // Well-formed but not an action this policy could take: 422, not 400.
+        return Err(ApiError {
+            status: 422,
+            kind: "out_of_range",
+            ..ApiError::bad(
+                format!("`{field}` value {j} = {x} is outside the action box [-{bound}, {bound}]"),
+                Some("candidates"),
+            )
+        });
     }
     Ok(flat)
 }
@@ -656,6 +661,22 @@ mod tests {
             let m = message(body);
             assert!(m.contains(want), "{body}: {m}");
         }
+    }
+
+    #[test]
+    fn an_action_outside_the_box_is_a_422_naming_the_candidate() {
+        let e = EvaluateRequest::parse(
+            br#"{"latent":[1,2,3],"candidates":[[1,2,3,4],[0,0,1e30,0]]}"#,
+            &info(),
+        )
+        .unwrap_err();
+        assert_eq!((e.status, e.kind), (422, "out_of_range"));
+        assert_eq!(e.param.as_deref(), Some("candidates"));
+        assert!(
+            e.message.contains("`candidates[1]` value 2"),
+            "{}",
+            e.message
+        );
     }
 
     #[test]

@@ -10,6 +10,8 @@ use crate::{Result, ServeError};
 pub struct Client {
     base: String,
     agent: ureq::Agent,
+    /// `Authorization` header value, when the service wants a bearer token.
+    auth: Option<String>,
 }
 
 /// The body of an evaluate request: `options` may be `Value::Null` for the service's defaults.
@@ -46,7 +48,14 @@ impl Client {
         Ok(Client {
             base: base_url.trim_end_matches('/').to_string(),
             agent,
+            auth: None,
         })
+    }
+
+    /// Send `Authorization: Bearer TOKEN` with every request (a service started with a token).
+    pub fn with_token(mut self, token: &str) -> Self {
+        self.auth = Some(format!("Bearer {token}"));
+        self
     }
 
     fn answer(
@@ -81,7 +90,11 @@ impl Client {
 
     fn get(&self, path: &str) -> Result<Value> {
         let url = format!("{}{path}", self.base);
-        let r = self.agent.get(&url).call();
+        let mut req = self.agent.get(&url);
+        if let Some(a) = &self.auth {
+            req = req.header("Authorization", a);
+        }
+        let r = req.call();
         self.answer(&url, r)
     }
 
@@ -99,11 +112,14 @@ impl Client {
     /// `POST /v1/evaluate` with a body from [`evaluate_body`].
     pub fn evaluate(&self, body: &Value) -> Result<EvaluateResponse> {
         let url = format!("{}/v1/evaluate", self.base);
-        let r = self
+        let mut req = self
             .agent
             .post(&url)
-            .header("Content-Type", "application/json")
-            .send_json(body);
+            .header("Content-Type", "application/json");
+        if let Some(a) = &self.auth {
+            req = req.header("Authorization", a);
+        }
+        let r = req.send_json(body);
         let v = self.answer(&url, r)?;
         serde_json::from_value(v).map_err(|e| ServeError::Invalid(format!("/v1/evaluate: {e}")))
     }

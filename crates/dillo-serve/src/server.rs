@@ -34,6 +34,10 @@ pub struct ServeConfig {
     pub addr: SocketAddr,
     /// Batching settings.
     pub engine: EngineConfig,
+    /// Bearer token every request but `GET /v1/health` must carry (`Authorization: Bearer
+    /// TOKEN`; a missing or wrong one is a 401). Required to bind an address other than loopback.
+    /// Default none (loopback only).
+    pub token: Option<String>,
 }
 
 impl Default for ServeConfig {
@@ -41,8 +45,61 @@ impl Default for ServeConfig {
         ServeConfig {
             addr: "127.0.0.1:8090".parse().expect("a valid address"),
             engine: EngineConfig::default(),
+            token: None,
         }
     }
+}
+
+impl ServeConfig {
+    /// Refuse to serve a non-loopback address without a token (anyone who can reach the port
+    /// could steer the robot), and refuse an empty or blank token.
+    pub fn validate(&self) -> Result<()> {
+        match &self.token {
+            Some(t) if t.trim().is_empty() || t.chars().any(char::is_whitespace) => Err(
+                ServeError::Invalid("the bearer token is empty or holds whitespace".into()),
+            ),
+            None if !self.addr.ip().is_loopback() => Err(ServeError::Invalid(format!(
+                "{} is not a loopback address: serving it needs a bearer token (--token-file, or \
+                 DILLO_SERVE_TOKEN), or bind 127.0.0.1",
+                self.addr
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Whether two byte strings are equal, in time that does not depend on where they differ.
+fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Lets `GET /v1/health` through, and every other request only with the bearer token.
+async fn require_token(
+    State(token): State<Arc<String>>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let given = req
+        .headers()
+        .get(axum::http::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    if req.uri().path() == "/v1/health"
+        || given.is_some_and(|g| same_secret(g.as_bytes(), token.as_bytes()))
+    {
+        return next.run(req).await;
+    }
+    let mut r = error_response(&ApiError {
+        status: 401,
+        kind: "unauthorized",
+        message: "missing or wrong bearer token (send `Authorization: Bearer TOKEN`)".into(),
+        param: None,
+    });
+    r.headers_mut().insert(
+        axum::http::header::WWW_AUTHENTICATE,
+        axum::http::HeaderValue::from_static("Bearer"),
+    );
+    r
 }
 
 struct AppState {
@@ -95,12 +152,19 @@ pub fn router(judge: SharedJudge, info: ServiceInfo, cfg: &ServeConfig) -> Route
         refused: AtomicU64::new(0),
         late: AtomicU64::new(0),
     });
-    Router::new()
+    let app = Router::new()
         .route("/v1/evaluate", post(evaluate).fallback(method_not_allowed))
         .route("/v1/health", get(health).fallback(method_not_allowed))
         .route("/v1/info", get(info_handler).fallback(method_not_allowed))
         .fallback(not_found)
-        .with_state(state)
+        .with_state(state);
+    match &cfg.token {
+        Some(t) => app.layer(axum::middleware::from_fn_with_state(
+            Arc::new(t.clone()),
+            require_token,
+        )),
+        None => app,
+    }
 }
 
 async fn not_found() -> Response {
@@ -309,6 +373,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
+    cfg.validate()?;
     let addr = cfg.addr;
     dillo_http::serve(addr, move || router(judge, info, &cfg), shutdown, on_bound)
         .await
@@ -325,6 +390,7 @@ pub struct RunningServer {
 impl RunningServer {
     /// Start serving in the background; returns once the socket is bound.
     pub fn start(judge: SharedJudge, info: ServiceInfo, cfg: ServeConfig) -> Result<Self> {
+        cfg.validate()?;
         let addr = cfg.addr;
         let inner = dillo_http::BackgroundServer::start(addr, move || router(judge, info, &cfg))
             .map_err(|e| ServeError::Invalid(format!("the server failed to start: {e}")))?;
@@ -354,6 +420,7 @@ pub fn serve_blocking(
     cfg: ServeConfig,
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
+    cfg.validate()?;
     let addr = cfg.addr;
     dillo_http::serve_until_signal(addr, move || router(judge, info, &cfg), on_bound)
         .map_err(|e| ServeError::io(format!("serving on {addr}"), e))

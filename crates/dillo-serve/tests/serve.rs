@@ -370,7 +370,61 @@ fn concurrent_clients_share_a_batch_and_each_gets_its_own_answer() {
         .any(|(_, r)| r.batch.as_ref().unwrap().requests >= 2));
 }
 
-/// The Python client's own tests (standard library only) against the real server on a tiny student.
+#[test]
+fn a_token_protected_service_answers_only_requests_that_carry_the_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let (student, info) = saved_student(dir.path(), Limits::default());
+    let cfg = ServeConfig {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        token: Some("s3cret-token".into()),
+        ..ServeConfig::default()
+    };
+    let server = RunningServer::start(student, info.clone(), cfg).unwrap();
+    let bare = Client::new(&server.url(), Duration::from_secs(60)).unwrap();
+    assert_eq!(bare.health().unwrap()["status"], "ok", "health stays open");
+    for client in [
+        Client::new(&server.url(), Duration::from_secs(60)).unwrap(),
+        Client::new(&server.url(), Duration::from_secs(60))
+            .unwrap()
+            .with_token("s3cret-tokem"),
+    ] {
+        match client.info() {
+            Err(dillo_serve::ServeError::Http { status: 401, .. }) => {}
+            other => panic!("expected 401, got {other:?}"),
+        }
+    }
+    let (status, v) = post_raw(&format!("{}/v1/evaluate", server.url()), b"{}");
+    assert_eq!(
+        (status, v["error"]["type"].as_str()),
+        (401, Some("unauthorized"))
+    );
+    let good = Client::new(&server.url(), Duration::from_secs(60))
+        .unwrap()
+        .with_token("s3cret-token");
+    assert_eq!(good.info().unwrap(), info);
+    let (z, c) = inputs(3, 2);
+    let body = dillo_serve::client::evaluate_body(None, &z, &c, Value::Null);
+    assert_eq!(good.evaluate(&body).unwrap().candidates.len(), 2);
+    server.shutdown().unwrap();
+
+    // A public address without a token, or a blank token, refuses to start.
+    for (addr, token) in [("0.0.0.0:0", None), ("127.0.0.1:0", Some(" "))] {
+        let dir = tempfile::tempdir().unwrap();
+        let (student, info) = saved_student(dir.path(), Limits::default());
+        let cfg = ServeConfig {
+            addr: addr.parse().unwrap(),
+            token: token.map(String::from),
+            ..ServeConfig::default()
+        };
+        let e = RunningServer::start(student, info, cfg)
+            .err()
+            .expect("refused");
+        assert!(e.to_string().contains("token"), "{e}");
+    }
+}
+
+/// The Python client's own tests (standard library only) against the real server on a tiny student,
+/// open and token-protected.
 #[test]
 fn the_python_client_passes_its_tests_against_the_server() {
     let python = std::env::var("DILLO_PYTHON").unwrap_or_else(|_| "python3".into());
@@ -386,21 +440,31 @@ fn the_python_client_passes_its_tests_against_the_server() {
         eprintln!("no Python at '{python}': skipped");
         return;
     }
-    let dir = tempfile::tempdir().unwrap();
-    let (student, info) = saved_student(dir.path(), Limits::default());
-    let server = start(student, info);
-    let clients = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../clients/python");
-    let out = std::process::Command::new(&python)
-        .args(["-m", "unittest", "-v", "test_client"])
-        .current_dir(&clients)
-        .env("DILLO_SERVE_URL", server.url())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    assert!(
-        stderr.contains("Ran 7 tests") && stderr.contains("OK"),
-        "{stderr}"
-    );
-    assert!(!stderr.contains("skipped"), "{stderr}");
+    for token in [None, Some("py-client-token")] {
+        let dir = tempfile::tempdir().unwrap();
+        let (student, info) = saved_student(dir.path(), Limits::default());
+        let cfg = ServeConfig {
+            addr: "127.0.0.1:0".parse().unwrap(),
+            token: token.map(String::from),
+            ..ServeConfig::default()
+        };
+        let server = RunningServer::start(student, info, cfg).unwrap();
+        let clients = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../clients/python");
+        let mut cmd = std::process::Command::new(&python);
+        cmd.args(["-m", "unittest", "-v", "test_client"])
+            .current_dir(&clients)
+            .env("DILLO_SERVE_URL", server.url())
+            .env_remove("DILLO_SERVE_TOKEN");
+        if let Some(t) = token {
+            cmd.env("DILLO_SERVE_TOKEN", t);
+        }
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "token {token:?}: {stderr}");
+        assert!(
+            stderr.contains("Ran 9 tests") && stderr.contains("OK"),
+            "{stderr}"
+        );
+        assert!(!stderr.contains("skipped"), "{stderr}");
+    }
 }
