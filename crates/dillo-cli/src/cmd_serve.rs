@@ -52,6 +52,9 @@ pub struct ServiceArgs {
     /// Largest |value| of a candidate's action; a chunk outside [-bound, bound] is refused.
     #[arg(long, default_value_t = Limits::default().max_abs_action)]
     max_abs_action: f64,
+    /// Longest wait (ms) for a request's body once its headers are in (then a 408).
+    #[arg(long, default_value_t = Limits::default().body_timeout_ms)]
+    body_timeout_ms: f64,
     /// Largest request body, KiB.
     #[arg(long, default_value_t = 1024)]
     max_body_kib: usize,
@@ -166,8 +169,14 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
                 )
             })?,
         max_abs_action: a.max_abs_action,
-        ..Limits::default()
+        body_timeout_ms: a.body_timeout_ms,
     };
+    if !(limits.body_timeout_ms.is_finite() && limits.body_timeout_ms > 0.0) {
+        bail!(
+            "--body-timeout-ms {}: must be finite and > 0",
+            limits.body_timeout_ms
+        );
+    }
     let (judge, info): (SharedJudge, ServiceInfo) = if use_critic {
         let critic = dillo_model::critic::MlpCritic::load(&critic_dir)
             .with_context(|| format!("loading the critic {}", critic_dir.display()))?;

@@ -8,6 +8,7 @@
 use std::future::Future;
 use std::io;
 use std::net::SocketAddr;
+use std::time::Duration;
 
 use axum::Router;
 
@@ -19,21 +20,51 @@ pub fn runtime() -> io::Result<tokio::runtime::Runtime> {
         .build()
 }
 
+/// How long in-flight requests may take to finish once shutdown begins; connections still open
+/// then (a client that never finishes sending, a stuck handler) are dropped, so a SIGTERM always
+/// ends the process.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
 /// Bind `addr`, tell `on_bound` the bound address (useful with port 0), and serve the router made by
-/// `make_router` (called inside the runtime) until `shutdown` resolves.
+/// `make_router` (called inside the runtime) until `shutdown` resolves; then in-flight requests
+/// get [`SHUTDOWN_GRACE`] to finish.
 pub async fn serve(
     addr: SocketAddr,
     make_router: impl FnOnce() -> Router,
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_bound: impl FnOnce(SocketAddr),
 ) -> io::Result<()> {
+    serve_with_grace(addr, make_router, shutdown, on_bound, SHUTDOWN_GRACE).await
+}
+
+async fn serve_with_grace(
+    addr: SocketAddr,
+    make_router: impl FnOnce() -> Router,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    on_bound: impl FnOnce(SocketAddr),
+    grace: Duration,
+) -> io::Result<()> {
     let listener = tokio::net::TcpListener::bind(addr)
         .await
         .map_err(|e| io::Error::new(e.kind(), format!("binding {addr}: {e}")))?;
     on_bound(listener.local_addr()?);
-    axum::serve(listener, make_router())
-        .with_graceful_shutdown(shutdown)
-        .await
+    let (began_tx, began_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = axum::serve(listener, make_router()).with_graceful_shutdown(async move {
+        shutdown.await;
+        let _ = began_tx.send(());
+    });
+    let grace_over = async move {
+        if began_rx.await.is_ok() {
+            tokio::time::sleep(grace).await;
+        } else {
+            // The server ended on its own: never win the race below.
+            std::future::pending::<()>().await;
+        }
+    };
+    tokio::select! {
+        r = server => r,
+        _ = grace_over => Ok(()),
+    }
 }
 
 /// Serve on a fresh runtime until Ctrl-C or SIGTERM, then shut down gracefully.
@@ -148,6 +179,48 @@ impl Drop for BackgroundServer {
 mod tests {
     use super::*;
     use axum::routing::get;
+
+    #[test]
+    fn shutdown_waits_for_in_flight_requests_only_as_long_as_the_grace_period() {
+        let rt = runtime().unwrap();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let server = rt.spawn(serve_with_grace(
+            "127.0.0.1:0".parse().unwrap(),
+            || {
+                Router::new().route(
+                    "/slow",
+                    get(|| async {
+                        tokio::time::sleep(Duration::from_secs(60)).await;
+                        "late"
+                    }),
+                )
+            },
+            async move {
+                let _ = stop_rx.await;
+            },
+            move |a| addr_tx.send(a).unwrap(),
+            Duration::from_millis(300),
+        ));
+        let addr = addr_rx.recv().unwrap();
+        // A request that will not finish, and a client that never finishes its headers.
+        use std::io::Write;
+        let mut slow = std::net::TcpStream::connect(addr).unwrap();
+        slow.write_all(b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n")
+            .unwrap();
+        let mut half = std::net::TcpStream::connect(addr).unwrap();
+        half.write_all(b"POST /slow HTTP/1.1\r\nHost: x\r\nContent-Len")
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        let t = std::time::Instant::now();
+        stop_tx.send(()).unwrap();
+        rt.block_on(server).unwrap().unwrap();
+        let waited = t.elapsed();
+        assert!(
+            waited >= Duration::from_millis(250) && waited < Duration::from_secs(30),
+            "{waited:?}"
+        );
+    }
 
     #[test]
     fn a_background_server_answers_and_stops_and_a_taken_port_is_an_error() {

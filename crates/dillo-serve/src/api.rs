@@ -82,10 +82,19 @@ pub struct Limits {
     /// far outside its training distribution means nothing, and a safety layer must not select it.
     #[serde(default = "default_max_abs_action")]
     pub max_abs_action: f64,
+    /// Longest wait (ms) for a request's body once its headers are in; a client that sends less
+    /// than it announced gets a 408 then, instead of holding its connection and a worker forever.
+    /// Default 10 000.
+    #[serde(default = "default_body_timeout_ms")]
+    pub body_timeout_ms: f64,
 }
 
 fn default_max_abs_action() -> f64 {
     1.0
+}
+
+fn default_body_timeout_ms() -> f64 {
+    10_000.0
 }
 
 impl Default for Limits {
@@ -95,6 +104,7 @@ impl Default for Limits {
             max_body_bytes: 1 << 20,
             max_deadline_ms: 60_000.0,
             max_abs_action: default_max_abs_action(),
+            body_timeout_ms: default_body_timeout_ms(),
         }
     }
 }

@@ -249,12 +249,24 @@ async fn evaluate_inner(
     body: Body,
 ) -> std::result::Result<EvaluateResponse, ApiError> {
     let limit = st.info.limits.max_body_bytes;
-    let bytes = to_bytes(body, limit).await.map_err(|_| ApiError {
-        status: 413,
-        kind: "too_large",
-        message: format!("request body over the limit of {limit} bytes (or unreadable)"),
-        param: None,
-    })?;
+    let wait = Duration::from_secs_f64(st.info.limits.body_timeout_ms / 1e3);
+    let bytes = tokio::time::timeout(wait, to_bytes(body, limit))
+        .await
+        .map_err(|_| ApiError {
+            status: 408,
+            kind: "timeout",
+            message: format!(
+                "the request body did not arrive within {} ms",
+                st.info.limits.body_timeout_ms
+            ),
+            param: None,
+        })?
+        .map_err(|_| ApiError {
+            status: 413,
+            kind: "too_large",
+            message: format!("request body over the limit of {limit} bytes (or unreadable)"),
+            param: None,
+        })?;
     let req = EvaluateRequest::parse(&bytes, &st.info)?;
     let arrived = Instant::now();
     let deadline = req

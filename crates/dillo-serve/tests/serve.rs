@@ -423,6 +423,35 @@ fn a_token_protected_service_answers_only_requests_that_carry_the_token() {
     }
 }
 
+#[test]
+fn a_body_that_never_arrives_is_answered_408_at_the_body_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let (student, info) = saved_student(
+        dir.path(),
+        Limits {
+            body_timeout_ms: 300.0,
+            ..Limits::default()
+        },
+    );
+    let server = start(student, info);
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(server.addr).unwrap();
+    // Announce a body, send a little of it, then go quiet.
+    s.write_all(
+        b"POST /v1/evaluate HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+          Content-Length: 1000\r\nConnection: close\r\n\r\n{\"latent\":",
+    )
+    .unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let mut out = String::new();
+    let _ = s.read_to_string(&mut out);
+    assert!(out.starts_with("HTTP/1.1 408"), "{out}");
+    assert!(out.contains("did not arrive within 300 ms"), "{out}");
+    // The service still answers others.
+    let client = Client::new(&server.url(), Duration::from_secs(60)).unwrap();
+    assert_eq!(client.health().unwrap()["status"], "ok");
+}
+
 /// The Python client's own tests (standard library only) against the real server on a tiny student,
 /// open and token-protected.
 #[test]
