@@ -83,6 +83,7 @@ fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
         dillo_serve::ServeConfig {
             addr: "127.0.0.1:0".parse().expect("address"),
             engine: service.engine,
+            ..dillo_serve::ServeConfig::default()
         },
     )?;
     let mut options = serde_json::json!({"descriptions": a.descriptions});

@@ -170,6 +170,7 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
             })?,
         max_abs_action: a.max_abs_action,
         body_timeout_ms: a.body_timeout_ms,
+        ..Limits::default()
     };
     if !(limits.body_timeout_ms.is_finite() && limits.body_timeout_ms > 0.0) {
         bail!(
