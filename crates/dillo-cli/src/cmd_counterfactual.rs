@@ -478,22 +478,51 @@ fn run_train(a: TrainCriticArgs) -> Result<()> {
     let train: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
     let (critic, loss, train_m) =
         dillo_pipeline::counterfactual::train_critic(&train, &cfg, &a.out)?;
+    report_training(
+        "critic",
+        t.elapsed(),
+        loss,
+        &train_m,
+        &a.validation,
+        a.rank_weight,
+        &a.out,
+        |val| {
+            Ok(dillo_pipeline::counterfactual::evaluate_critic(
+                &critic, val,
+            )?)
+        },
+    )
+}
+
+/// Print what a judge trained on groups scores on its training groups and, when given, on the
+/// validation groups (then also written to `OUT/validation.json`).
+#[allow(clippy::too_many_arguments)]
+fn report_training(
+    what: &str,
+    took: std::time::Duration,
+    loss: f64,
+    train_m: &dillo_eval::ranking::RankingMetrics,
+    validation: &[PathBuf],
+    rank_weight: f64,
+    out: &std::path::Path,
+    evaluate: impl FnOnce(&[&std::path::Path]) -> Result<dillo_eval::ranking::RankingMetrics>,
+) -> Result<()> {
     println!(
-        "critic trained on {} states in {:.1} s (final loss {loss:.4}) -> {}",
+        "{what} trained on {} states in {:.1} s (final loss {loss:.4}) -> {}",
         train_m.groups,
-        t.elapsed().as_secs_f64(),
-        a.out.display()
+        took.as_secs_f64(),
+        out.display()
     );
     print!("train: ");
-    print_metrics(&train_m);
-    if !a.validation.is_empty() {
-        let val: Vec<&std::path::Path> = a.validation.iter().map(PathBuf::as_path).collect();
-        let m = dillo_pipeline::counterfactual::evaluate_critic(&critic, &val)?;
+    print_metrics(train_m);
+    if !validation.is_empty() {
+        let val: Vec<&std::path::Path> = validation.iter().map(PathBuf::as_path).collect();
+        let m = evaluate(&val)?;
         print!("validation: ");
         print_metrics(&m);
         crate::write_json_atomically(
-            &a.out.join("validation.json"),
-            &serde_json::json!({"train": train_m, "validation": m, "rank_weight": a.rank_weight}),
+            &out.join("validation.json"),
+            &serde_json::json!({"train": train_m, "validation": m, "rank_weight": rank_weight}),
         )?;
     }
     Ok(())
@@ -559,24 +588,18 @@ fn run_train_student(a: TrainStudentArgs) -> Result<()> {
         },
     )?;
     bar.finish_and_clear();
-    println!(
-        "student ({:?} verdict) trained on {} states in {:.1} s (final loss {loss:.4}) -> {}",
-        VerdictMode::from(a.verdict),
-        train_m.groups,
-        t.elapsed().as_secs_f64(),
-        a.out.display()
-    );
-    print!("train: ");
-    print_metrics(&train_m);
-    if !a.validation.is_empty() {
-        let val: Vec<&std::path::Path> = a.validation.iter().map(PathBuf::as_path).collect();
-        let m = dillo_pipeline::counterfactual::evaluate_student(&student, &val)?;
-        print!("validation: ");
-        print_metrics(&m);
-        crate::write_json_atomically(
-            &a.out.join("validation.json"),
-            &serde_json::json!({"train": train_m, "validation": m, "rank_weight": a.rank_weight}),
-        )?;
-    }
-    Ok(())
+    report_training(
+        &format!("student ({:?} verdict)", VerdictMode::from(a.verdict)),
+        t.elapsed(),
+        loss,
+        &train_m,
+        &a.validation,
+        a.rank_weight,
+        &a.out,
+        |val| {
+            Ok(dillo_pipeline::counterfactual::evaluate_student(
+                &student, val,
+            )?)
+        },
+    )
 }
