@@ -20,51 +20,105 @@ pub fn runtime() -> io::Result<tokio::runtime::Runtime> {
         .build()
 }
 
-/// How long in-flight requests may take to finish once shutdown begins; connections still open
-/// then (a client that never finishes sending, a stuck handler) are dropped, so a SIGTERM always
-/// ends the process.
-pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+/// Limits of every connection the servers accept.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConnectionLimits {
+    /// Longest wait for a request's headers, counted from when the connection is ready to read
+    /// one (so an idle keep-alive connection closes after it too). Default 30 s.
+    pub header_timeout: Duration,
+    /// Open connections at most; one more is accepted and closed at once. Default 512.
+    pub max_connections: usize,
+    /// How long in-flight requests may take to finish once shutdown begins; connections still
+    /// open then (a client that never finishes sending, a stuck handler) are dropped, so a SIGTERM
+    /// always ends the process. Default 10 s.
+    pub shutdown_grace: Duration,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        Self {
+            header_timeout: Duration::from_secs(30),
+            max_connections: 512,
+            shutdown_grace: Duration::from_secs(10),
+        }
+    }
+}
 
 /// Bind `addr`, tell `on_bound` the bound address (useful with port 0), and serve the router made by
-/// `make_router` (called inside the runtime) until `shutdown` resolves; then in-flight requests
-/// get [`SHUTDOWN_GRACE`] to finish.
+/// `make_router` (called inside the runtime) until `shutdown` resolves, with the default
+/// [`ConnectionLimits`].
 pub async fn serve(
     addr: SocketAddr,
     make_router: impl FnOnce() -> Router,
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_bound: impl FnOnce(SocketAddr),
 ) -> io::Result<()> {
-    serve_with_grace(addr, make_router, shutdown, on_bound, SHUTDOWN_GRACE).await
+    serve_with_limits(
+        addr,
+        make_router,
+        shutdown,
+        on_bound,
+        ConnectionLimits::default(),
+    )
+    .await
 }
 
-async fn serve_with_grace(
+/// [`serve`] with explicit limits.
+pub async fn serve_with_limits(
     addr: SocketAddr,
     make_router: impl FnOnce() -> Router,
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_bound: impl FnOnce(SocketAddr),
-    grace: Duration,
+    limits: ConnectionLimits,
 ) -> io::Result<()> {
+    if limits.max_connections == 0 {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            "max_connections must be at least 1",
+        ));
+    }
     let listener = tokio::net::TcpListener::bind(addr)
         .await
         .map_err(|e| io::Error::new(e.kind(), format!("binding {addr}: {e}")))?;
     on_bound(listener.local_addr()?);
-    let (began_tx, began_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = axum::serve(listener, make_router()).with_graceful_shutdown(async move {
-        shutdown.await;
-        let _ = began_tx.send(());
-    });
-    let grace_over = async move {
-        if began_rx.await.is_ok() {
-            tokio::time::sleep(grace).await;
-        } else {
-            // The server ended on its own: never win the race below.
-            std::future::pending::<()>().await;
-        }
-    };
-    tokio::select! {
-        r = server => r,
-        _ = grace_over => Ok(()),
+    let router = make_router();
+    let slots = std::sync::Arc::new(tokio::sync::Semaphore::new(limits.max_connections));
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let stream = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok((stream, _)) => stream,
+                // Out of file descriptors and the like: wait a little rather than spin.
+                Err(_) => {
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = &mut shutdown => break,
+        };
+        // Over the cap: closed at once, so a flood costs a socket for a moment, not a task.
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            drop(stream);
+            continue;
+        };
+        let service = hyper_util::service::TowerToHyperService::new(router.clone());
+        let mut http = hyper::server::conn::http1::Builder::new();
+        http.timer(hyper_util::rt::TokioTimer::new())
+            .header_read_timeout(limits.header_timeout);
+        let conn =
+            graceful.watch(http.serve_connection(hyper_util::rt::TokioIo::new(stream), service));
+        tokio::spawn(async move {
+            let _ = conn.await;
+            drop(slot);
+        });
     }
+    drop(listener);
+    tokio::select! {
+        _ = graceful.shutdown() => {},
+        _ = tokio::time::sleep(limits.shutdown_grace) => {},
+    }
+    Ok(())
 }
 
 /// Serve on a fresh runtime until Ctrl-C or SIGTERM, then shut down gracefully.
@@ -180,12 +234,114 @@ mod tests {
     use super::*;
     use axum::routing::get;
 
+    /// A server with `limits` on a background runtime: its address, its stop switch, its task.
+    fn start_limited(
+        limits: ConnectionLimits,
+    ) -> (
+        tokio::runtime::Runtime,
+        SocketAddr,
+        tokio::sync::oneshot::Sender<()>,
+        tokio::task::JoinHandle<io::Result<()>>,
+    ) {
+        let rt = runtime().unwrap();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let server = rt.spawn(serve_with_limits(
+            "127.0.0.1:0".parse().unwrap(),
+            || {
+                Router::new().route("/", get(|| async { "ok" })).route(
+                    "/slow",
+                    get(|| async {
+                        tokio::time::sleep(Duration::from_secs(60)).await;
+                        "late"
+                    }),
+                )
+            },
+            async move {
+                let _ = stop_rx.await;
+            },
+            move |a| addr_tx.send(a).unwrap(),
+            limits,
+        ));
+        let addr = addr_rx.recv().unwrap();
+        (rt, addr, stop_tx, server)
+    }
+
+    /// What the server sends on `stream` until it closes it (or 20 s pass).
+    fn read_all(stream: &mut std::net::TcpStream) -> String {
+        use std::io::Read;
+        stream
+            .set_read_timeout(Some(Duration::from_secs(20)))
+            .unwrap();
+        let mut out = Vec::new();
+        let _ = stream.read_to_end(&mut out);
+        String::from_utf8_lossy(&out).into_owned()
+    }
+
+    #[test]
+    fn half_sent_headers_and_idle_connections_are_closed_at_the_header_timeout() {
+        let (rt, addr, stop, server) = start_limited(ConnectionLimits {
+            header_timeout: Duration::from_millis(300),
+            ..ConnectionLimits::default()
+        });
+        use std::io::Write;
+        let mut half = std::net::TcpStream::connect(addr).unwrap();
+        half.write_all(b"POST / HTTP/1.1\r\nHost: x\r\nContent-Len")
+            .unwrap();
+        let t = std::time::Instant::now();
+        let _ = read_all(&mut half);
+        assert!(t.elapsed() < Duration::from_secs(15), "{:?}", t.elapsed());
+        // A keep-alive connection that goes quiet after one answer is closed too.
+        let mut idle = std::net::TcpStream::connect(addr).unwrap();
+        idle.write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
+            .unwrap();
+        let t = std::time::Instant::now();
+        let answer = read_all(&mut idle);
+        assert!(t.elapsed() < Duration::from_secs(15), "{:?}", t.elapsed());
+        assert!(
+            answer.starts_with("HTTP/1.1 200") && answer.ends_with("ok"),
+            "{answer}"
+        );
+        stop.send(()).unwrap();
+        rt.block_on(server).unwrap().unwrap();
+    }
+
+    #[test]
+    fn connections_over_the_cap_are_closed_and_a_freed_slot_serves_again() {
+        let (rt, addr, stop, server) = start_limited(ConnectionLimits {
+            max_connections: 2,
+            ..ConnectionLimits::default()
+        });
+        use std::io::Write;
+        let held: Vec<std::net::TcpStream> = (0..2)
+            .map(|_| {
+                let mut s = std::net::TcpStream::connect(addr).unwrap();
+                s.write_all(b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n")
+                    .unwrap();
+                s
+            })
+            .collect();
+        std::thread::sleep(Duration::from_millis(200));
+        let mut third = std::net::TcpStream::connect(addr).unwrap();
+        let _ = third.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        assert_eq!(read_all(&mut third), "", "over the cap: closed unanswered");
+        drop(held);
+        std::thread::sleep(Duration::from_millis(300));
+        let mut again = std::net::TcpStream::connect(addr).unwrap();
+        again
+            .write_all(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            .unwrap();
+        assert!(read_all(&mut again).starts_with("HTTP/1.1 200"));
+        stop.send(()).unwrap();
+        rt.block_on(server).unwrap().unwrap();
+    }
+
     #[test]
     fn shutdown_waits_for_in_flight_requests_only_as_long_as_the_grace_period() {
         let rt = runtime().unwrap();
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let server = rt.spawn(serve_with_grace(
+        let server = rt.spawn(serve_with_limits(
             "127.0.0.1:0".parse().unwrap(),
             || {
                 Router::new().route(
@@ -200,7 +356,10 @@ mod tests {
                 let _ = stop_rx.await;
             },
             move |a| addr_tx.send(a).unwrap(),
-            Duration::from_millis(300),
+            ConnectionLimits {
+                shutdown_grace: Duration::from_millis(300),
+                ..ConnectionLimits::default()
+            },
         ));
         let addr = addr_rx.recv().unwrap();
         // A request that will not finish, and a client that never finishes its headers.
