@@ -1,5 +1,6 @@
-//! Annotating a dataset shard by shard (resumable: finished shards are skipped).
-use dillo_data::annotations::{annotation_shard_path, write_annotations};
+//! Annotating a dataset shard by shard (resumable: finished shards are skipped, but only when the
+//! same teacher wrote them).
+use dillo_data::annotations::{annotation_shard_path, read_annotations, write_annotations};
 use dillo_data::{Annotation, AnnotationStatus, Dataset, Verdict};
 use serde::Serialize;
 
@@ -21,7 +22,10 @@ pub struct AnnotateReport {
 }
 
 /// Annotate every shard of `dataset` that has no `annotations/<name>/` shard yet. `on_shard` is called
-/// after each shard with (done, total) for progress reporting.
+/// after each shard with (done, total) for progress reporting. A finished shard counts as done only
+/// when this teacher (its [`Teacher::id`]: kind, rule, seed or model) wrote it; one written by
+/// another teacher is an error naming both, so that a set never mixes labels of two teachers and
+/// a run with a new teacher never reports old labels as its own.
 pub fn annotate_dataset(
     dataset: &Dataset,
     teacher: &dyn Teacher,
@@ -34,6 +38,15 @@ pub fn annotate_dataset(
     for (i, shard) in shards.iter().enumerate() {
         let path = annotation_shard_path(dataset, name, shard);
         if path.is_file() {
+            let written = read_annotations(&path)?;
+            if let Some(other) = written.iter().find(|a| a.teacher != teacher_id) {
+                return Err(TeacherError::Config(format!(
+                    "{} was annotated by teacher '{}', and this run's teacher is '{teacher_id}': \
+                     annotate into another set (--name), or remove annotations/{name}/ to redo it",
+                    path.display(),
+                    other.teacher
+                )));
+            }
             report.shards_skipped += 1;
             on_shard(i + 1, shards.len());
             continue;

@@ -491,3 +491,45 @@ fn the_teacher_knows_every_single_step_libero_instruction() {
     // LIBERO-90: the single pick/put/push/open instructions (the rest: knobs, closing, stacking, two steps).
     assert_eq!(known["libero_90"], (69, 90));
 }
+
+/// A resumed annotation skips only the shards its own teacher wrote: another teacher's shard in the
+/// same set is an error naming both, never a silent skip.
+#[test]
+fn annotating_a_set_with_another_teacher_refuses_instead_of_skipping() {
+    use dillo_data::{DatasetWriter, Dims};
+    let dir = tempfile::tempdir().unwrap();
+    let dims = Dims {
+        latent: 4,
+        chunk_len: K,
+        action_dim: 4,
+        obs: 39,
+    };
+    let mut w = DatasetWriter::create_or_resume(dir.path(), dims, serde_json::json!({})).unwrap();
+    let mut rows = vec![step("soccer-v3", [0.02, 0.0, 0.0], [0.0; 3], 0.0, SOCCER)];
+    rows.push(DecisionStep {
+        decision_index: 4,
+        ..rows[0].clone()
+    });
+    w.write_shard(0, &rows).unwrap();
+    let ds = w.finish().unwrap();
+    let first = GeometricTeacher::new(VerdictRule::Progress, 42);
+    let r = dillo_teacher::annotate_dataset(&ds, &first, "set", |_, _| {}).unwrap();
+    assert_eq!((r.shards_done, r.ok), (1, 2));
+    // The same teacher again: the finished shard is skipped.
+    let again = dillo_teacher::annotate_dataset(&ds, &first, "set", |_, _| {}).unwrap();
+    assert_eq!((again.shards_done, again.shards_skipped), (0, 1));
+    // Another seed or rule: refused, both named.
+    for other in [
+        GeometricTeacher::new(VerdictRule::Progress, 7),
+        GeometricTeacher::new(VerdictRule::EpisodeOutcome, 42),
+    ] {
+        let e = dillo_teacher::annotate_dataset(&ds, &other, "set", |_, _| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&first.id()) && e.contains(&other.id()), "{e}");
+    }
+    // Into a set of its own it annotates.
+    let other = GeometricTeacher::new(VerdictRule::EpisodeOutcome, 42);
+    let r = dillo_teacher::annotate_dataset(&ds, &other, "outcome", |_, _| {}).unwrap();
+    assert_eq!(r.shards_done, 1);
+}
