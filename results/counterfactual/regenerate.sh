@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Regenerate the tables and plots of this folder from the JSON reports of `dillo steer eval` in it.
+# Usage: results/counterfactual/regenerate.sh [path/to/dillo]
+set -euo pipefail
+D=${1:-target/release/dillo}
+R=results/counterfactual
+
+# The shipped default (critic, argmax, N = 10): two held-out variant sets per task.
+$D counterfactual report \
+    --run "MT1 1042=$R/n10/drawer-open-v3-1042.json" --run "MT1 3042=$R/n10/drawer-open-v3-3042.json" \
+    --run "MT1 3042=$R/n10/soccer-v3-3042.json" --run "MT1 5042=$R/n10/soccer-v3-5042.json" \
+    --run "MT1 3042=$R/n10/sweep-into-v3-3042.json" --run "MT1 5042=$R/n10/sweep-into-v3-5042.json" \
+    --out $R/heldout.md --plot $R/heldout.svg \
+    --title "held-out steering, shipped critic, N = 10, 200 paired episodes per set"
+
+# Every judge and control on the same episodes (N = 5): the critic with the rollout-oracle
+# ceiling, then the student's verdict head and its token verdict trained on the same groups.
+J=$R/judges
+$D counterfactual report \
+    --run "MT1 1042, MLP critic + controls=$J/critic-oracle-drawer-open-v3-1042.json" \
+    --run "MT1 1042, verdict head=$J/drawer-open-v3-drawer-head-1042.json" \
+    --run "MT1 1042, LLM token verdict=$J/drawer-open-v3-drawer-token-e1-1042.json" \
+    --run "MT1 3042, MLP critic + controls=$J/critic-oracle-soccer-v3-3042.json" \
+    --run "MT1 3042, verdict head=$J/soccer-v3-soccerw-head-d1-3042.json" \
+    --run "MT1 3042, LLM token verdict=$J/soccer-v3-soccerw-token-d1-e1-3042.json" \
+    --run "MT1 3042, MLP critic + controls=$J/critic-oracle-sweep-into-v3-3042.json" \
+    --run "MT1 3042, verdict head=$J/sweep-into-v3-sweepw-head-d99-3042.json" \
+    --run "MT1 3042, LLM token verdict=$J/sweep-into-v3-sweepw-token-d99-e1-3042.json" \
+    --out $R/judges.md --plot $R/judges.svg \
+    --title "every judge and control on the same episodes, N = 5, 200 paired episodes per task"
+
+# The earlier N = 5 held-out table (the critics alone, with the controls).
+$D counterfactual report --run "MT1 1042=$R/drawer-1042.json" --run "MT1 3042=$R/drawer-3042.json" \
+    --run "MT1 1042, first 100 (ceiling)=$R/drawer-1042-oracle.json" \
+    --run "MT1 3042=$R/soccer3-3042.json" --run "MT1 5042=$R/soccer3-5042.json" \
+    --run "MT1 3042, first 40 (ceiling)=$R/soccer3-3042-oracle.json" \
+    --run "MT1 3042=$R/sweep3-3042.json" --run "MT1 5042=$R/sweep3-5042.json" \
+    --run "MT1 3042, first 40 (ceiling)=$R/sweep3-3042-oracle.json" \
+    --out $R/heldout-n5.md --plot $R/heldout-n5.svg --title "held-out steering, N = 5, 200 paired episodes per set"
