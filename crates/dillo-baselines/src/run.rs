@@ -8,7 +8,7 @@
 //! `OUT/<method>.parquet` (the shared predictions schema, descriptions only) is written atomically at
 //! the end of each run, and `OUT/<method>.prompt.txt` shows the first prompt.
 use std::collections::hash_map::Entry;
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -74,21 +74,7 @@ pub fn load_baseline_data(
     annotations: &str,
     split: Split,
 ) -> Result<BaselineData, BaselineError> {
-    let splits_path = dataset.root().join("meta/splits.json");
-    let test: BTreeSet<u64> = if splits_path.is_file() {
-        let text = std::fs::read_to_string(&splits_path)
-            .map_err(|e| BaselineError::io(&splits_path, e))?;
-        let s: Splits = serde_json::from_str(&text)
-            .map_err(|e| BaselineError::Config(format!("{}: {e}", splits_path.display())))?;
-        s.test_episodes
-    } else if split == Split::Test {
-        return Err(BaselineError::Config(format!(
-            "{} has no meta/splits.json: run `dillo data split` first",
-            dataset.root().display()
-        )));
-    } else {
-        BTreeSet::new()
-    };
+    let test = Splits::test_episodes_of(dataset, split)?;
     let ann = load_annotations(dataset, annotations)?;
     if ann.is_empty() {
         return Err(BaselineError::Config(format!(

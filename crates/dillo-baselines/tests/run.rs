@@ -94,6 +94,7 @@ fn dataset(dir: &Path) -> Dataset {
         },
         test_episodes: [4u64, 5].into_iter().collect(),
         test_variants: Default::default(),
+        basis: None,
     };
     std::fs::write(
         dir.join("meta/splits.json"),

@@ -296,9 +296,8 @@ pub fn run_data(a: DataArgs) -> Result<()> {
                 "episode" => SplitBy::Episode,
                 other => bail!("--by must be variant or episode, not '{other}'"),
             };
-            let rows = ds.read_all()?;
-            let splits = Splits::make(
-                &rows,
+            let (splits, rows) = Splits::make_for(
+                &ds,
                 SplitConfig {
                     by,
                     test_fraction,

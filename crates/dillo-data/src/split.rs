@@ -1,5 +1,5 @@
 //! Train/test splits by episode or by task variant (held-out variants), seeded.
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -7,7 +7,33 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::record::DecisionStep;
-use crate::DataError;
+use crate::{DataError, Dataset, DatasetInfo};
+
+/// What a split was made from: the dataset's shards and their row counts at `dillo data split`.
+/// A dataset that has changed since (a collection resumed, shards added) makes the split stale:
+/// its new rows would count as train whatever their variant.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SplitBasis {
+    pub total_tuples: usize,
+    pub total_episodes: usize,
+    /// Shard file -> rows.
+    pub shards: BTreeMap<String, usize>,
+}
+
+impl SplitBasis {
+    /// The basis of the dataset described by `info`.
+    pub fn of(info: &DatasetInfo) -> Self {
+        Self {
+            total_tuples: info.total_tuples,
+            total_episodes: info.total_episodes,
+            shards: info
+                .shards
+                .iter()
+                .map(|s| (s.file.clone(), s.tuples))
+                .collect(),
+        }
+    }
+}
 
 /// What a split keeps apart.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -76,6 +102,10 @@ pub struct Splits {
     pub test_episodes: BTreeSet<u64>,
     /// Variant keys `(variant_seed, variant_index)` on the test side (variant splits only).
     pub test_variants: BTreeSet<(u32, u32)>,
+    /// The data the split was made from ([`Splits::read`] refuses the split when the dataset no
+    /// longer matches it). Absent in splits written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub basis: Option<SplitBasis>,
 }
 
 impl Splits {
@@ -125,7 +155,69 @@ impl Splits {
             config,
             test_episodes,
             test_variants,
+            basis: None,
         })
+    }
+
+    /// [`Splits::make`] over every row of `dataset`, recording its [`SplitBasis`].
+    pub fn make_for(
+        dataset: &Dataset,
+        config: SplitConfig,
+    ) -> Result<(Self, Vec<DecisionStep>), DataError> {
+        let rows = dataset.read_all()?;
+        let mut s = Self::make(&rows, config)?;
+        s.basis = Some(SplitBasis::of(dataset.info()));
+        Ok((s, rows))
+    }
+
+    /// The test episodes of `dataset` for reading `split`: those of its split (checked by
+    /// [`Splits::read`]); with no split every row is train, and asking for the test side is an error.
+    pub fn test_episodes_of(dataset: &Dataset, split: Split) -> Result<BTreeSet<u64>, DataError> {
+        match Self::read(dataset)? {
+            Some(s) => Ok(s.test_episodes),
+            None if split == Split::Test => Err(DataError::Invalid(format!(
+                "{} has no meta/splits.json: run `dillo data split` first",
+                dataset.root().display()
+            ))),
+            None => Ok(BTreeSet::new()),
+        }
+    }
+
+    /// `meta/splits.json` of `dataset`, or `None` when it has none. A split whose basis no longer
+    /// matches the dataset is an error that says what changed.
+    pub fn read(dataset: &Dataset) -> Result<Option<Self>, DataError> {
+        let path = dataset.root().join("meta/splits.json");
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| DataError::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+        let s: Splits = serde_json::from_str(&text).map_err(|e| DataError::Meta {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        if let Some(b) = &s.basis {
+            let now = SplitBasis::of(dataset.info());
+            if *b != now {
+                return Err(DataError::Meta {
+                    path,
+                    message: format!(
+                        "stale split: it was made when the dataset had {} rows of {} episodes in {} \
+                         shards, and it now has {} rows of {} episodes in {}; run `dillo data split` \
+                         again",
+                        b.total_tuples,
+                        b.total_episodes,
+                        b.shards.len(),
+                        now.total_tuples,
+                        now.total_episodes,
+                        now.shards.len()
+                    ),
+                });
+            }
+        }
+        Ok(Some(s))
     }
 
     /// The side of a row.

@@ -277,3 +277,51 @@ fn pyarrow_reads_the_dataset() {
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("pyarrow ok 5 rows 26 columns"));
 }
+
+/// A split made before a collection resumed is refused by every reader, naming what changed; the
+/// split made again reads.
+#[test]
+fn a_split_goes_stale_when_the_dataset_grows_and_readers_refuse_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = serde_json::json!({});
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, config.clone()).unwrap();
+    w.write_shard(0, &[episode(0, 3, true), episode(1, 3, false)].concat())
+        .unwrap();
+    let ds = w.finish().unwrap();
+    let split = |ds: &Dataset| {
+        let cfg = SplitConfig {
+            by: SplitBy::Episode,
+            test_fraction: 0.5,
+            seed: 1,
+        };
+        let (s, _) = Splits::make_for(ds, cfg).unwrap();
+        dillo_data::dataset::write_atomic(
+            &ds.root().join("meta/splits.json"),
+            serde_json::to_string(&s).unwrap().as_bytes(),
+        )
+        .unwrap();
+        s
+    };
+    let made = split(&ds);
+    assert_eq!(Splits::read(&ds).unwrap(), Some(made));
+    // The collection resumes: one more shard.
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, config).unwrap();
+    w.write_shard(1, &episode(2, 3, true)).unwrap();
+    let ds = w.finish().unwrap();
+    let e = Splits::read(&ds).unwrap_err().to_string();
+    assert!(
+        e.contains("stale split") && e.contains("6 rows") && e.contains("9 rows"),
+        "{e}"
+    );
+    let e = Splits::test_episodes_of(&ds, dillo_data::Split::Train)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("stale split"), "{e}");
+    split(&ds);
+    assert_eq!(
+        Splits::test_episodes_of(&ds, dillo_data::Split::Test)
+            .unwrap()
+            .len(),
+        2
+    );
+}

@@ -117,21 +117,12 @@ impl Truth {
         let splits = match split {
             None => None,
             Some(side) => {
-                let path = dataset.root().join("meta/splits.json");
-                if !path.is_file() {
+                let Some(s) = Splits::read(dataset)? else {
                     return Err(ReportError::Input(format!(
                         "{} has no meta/splits.json: run `dillo data split` first",
                         dataset.root().display()
                     )));
-                }
-                let text = std::fs::read_to_string(&path).map_err(|e| DataError::Io {
-                    path: path.clone(),
-                    source: e,
-                })?;
-                let s: Splits = serde_json::from_str(&text).map_err(|e| DataError::Meta {
-                    path: path.clone(),
-                    message: e.to_string(),
-                })?;
+                };
                 Some((s, side))
             }
         };

@@ -94,6 +94,7 @@ fn make_dataset(root: &Path) -> Dataset {
         },
         test_episodes: BTreeSet::from([2, 3]),
         test_variants: BTreeSet::new(),
+        basis: None,
     };
     std::fs::write(
         root.join("meta/splits.json"),

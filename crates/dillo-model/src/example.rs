@@ -1,11 +1,9 @@
 //! Training examples: a decision step joined with its teacher annotation.
-use std::collections::BTreeSet;
-
 use dillo_data::annotations::load_annotations;
 use dillo_data::{AnnotationStatus, Dataset, Split, Splits};
 use serde::{Deserialize, Serialize};
 
-use crate::{ModelError, Result};
+use crate::Result;
 
 /// One distillation tuple `(z_t, a_{t:t+k}, d_T, c_T)` and where it came from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -25,23 +23,7 @@ pub struct Example {
 pub fn load_examples(dataset: &Dataset, annotations: &str, split: Split) -> Result<Vec<Example>> {
     let rows = dataset.read_all()?;
     let ann = load_annotations(dataset, annotations)?;
-    let splits_path = dataset.root().join("meta/splits.json");
-    let test: BTreeSet<u64> = if splits_path.is_file() {
-        let text =
-            std::fs::read_to_string(&splits_path).map_err(|e| ModelError::io(&splits_path, e))?;
-        let s: Splits = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
-            path: splits_path.clone(),
-            message: e.to_string(),
-        })?;
-        s.test_episodes
-    } else if split == Split::Test {
-        return Err(ModelError::Config(format!(
-            "{} has no meta/splits.json: run `dillo data split` first",
-            dataset.root().display()
-        )));
-    } else {
-        BTreeSet::new()
-    };
+    let test = Splits::test_episodes_of(dataset, split)?;
     Ok(rows
         .into_iter()
         .filter(|r| (split == Split::Test) == test.contains(&r.episode_id))
