@@ -5,13 +5,16 @@ set -euo pipefail
 D=${1:-target/release/dillo}
 R=results/counterfactual
 
-# The shipped default (critic, argmax, N = 10): two held-out variant sets per task.
+# What ships (the critic, argmax, the N recorded with it: 10 for drawer-open and sweep-into, 5 for
+# soccer): two held-out variant sets per task; soccer at N = 10 too, for comparison.
 $D counterfactual report \
-    --run "MT1 1042=$R/n10/drawer-open-v3-1042.json" --run "MT1 3042=$R/n10/drawer-open-v3-3042.json" \
-    --run "MT1 3042=$R/n10/soccer-v3-3042.json" --run "MT1 5042=$R/n10/soccer-v3-5042.json" \
-    --run "MT1 3042=$R/n10/sweep-into-v3-3042.json" --run "MT1 5042=$R/n10/sweep-into-v3-5042.json" \
+    --run "MT1 1042, N = 10=$R/n10/drawer-open-v3-1042.json" --run "MT1 3042, N = 10=$R/n10/drawer-open-v3-3042.json" \
+    --run "MT1 3042, N = 5=$R/soccer3-3042.json" --run "MT1 5042, N = 5=$R/soccer3-5042.json" \
+    --run "MT1 3042, N = 10 (not shipped)=$R/n10/soccer-v3-3042.json" \
+    --run "MT1 5042, N = 10 (not shipped)=$R/n10/soccer-v3-5042.json" \
+    --run "MT1 3042, N = 10=$R/n10/sweep-into-v3-3042.json" --run "MT1 5042, N = 10=$R/n10/sweep-into-v3-5042.json" \
     --out $R/heldout.md --plot $R/heldout.svg \
-    --title "held-out steering, shipped critic, N = 10, 200 paired episodes per set"
+    --title "held-out steering with the shipped critics, 200 paired episodes per set"
 
 # Every judge and control on the same episodes (N = 5): the critic with the rollout-oracle
 # ceiling, then the student's verdict head and its token verdict trained on the same groups.

@@ -78,6 +78,11 @@ struct ShipCriticArgs {
     /// The shipped folder (default shipped/<task>).
     #[arg(long)]
     shipped: Option<PathBuf>,
+    /// Candidates per decision chosen for steering with this critic on validation variants,
+    /// recorded in its config.json: `dillo steer eval` and `dillo demo` take it when `--n` is not
+    /// given (default: none recorded; they use 10 with argmax).
+    #[arg(long)]
+    candidates: Option<usize>,
 }
 
 #[derive(Args)]
@@ -293,9 +298,20 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             let shipped = a
                 .shipped
                 .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
+            // The chosen N travels in the critic's own config.json, so the copy is made first.
+            let staged = std::env::temp_dir().join(format!("dillo-ship-{}", std::process::id()));
+            let source = match a.candidates {
+                Some(n) => {
+                    let mut c = MlpCritic::load(&a.critic)?;
+                    c.set_steer_candidates(Some(n))?;
+                    c.save(&staged)?;
+                    staged.clone()
+                }
+                None => a.critic.clone(),
+            };
             let m = dillo_pipeline::manifest::ship_critic(
                 &shipped,
-                &a.critic,
+                &source,
                 dillo_pipeline::manifest::Provenance {
                     command: a.command,
                     commit: crate::cmd_demo::git_commit(),
@@ -303,7 +319,9 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
                     wall_s: a.wall_s,
                     source: a.critic.display().to_string(),
                 },
-            )?;
+            );
+            let _ = std::fs::remove_dir_all(&staged);
+            let m = m?;
             println!("{} files verified in {}", m.files.len(), shipped.display());
             Ok(())
         }

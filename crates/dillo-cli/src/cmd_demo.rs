@@ -44,9 +44,10 @@ pub struct DemoArgs {
     /// Held-out episodes labelled by the counterfactual teacher to score the critic's ranking.
     #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).rank_episodes)]
     rank_episodes: usize,
-    /// Candidates per decision.
-    #[arg(long, default_value_t = DemoConfig::new(Task::DrawerOpen).steer.n)]
-    n: usize,
+    /// Candidates per decision. Default: the N recorded with the shipped critic (chosen on
+    /// validation variants), else the demo's default.
+    #[arg(long)]
+    n: Option<usize>,
     /// Resampling rounds.
     #[arg(long, default_value_t = 1)]
     rounds: usize,
@@ -278,7 +279,12 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     cfg.controls = a.controls.clone();
     cfg.rank_episodes = a.rank_episodes;
     cfg.seed = a.seed;
-    cfg.steer.n = a.n;
+    cfg.steer.n = a.n.unwrap_or_else(|| {
+        dillo_model::critic::MlpCritic::load(&cfg.shipped.join("critic"))
+            .ok()
+            .and_then(|c| c.steer_candidates())
+            .unwrap_or(cfg.steer.n)
+    });
     cfg.steer.rounds = a.rounds;
     cfg.steer.selection = a.selection.parse()?;
     cfg.steer.fallback = a.fallback.parse()?;

@@ -479,7 +479,8 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             workers,
         } => {
             dillo_policy::set_threads(Some(1));
-            let steerer = rule.steerer(Describe::None, dillo_steer::Selection::FirstPositive)?;
+            let steerer =
+                rule.steerer(Describe::None, dillo_steer::Selection::FirstPositive, None)?;
             let tasks = tasks_or_policy(tasks, &policy)?;
             let episodes = plan(&tasks, first_init, episodes_per_task)?;
             let p: Box<dyn Policy> = checkpoint::load_any(&policy, &Device::Cpu)

@@ -83,8 +83,9 @@ struct EvalArgs {
 /// The steering rule, shared by `dillo steer eval` and `dillo libero steer`.
 #[derive(Args, Clone)]
 pub(crate) struct RuleArgs {
-    /// Candidates per round. Default 10 with the argmax selection (chosen on validation
-    /// variants), else 5 (the paper).
+    /// Candidates per round. Default: the N recorded with the critic (`dillo counterfactual ship
+    /// --candidates`), else 10 with the argmax selection (chosen on validation variants), else 5
+    /// (the paper).
     #[arg(long)]
     pub n: Option<usize>,
     /// Rounds.
@@ -114,13 +115,17 @@ impl RuleArgs {
         &self,
         describe: Describe,
         default_selection: Selection,
+        default_n: Option<usize>,
     ) -> Result<Steerer> {
         let selection = match &self.selection {
             Some(s) => s.parse::<Selection>()?,
             None => default_selection,
         };
         Ok(Steerer::new(SteerConfig {
-            n: self.n.unwrap_or(SteerConfig::default_n(selection)),
+            n: self
+                .n
+                .or(default_n)
+                .unwrap_or(SteerConfig::default_n(selection)),
             rounds: self.rounds,
             selection,
             fallback: self.fallback.parse::<Fallback>()?,
@@ -166,6 +171,12 @@ pub fn run(a: SteerArgs) -> Result<()> {
         (None, None, None, false) => Some(shipped.join("critic")),
         _ => None,
     };
+    // The N chosen for the critic on validation variants, when it records one (read again below
+    // with its checks; a critic that does not load fails there with the full message).
+    let critic_n = critic_path
+        .as_deref()
+        .and_then(|p| dillo_model::critic::MlpCritic::load(p).ok())
+        .and_then(|c| c.steer_candidates());
     let steerer = a.rule.steerer(
         a.describe,
         if critic_path.is_some() {
@@ -173,6 +184,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         } else {
             Selection::FirstPositive
         },
+        critic_n,
     )?;
     let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
         _ if critic_path.is_some() => {

@@ -80,6 +80,8 @@ impl Default for GroupTrainConfig {
 pub struct MlpCritic {
     target: CriticTarget,
     discount: f64,
+    /// The N this critic was chosen to steer with, when one was ([`MlpCritic::steer_candidates`]).
+    steer_candidates: Option<usize>,
     norm: Normalizer,
     /// [`PARAMS_PER_NET`] parameters per member network, member after member.
     params: Vec<Var>,
@@ -153,6 +155,10 @@ struct SavedConfig {
     /// Member networks ([`GroupTrainConfig::members`]); 1 in critics saved before it.
     #[serde(default = "one_member")]
     members: usize,
+    /// Candidates per decision chosen for steering with this critic on validation variants
+    /// (`dillo counterfactual ship --candidates`); absent: the steerer's default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    steer_candidates: Option<usize>,
 }
 
 fn no_discount() -> f64 {
@@ -174,6 +180,23 @@ impl MlpCritic {
     /// The discount of the targets it was trained on (1: p estimates q itself).
     pub fn discount(&self) -> f64 {
         self.discount
+    }
+
+    /// Candidates per decision chosen for steering with this critic (on validation variants), if
+    /// any; saved with it.
+    pub fn steer_candidates(&self) -> Option<usize> {
+        self.steer_candidates
+    }
+
+    /// Record the N chosen for steering with this critic (at least 1), or forget it.
+    pub fn set_steer_candidates(&mut self, n: Option<usize>) -> Result<()> {
+        if n == Some(0) {
+            return Err(ModelError::Invalid(
+                "a critic steers with at least one candidate".into(),
+            ));
+        }
+        self.steer_candidates = n;
+        Ok(())
     }
 
     /// D_z and the chunk length it takes.
@@ -218,6 +241,7 @@ impl MlpCritic {
         let mut critic = Self {
             target: CriticTarget::Q,
             discount: cfg.loss.discount,
+            steer_candidates: None,
             params: Vec::with_capacity(cfg.members * PARAMS_PER_NET),
             norm,
             device: dev.clone(),
@@ -285,6 +309,7 @@ impl MlpCritic {
             chunk_dim: self.norm.chunk_dim(),
             discount: self.discount,
             members: self.params.len() / PARAMS_PER_NET,
+            steer_candidates: self.steer_candidates,
         };
         let cfg_json = serde_json::to_vec_pretty(&cfg).expect("config serialises");
         let norm_json = serde_json::to_vec_pretty(&self.norm).expect("normaliser serialises");
@@ -344,6 +369,11 @@ impl MlpCritic {
             &[1, h],
             &[1],
         ];
+        if cfg.steer_candidates == Some(0) {
+            return Err(bad(
+                "config.json: steer_candidates must be at least 1".into()
+            ));
+        }
         if cfg.members == 0 {
             return Err(bad("config.json: members must be at least 1".into()));
         }
@@ -380,6 +410,7 @@ impl MlpCritic {
         Ok(Self {
             target: cfg.target,
             discount: cfg.discount,
+            steer_candidates: cfg.steer_candidates,
             norm,
             params,
             device: dev,
@@ -436,6 +467,7 @@ impl MlpCritic {
         let critic = Self {
             target: CriticTarget::Verdict,
             discount: 1.0,
+            steer_candidates: None,
             norm,
             params,
             device: dev.clone(),
@@ -674,6 +706,36 @@ mod tests {
         let back = MlpCritic::load(dir.path().join("c").as_path()).unwrap();
         assert_eq!(back.p_positive(&g.latent, &g.chunks).unwrap(), p3);
         assert!(MlpCritic::train_on_groups(&train, &cfg(0)).is_err());
+    }
+
+    #[test]
+    fn the_steering_n_chosen_for_a_critic_is_saved_with_it() {
+        let cfg = GroupTrainConfig {
+            critic: CriticConfig {
+                hidden: 8,
+                epochs: 1,
+                ..CriticConfig::default()
+            },
+            ..GroupTrainConfig::default()
+        };
+        let (mut c, _) = MlpCritic::train_on_groups(&groups(20, 1), &cfg).unwrap();
+        assert_eq!(c.steer_candidates(), None);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c");
+        c.save(&path).unwrap();
+        let text = std::fs::read_to_string(path.join("config.json")).unwrap();
+        assert!(!text.contains("steer_candidates"), "absent unless chosen");
+        assert!(c.set_steer_candidates(Some(0)).is_err());
+        c.set_steer_candidates(Some(5)).unwrap();
+        c.save(&path).unwrap();
+        assert_eq!(MlpCritic::load(&path).unwrap().steer_candidates(), Some(5));
+        let zero = text.replace(
+            "\"members\": 1",
+            "\"members\": 1,\n  \"steer_candidates\": 0",
+        );
+        std::fs::write(path.join("config.json"), zero).unwrap();
+        let e = MlpCritic::load(&path).err().unwrap().to_string();
+        assert!(e.contains("steer_candidates"), "{e}");
     }
 
     #[test]
