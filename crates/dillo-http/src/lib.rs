@@ -338,30 +338,10 @@ mod tests {
 
     #[test]
     fn shutdown_waits_for_in_flight_requests_only_as_long_as_the_grace_period() {
-        let rt = runtime().unwrap();
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let server = rt.spawn(serve_with_limits(
-            "127.0.0.1:0".parse().unwrap(),
-            || {
-                Router::new().route(
-                    "/slow",
-                    get(|| async {
-                        tokio::time::sleep(Duration::from_secs(60)).await;
-                        "late"
-                    }),
-                )
-            },
-            async move {
-                let _ = stop_rx.await;
-            },
-            move |a| addr_tx.send(a).unwrap(),
-            ConnectionLimits {
-                shutdown_grace: Duration::from_millis(300),
-                ..ConnectionLimits::default()
-            },
-        ));
-        let addr = addr_rx.recv().unwrap();
+        let (rt, addr, stop_tx, server) = start_limited(ConnectionLimits {
+            shutdown_grace: Duration::from_millis(300),
+            ..ConnectionLimits::default()
+        });
         // A request that will not finish, and a client that never finishes its headers.
         use std::io::Write;
         let mut slow = std::net::TcpStream::connect(addr).unwrap();
