@@ -147,6 +147,48 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), DataError> {
 pub struct DatasetWriter {
     root: PathBuf,
     info: DatasetInfo,
+    /// `meta/.writer.lock`, held (an advisory lock) while this writer lives: a second writer of
+    /// the same folder fails at once instead of interleaving shards and metadata with this one.
+    _lock: std::fs::File,
+}
+
+/// Take the folder's writer lock, or say who holds it.
+fn lock_for_writing(root: &Path) -> Result<std::fs::File, DataError> {
+    let path = root.join("meta/.writer.lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| DataError::io(&path, e))?;
+    try_lock(&file).map_err(|e| match e.kind() {
+        std::io::ErrorKind::WouldBlock => DataError::Invalid(format!(
+            "{} is being written by another run (it holds {}): wait for it to finish, or \
+             write to another folder",
+            root.display(),
+            path.display()
+        )),
+        _ => DataError::io(&path, e),
+    })?;
+    Ok(file)
+}
+
+/// An exclusive advisory lock on `file`, without waiting (released when the file is closed).
+#[cfg(unix)]
+fn try_lock(file: &std::fs::File) -> std::io::Result<()> {
+    use std::os::unix::io::AsRawFd;
+    // SAFETY: flock on a descriptor this function borrows and does not close.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// Elsewhere no lock is taken.
+#[cfg(not(unix))]
+fn try_lock(_file: &std::fs::File) -> std::io::Result<()> {
+    Ok(())
 }
 
 impl DatasetWriter {
@@ -161,6 +203,8 @@ impl DatasetWriter {
             std::fs::create_dir_all(root.join(sub))
                 .map_err(|e| DataError::io(root.join(sub), e))?;
         }
+        // Before anything is read or cleaned: a live writer's temporary files are its own.
+        let lock = lock_for_writing(root)?;
         let info_path = root.join("meta/info.json");
         let info = if info_path.exists() {
             let info: DatasetInfo = read_json(&info_path)?;
@@ -189,6 +233,7 @@ impl DatasetWriter {
         Ok(Self {
             root: root.to_path_buf(),
             info,
+            _lock: lock,
         })
     }
 

@@ -325,3 +325,18 @@ fn a_split_goes_stale_when_the_dataset_grows_and_readers_refuse_it() {
         2
     );
 }
+
+/// Two writers of one folder: the second fails at once, naming the folder; once the first is done
+/// the folder opens again.
+#[test]
+fn a_second_writer_of_a_folder_fails_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    let e = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({}))
+        .err()
+        .expect("the folder is locked")
+        .to_string();
+    assert!(e.contains("being written by another run"), "{e}");
+    drop(first);
+    DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+}
