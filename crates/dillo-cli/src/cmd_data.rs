@@ -265,6 +265,12 @@ enum DataCommand {
         /// Dataset folder.
         dir: PathBuf,
     },
+    /// Check a whole dataset: every shard's checksum, schema, row count and values, and that its
+    /// split still matches the data. Exits non-zero on the first problem, naming it.
+    Verify {
+        /// Dataset folder.
+        dir: PathBuf,
+    },
     /// Write meta/splits.json: held-out task variants (or episodes) for evaluation.
     Split {
         /// Dataset folder.
@@ -284,6 +290,22 @@ enum DataCommand {
 pub fn run_data(a: DataArgs) -> Result<()> {
     match a.command {
         DataCommand::Inspect { dir } => inspect(&dir),
+        DataCommand::Verify { dir } => {
+            let r = Dataset::open(&dir)?.verify()?;
+            println!(
+                "{}: {} shards, {} rows read and checked ({} with a recorded SHA-256){}",
+                dir.display(),
+                r.shards,
+                r.rows,
+                r.checksummed,
+                if r.split {
+                    "; the split matches the data"
+                } else {
+                    "; no split"
+                }
+            );
+            Ok(())
+        }
         DataCommand::Split {
             dir,
             by,

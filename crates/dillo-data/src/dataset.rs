@@ -42,6 +42,28 @@ pub struct ShardInfo {
     pub tuples: usize,
     /// Rows from successful episodes.
     pub success_tuples: usize,
+    /// SHA-256 of the file as written, checked on every read (absent in shards written before it
+    /// was recorded: those are read unchecked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
+}
+
+/// What [`Dataset::verify`] checked.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct VerifyReport {
+    pub shards: usize,
+    pub rows: usize,
+    /// Shards with a recorded checksum (the others were written before checksums were kept).
+    pub checksummed: usize,
+    /// Whether a split exists (and matches the data).
+    pub split: bool,
+}
+
+/// SHA-256 of a file, hex.
+pub fn file_sha256(path: &Path) -> Result<String, DataError> {
+    use sha2::Digest;
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    Ok(format!("{:x}", sha2::Sha256::digest(&bytes)))
 }
 
 /// `meta/info.json`.
@@ -260,6 +282,7 @@ impl DatasetWriter {
         let file = format!("shard-{unit:05}.parquet");
         let path = self.root.join("data").join(&file);
         write_parquet(&path, rows, &self.info.dims)?;
+        let sha256 = Some(file_sha256(&path)?);
         let mut episodes: Vec<u64> = rows.iter().map(|r| r.episode_id).collect();
         episodes.sort_unstable();
         episodes.dedup();
@@ -269,6 +292,7 @@ impl DatasetWriter {
             episodes: episodes.len(),
             tuples: rows.len(),
             success_tuples: rows.iter().filter(|r| r.episode_success).count(),
+            sha256,
         });
         self.info.shards.sort_by_key(|s| s.unit);
         self.info.total_episodes = self.info.shards.iter().map(|s| s.episodes).sum();
@@ -364,12 +388,36 @@ impl Dataset {
     }
 
     /// Rows of one shard, validated (schema, list sizes, row count, dimensions, finiteness).
+    /// Read every shard (checksums, schema, row counts, values) and the split if there is one:
+    /// `Ok` with the shards whose checksum was checked, or the first problem found.
+    pub fn verify(&self) -> Result<VerifyReport, DataError> {
+        let mut report = VerifyReport::default();
+        for shard in &self.info.shards {
+            let rows = self.read_shard(shard)?;
+            report.shards += 1;
+            report.rows += rows.len();
+            report.checksummed += shard.sha256.is_some() as usize;
+        }
+        report.split = crate::split::Splits::read(self)?.is_some();
+        Ok(report)
+    }
+
+    /// Read one shard; its checksum, row count and values are checked.
     pub fn read_shard(&self, shard: &ShardInfo) -> Result<Vec<DecisionStep>, DataError> {
         let path = self.root.join("data").join(&shard.file);
         let err = |message: String| DataError::Shard {
             path: path.clone(),
             message,
         };
+        if let Some(want) = &shard.sha256 {
+            let got = file_sha256(&path)?;
+            if &got != want {
+                return Err(err(format!(
+                    "checksum mismatch (SHA-256 {got}, meta/info.json recorded {want}): the file \
+                     changed after it was written"
+                )));
+            }
+        }
         let file = File::open(&path).map_err(|e| DataError::io(&path, e))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(file)
             .and_then(|b| b.build())

@@ -35,7 +35,7 @@ pub mod stats;
 mod table;
 
 pub use annotations::{Annotation, AnnotationStatus, Verdict};
-pub use dataset::{Dataset, DatasetInfo, DatasetWriter, Dims, ShardInfo};
+pub use dataset::{Dataset, DatasetInfo, DatasetWriter, Dims, ShardInfo, VerifyReport};
 pub use error::DataError;
 pub use predictions::{read_predictions, write_predictions, PredictionRow};
 pub use record::{ChunkStates, DecisionStep};

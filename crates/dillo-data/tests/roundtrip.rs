@@ -135,8 +135,9 @@ fn corrupt_missing_or_foreign_files_give_clear_errors() {
     std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
     let ds = Dataset::open(dir.path()).unwrap();
     let e = ds.read_all().unwrap_err().to_string();
+    // Cut in half: its recorded checksum no longer matches (checked before Parquet reads it).
     assert!(
-        e.contains("shard-00000.parquet") && e.contains("not a readable Parquet"),
+        e.contains("shard-00000.parquet") && e.contains("checksum mismatch"),
         "{e}"
     );
 
@@ -339,4 +340,32 @@ fn a_second_writer_of_a_folder_fails_at_once() {
     assert!(e.contains("being written by another run"), "{e}");
     drop(first);
     DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+}
+
+/// A byte changed inside a shard after it was written: reading it fails, naming the shard and the
+/// checksums; `verify` says so too.
+#[test]
+fn a_flipped_byte_inside_a_shard_is_caught_by_its_checksum() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    w.write_shard(0, &episode(0, 4, true)).unwrap();
+    let ds = w.finish().unwrap();
+    let shard = ds.info().shards[0].clone();
+    assert_eq!(shard.sha256.as_deref().map(str::len), Some(64));
+    let r = ds.verify().unwrap();
+    assert_eq!((r.shards, r.rows, r.checksummed, r.split), (1, 4, 1, false));
+    let path = dir.path().join("data").join(&shard.file);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x10;
+    std::fs::write(&path, bytes).unwrap();
+    for e in [
+        ds.read_shard(&shard).unwrap_err().to_string(),
+        ds.verify().unwrap_err().to_string(),
+    ] {
+        assert!(
+            e.contains("checksum mismatch") && e.contains(&shard.file),
+            "{e}"
+        );
+    }
 }
