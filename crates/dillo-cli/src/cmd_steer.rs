@@ -171,24 +171,10 @@ pub fn run(a: SteerArgs) -> Result<()> {
         (None, None, None, false) => Some(shipped.join("critic")),
         _ => None,
     };
-    // The N chosen for the critic on validation variants, when it records one (read again below
-    // with its checks; a critic that does not load fails there with the full message).
-    let critic_n = critic_path
-        .as_deref()
-        .and_then(|p| dillo_model::critic::MlpCritic::load(p).ok())
-        .and_then(|c| c.steer_candidates());
-    let steerer = a.rule.steerer(
-        a.describe,
-        if critic_path.is_some() {
-            Selection::ArgMax
-        } else {
-            Selection::FirstPositive
-        },
-        critic_n,
-    )?;
-    let (judge, judge_name): (Box<dyn Judge>, String) = match (&a.student, &a.critic_data) {
-        _ if critic_path.is_some() => {
-            let path = critic_path.as_ref().expect("critic");
+    // The critic is loaded (and checked against the policy) before the steerer is built: the N
+    // chosen for it on validation variants, when it records one, is the steerer's default.
+    let critic = match &critic_path {
+        Some(path) => {
             let critic = dillo_model::critic::MlpCritic::load(path).with_context(|| {
                 format!(
                     "no judge given (--critic, --student, --critic-data or --oracle), and the shipped critic {} does not load",
@@ -204,8 +190,21 @@ pub fn run(a: SteerArgs) -> Result<()> {
                     policy.k() * policy.action_dim()
                 );
             }
-            (Box::new(critic), format!("critic {}", path.display()))
+            Some((critic, path))
         }
+        None => None,
+    };
+    let steerer = a.rule.steerer(
+        a.describe,
+        if critic.is_some() {
+            Selection::ArgMax
+        } else {
+            Selection::FirstPositive
+        },
+        critic.as_ref().and_then(|(c, _)| c.steer_candidates()),
+    )?;
+    let (judge, judge_name): (Box<dyn Judge>, String) = match (critic, &a.student, &a.critic_data) {
+        (Some((critic, path)), ..) => (Box::new(critic), format!("critic {}", path.display())),
         _ if a.oracle => (
             Box::new(dillo_steer::oracle::OracleJudge::new(
                 a.task,
@@ -214,12 +213,12 @@ pub fn run(a: SteerArgs) -> Result<()> {
             )?),
             "oracle (simulated outcome, geometric teacher's progress rule)".into(),
         ),
-        (Some(s), None) => (
+        (None, Some(s), None) => (
             // the same loader as the demo: backbone from the student's config, shapes checked
             Box::new(dillo_pipeline::demo::load_student(s, policy.as_ref())?),
             format!("student {}", s.display()),
         ),
-        (None, Some(d)) => {
+        (None, None, Some(d)) => {
             let ds = Dataset::open(d)?;
             let ex = load_examples(&ds, "geometric", Split::Train)?;
             let t = Instant::now();

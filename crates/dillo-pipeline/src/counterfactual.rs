@@ -15,7 +15,14 @@ use crate::{PipelineError, Result};
 
 /// The states of one or more groups folders, as training groups.
 pub fn load_groups(dirs: &[&Path]) -> Result<Vec<QGroup>> {
+    Ok(read_groups(dirs)?.1)
+}
+
+/// The states of `dirs` and the task of each folder, read in one pass (every folder's latent and
+/// chunk sizes must match the first's).
+fn read_groups(dirs: &[&Path]) -> Result<(Vec<String>, Vec<QGroup>)> {
     let mut out = Vec::new();
+    let mut tasks = Vec::with_capacity(dirs.len());
     let mut dims = None;
     for d in dirs {
         let g = GroupsDir::open(d).map_err(|e| PipelineError::artifact(d, e))?;
@@ -26,6 +33,7 @@ pub fn load_groups(dirs: &[&Path]) -> Result<Vec<QGroup>> {
                 format!("latent/chunk sizes {these:?} differ from the first folder's {dims:?}"),
             ));
         }
+        tasks.push(g.info().task.clone());
         let rows = g.read_all().map_err(|e| PipelineError::artifact(d, e))?;
         for group in by_group(&rows) {
             out.push(QGroup {
@@ -36,7 +44,22 @@ pub fn load_groups(dirs: &[&Path]) -> Result<Vec<QGroup>> {
             });
         }
     }
-    Ok(out)
+    Ok((tasks, out))
+}
+
+/// The groups of `dirs` with their one task (a student is trained and scored on one task's prompt).
+fn read_one_task_groups(dirs: &[&Path]) -> Result<(String, Vec<QGroup>)> {
+    let (tasks, groups) = read_groups(dirs)?;
+    let Some(first) = tasks.first() else {
+        return Err(PipelineError::stage("groups", "no groups folder given"));
+    };
+    if let Some((d, t)) = dirs.iter().zip(&tasks).find(|(_, t)| *t != first) {
+        return Err(PipelineError::artifact(
+            d,
+            format!("task {t}, the first folder's is {first}: train one task at a time"),
+        ));
+    }
+    Ok((first.clone(), groups))
 }
 
 /// Train a critic on the groups of `train` and save it to `out`; returns it with its final loss and
@@ -83,8 +106,7 @@ pub fn train_student(
     out: &Path,
     on_step: impl FnMut(&GroupStep),
 ) -> Result<(Student, f64, RankingMetrics)> {
-    let task = groups_task(train)?;
-    let groups = load_groups(train)?;
+    let (task, groups) = read_one_task_groups(train)?;
     let started = std::time::Instant::now();
     let mut student = match start {
         StudentStart::From(dir) => {
@@ -133,8 +155,8 @@ pub fn train_student(
 
 /// Within-state AUC, regret and calibration of a student's p on the groups of `dirs`.
 pub fn evaluate_student(student: &Student, dirs: &[&Path]) -> Result<RankingMetrics> {
-    let task = groups_task(dirs)?;
-    evaluate_student_groups(student, &task, &load_groups(dirs)?)
+    let (task, groups) = read_one_task_groups(dirs)?;
+    evaluate_student_groups(student, &task, &groups)
 }
 
 fn evaluate_student_groups(
@@ -150,25 +172,6 @@ fn evaluate_student_groups(
             .map(|p| p.p_positive)
             .collect())
     })
-}
-
-/// The one task of the groups folders `dirs`.
-fn groups_task(dirs: &[&Path]) -> Result<String> {
-    let mut task: Option<String> = None;
-    for d in dirs {
-        let g = GroupsDir::open(d).map_err(|e| PipelineError::artifact(d, e))?;
-        let t = g.info().task.clone();
-        match &task {
-            Some(first) if *first != t => {
-                return Err(PipelineError::artifact(
-                    d,
-                    format!("task {t}, the first folder's is {first}: train one task at a time"),
-                ))
-            }
-            _ => task = Some(t),
-        }
-    }
-    task.ok_or_else(|| PipelineError::stage("groups", "no groups folder given"))
 }
 
 /// Ranking metrics of the probabilities `score` gives each group's candidates.
