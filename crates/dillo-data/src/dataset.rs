@@ -170,9 +170,15 @@ pub struct DatasetWriter {
     root: PathBuf,
     info: DatasetInfo,
     /// `meta/.writer.lock`, held (an advisory lock) while this writer lives: a second writer of
-    /// the same folder fails at once instead of interleaving shards and metadata with this one.
+    /// the same folder fails (after [`LOCK_WAIT`]) instead of interleaving shards and metadata
+    /// with this one.
     _lock: std::fs::File,
 }
+
+/// How long a writer waits for a folder's lock before saying another run holds it. Not zero: a
+/// child process that this program (or a test beside it) is starting shares every open
+/// descriptor between its fork and its exec, so a lock just released can look held for a moment.
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Take the folder's writer lock, or say who holds it.
 fn lock_for_writing(root: &Path) -> Result<std::fs::File, DataError> {
@@ -183,7 +189,19 @@ fn lock_for_writing(root: &Path) -> Result<std::fs::File, DataError> {
         .write(true)
         .open(&path)
         .map_err(|e| DataError::io(&path, e))?;
-    try_lock(&file).map_err(|e| match e.kind() {
+    let deadline = std::time::Instant::now() + LOCK_WAIT;
+    let locked = loop {
+        match try_lock(&file) {
+            Err(e)
+                if e.kind() == std::io::ErrorKind::WouldBlock
+                    && std::time::Instant::now() < deadline =>
+            {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => break other,
+        }
+    };
+    locked.map_err(|e| match e.kind() {
         std::io::ErrorKind::WouldBlock => DataError::Invalid(format!(
             "{} is being written by another run (it holds {}): wait for it to finish, or \
              write to another folder",

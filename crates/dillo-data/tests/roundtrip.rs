@@ -327,10 +327,10 @@ fn a_split_goes_stale_when_the_dataset_grows_and_readers_refuse_it() {
     );
 }
 
-/// Two writers of one folder: the second fails at once, naming the folder; once the first is done
+/// Two writers of one folder: the second fails (after a short wait), naming the folder; once the first is done
 /// the folder opens again.
 #[test]
-fn a_second_writer_of_a_folder_fails_at_once() {
+fn a_second_writer_of_a_folder_fails() {
     let dir = tempfile::tempdir().unwrap();
     let first = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
     let e = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({}))
@@ -368,4 +368,29 @@ fn a_flipped_byte_inside_a_shard_is_caught_by_its_checksum() {
             "{e}"
         );
     }
+}
+
+/// A writer dropped and reopened while another thread keeps starting child processes: each child
+/// shares the lock's descriptor between its fork and its exec, so without the short wait the
+/// reopen could fail as if another run held the folder.
+#[cfg(unix)]
+#[test]
+fn reopening_a_folder_while_children_are_spawned_does_not_see_a_stale_lock() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let dir = tempfile::tempdir().unwrap();
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let spawner = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                let _ = std::process::Command::new("true").status();
+            }
+        })
+    };
+    for _ in 0..40 {
+        let w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({}));
+        assert!(w.is_ok(), "{}", w.err().unwrap());
+    }
+    stop.store(true, Ordering::Relaxed);
+    spawner.join().unwrap();
 }
