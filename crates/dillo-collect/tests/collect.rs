@@ -126,9 +126,12 @@ fn policies_of_different_shapes_or_tasks_are_refused() {
 /// a decision is the first of the next one (same state), and a decision has k + 1 frames per camera.
 #[test]
 fn frames_replay_each_chunk_and_join_up_between_decisions() {
+    // A missing renderer fails here rather than passing unchecked: `make setup` installs it, and
+    // `cargo test -- --skip frames_` deselects this test on purpose.
     if let Err(e) = dillo_sim::render::probe() {
-        eprintln!("rendering unavailable, skipped: {e}");
-        return;
+        panic!(
+            "offscreen rendering is unavailable ({e}): run `make setup`, or pass --skip frames_"
+        );
     }
     let tmp = tempfile::tempdir().unwrap();
     let a = tiny_policy(tmp.path(), "a", 1, 5);

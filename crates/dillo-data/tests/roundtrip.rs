@@ -241,16 +241,17 @@ fn annotations_round_trip_and_incomplete_sets_are_reported() {
 }
 
 /// pyarrow (the field's tool; pandas and LeRobot read through it) opens the shards. `make test` points
-/// DILLO_PYTHON at the set-up's venv; without it the test says so and checks nothing.
+/// DILLO_PYTHON at the set-up's venv; without one the test fails, saying so (deselect it on purpose
+/// with `--skip pyarrow`).
 #[test]
 fn pyarrow_reads_the_dataset() {
     let Some(python) =
         std::env::var_os("DILLO_PYTHON").filter(|p| std::path::Path::new(p).exists())
     else {
-        eprintln!(
-            "DILLO_PYTHON is not set to a Python with pyarrow (run through `make test`): skipped"
+        panic!(
+            "DILLO_PYTHON is not set to a Python with pyarrow: run through `make test` (its set-up \
+             makes one), or pass --skip pyarrow"
         );
-        return;
     };
     let dir = tempfile::tempdir().unwrap();
     let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();

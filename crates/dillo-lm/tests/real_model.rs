@@ -1,26 +1,25 @@
-//! Tests on the real Gemma-3-270M GGUF from the cache. Each test skips (with a message) when the file is
-//! absent: run `scripts/setup-models.sh` to fetch it.
+//! Tests on the real Gemma-3-270M GGUF from the cache. Where the file is absent they fail, naming it:
+//! `make setup` (or `scripts/setup-models.sh`) fetches it, and `--skip gemma3` deselects them on purpose.
 
 use dillo_lm::{default_model_path, load_backbone, Backbone, LoadOptions};
 
-fn model() -> Option<Backbone> {
+fn model() -> Backbone {
     dillo_lm::set_threads(1);
     let p = default_model_path();
-    if !p.exists() {
-        eprintln!(
-            "SKIP: {} not found (run scripts/setup-models.sh to fetch Gemma-3-270M)",
-            p.display()
-        );
-        return None;
-    }
-    Some(load_backbone(&p, &LoadOptions::default()).expect("load GGUF"))
+    assert!(
+        p.exists(),
+        "{} not found: run `make setup` (or scripts/setup-models.sh) to fetch Gemma-3-270M, or pass \
+         --skip gemma3",
+        p.display()
+    );
+    load_backbone(&p, &LoadOptions::default()).expect("load GGUF")
 }
 
 const PARAGRAPH: &str = include_str!("data/paragraph.txt");
 
 #[test]
 fn gemma3_270m_perplexity_and_tokenizer() {
-    let Some(bb) = model() else { return };
+    let bb = model();
     let tok = bb.tokenizer();
     // tokenizer facts of the GGUF vocabulary
     assert_eq!(tok.bos_id(), 2);

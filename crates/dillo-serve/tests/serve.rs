@@ -462,12 +462,7 @@ fn the_python_client_passes_its_tests_against_the_server() {
         .output()
         .is_err()
     {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "no Python at '{python}' on CI: the client must be tested"
-        );
-        eprintln!("no Python at '{python}': skipped");
-        return;
+        panic!("no Python at '{python}': set DILLO_PYTHON, or pass --skip python_client");
     }
     for token in [None, Some("py-client-token")] {
         let dir = tempfile::tempdir().unwrap();

@@ -1,17 +1,17 @@
-//! Offscreen rendering of the three tasks (skipped, saying why, where this machine has no EGL/OpenGL).
+//! Offscreen rendering of the three tasks. Where this machine has no EGL/OpenGL the tests fail, saying
+//! what to install (`make setup` does it); `--skip render` deselects them on purpose.
 use dillo_sim::render::{probe, RenderConfig, RenderError, Renderer};
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 
-fn available() -> bool {
+fn require_renderer() {
     match probe() {
-        Ok(()) => true,
+        Ok(()) => {}
         Err(RenderError::Unavailable(why)) => {
             assert!(
                 why.contains("install"),
                 "the reason must say what to install: {why}"
             );
-            eprintln!("rendering unavailable here, skipped: {why}");
-            false
+            panic!("rendering unavailable here: {why} (or pass --skip render)");
         }
         Err(e) => panic!("{e}"),
     }
@@ -24,9 +24,7 @@ fn spread(rgb: &[u8]) -> f64 {
 
 #[test]
 fn each_task_renders_a_deterministic_nontrivial_frame_from_its_cameras() {
-    if !available() {
-        return;
-    }
+    require_renderer();
     for task in Task::ALL {
         let mut env = MetaWorldEnv::new(task).unwrap();
         env.reset(&TaskVariant::mt1(task, 42, 0).unwrap()).unwrap();
@@ -63,9 +61,7 @@ fn each_task_renders_a_deterministic_nontrivial_frame_from_its_cameras() {
 
 #[test]
 fn a_renderer_refuses_another_environment_and_a_bad_size() {
-    if !available() {
-        return;
-    }
+    require_renderer();
     let mut a = MetaWorldEnv::new(Task::DrawerOpen).unwrap();
     let mut b = MetaWorldEnv::new(Task::DrawerOpen).unwrap();
     let mut r = Renderer::new(&mut a, RenderConfig::default()).unwrap();
