@@ -28,6 +28,9 @@ pub struct ConnectionLimits {
     pub header_timeout: Duration,
     /// Open connections at most; one more is accepted and closed at once. Default 512.
     pub max_connections: usize,
+    /// Open connections at most from one IP address, so that one client cannot take every slot
+    /// of [`ConnectionLimits::max_connections`] from the others. Default 64.
+    pub max_connections_per_ip: usize,
     /// How long in-flight requests may take to finish once shutdown begins; connections still
     /// open then (a client that never finishes sending, a stuck handler) are dropped, so a SIGTERM
     /// always ends the process. Default 10 s.
@@ -39,7 +42,46 @@ impl Default for ConnectionLimits {
         Self {
             header_timeout: Duration::from_secs(30),
             max_connections: 512,
+            max_connections_per_ip: 64,
             shutdown_grace: Duration::from_secs(10),
+        }
+    }
+}
+
+/// Open connections per client address; a [`PeerSlot`] gives its place back when dropped.
+#[derive(Default)]
+struct PerPeer(std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, usize>>);
+
+/// One connection's place in [`PerPeer`].
+struct PeerSlot {
+    peers: std::sync::Arc<PerPeer>,
+    ip: std::net::IpAddr,
+}
+
+impl PerPeer {
+    /// A place for one more connection from `ip`, unless it already holds `cap`.
+    fn take(self: &std::sync::Arc<Self>, ip: std::net::IpAddr, cap: usize) -> Option<PeerSlot> {
+        let mut open = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let n = open.entry(ip).or_insert(0);
+        if *n >= cap {
+            return None;
+        }
+        *n += 1;
+        Some(PeerSlot {
+            peers: self.clone(),
+            ip,
+        })
+    }
+}
+
+impl Drop for PeerSlot {
+    fn drop(&mut self) {
+        let mut open = self.peers.0.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = open.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                open.remove(&self.ip);
+            }
         }
     }
 }
@@ -71,10 +113,10 @@ pub async fn serve_with_limits(
     on_bound: impl FnOnce(SocketAddr),
     limits: ConnectionLimits,
 ) -> io::Result<()> {
-    if limits.max_connections == 0 {
+    if limits.max_connections == 0 || limits.max_connections_per_ip == 0 {
         return Err(io::Error::new(
             io::ErrorKind::InvalidInput,
-            "max_connections must be at least 1",
+            "max_connections and max_connections_per_ip must be at least 1",
         ));
     }
     let listener = tokio::net::TcpListener::bind(addr)
@@ -83,12 +125,13 @@ pub async fn serve_with_limits(
     on_bound(listener.local_addr()?);
     let router = make_router();
     let slots = std::sync::Arc::new(tokio::sync::Semaphore::new(limits.max_connections));
+    let peers = std::sync::Arc::new(PerPeer::default());
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
     let mut shutdown = std::pin::pin!(shutdown);
     loop {
-        let stream = tokio::select! {
+        let (stream, peer) = tokio::select! {
             accepted = listener.accept() => match accepted {
-                Ok((stream, _)) => stream,
+                Ok(accepted) => accepted,
                 // Out of file descriptors and the like: wait a little rather than spin.
                 Err(_) => {
                     tokio::time::sleep(Duration::from_millis(50)).await;
@@ -102,7 +145,20 @@ pub async fn serve_with_limits(
             drop(stream);
             continue;
         };
-        let service = hyper_util::service::TowerToHyperService::new(router.clone());
+        let Some(peer_slot) = peers.take(peer.ip(), limits.max_connections_per_ip) else {
+            drop(stream);
+            continue;
+        };
+        // The client's address reaches handlers as axum's `ConnectInfo` (rate limits, the log).
+        let service =
+            hyper_util::service::TowerToHyperService::new(tower::ServiceExt::map_request(
+                router.clone(),
+                move |mut req: hyper::Request<hyper::body::Incoming>| {
+                    req.extensions_mut()
+                        .insert(axum::extract::ConnectInfo(peer));
+                    req
+                },
+            ));
         let mut http = hyper::server::conn::http1::Builder::new();
         http.timer(hyper_util::rt::TokioTimer::new())
             .header_read_timeout(limits.header_timeout);
@@ -110,7 +166,7 @@ pub async fn serve_with_limits(
             graceful.watch(http.serve_connection(hyper_util::rt::TokioIo::new(stream), service));
         tokio::spawn(async move {
             let _ = conn.await;
-            drop(slot);
+            drop((slot, peer_slot));
         });
     }
     drop(listener);
@@ -249,13 +305,23 @@ mod tests {
         let server = rt.spawn(serve_with_limits(
             "127.0.0.1:0".parse().unwrap(),
             || {
-                Router::new().route("/", get(|| async { "ok" })).route(
-                    "/slow",
-                    get(|| async {
-                        tokio::time::sleep(Duration::from_secs(60)).await;
-                        "late"
-                    }),
-                )
+                Router::new()
+                    .route("/", get(|| async { "ok" }))
+                    .route(
+                        "/peer",
+                        get(
+                            |axum::extract::ConnectInfo(peer): axum::extract::ConnectInfo<
+                                SocketAddr,
+                            >| async move { peer.ip().to_string() },
+                        ),
+                    )
+                    .route(
+                        "/slow",
+                        get(|| async {
+                            tokio::time::sleep(Duration::from_secs(60)).await;
+                            "late"
+                        }),
+                    )
             },
             async move {
                 let _ = stop_rx.await;
@@ -332,6 +398,58 @@ mod tests {
             .write_all(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
             .unwrap();
         assert!(read_all(&mut again).starts_with("HTTP/1.1 200"));
+        stop.send(()).unwrap();
+        rt.block_on(server).unwrap().unwrap();
+    }
+
+    /// A connection to `addr` from the loopback address `from` (127.0.0.x: another client).
+    fn connect_from(
+        rt: &tokio::runtime::Runtime,
+        from: &str,
+        addr: SocketAddr,
+    ) -> std::net::TcpStream {
+        rt.block_on(async {
+            let socket = tokio::net::TcpSocket::new_v4().unwrap();
+            socket.bind(format!("{from}:0").parse().unwrap()).unwrap();
+            socket.connect(addr).await.unwrap().into_std().unwrap()
+        })
+    }
+
+    #[test]
+    fn one_client_cannot_take_the_slots_of_another_and_handlers_see_the_client_address() {
+        let (rt, addr, stop, server) = start_limited(ConnectionLimits {
+            max_connections_per_ip: 2,
+            ..ConnectionLimits::default()
+        });
+        use std::io::Write;
+        let held: Vec<std::net::TcpStream> = (0..2)
+            .map(|_| {
+                let mut s = connect_from(&rt, "127.0.0.2", addr);
+                s.set_nonblocking(false).unwrap();
+                s.write_all(b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n")
+                    .unwrap();
+                s
+            })
+            .collect();
+        std::thread::sleep(Duration::from_millis(200));
+        let mut third = connect_from(&rt, "127.0.0.2", addr);
+        third.set_nonblocking(false).unwrap();
+        let _ = third.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        assert_eq!(
+            read_all(&mut third),
+            "",
+            "over its own cap: closed unanswered"
+        );
+        let mut other = std::net::TcpStream::connect(addr).unwrap();
+        other
+            .write_all(b"GET /peer HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            .unwrap();
+        let answer = read_all(&mut other);
+        assert!(
+            answer.starts_with("HTTP/1.1 200") && answer.ends_with("127.0.0.1"),
+            "{answer}"
+        );
+        drop(held);
         stop.send(()).unwrap();
         rt.block_on(server).unwrap().unwrap();
     }
