@@ -83,6 +83,9 @@ fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
         dillo_serve::ServeConfig {
             addr: "127.0.0.1:0".parse().expect("address"),
             engine: service.engine,
+            // The load test measures the service, not the limit one client address meets.
+            rate_limit: None,
+            access_log: false,
             ..dillo_serve::ServeConfig::default()
         },
     )?;

@@ -8,8 +8,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use dillo_serve::api::{Defaults, Descriptions, Limits, ServiceInfo};
 use dillo_serve::engine::{EngineConfig, SharedJudge};
+use dillo_serve::observe::RateLimit;
 use dillo_serve::student::{critic_info, student_info, PolicyShape};
-use dillo_serve::ServeConfig;
+use dillo_serve::{ConnectionLimits, ServeConfig};
 use dillo_steer::{Fallback, Selection};
 
 /// Which student to serve, with which defaults and limits.
@@ -52,6 +53,10 @@ pub struct ServiceArgs {
     /// Largest |value| of a candidate's action; a chunk outside [-bound, bound] is refused.
     #[arg(long, default_value_t = Limits::default().max_abs_action)]
     max_abs_action: f64,
+    /// Largest out-of-distribution score of a candidate that may be selected (RMS z-score against
+    /// the judge's training statistics; see dillo_serve::ood).
+    #[arg(long, default_value_t = Limits::default().max_ood_score)]
+    max_ood_score: f64,
     /// Longest wait (ms) for a request's body once its headers are in (then a 408).
     #[arg(long, default_value_t = Limits::default().body_timeout_ms)]
     body_timeout_ms: f64,
@@ -170,8 +175,15 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
             })?,
         max_abs_action: a.max_abs_action,
         body_timeout_ms: a.body_timeout_ms,
+        max_ood_score: a.max_ood_score,
         ..Limits::default()
     };
+    if !(limits.max_ood_score.is_finite() && limits.max_ood_score > 0.0) {
+        bail!(
+            "--max-ood-score {}: must be finite and > 0",
+            limits.max_ood_score
+        );
+    }
     if !(limits.body_timeout_ms.is_finite() && limits.body_timeout_ms > 0.0) {
         bail!(
             "--body-timeout-ms {}: must be finite and > 0",
@@ -184,9 +196,10 @@ pub fn load_service(a: &ServiceArgs) -> Result<Service> {
         let info = critic_info(&critic_dir, &critic, shape, defaults, limits)?;
         (Arc::new(critic), info)
     } else {
-        let info = student_info(&student_dir, shape, defaults, limits)?;
         let student = dillo_pipeline::demo::load_saved_student(&student_dir)
             .with_context(|| format!("loading the student {}", student_dir.display()))?;
+        let info = student_info(&student_dir, shape, defaults, limits)?
+            .with_ood_stats(student.normalizer().clone())?;
         (Arc::new(student), info)
     };
     Ok(Service {
@@ -212,6 +225,55 @@ pub struct ServeArgs {
     /// (then only a loopback address is served).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// Requests per second one client IP address may make on average (over it: 429 with
+    /// Retry-After); 0 turns the limit off.
+    #[arg(long, default_value_t = RateLimit::default().per_second)]
+    rate_limit: f64,
+    /// Requests one client may make at once after being quiet.
+    #[arg(long, default_value_t = RateLimit::default().burst)]
+    rate_burst: f64,
+    /// Open connections at most, from all clients.
+    #[arg(long, default_value_t = ConnectionLimits::default().max_connections)]
+    max_connections: usize,
+    /// Open connections at most from one client IP address.
+    #[arg(long, default_value_t = ConnectionLimits::default().max_connections_per_ip)]
+    max_connections_per_ip: usize,
+    /// Longest wait (s) for a request's headers, and for the next request on an idle connection.
+    #[arg(long, default_value_t = ConnectionLimits::default().header_timeout.as_secs_f64())]
+    header_timeout_s: f64,
+    /// No access log (one line per request on standard error).
+    #[arg(long)]
+    no_access_log: bool,
+}
+
+impl ServeArgs {
+    /// The server settings these flags give (the judge's engine settings apart).
+    fn config(&self, token: Option<String>, engine: EngineConfig) -> Result<ServeConfig> {
+        if !(self.header_timeout_s.is_finite() && self.header_timeout_s > 0.0) {
+            bail!(
+                "--header-timeout-s {}: must be finite and > 0",
+                self.header_timeout_s
+            );
+        }
+        let cfg = ServeConfig {
+            addr: self.addr,
+            engine,
+            token,
+            rate_limit: (self.rate_limit != 0.0).then_some(RateLimit {
+                per_second: self.rate_limit,
+                burst: self.rate_burst,
+            }),
+            access_log: !self.no_access_log,
+            connections: ConnectionLimits {
+                max_connections: self.max_connections,
+                max_connections_per_ip: self.max_connections_per_ip,
+                header_timeout: Duration::from_secs_f64(self.header_timeout_s),
+                ..ConnectionLimits::default()
+            },
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
 }
 
 /// The bearer token from `--token-file` or `DILLO_SERVE_TOKEN` (surrounding whitespace trimmed).
@@ -228,20 +290,11 @@ fn bearer_token(file: Option<&std::path::Path>) -> Result<Option<String>> {
 
 pub fn run(a: ServeArgs) -> Result<()> {
     let token = bearer_token(a.token_file.as_deref())?;
-    // Before the judge loads: a refused address or token should not wait for it.
-    ServeConfig {
-        addr: a.addr,
-        token: token.clone(),
-        ..ServeConfig::default()
-    }
-    .validate()?;
+    // Before the judge loads: a refused address, token or limit should not wait for it.
+    a.config(token.clone(), EngineConfig::default())?;
     let s = load_service(&a.service)?;
     let info = s.info.clone();
-    let cfg = ServeConfig {
-        addr: a.addr,
-        engine: s.engine,
-        token,
-    };
+    let cfg = a.config(token, s.engine)?;
     dillo_serve::server::serve_blocking(s.judge, s.info, cfg, |addr| {
         println!(
             "dillo serve: listening on http://{addr} (student {}, {} verdicts, D_z {}, chunk {}, tasks {}); Ctrl-C stops",

@@ -183,7 +183,23 @@ pub fn serve_until_signal(
     make_router: impl FnOnce() -> Router,
     on_bound: impl FnOnce(SocketAddr),
 ) -> io::Result<()> {
-    runtime()?.block_on(serve(addr, make_router, shutdown_signal(), on_bound))
+    serve_until_signal_with_limits(addr, ConnectionLimits::default(), make_router, on_bound)
+}
+
+/// [`serve_until_signal`] with explicit limits.
+pub fn serve_until_signal_with_limits(
+    addr: SocketAddr,
+    limits: ConnectionLimits,
+    make_router: impl FnOnce() -> Router,
+    on_bound: impl FnOnce(SocketAddr),
+) -> io::Result<()> {
+    runtime()?.block_on(serve_with_limits(
+        addr,
+        make_router,
+        shutdown_signal(),
+        on_bound,
+        limits,
+    ))
 }
 
 /// Resolves on Ctrl-C (SIGINT) or, on Unix, SIGTERM.
@@ -224,12 +240,21 @@ impl BackgroundServer {
         addr: SocketAddr,
         make_router: impl FnOnce() -> Router + Send + 'static,
     ) -> io::Result<Self> {
+        Self::start_with_limits(addr, ConnectionLimits::default(), make_router)
+    }
+
+    /// [`BackgroundServer::start`] with explicit limits.
+    pub fn start_with_limits(
+        addr: SocketAddr,
+        limits: ConnectionLimits,
+        make_router: impl FnOnce() -> Router + Send + 'static,
+    ) -> io::Result<Self> {
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let (addr_tx, addr_rx) = std::sync::mpsc::channel();
         let thread = std::thread::spawn(move || -> io::Result<()> {
             let tx = addr_tx.clone();
             let r = runtime().and_then(|rt| {
-                rt.block_on(serve(
+                rt.block_on(serve_with_limits(
                     addr,
                     make_router,
                     async move {
@@ -238,6 +263,7 @@ impl BackgroundServer {
                     move |a| {
                         let _ = tx.send(Ok(a));
                     },
+                    limits,
                 ))
             });
             if let Err(e) = &r {

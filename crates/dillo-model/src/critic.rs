@@ -199,7 +199,12 @@ impl MlpCritic {
         Ok(())
     }
 
-    /// D_z and the chunk length it takes.
+    /// The training statistics of its inputs (what it normalises with).
+    pub fn normalizer(&self) -> &Normalizer {
+        &self.norm
+    }
+
+    /// (D_z, chunk dimension) of the inputs.
     pub fn dims(&self) -> (usize, usize) {
         (self.norm.latent_dim(), self.norm.chunk_dim())
     }

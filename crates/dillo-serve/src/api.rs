@@ -87,10 +87,19 @@ pub struct Limits {
     /// Default 10 000.
     #[serde(default = "default_body_timeout_ms")]
     pub body_timeout_ms: f64,
+    /// Largest out-of-distribution score (see [`crate::ood`]) of a candidate that may be
+    /// selected. Default 20: on the validation variants of soccer and sweep-into (10 205
+    /// candidates) the largest score seen was 10.4 and the 99.9th percentile 4.9 to 9.3.
+    #[serde(default = "default_max_ood_score")]
+    pub max_ood_score: f64,
 }
 
 fn default_max_abs_action() -> f64 {
     1.0
+}
+
+fn default_max_ood_score() -> f64 {
+    20.0
 }
 
 fn default_body_timeout_ms() -> f64 {
@@ -105,6 +114,7 @@ impl Default for Limits {
             max_deadline_ms: 60_000.0,
             max_abs_action: default_max_abs_action(),
             body_timeout_ms: default_body_timeout_ms(),
+            max_ood_score: default_max_ood_score(),
         }
     }
 }
@@ -132,6 +142,31 @@ pub struct ServiceInfo {
     pub describes: bool,
     pub defaults: Defaults,
     pub limits: Limits,
+    /// The judge's training statistics, when known: then every answer carries OOD scores and
+    /// candidates over [`Limits::max_ood_score`] are refused. Not sent in `/v1/info`.
+    #[serde(skip)]
+    pub ood_stats: Option<std::sync::Arc<dillo_model::normalize::Normalizer>>,
+}
+
+impl ServiceInfo {
+    /// Attach the judge's training statistics (their dimensions must be the service's).
+    pub fn with_ood_stats(
+        mut self,
+        stats: dillo_model::normalize::Normalizer,
+    ) -> crate::Result<Self> {
+        if stats.latent_dim() != self.latent_dim || stats.chunk_dim() != self.chunk_dim {
+            return Err(crate::ServeError::Invalid(format!(
+                "the judge's training statistics are for D_z {} and chunks of {}, the service \
+                 takes {} and {}",
+                stats.latent_dim(),
+                stats.chunk_dim(),
+                self.latent_dim,
+                self.chunk_dim
+            )));
+        }
+        self.ood_stats = Some(std::sync::Arc::new(stats));
+        Ok(self)
+    }
 }
 
 /// A request's options, defaults filled in.
@@ -198,6 +233,13 @@ pub struct CandidateVerdict {
     pub p_positive: Option<f64>,
     /// When asked for and made in time.
     pub description: Option<String>,
+    /// Distance from the judge's training inputs (see [`crate::ood`]); None when the service has
+    /// no training statistics.
+    #[serde(default)]
+    pub ood_score: Option<f64>,
+    /// The score is over the limit: this candidate was not eligible for selection.
+    #[serde(default)]
+    pub out_of_distribution: bool,
 }
 
 /// Where the request's time went, in milliseconds.
@@ -238,6 +280,9 @@ pub struct EvaluateResponse {
     pub timing_ms: Timing,
     /// None when the deadline passed before the verdicts.
     pub batch: Option<BatchInfo>,
+    /// The latent's own OOD score (None without training statistics).
+    #[serde(default)]
+    pub latent_ood_score: Option<f64>,
 }
 
 /// A JSON parse error, said plainly (Python's `json.dumps` writes NaN/Infinity, which JSON has not).
@@ -561,6 +606,7 @@ mod tests {
                 max_abs_action: 100.0,
                 ..Limits::default()
             },
+            ood_stats: None,
         }
     }
 

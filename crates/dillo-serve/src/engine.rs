@@ -2,7 +2,7 @@
 //! description never holds up another client's verdicts. Each lane waits for a job, then takes every
 //! job already queued (up to a candidate budget, optionally waiting a short window for more), drops
 //! the ones whose deadline has passed, and judges the rest in one call of the [`Judge`] per task.
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -96,23 +96,35 @@ pub struct Engine {
     verdicts: Option<SyncSender<Job<Vec<f64>>>>,
     descriptions: Option<SyncSender<Job<Vec<String>>>>,
     queued: Arc<[AtomicUsize; 2]>,
+    dropped: Arc<Dropped>,
     threads: Vec<JoinHandle<()>>,
+}
+
+/// Jobs a lane dropped unjudged.
+#[derive(Debug, Default)]
+struct Dropped {
+    /// Their client had gone (its request future was dropped, e.g. on a disconnect).
+    cancelled: AtomicU64,
+    /// Their deadline had passed (the client already had the fallback).
+    expired: AtomicU64,
 }
 
 impl Engine {
     /// Start the two lanes over `judge`.
     pub fn start(judge: SharedJudge, cfg: EngineConfig) -> Self {
         let queued = Arc::new([AtomicUsize::new(0), AtomicUsize::new(0)]);
+        let dropped = Arc::new(Dropped::default());
         let (vtx, vrx) = sync_channel(cfg.max_queue.max(1));
         let (dtx, drx) = sync_channel(cfg.max_queue.max(1));
         let mut threads = Vec::new();
         {
-            let (judge, cfg, queued) = (judge.clone(), cfg.clone(), queued.clone());
+            let (judge, cfg, queued, dropped) =
+                (judge.clone(), cfg.clone(), queued.clone(), dropped.clone());
             threads.push(
                 std::thread::Builder::new()
                     .name("dillo-verdicts".into())
                     .spawn(move || {
-                        run_lane(vrx, &cfg, &queued[0], |task, jobs| {
+                        run_lane(vrx, &cfg, &queued[0], &dropped, |task, jobs| {
                             verdict_batch(&*judge, task, jobs)
                         })
                     })
@@ -120,12 +132,12 @@ impl Engine {
             );
         }
         {
-            let queued = queued.clone();
+            let (queued, dropped) = (queued.clone(), dropped.clone());
             threads.push(
                 std::thread::Builder::new()
                     .name("dillo-descriptions".into())
                     .spawn(move || {
-                        run_lane(drx, &cfg, &queued[1], |task, jobs| {
+                        run_lane(drx, &cfg, &queued[1], &dropped, |task, jobs| {
                             describe_batch(&*judge, task, jobs)
                         })
                     })
@@ -136,6 +148,7 @@ impl Engine {
             verdicts: Some(vtx),
             descriptions: Some(dtx),
             queued,
+            dropped,
             threads,
         }
     }
@@ -146,6 +159,15 @@ impl Engine {
             self.queued[0].load(Ordering::Relaxed),
             self.queued[1].load(Ordering::Relaxed),
         )
+    }
+
+    /// The lanes' queue depths and the jobs they dropped unjudged, for `/metrics`.
+    pub fn gauges(&self) -> crate::observe::EngineGauges {
+        crate::observe::EngineGauges {
+            queued: self.queued(),
+            cancelled: self.dropped.cancelled.load(Ordering::Relaxed),
+            expired: self.dropped.expired.load(Ordering::Relaxed),
+        }
     }
 
     /// Queue the verdicts of every candidate of `data`; the answer arrives on the receiver (which is
@@ -227,6 +249,7 @@ fn run_lane<T>(
     rx: Receiver<Job<T>>,
     cfg: &EngineConfig,
     queued: &AtomicUsize,
+    dropped: &Dropped,
     judge_group: impl Fn(Task, &[Job<T>]) -> GroupResult<T>,
 ) {
     while let Ok(first) = rx.recv() {
@@ -249,9 +272,9 @@ fn run_lane<T>(
             size += job.size();
             batch.push(job);
         }
-        process(batch, queued, &judge_group);
+        process(batch, queued, dropped, &judge_group);
         if let Some(job) = carry {
-            process(vec![job], queued, &judge_group);
+            process(vec![job], queued, dropped, &judge_group);
         }
     }
 }
@@ -259,16 +282,25 @@ fn run_lane<T>(
 fn process<T>(
     batch: Vec<Job<T>>,
     queued: &AtomicUsize,
+    dropped: &Dropped,
     judge_group: &impl Fn(Task, &[Job<T>]) -> GroupResult<T>,
 ) {
     let now = Instant::now();
     let n_jobs = batch.len();
-    // Expired or abandoned jobs are dropped unanswered: their clients have had the fallback.
-    let (live, dead): (Vec<_>, Vec<_>) = batch
-        .into_iter()
-        .partition(|j| j.expires.is_none_or(|e| e > now) && !j.reply.is_closed());
+    // Abandoned or expired jobs are dropped unjudged: their clients have gone, or have had the
+    // fallback.
+    let mut live = Vec::with_capacity(n_jobs);
+    for j in batch {
+        // A late job's receiver is dropped at its deadline too: expiry is checked first.
+        if j.expires.is_some_and(|e| e <= now) {
+            dropped.expired.fetch_add(1, Ordering::Relaxed);
+        } else if j.reply.is_closed() {
+            dropped.cancelled.fetch_add(1, Ordering::Relaxed);
+        } else {
+            live.push(j);
+        }
+    }
     queued.fetch_sub(n_jobs, Ordering::Relaxed);
-    drop(dead);
     if live.is_empty() {
         return;
     }

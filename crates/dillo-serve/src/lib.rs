@@ -9,8 +9,11 @@
 //!   sizes), with errors that name the offending field.
 //! - [`engine`]: two worker lanes (verdicts, descriptions) that batch the requests queued by all
 //!   clients into one call of the [`dillo_steer::Judge`], grouped by task.
-//! - [`server`]: the axum router (`POST /v1/evaluate`, `GET /v1/health`, `GET /v1/info`), graceful
-//!   shutdown, and a background [`server::RunningServer`] for tests and benchmarks.
+//! - [`server`]: the axum router (`POST /v1/evaluate`, `GET /v1/health`, `GET /v1/info`,
+//!   `GET /metrics`), graceful shutdown, and a background [`server::RunningServer`] for tests and
+//!   benchmarks.
+//! - [`ood`]: the out-of-distribution score of a request against the judge's training statistics.
+//! - [`observe`]: request ids, the access log, the Prometheus counters, the per-client rate limit.
 //! - [`client`]: a small blocking Rust client, used by the load test ([`load`]).
 //!
 //! A Python client (standard library only) lives in `clients/python/dillo_client.py`.
@@ -18,10 +21,13 @@ pub mod api;
 pub mod client;
 pub mod engine;
 pub mod load;
+pub mod observe;
+pub mod ood;
 pub mod server;
 pub mod student;
 
 pub use api::{EvaluateRequest, EvaluateResponse, ServiceInfo};
+pub use dillo_http::ConnectionLimits;
 pub use engine::{Engine, EngineConfig};
 pub use server::{RunningServer, ServeConfig};
 

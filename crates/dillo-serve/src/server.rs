@@ -1,4 +1,4 @@
-//! The HTTP service: `POST /v1/evaluate`, `GET /v1/health`, `GET /v1/info`.
+//! The HTTP service: `POST /v1/evaluate`, `GET /v1/health`, `GET /v1/info`, `GET /metrics`.
 //!
 //! A request's deadline counts from the moment its body has been read and checked. When the verdicts
 //! are not ready by then, the answer goes out at the deadline with every verdict null,
@@ -25,7 +25,9 @@ use crate::api::{
     ServiceInfo, Timing, Verdict,
 };
 use crate::engine::{Busy, Candidates, Engine, EngineConfig, SharedJudge};
+use crate::observe::{Metrics, Observer, RateLimit, RateLimiter};
 use crate::{Result, ServeError};
+use dillo_http::ConnectionLimits;
 
 /// Server settings.
 #[derive(Debug, Clone)]
@@ -38,6 +40,12 @@ pub struct ServeConfig {
     /// TOKEN`; a missing or wrong one is a 401). Required to bind an address other than loopback.
     /// Default none (loopback only).
     pub token: Option<String>,
+    /// Requests per client IP address (None: no limit). Default [`RateLimit::default`].
+    pub rate_limit: Option<RateLimit>,
+    /// One line per request on standard error (see [`crate::observe`]). Default on.
+    pub access_log: bool,
+    /// Timeouts and caps of the connections. Default [`ConnectionLimits::default`].
+    pub connections: ConnectionLimits,
 }
 
 impl Default for ServeConfig {
@@ -46,6 +54,9 @@ impl Default for ServeConfig {
             addr: "127.0.0.1:8090".parse().expect("a valid address"),
             engine: EngineConfig::default(),
             token: None,
+            rate_limit: Some(RateLimit::default()),
+            access_log: true,
+            connections: ConnectionLimits::default(),
         }
     }
 }
@@ -54,6 +65,16 @@ impl ServeConfig {
     /// Refuse to serve a non-loopback address without a token (anyone who can reach the port
     /// could steer the robot), and refuse an empty or blank token.
     pub fn validate(&self) -> Result<()> {
+        if let Some(r) = &self.rate_limit {
+            r.validate()?;
+        }
+        let c = &self.connections;
+        if c.max_connections == 0 || c.max_connections_per_ip == 0 || c.header_timeout.is_zero() {
+            return Err(ServeError::Invalid(
+                "the connection cap, the per-client cap and the header timeout must be above 0"
+                    .into(),
+            ));
+        }
         match &self.token {
             Some(t) if t.trim().is_empty() || t.chars().any(char::is_whitespace) => Err(
                 ServeError::Invalid("the bearer token is empty or holds whitespace".into()),
@@ -108,10 +129,10 @@ struct AppState {
     started: Instant,
     served: AtomicU64,
     refused: AtomicU64,
-    late: AtomicU64,
+    metrics: Arc<Metrics>,
 }
 
-fn error_response(e: &ApiError) -> Response {
+pub(crate) fn error_response(e: &ApiError) -> Response {
     let status = StatusCode::from_u16(e.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
     (status, Json(e.body())).into_response()
 }
@@ -144,27 +165,57 @@ fn busy(b: Busy) -> ApiError {
 
 /// The router over `judge` (exposed for embedding into other servers). Call inside a tokio runtime.
 pub fn router(judge: SharedJudge, info: ServiceInfo, cfg: &ServeConfig) -> Router {
+    let metrics = Arc::new(Metrics::default());
     let state = Arc::new(AppState {
         engine: Engine::start(judge, cfg.engine.clone()),
         info,
         started: Instant::now(),
         served: AtomicU64::new(0),
         refused: AtomicU64::new(0),
-        late: AtomicU64::new(0),
+        metrics: metrics.clone(),
     });
-    let app = Router::new()
+    let mut app = Router::new()
         .route("/v1/evaluate", post(evaluate).fallback(method_not_allowed))
         .route("/v1/health", get(health).fallback(method_not_allowed))
         .route("/v1/info", get(info_handler).fallback(method_not_allowed))
+        .route(
+            "/metrics",
+            get(metrics_handler).fallback(method_not_allowed),
+        )
         .fallback(not_found)
         .with_state(state);
-    match &cfg.token {
-        Some(t) => app.layer(axum::middleware::from_fn_with_state(
+    // Layers run outermost last-added: observe (id, log, counts), then the rate limit, then the
+    // token, then the handler; so refusals of either are logged and counted too.
+    if let Some(t) = &cfg.token {
+        app = app.layer(axum::middleware::from_fn_with_state(
             Arc::new(t.clone()),
             require_token,
-        )),
-        None => app,
+        ));
     }
+    if let Some(limit) = cfg.rate_limit {
+        app = app.layer(axum::middleware::from_fn_with_state(
+            Arc::new(RateLimiter::new(limit)),
+            crate::observe::limit_rate,
+        ));
+    }
+    app.layer(axum::middleware::from_fn_with_state(
+        Arc::new(Observer {
+            metrics,
+            access_log: cfg.access_log,
+        }),
+        crate::observe::observe,
+    ))
+}
+
+async fn metrics_handler(State(st): State<Arc<AppState>>) -> Response {
+    (
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        st.metrics.to_prometheus(st.engine.gauges()),
+    )
+        .into_response()
 }
 
 async fn not_found() -> Response {
@@ -172,7 +223,8 @@ async fn not_found() -> Response {
         status: 404,
         kind: "not_found",
         message:
-            "unknown endpoint (this service has POST /v1/evaluate, GET /v1/health, GET /v1/info)"
+            "unknown endpoint (this service has POST /v1/evaluate, GET /v1/health, GET /v1/info, \
+             GET /metrics)"
                 .into(),
         param: None,
     })
@@ -195,7 +247,7 @@ async fn health(State(st): State<Arc<AppState>>) -> Response {
         "queued": {"verdicts": v, "descriptions": d},
         "served": st.served.load(Ordering::Relaxed),
         "refused": st.refused.load(Ordering::Relaxed),
-        "deadline_missed": st.late.load(Ordering::Relaxed),
+        "deadline_missed": st.metrics.deadline_missed.load(Ordering::Relaxed),
     }))
     .into_response()
 }
@@ -213,13 +265,21 @@ async fn evaluate(State(st): State<Arc<AppState>>, body: Body) -> Response {
         Ok(r) => {
             st.served.fetch_add(1, Ordering::Relaxed);
             if r.deadline_missed {
-                st.late.fetch_add(1, Ordering::Relaxed);
+                st.metrics.deadline_missed.fetch_add(1, Ordering::Relaxed);
             }
             Json(r).into_response()
         }
         Err(e) => {
             st.refused.fetch_add(1, Ordering::Relaxed);
-            error_response(&e)
+            let mut r = error_response(&e);
+            if e.status == 429 {
+                // A full queue drains within a batch or two.
+                r.headers_mut().insert(
+                    axum::http::header::RETRY_AFTER,
+                    axum::http::HeaderValue::from(1u32),
+                );
+            }
+            r
         }
     }
 }
@@ -275,6 +335,20 @@ async fn evaluate_inner(
         .map(|d| arrived + Duration::from_secs_f64(d / 1e3));
     let opts = req.options.clone();
     let n = req.candidates.len();
+    let ood = st
+        .info
+        .ood_stats
+        .as_deref()
+        .map(|stats| crate::ood::score(stats, &req.latent, &req.candidates));
+    let limit = st.info.limits.max_ood_score;
+    let refused: Vec<bool> = (0..n)
+        .map(|i| ood.as_ref().is_some_and(|o| o.candidates[i] > limit))
+        .collect();
+    let flagged = refused.iter().filter(|&&r| r).count() as u64;
+    st.metrics
+        .out_of_distribution
+        .fetch_add(flagged, Ordering::Relaxed);
+    let ood_of = |i: usize| ood.as_ref().map(|o| o.candidates[i]);
     let data = Arc::new(Candidates {
         task: req.task,
         latent: req.latent,
@@ -302,6 +376,8 @@ async fn evaluate_inner(
                     verdict: None,
                     p_positive: None,
                     description: None,
+                    ood_score: ood_of(index),
+                    out_of_distribution: refused[index],
                 })
                 .collect(),
             timing_ms: Timing {
@@ -311,13 +387,11 @@ async fn evaluate_inner(
                 total: ms(arrived.elapsed()),
             },
             batch: None,
+            latent_ood_score: ood.as_ref().map(|o| o.latent),
         });
     };
     let p = &verdicts.value;
-    let (selected, fallback) = match select(p, opts.threshold, opts.selection) {
-        Some(i) => (i, false),
-        None => (fall_back(p, opts.fallback), true),
-    };
+    let (selected, fallback) = select_in_distribution(p, &refused, &opts);
     let positive = |i: usize| p[i] >= opts.threshold;
     let which: Vec<(usize, bool)> = match opts.descriptions {
         Descriptions::None => Vec::new(),
@@ -361,6 +435,8 @@ async fn evaluate_inner(
                 }),
                 p_positive: Some(pp),
                 description,
+                ood_score: ood_of(index),
+                out_of_distribution: refused[index],
             })
             .collect(),
         timing_ms: Timing {
@@ -373,7 +449,31 @@ async fn evaluate_inner(
             requests: verdicts.batch_requests,
             candidates: verdicts.batch_candidates,
         }),
+        latent_ood_score: ood.as_ref().map(|o| o.latent),
     })
+}
+
+/// The selection rule over the candidates that are not refused as out of distribution (with
+/// the fallback among them when none passes); with every candidate refused, the fallback rule
+/// over no verdicts, as at a missed deadline. Returns (candidate, whether the fallback chose).
+fn select_in_distribution(
+    p: &[f64],
+    refused: &[bool],
+    opts: &crate::api::Options,
+) -> (usize, bool) {
+    let eligible: Vec<usize> = (0..p.len()).filter(|&i| !refused[i]).collect();
+    if eligible.is_empty() {
+        let blind = match opts.fallback {
+            Fallback::LastRefused => p.len() - 1,
+            Fallback::FirstCandidate | Fallback::HighestP => 0,
+        };
+        return (blind, true);
+    }
+    let sub: Vec<f64> = eligible.iter().map(|&i| p[i]).collect();
+    match select(&sub, opts.threshold, opts.selection) {
+        Some(j) => (eligible[j], false),
+        None => (eligible[fall_back(&sub, opts.fallback)], true),
+    }
 }
 
 /// Serve until `shutdown` resolves, then finish in-flight requests and return. `on_bound` receives the
@@ -386,10 +486,16 @@ pub async fn serve(
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
     cfg.validate()?;
-    let addr = cfg.addr;
-    dillo_http::serve(addr, move || router(judge, info, &cfg), shutdown, on_bound)
-        .await
-        .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
+    let (addr, limits) = (cfg.addr, cfg.connections);
+    dillo_http::serve_with_limits(
+        addr,
+        move || router(judge, info, &cfg),
+        shutdown,
+        on_bound,
+        limits,
+    )
+    .await
+    .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
 }
 
 /// A server on its own thread and runtime; [`RunningServer::shutdown`] stops it (dropping it does too).
@@ -403,9 +509,11 @@ impl RunningServer {
     /// Start serving in the background; returns once the socket is bound.
     pub fn start(judge: SharedJudge, info: ServiceInfo, cfg: ServeConfig) -> Result<Self> {
         cfg.validate()?;
-        let addr = cfg.addr;
-        let inner = dillo_http::BackgroundServer::start(addr, move || router(judge, info, &cfg))
-            .map_err(|e| ServeError::Invalid(format!("the server failed to start: {e}")))?;
+        let (addr, limits) = (cfg.addr, cfg.connections);
+        let inner = dillo_http::BackgroundServer::start_with_limits(addr, limits, move || {
+            router(judge, info, &cfg)
+        })
+        .map_err(|e| ServeError::Invalid(format!("the server failed to start: {e}")))?;
         Ok(RunningServer {
             addr: inner.addr,
             inner,
@@ -433,7 +541,12 @@ pub fn serve_blocking(
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<()> {
     cfg.validate()?;
-    let addr = cfg.addr;
-    dillo_http::serve_until_signal(addr, move || router(judge, info, &cfg), on_bound)
-        .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
+    let (addr, limits) = (cfg.addr, cfg.connections);
+    dillo_http::serve_until_signal_with_limits(
+        addr,
+        limits,
+        move || router(judge, info, &cfg),
+        on_bound,
+    )
+    .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
 }

@@ -59,11 +59,13 @@ pub fn student_info(
         describes: true,
         defaults,
         limits,
+        ood_stats: None,
     })
 }
 
 /// What `/v1/info` says about the counterfactual critic saved in `dir` (no descriptions; its p is
-/// the predicted q(s, a), ranked by the `argmax` selection).
+/// the predicted q(s, a), ranked by the `argmax` selection), with its training statistics for the
+/// OOD scores.
 pub fn critic_info(
     dir: &Path,
     critic: &dillo_model::critic::MlpCritic,
@@ -82,7 +84,7 @@ pub fn critic_info(
     }
     let sha = dillo_model::checkpoint::sha256_file(&dir.join("weights.safetensors"))
         .map_err(|e| ServeError::Invalid(e.to_string()))?;
-    Ok(ServiceInfo {
+    ServiceInfo {
         student_id: format!("critic-{}", &sha[..12]),
         backbone: "none (MLP critic)".into(),
         verdict_mode: "critic-q".into(),
@@ -94,5 +96,7 @@ pub fn critic_info(
         describes: false,
         defaults,
         limits,
-    })
+        ood_stats: None,
+    }
+    .with_ood_stats(critic.normalizer().clone())
 }

@@ -255,6 +255,7 @@ fn slow_info() -> ServiceInfo {
         describes: true,
         defaults: Defaults::default(),
         limits: Limits::default(),
+        ood_stats: None,
     }
 }
 
