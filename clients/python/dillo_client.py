@@ -1,5 +1,6 @@
 """A client of `dillo serve`, the DILLO steering service (Python standard library only).
 
+    pip install clients/python                # or copy dillo_client.py next to your code
     from dillo_client import DilloClient
     client = DilloClient("http://127.0.0.1:8090")
     info = client.info()                      # latent_dim, chunk_dim, k, action_dim, tasks, ...
@@ -8,9 +9,13 @@
 
 `latent` is a sequence of D_z floats; `candidates` a sequence of N chunks, each k*action_dim floats
 (flat) or k rows of action_dim floats. NumPy arrays are accepted (anything with `.tolist()`).
-Errors from the service raise `DilloError` with its message, HTTP status and the field at fault;
-a request that takes longer than `timeout` raises `DilloTimeout` (a `DilloError`). A service started
-with a bearer token (`dillo serve --token-file`) needs `DilloClient(url, token=...)`.
+
+Errors are typed, all subclasses of `DilloError` (message, HTTP status, the field at fault, the
+service's request id): `DilloInvalidRequest` (400, 404, 405, 413, 422: fix the request),
+`DilloUnauthorized` (401: a missing or wrong token), `DilloRateLimited` (429, with `retry_after`
+in seconds), `DilloTimeout` (the client's timeout, or a 408), `DilloUnavailable` (503, or the
+service cannot be reached), `DilloServerError` (500: the judge failed on this request). A service
+started with a bearer token (`dillo serve --token-file`) needs `DilloClient(url, token=...)`.
 """
 import json
 import math
@@ -18,21 +23,65 @@ import socket
 import urllib.error
 import urllib.request
 
-__all__ = ["DilloClient", "DilloError", "DilloTimeout"]
+__all__ = [
+    "DilloClient",
+    "DilloError",
+    "DilloInvalidRequest",
+    "DilloUnauthorized",
+    "DilloRateLimited",
+    "DilloTimeout",
+    "DilloUnavailable",
+    "DilloServerError",
+]
 
 
 class DilloError(Exception):
     """The service refused a request (status >= 400) or could not be reached (status None)."""
 
-    def __init__(self, message, status=None, param=None):
+    def __init__(self, message, status=None, param=None, request_id=None):
         super().__init__(message if status is None else f"HTTP {status}: {message}")
         self.message = message
         self.status = status
         self.param = param
+        self.request_id = request_id
+
+
+class DilloInvalidRequest(DilloError):
+    """The request itself is wrong (a bad field, out of range, too large, unknown endpoint)."""
+
+
+class DilloUnauthorized(DilloError):
+    """The service wants a bearer token, and this one is missing or wrong."""
+
+
+class DilloRateLimited(DilloError):
+    """Too many requests (this client's rate, or a full queue); `retry_after` is in seconds."""
+
+    def __init__(self, message, status=None, param=None, request_id=None, retry_after=None):
+        super().__init__(message, status, param, request_id)
+        self.retry_after = retry_after
 
 
 class DilloTimeout(DilloError):
-    """The service did not answer within the client's timeout."""
+    """The service did not answer within the client's timeout (or timed out reading the body)."""
+
+
+class DilloUnavailable(DilloError):
+    """The service cannot be reached, or is shutting down."""
+
+
+class DilloServerError(DilloError):
+    """The service failed on this request (its request id helps to find it in the access log)."""
+
+
+def _error_for(status, message, param, request_id, retry_after):
+    """The typed exception of an HTTP error status."""
+    if status == 429:
+        return DilloRateLimited(message, status, param, request_id, retry_after)
+    kind = {401: DilloUnauthorized, 408: DilloTimeout, 503: DilloUnavailable}.get(status)
+    if kind is None:
+        kind = DilloServerError if status >= 500 else DilloInvalidRequest
+    return kind(message, status, param, request_id)
 
 
 def _plain(x):
@@ -74,15 +123,19 @@ class DilloClient:
             raise DilloTimeout(f"{self.base_url}{path}: no answer within {self.timeout} s") from None
         except urllib.error.HTTPError as e:
             raw = e.read()
+            retry = e.headers.get("Retry-After")
+            retry = float(retry) if retry and retry.replace(".", "", 1).isdigit() else None
             try:
                 err = json.loads(raw)["error"]
-                raise DilloError(err.get("message", ""), e.code, err.get("param")) from None
+                message, param, rid = err.get("message", ""), err.get("param"), err.get("request_id")
             except (ValueError, KeyError, TypeError):
-                raise DilloError(raw.decode(errors="replace"), e.code) from None
+                message, param, rid = raw.decode(errors="replace"), None, None
+            rid = rid or e.headers.get("x-request-id")
+            raise _error_for(e.code, message, param, rid, retry) from None
         except urllib.error.URLError as e:
             if isinstance(e.reason, (TimeoutError, socket.timeout)):
                 raise DilloTimeout(f"{self.base_url}{path}: no answer within {self.timeout} s") from None
-            raise DilloError(f"cannot reach {self.base_url}: {e.reason}") from None
+            raise DilloUnavailable(f"cannot reach {self.base_url}: {e.reason}") from None
 
     def health(self):
         """`GET /v1/health`: status, uptime, queue lengths, counters."""

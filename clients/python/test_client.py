@@ -8,7 +8,9 @@ import unittest
 import socket
 import threading
 
-from dillo_client import DilloClient, DilloError, DilloTimeout
+import dillo_client
+from dillo_client import (DilloClient, DilloError, DilloInvalidRequest, DilloRateLimited,
+                          DilloServerError, DilloTimeout, DilloUnauthorized, DilloUnavailable)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 URL = os.environ.get("DILLO_SERVE_URL")
@@ -64,11 +66,12 @@ class ClientTest(unittest.TestCase):
 
     def test_errors_name_the_field(self):
         latent, cands = self.request(2)
-        with self.assertRaises(DilloError) as e:
+        with self.assertRaises(DilloInvalidRequest) as e:
             self.client.evaluate(latent[:-1], cands)
         self.assertEqual(e.exception.status, 400)
         self.assertEqual(e.exception.param, "latent")
         self.assertIn("D_z", e.exception.message)
+        self.assertTrue(e.exception.request_id, "the service's request id comes with the error")
         with self.assertRaises(DilloError) as e:
             self.client.evaluate(latent, [c[:-1] for c in cands])
         self.assertEqual(e.exception.param, "candidates")
@@ -80,7 +83,7 @@ class ClientTest(unittest.TestCase):
         self.assertIsNone(e.exception.status)
 
     def test_unreachable_server(self):
-        with self.assertRaises(DilloError) as e:
+        with self.assertRaises(DilloUnavailable) as e:
             DilloClient("http://127.0.0.1:9", timeout=2).health()
         self.assertIn("cannot reach", str(e.exception))
 
@@ -90,10 +93,10 @@ class ClientTest(unittest.TestCase):
         if TOKEN is None:
             self.assertIn("latent_dim", bare.info())
             return
-        with self.assertRaises(DilloError) as e:
+        with self.assertRaises(DilloUnauthorized) as e:
             bare.info()
         self.assertEqual(e.exception.status, 401)
-        with self.assertRaises(DilloError) as e:
+        with self.assertRaises(DilloUnauthorized) as e:
             DilloClient(URL, timeout=60, token=TOKEN + "x").info()
         self.assertEqual(e.exception.status, 401)
 
@@ -110,6 +113,17 @@ class ClientTest(unittest.TestCase):
         for conn, _ in accepted:
             conn.close()
         listener.close()
+
+    def test_each_status_has_its_exception_type(self):
+        cases = [(400, DilloInvalidRequest), (413, DilloInvalidRequest), (422, DilloInvalidRequest),
+                 (401, DilloUnauthorized), (408, DilloTimeout), (429, DilloRateLimited),
+                 (500, DilloServerError), (503, DilloUnavailable)]
+        for status, kind in cases:
+            e = dillo_client._error_for(status, "m", None, "id-1", 2.0)
+            self.assertIs(type(e), kind, status)
+            self.assertIsInstance(e, DilloError)
+            self.assertEqual((e.status, e.request_id), (status, "id-1"))
+        self.assertEqual(dillo_client._error_for(429, "m", None, None, 2.0).retry_after, 2.0)
 
     def test_example_loop_runs(self):
         out = subprocess.run([sys.executable, os.path.join(HERE, "example_loop.py"), "--url", URL,

@@ -454,7 +454,8 @@ fn a_body_that_never_arrives_is_answered_408_at_the_body_timeout() {
 }
 
 /// The Python client's own tests (standard library only) against the real server on a tiny student,
-/// open and token-protected.
+/// open and token-protected: first from its folder, then installed with pip into a fresh venv
+/// (offline: its only build requirement comes from the set-up's cache) and run from elsewhere.
 #[test]
 fn the_python_client_passes_its_tests_against_the_server() {
     let python = std::env::var("DILLO_PYTHON").unwrap_or_else(|_| "python3".into());
@@ -465,31 +466,88 @@ fn the_python_client_passes_its_tests_against_the_server() {
     {
         panic!("no Python at '{python}': set DILLO_PYTHON, or pass --skip python_client");
     }
-    for token in [None, Some("py-client-token")] {
-        let dir = tempfile::tempdir().unwrap();
-        let (student, info) = saved_student(dir.path(), Limits::default());
+    let clients = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../clients/python");
+    let venv = tempfile::tempdir().unwrap();
+    let run = |cmd: &mut std::process::Command| {
+        let out = cmd.output().unwrap();
+        assert!(
+            out.status.success(),
+            "{cmd:?}: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    run(std::process::Command::new(&python)
+        .args(["-m", "venv"])
+        .arg(venv.path()));
+    let venv_python = venv.path().join("bin/python");
+    // The build backend comes from the set-up's cache (scripts/client-build-requirements.txt).
+    let wheels = Path::new(&std::env::var("DILLO_CACHE").unwrap_or_else(|_| {
+        panic!("DILLO_CACHE is not set: run through `make test`, or pass --skip python_client")
+    }))
+    .join("wheels");
+    run(std::process::Command::new(&venv_python)
+        .args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-index",
+            "--find-links",
+        ])
+        .arg(&wheels)
+        .arg(&clients));
+    // The installed package, not the source folder: the tests run from a folder without it.
+    let elsewhere = tempfile::tempdir().unwrap();
+    for f in ["test_client.py", "example_loop.py"] {
+        std::fs::copy(clients.join(f), elsewhere.path().join(f)).unwrap();
+    }
+    for (token, py, dir) in [
+        (None, Path::new(&python), clients.as_path()),
+        (
+            Some("py-client-token"),
+            Path::new(&python),
+            clients.as_path(),
+        ),
+        (
+            Some("py-client-token"),
+            venv_python.as_path(),
+            elsewhere.path(),
+        ),
+    ] {
+        let dir_ = tempfile::tempdir().unwrap();
+        let (student, info) = saved_student(dir_.path(), Limits::default());
         let cfg = ServeConfig {
             addr: "127.0.0.1:0".parse().unwrap(),
             token: token.map(String::from),
             ..ServeConfig::default()
         };
         let server = RunningServer::start(student, info, cfg).unwrap();
-        let clients = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../clients/python");
-        let mut cmd = std::process::Command::new(&python);
+        let mut cmd = std::process::Command::new(py);
         cmd.args(["-m", "unittest", "-v", "test_client"])
-            .current_dir(&clients)
+            .current_dir(dir)
             .env("DILLO_SERVE_URL", server.url())
-            .env_remove("DILLO_SERVE_TOKEN");
+            .env_remove("DILLO_SERVE_TOKEN")
+            .env_remove("PYTHONPATH");
         if let Some(t) = token {
             cmd.env("DILLO_SERVE_TOKEN", t);
         }
         let out = cmd.output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(out.status.success(), "token {token:?}: {stderr}");
+        assert!(out.status.success(), "token {token:?}, {py:?}: {stderr}");
         assert!(
-            stderr.contains("Ran 9 tests") && stderr.contains("OK"),
+            stderr.contains("Ran 10 tests") && stderr.contains("OK"),
             "{stderr}"
         );
         assert!(!stderr.contains("skipped"), "{stderr}");
+        if py == venv_python {
+            let check = std::process::Command::new(py)
+                .args(["-c", "import dillo_client; print(dillo_client.__file__)"])
+                .current_dir(dir)
+                .output()
+                .unwrap();
+            let at = String::from_utf8_lossy(&check.stdout);
+            assert!(at.contains("site-packages"), "imported from {at}");
+        }
     }
 }
