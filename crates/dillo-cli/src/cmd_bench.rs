@@ -52,6 +52,14 @@ struct ServeBenchArgs {
     /// Write the settings and rows as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Instead of the load test, the bounded abuse test: paced valid clients alone, then beside
+    /// slow, lying, idle and bad-payload clients from other loopback addresses; the server runs
+    /// with its default limits (dillo_serve::abuse).
+    #[arg(long)]
+    abuse: bool,
+    /// Length of each abuse-test phase (alone, then under abuse), seconds.
+    #[arg(long, default_value_t = 10.0)]
+    abuse_phase_s: f64,
 }
 
 fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
@@ -77,6 +85,9 @@ fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
         service.info.backbone,
         dillo_lm::load::threads_from_env(2)
     );
+    if a.abuse {
+        return run_abuse_bench(&a, service, &what);
+    }
     let server = dillo_serve::RunningServer::start(
         service.judge,
         service.info,
@@ -113,6 +124,51 @@ fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
     if let Some(out) = &a.out {
         let v = serde_json::json!({"what": what, "settings": {"clients": a.clients, "requests": a.requests,
             "max_seconds": a.max_seconds, "n": a.n, "options": cfg.options, "seed": a.seed}, "rows": results});
+        crate::write_json_atomically(out, &v)?;
+    }
+    Ok(())
+}
+
+/// `dillo bench serve --abuse`: the abuse test against the service with its default limits.
+fn run_abuse_bench(
+    a: &ServeBenchArgs,
+    service: crate::cmd_serve::Service,
+    what: &str,
+) -> Result<()> {
+    if !(a.abuse_phase_s.is_finite() && a.abuse_phase_s > 0.0) {
+        bail!("--abuse-phase-s {} must be finite and > 0", a.abuse_phase_s);
+    }
+    let server_cfg = dillo_serve::ServeConfig {
+        addr: "127.0.0.1:0".parse().expect("address"),
+        engine: service.engine,
+        access_log: false,
+        ..dillo_serve::ServeConfig::default()
+    };
+    let limits = server_cfg.connections;
+    let server =
+        dillo_serve::RunningServer::start(service.judge, service.info.clone(), server_cfg)?;
+    let cfg = dillo_serve::abuse::AbuseConfig {
+        candidates: a.n,
+        phase: std::time::Duration::from_secs_f64(a.abuse_phase_s),
+        grace: limits.header_timeout
+            + std::time::Duration::from_secs_f64(service.info.limits.body_timeout_ms / 1e3)
+            + std::time::Duration::from_secs(5),
+        seed: a.seed,
+        ..dillo_serve::abuse::AbuseConfig::default()
+    };
+    eprintln!(
+        "abuse test on {} (two {:.0} s phases, then up to {:.0} s for the service's timeouts to close the slow connections) ...",
+        server.url(),
+        a.abuse_phase_s,
+        cfg.grace.as_secs_f64()
+    );
+    let report = dillo_serve::abuse::run_abuse(server.addr, &cfg)?;
+    server.shutdown()?;
+    print!("{}", dillo_serve::abuse::markdown(&report, &cfg, what));
+    if let Some(out) = &a.out {
+        let v = serde_json::json!({"what": what, "settings": {"phase_s": a.abuse_phase_s,
+            "n": a.n, "seed": a.seed, "max_connections_per_ip": limits.max_connections_per_ip,
+            "header_timeout_s": limits.header_timeout.as_secs_f64()}, "report": report});
         crate::write_json_atomically(out, &v)?;
     }
     Ok(())

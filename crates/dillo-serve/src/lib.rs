@@ -14,9 +14,11 @@
 //!   benchmarks.
 //! - [`ood`]: the out-of-distribution score of a request against the judge's training statistics.
 //! - [`observe`]: request ids, the access log, the Prometheus counters, the per-client rate limit.
-//! - [`client`]: a small blocking Rust client, used by the load test ([`load`]).
+//! - [`client`]: a small blocking Rust client, used by the load test ([`load`]) and the bounded
+//!   abuse test ([`abuse`]).
 //!
 //! A Python client (standard library only) lives in `clients/python/dillo_client.py`.
+pub mod abuse;
 pub mod api;
 pub mod client;
 pub mod engine;

@@ -260,8 +260,12 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-async fn evaluate(State(st): State<Arc<AppState>>, body: Body) -> Response {
-    match evaluate_inner(&st, body).await {
+async fn evaluate(
+    State(st): State<Arc<AppState>>,
+    headers: axum::http::HeaderMap,
+    body: Body,
+) -> Response {
+    match evaluate_inner(&st, &headers, body).await {
         Ok(r) => {
             st.served.fetch_add(1, Ordering::Relaxed);
             if r.deadline_missed {
@@ -306,9 +310,24 @@ async fn until<T>(
 
 async fn evaluate_inner(
     st: &AppState,
+    headers: &axum::http::HeaderMap,
     body: Body,
 ) -> std::result::Result<EvaluateResponse, ApiError> {
     let limit = st.info.limits.max_body_bytes;
+    let too_large = || ApiError {
+        status: 413,
+        kind: "too_large",
+        message: format!("request body over the limit of {limit} bytes (or unreadable)"),
+        param: None,
+    };
+    // An announced length over the limit is refused before waiting for any of it.
+    let announced = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if announced.is_some_and(|n| n > limit as u64) {
+        return Err(too_large());
+    }
     let wait = Duration::from_secs_f64(st.info.limits.body_timeout_ms / 1e3);
     let bytes = tokio::time::timeout(wait, to_bytes(body, limit))
         .await
@@ -321,12 +340,7 @@ async fn evaluate_inner(
             ),
             param: None,
         })?
-        .map_err(|_| ApiError {
-            status: 413,
-            kind: "too_large",
-            message: format!("request body over the limit of {limit} bytes (or unreadable)"),
-            param: None,
-        })?;
+        .map_err(|_| too_large())?;
     let req = EvaluateRequest::parse(&bytes, &st.info)?;
     let arrived = Instant::now();
     let deadline = req
