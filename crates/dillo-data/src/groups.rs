@@ -22,7 +22,9 @@
 //! | `mean_steps_to_success` | float64, nullable | over the successful finishes |
 //! | `positive` | bool | the verdict rule's label in the group |
 //!
-//! `pd.read_parquet("DIR/groups")` reads the whole table.
+//! `pd.read_parquet("DIR/groups")` reads the whole table. Each unit's SHA-256 is kept in
+//! `meta/checksums/unit-NNNNN.sha256` (written before the unit itself, so a unit is never present
+//! without it) and checked on every read: a changed byte names the unit and both checksums.
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -234,6 +236,12 @@ impl GroupsDir {
         self.root.join(format!("groups/unit-{unit:05}.parquet"))
     }
 
+    /// Where unit `unit`'s SHA-256 is kept.
+    pub fn checksum_path(&self, unit: usize) -> PathBuf {
+        self.root
+            .join(format!("meta/checksums/unit-{unit:05}.sha256"))
+    }
+
     /// Units already written.
     pub fn done_units(&self) -> Vec<usize> {
         (0..self.info.units)
@@ -332,11 +340,38 @@ impl GroupsDir {
             w.write(&batch).map_err(|e| err(&path, e.to_string()))?;
             w.close().map_err(|e| err(&path, e.to_string()))?;
         }
+        let sum = {
+            use sha2::Digest;
+            format!("{:x}", sha2::Sha256::digest(&bytes))
+        };
+        let sum_path = self.checksum_path(unit);
+        if let Some(dir) = sum_path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        }
+        write_atomic(&sum_path, sum.as_bytes())?;
         write_atomic(&path, &bytes)
     }
 
     /// Read one unit, checking every column's presence and type and the rows' sizes.
     pub fn read_unit(&self, unit: usize) -> Result<Vec<CandidateRow>, DataError> {
+        let (path, sum_path) = (self.unit_path(unit), self.checksum_path(unit));
+        // Folders written before checksums were kept have none; those units are read unchecked.
+        if sum_path.is_file() {
+            let want =
+                std::fs::read_to_string(&sum_path).map_err(|e| DataError::io(&sum_path, e))?;
+            let got = crate::dataset::file_sha256(&path)?;
+            if want.trim() != got {
+                return Err(err(
+                    &path,
+                    format!(
+                        "checksum mismatch: the unit's SHA-256 is {got}, {} records {}: the file \
+                         changed after it was written (label the unit again)",
+                        sum_path.display(),
+                        want.trim()
+                    ),
+                ));
+            }
+        }
         read_unit_file(
             &self.unit_path(unit),
             self.info.latent_dim,
@@ -497,6 +532,32 @@ mod tests {
         other.config = serde_json::json!({"n": 3});
         assert!(GroupsDir::create_or_resume(dir.path(), other).is_err());
         assert!(GroupsDir::create_or_resume(dir.path(), info(2)).is_ok());
+    }
+
+    #[test]
+    fn a_changed_byte_in_a_unit_is_caught_by_its_checksum() {
+        let dir = tempfile::tempdir().unwrap();
+        let g = GroupsDir::create_or_resume(dir.path(), info(1)).unwrap();
+        g.write_unit(0, &[row(0, 0, 0.0), row(0, 1, 1.0)]).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(g.checksum_path(0)).unwrap().len(),
+            64
+        );
+        let path = g.unit_path(0);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x01;
+        std::fs::write(&path, bytes).unwrap();
+        let e = g.read_unit(0).unwrap_err().to_string();
+        assert!(
+            e.contains("checksum mismatch") && e.contains("unit-00000"),
+            "{e}"
+        );
+        // A folder from before checksums (none kept) still reads.
+        std::fs::remove_file(g.checksum_path(0)).unwrap();
+        g.write_unit(0, &[row(0, 0, 0.0)]).unwrap();
+        std::fs::remove_file(g.checksum_path(0)).unwrap();
+        assert_eq!(g.read_unit(0).unwrap().len(), 1);
     }
 
     #[test]

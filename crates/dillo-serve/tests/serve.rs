@@ -551,3 +551,51 @@ fn the_python_client_passes_its_tests_against_the_server() {
         }
     }
 }
+
+/// Every `example_loop.py` line of the docs and the README runs as written (its URL pointed at a
+/// real server on a tiny student) and reaches its summary line.
+#[test]
+fn the_docs_client_examples_run_as_written() {
+    let python = std::env::var("DILLO_PYTHON").unwrap_or_else(|_| "python3".into());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let dir = tempfile::tempdir().unwrap();
+    let (student, info) = saved_student(dir.path(), Limits::default());
+    let server = start(student, info);
+    let mut ran = 0;
+    for doc in ["docs/serve.md", "README.md", "clients/python/README.md"] {
+        let text = std::fs::read_to_string(root.join(doc)).unwrap();
+        for line in text.lines() {
+            let Some(cmd) = line
+                .trim()
+                .strip_prefix("python3 clients/python/example_loop.py")
+            else {
+                continue;
+            };
+            let cmd = cmd.split('#').next().unwrap();
+            let args: Vec<String> = cmd
+                .split_whitespace()
+                .map(|a| {
+                    if a.starts_with("http://127.0.0.1:") {
+                        server.url()
+                    } else {
+                        a.to_string()
+                    }
+                })
+                .collect();
+            let out = std::process::Command::new(&python)
+                .arg(root.join("clients/python/example_loop.py"))
+                .args(&args)
+                .env("PYTHONPATH", root.join("clients/python"))
+                .output()
+                .unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(
+                out.status.success() && stdout.contains(" decisions: "),
+                "{doc}: {line}\n{stdout}{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            ran += 1;
+        }
+    }
+    assert!(ran >= 2, "the docs hold {ran} example lines");
+}
