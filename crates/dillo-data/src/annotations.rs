@@ -98,7 +98,15 @@ pub fn annotation_shard_path(dataset: &Dataset, name: &str, shard: &ShardInfo) -
     annotation_dir(dataset, name).join(&shard.file)
 }
 
-/// Write one annotation shard atomically.
+/// Where the SHA-256 of the annotation shard at `path` is kept: `_checksums/<file>.sha256` beside
+/// it (pyarrow and pandas skip folders whose names start with `_`).
+pub fn annotation_checksum_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".sha256");
+    path.with_file_name("_checksums").join(name)
+}
+
+/// Write one annotation shard atomically, its checksum first.
 pub fn write_annotations(path: &Path, rows: &[Annotation]) -> Result<(), DataError> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
@@ -137,6 +145,10 @@ pub fn write_annotations(path: &Path, rows: &[Annotation]) -> Result<(), DataErr
     let mut w = ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| err(e.to_string()))?;
     w.write(&batch).map_err(|e| err(e.to_string()))?;
     w.close().map_err(|e| err(e.to_string()))?;
+    crate::checksum::record(
+        &annotation_checksum_path(path),
+        &crate::dataset::file_sha256(&tmp)?,
+    )?;
     std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
 }
 
@@ -146,6 +158,7 @@ pub fn read_annotations(path: &Path) -> Result<Vec<Annotation>, DataError> {
         path: path.to_path_buf(),
         message,
     };
+    crate::checksum::verify(path, &annotation_checksum_path(path))?;
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.build())

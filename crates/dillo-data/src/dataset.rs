@@ -180,9 +180,30 @@ pub struct DatasetWriter {
 /// descriptor between its fork and its exec, so a lock just released can look held for a moment.
 const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
+/// An output folder's advisory writer lock, held while this value lives: a second writer of the
+/// same folder fails (after [`LOCK_WAIT`]) naming it.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: std::fs::File,
+}
+
+impl FolderLock {
+    /// Take the lock kept at `lock_file` for the folder `root` (created as needed).
+    pub fn acquire(root: &Path, lock_file: &Path) -> Result<Self, DataError> {
+        if let Some(dir) = lock_file.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        }
+        lock_at(root, lock_file).map(|file| FolderLock { _file: file })
+    }
+}
+
 /// Take the folder's writer lock, or say who holds it.
 fn lock_for_writing(root: &Path) -> Result<std::fs::File, DataError> {
-    let path = root.join("meta/.writer.lock");
+    lock_at(root, &root.join("meta/.writer.lock"))
+}
+
+fn lock_at(root: &Path, lock_file: &Path) -> Result<std::fs::File, DataError> {
+    let path = lock_file.to_path_buf();
     let file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)

@@ -340,38 +340,16 @@ impl GroupsDir {
             w.write(&batch).map_err(|e| err(&path, e.to_string()))?;
             w.close().map_err(|e| err(&path, e.to_string()))?;
         }
-        let sum = {
-            use sha2::Digest;
-            format!("{:x}", sha2::Sha256::digest(&bytes))
-        };
-        let sum_path = self.checksum_path(unit);
-        if let Some(dir) = sum_path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-        }
-        write_atomic(&sum_path, sum.as_bytes())?;
+        crate::checksum::record(
+            &self.checksum_path(unit),
+            &crate::checksum::sha256_hex(&bytes),
+        )?;
         write_atomic(&path, &bytes)
     }
 
     /// Read one unit, checking every column's presence and type and the rows' sizes.
     pub fn read_unit(&self, unit: usize) -> Result<Vec<CandidateRow>, DataError> {
-        let (path, sum_path) = (self.unit_path(unit), self.checksum_path(unit));
-        // Folders written before checksums were kept have none; those units are read unchecked.
-        if sum_path.is_file() {
-            let want =
-                std::fs::read_to_string(&sum_path).map_err(|e| DataError::io(&sum_path, e))?;
-            let got = crate::dataset::file_sha256(&path)?;
-            if want.trim() != got {
-                return Err(err(
-                    &path,
-                    format!(
-                        "checksum mismatch: the unit's SHA-256 is {got}, {} records {}: the file \
-                         changed after it was written (label the unit again)",
-                        sum_path.display(),
-                        want.trim()
-                    ),
-                ));
-            }
-        }
+        crate::checksum::verify(&self.unit_path(unit), &self.checksum_path(unit))?;
         read_unit_file(
             &self.unit_path(unit),
             self.info.latent_dim,

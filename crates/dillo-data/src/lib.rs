@@ -23,6 +23,7 @@
 //! pyarrow/pandas (`pd.read_parquet("DIR/data")`).
 
 pub mod annotations;
+pub mod checksum;
 pub mod dataset;
 pub mod error;
 pub mod frames;

@@ -238,6 +238,14 @@ fn annotations_round_trip_and_incomplete_sets_are_reported() {
     let all = load_annotations(&ds, "geometric").unwrap();
     assert_eq!(all.len(), 4);
     assert_eq!(all[&(1, 1)].verdict, Verdict::Negative);
+    // A changed byte in an annotation shard is caught by its checksum.
+    let p = annotation_shard_path(&ds, "geometric", &ds.info().shards[0]);
+    let mut bytes = std::fs::read(&p).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x04;
+    std::fs::write(&p, bytes).unwrap();
+    let e = read_annotations(&p).unwrap_err().to_string();
+    assert!(e.contains("checksum mismatch"), "{e}");
 }
 
 /// pyarrow (the field's tool; pandas and LeRobot read through it) opens the shards. `make test` points

@@ -34,6 +34,10 @@ pub fn annotate_dataset(
 ) -> Result<AnnotateReport, TeacherError> {
     let mut report = AnnotateReport::default();
     let shards = &dataset.info().shards;
+    // One annotating run per set at a time.
+    let set = dillo_data::annotations::annotation_dir(dataset, name);
+    let _lock =
+        dillo_data::dataset::FolderLock::acquire(&set, &set.join("_checksums/.writer.lock"))?;
     let teacher_id = teacher.id();
     for (i, shard) in shards.iter().enumerate() {
         let path = annotation_shard_path(dataset, name, shard);

@@ -518,6 +518,15 @@ fn annotating_a_set_with_another_teacher_refuses_instead_of_skipping() {
     // The same teacher again: the finished shard is skipped.
     let again = dillo_teacher::annotate_dataset(&ds, &first, "set", |_, _| {}).unwrap();
     assert_eq!((again.shards_done, again.shards_skipped), (0, 1));
+    // While another run holds the set, a second one fails naming it.
+    let set = dillo_data::annotations::annotation_dir(&ds, "set");
+    let held = dillo_data::dataset::FolderLock::acquire(&set, &set.join("_checksums/.writer.lock"))
+        .unwrap();
+    let e = dillo_teacher::annotate_dataset(&ds, &first, "set", |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("being written by another run"), "{e}");
+    drop(held);
     // Another seed or rule: refused, both named.
     for other in [
         GeometricTeacher::new(VerdictRule::Progress, 7),
