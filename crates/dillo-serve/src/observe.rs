@@ -340,9 +340,9 @@ impl Default for RateLimit {
 impl RateLimit {
     /// Both finite and positive, and the burst at least one request.
     pub fn validate(&self) -> Result<()> {
-        if !(self.per_second.is_finite() && self.per_second > 0.0)
-            || !(self.burst.is_finite() && self.burst >= 1.0)
-        {
+        let rate_ok = self.per_second.is_finite() && self.per_second > 0.0;
+        let burst_ok = self.burst.is_finite() && self.burst >= 1.0;
+        if !(rate_ok && burst_ok) {
             return Err(ServeError::Invalid(format!(
                 "rate limit {} requests/s with a burst of {}: both must be finite, the rate > 0 \
                  and the burst >= 1",
