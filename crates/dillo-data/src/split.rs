@@ -18,6 +18,10 @@ pub struct SplitBasis {
     pub total_episodes: usize,
     /// Shard file -> rows.
     pub shards: BTreeMap<String, usize>,
+    /// SHA-256 over every shard's name and SHA-256, in order: the dataset's content hash (None when
+    /// a shard has no checksum, or for splits made before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub content_sha256: Option<String>,
 }
 
 impl SplitBasis {
@@ -31,7 +35,26 @@ impl SplitBasis {
                 .iter()
                 .map(|s| (s.file.clone(), s.tuples))
                 .collect(),
+            content_sha256: info
+                .shards
+                .iter()
+                .map(|s| s.sha256.as_ref().map(|h| format!("{}:{h}\n", s.file)))
+                .collect::<Option<String>>()
+                .map(|listing| crate::checksum::sha256_hex(listing.as_bytes())),
         }
+    }
+
+    /// Whether a split made on `self` still holds for a dataset whose basis is `now`: the same
+    /// shards and counts, and the same content where both record it.
+    pub fn still_holds_for(&self, now: &SplitBasis) -> bool {
+        let counts = self.total_tuples == now.total_tuples
+            && self.total_episodes == now.total_episodes
+            && self.shards == now.shards;
+        let content = match (&self.content_sha256, &now.content_sha256) {
+            (Some(a), Some(b)) => a == b,
+            _ => true,
+        };
+        counts && content
     }
 }
 
@@ -200,19 +223,20 @@ impl Splits {
         })?;
         if let Some(b) = &s.basis {
             let now = SplitBasis::of(dataset.info());
-            if *b != now {
+            if !b.still_holds_for(&now) {
                 return Err(DataError::Meta {
                     path,
                     message: format!(
                         "stale split: it was made when the dataset had {} rows of {} episodes in {} \
-                         shards, and it now has {} rows of {} episodes in {}; run `dillo data split` \
-                         again",
+                         shards, and it now has {} rows of {} episodes in {}{}; run `dillo data \
+                         split` again",
                         b.total_tuples,
                         b.total_episodes,
                         b.shards.len(),
                         now.total_tuples,
                         now.total_episodes,
-                        now.shards.len()
+                        now.shards.len(),
+                        if b.shards == now.shards { " (the shards' content changed)" } else { "" }
                     ),
                 });
             }

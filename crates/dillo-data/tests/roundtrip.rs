@@ -334,6 +334,18 @@ fn a_split_goes_stale_when_the_dataset_grows_and_readers_refuse_it() {
             .len(),
         2
     );
+    // Same shards and counts, other content (a shard replaced and re-recorded): stale too.
+    let info_path = dir.path().join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["shards"][0]["sha256"] = serde_json::json!("0".repeat(64));
+    std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
+    let ds = Dataset::open(dir.path()).unwrap();
+    let e = Splits::read(&ds).unwrap_err().to_string();
+    assert!(
+        e.contains("stale split") && e.contains("content changed"),
+        "{e}"
+    );
 }
 
 /// Two writers of one folder: the second fails (after a short wait), naming the folder; once the first is done

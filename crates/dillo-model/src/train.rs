@@ -103,6 +103,39 @@ fn check_finite(parts: &LossParts, stage: u8, step: usize, batch: &[&Encoded]) -
     )))
 }
 
+/// Stop on a non-finite gradient (a finite loss can still overflow on the way back), naming the
+/// stage, the step and the batch, before the optimiser applies it.
+fn check_finite_grads(
+    grads: &GradStore,
+    vars: &[Var],
+    stage: u8,
+    step: usize,
+    batch: &[&Encoded],
+) -> Result<()> {
+    for (i, v) in vars.iter().enumerate() {
+        let Some(g) = grads.get(v.as_tensor()) else {
+            continue;
+        };
+        let sum = g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?;
+        let sum = sum.to_scalar::<f64>()?;
+        if !sum.is_finite() {
+            let first = batch
+                .first()
+                .map(|e| format!("episode {} decision {}", e.episode_id, e.decision_index))
+                .unwrap_or_default();
+            return Err(ModelError::Invalid(format!(
+                "stage {stage}, step {}: the gradient of trainable tensor {i} {:?} is not finite \
+                 (squared norm {sum}) on the batch of {} examples from {first}; nothing from this \
+                 step is applied or saved",
+                step + 1,
+                g.dims(),
+                batch.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Batches of one task each, shuffled.
 fn batches<'a>(data: &'a [Encoded], size: usize, rng: &mut ChaCha8Rng) -> Vec<Vec<&'a Encoded>> {
     let mut by_task: std::collections::BTreeMap<&str, Vec<&Encoded>> = Default::default();
@@ -235,6 +268,7 @@ pub fn train(
                     n_tok += parts.tokens;
                 }
                 if let Some(g) = acc {
+                    check_finite_grads(&g, &vars, stage, step, &batch)?;
                     opt.step(&g)?;
                 }
                 tokens += n_tok;
@@ -344,6 +378,28 @@ mod tests {
             .to_string();
         assert!(msg.contains("stage 3, step 42"), "{msg}");
         assert!(msg.contains("episode 7 decision 3"), "{msg}");
+        // A finite loss whose gradient is not: sqrt at 0 has an infinite slope.
+        let v = Var::new(&[0f32, 4.0], &dev).unwrap();
+        let loss = v.as_tensor().sqrt().unwrap().sum_all().unwrap();
+        assert!(loss.to_scalar::<f32>().unwrap().is_finite());
+        let grads = loss.backward().unwrap();
+        let msg = check_finite_grads(&grads, std::slice::from_ref(&v), 2, 9, &[&e])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("stage 2, step 10") && msg.contains("gradient"),
+            "{msg}"
+        );
+        let w = Var::new(&[1f32, 4.0], &dev).unwrap();
+        let grads = w
+            .as_tensor()
+            .sqrt()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        check_finite_grads(&grads, std::slice::from_ref(&w), 2, 9, &[&e]).unwrap();
     }
 
     #[test]

@@ -131,6 +131,10 @@ fn fmt_vec(v: &[f64]) -> String {
     format!("[{}]", parts.join(", "))
 }
 
+/// The version of [`build_prompt`]'s template, part of the teacher's id: raise it whenever the
+/// template's wording or layout changes.
+pub const PROMPT_VERSION: u32 = 1;
+
 /// The prompt of the paper's appendix, filled with the privileged states of one chunk.
 pub fn build_prompt(step: &DecisionStep, info: &TaskInfo, observations: usize) -> String {
     let s = &step.states;
@@ -268,8 +272,20 @@ impl OpenAiTeacher {
 }
 
 impl Teacher for OpenAiTeacher {
+    /// `openai-<model>-<hash>`: the hash covers what shapes the prompt and the answer (the
+    /// prompt's version, temperature, length limit, observations, frames), so that a set
+    /// annotated with other settings is never taken for this one's.
     fn id(&self) -> String {
-        format!("openai-{}", self.config.model)
+        let c = &self.config;
+        let settings = format!(
+            "prompt v{PROMPT_VERSION}; temperature {}; max_tokens {}; observations {}; frames {:?}",
+            c.temperature,
+            c.max_tokens,
+            c.observations,
+            c.frames.as_ref().map(|f| (&f.camera, f.max_frames))
+        );
+        let hash = dillo_data::checksum::sha256_hex(settings.as_bytes());
+        format!("openai-{}-{}", c.model, &hash[..12])
     }
 
     fn annotate(&self, step: &DecisionStep) -> Result<TeacherOutput, TeacherError> {
@@ -312,6 +328,50 @@ impl Teacher for OpenAiTeacher {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_id_changes_with_every_setting_that_shapes_the_labels() {
+        let dir = std::env::temp_dir();
+        let id = |c: OpenAiConfig| {
+            OpenAiTeacher::new(OpenAiConfig {
+                cache_dir: dir.clone(),
+                ..c
+            })
+            .unwrap()
+            .id()
+        };
+        let base = id(OpenAiConfig::default());
+        assert!(base.starts_with("openai-default-"), "{base}");
+        assert_eq!(base, id(OpenAiConfig::default()), "deterministic");
+        for other in [
+            OpenAiConfig {
+                temperature: 0.7,
+                ..OpenAiConfig::default()
+            },
+            OpenAiConfig {
+                observations: 6,
+                ..OpenAiConfig::default()
+            },
+            OpenAiConfig {
+                max_tokens: 64,
+                ..OpenAiConfig::default()
+            },
+            OpenAiConfig {
+                frames: Some(TeacherFrames::new("d".into())),
+                ..OpenAiConfig::default()
+            },
+        ] {
+            assert_ne!(base, id(other));
+        }
+        // Where the answers are cached or how often a request is retried does not change them.
+        assert_eq!(
+            base,
+            id(OpenAiConfig {
+                attempts: 9,
+                ..OpenAiConfig::default()
+            })
+        );
+    }
 
     #[test]
     fn answers_are_split_into_description_and_verdict() {
