@@ -9,7 +9,7 @@ use dillo_data::{write_predictions, Dataset, PredictionRow, Split};
 use dillo_lm::{load_backbone, load_default, LoadOptions};
 use dillo_model::example::load_examples;
 use dillo_model::student::{DescribeWhich, EvalOptions};
-use dillo_model::train::{train, TrainState};
+use dillo_model::train::{train, Resume, TrainState};
 use dillo_model::{Normalizer, Student, TrainConfig};
 
 /// `dillo train`: the 3-stage curriculum from a TOML configuration.
@@ -70,10 +70,17 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
             state.stage,
             state.step
         );
-        (
-            Student::load(&ckpt, backbone(&cfg.student.backbone)?)?,
-            Some(state),
-        )
+        let student = Student::load(&ckpt, backbone(&cfg.student.backbone)?)?;
+        let opt_path = out.join("optimizer.safetensors");
+        let optimizer = if opt_path.is_file() {
+            Some(dillo_model::optim::OptimizerState::load(
+                &opt_path,
+                student.device(),
+            )?)
+        } else {
+            None
+        };
+        (student, Some(Resume { state, optimizer }))
     } else if !cfg.init_from.is_empty() {
         let from = std::path::Path::new(&cfg.init_from);
         let meta = Student::read_meta(from)?;
@@ -112,8 +119,11 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
         &val_ex,
         &cfg,
         resume,
-        |s, state| {
+        |s, state, optimizer| {
             s.save(&ckpt, provenance.clone())?;
+            // The optimiser's moments, so that a resumed stage continues exactly; the state file,
+            // written last, is what makes the checkpoint count.
+            optimizer.save(&out.join("optimizer.safetensors"))?;
             // A finished stage is also kept as `after-stageN` (a later run can start from it).
             if state.step == 0 && state.stage >= 2 {
                 s.save(

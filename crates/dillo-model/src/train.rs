@@ -3,7 +3,7 @@ use std::time::Instant;
 
 use candle_core::backprop::GradStore;
 use candle_core::Var;
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{TrainConfig, VerdictMode};
 use crate::example::Example;
+use crate::optim::{AdamW, OptimizerState};
 use crate::student::{Encoded, EvalOptions, LossParts, Student};
 use crate::{ModelError, Result};
 
@@ -39,6 +40,14 @@ pub struct TrainState {
     pub stage: u8,
     /// Optimiser steps already taken in that stage.
     pub step: usize,
+}
+
+/// Where a run resumes: its state, and the optimiser's moments of the stage in progress (without
+/// them a resumed stage restarts AdamW from zero moments and drifts from an uninterrupted run).
+#[derive(Debug, Clone)]
+pub struct Resume {
+    pub state: TrainState,
+    pub optimizer: Option<OptimizerState>,
 }
 
 /// Summary per stage.
@@ -182,15 +191,17 @@ pub fn validate(student: &Student, val: &[Example], cfg: &TrainConfig) -> Result
 }
 
 /// Run the curriculum. `checkpoint` is called with the student and the state to save (every
-/// `cfg.checkpoint_every` steps and after each stage); `log` receives every log line. `resume` skips
-/// what an earlier run finished. Returns a report per stage that ran.
+/// `cfg.checkpoint_every` steps and after each stage) and the optimiser's state; `log` receives
+/// every log line. `resume` skips what an earlier run finished and, within a stage, restores the
+/// optimiser, so that a resumed run takes the same steps as an uninterrupted one. Returns a report
+/// per stage that ran.
 pub fn train(
     student: &mut Student,
     train: &[Example],
     val: &[Example],
     cfg: &TrainConfig,
-    resume: Option<TrainState>,
-    mut checkpoint: impl FnMut(&Student, TrainState) -> Result<()>,
+    resume: Option<Resume>,
+    mut checkpoint: impl FnMut(&Student, TrainState, &OptimizerState) -> Result<()>,
     mut log: impl FnMut(&LogEntry),
 ) -> Result<Vec<StageReport>> {
     cfg.validate()?;
@@ -200,7 +211,10 @@ pub fn train(
     let enc = student.encode_all(train)?;
     let start = Instant::now();
     let mut reports = Vec::new();
-    let resume = resume.unwrap_or(TrainState { stage: 1, step: 0 });
+    let (resume, mut resume_optimizer) = match resume {
+        Some(r) => (r.state, r.optimizer),
+        None => (TrainState { stage: 1, step: 0 }, None),
+    };
     for (stage, sc) in [(1u8, &cfg.stage1), (2, &cfg.stage2), (3, &cfg.stage3)] {
         if stage < resume.stage || sc.epochs <= 0.0 {
             continue;
@@ -226,6 +240,11 @@ pub fn train(
         )?;
         let per_epoch = enc.len().div_ceil(cfg.batch_size);
         let total = ((per_epoch as f64) * sc.epochs).ceil().max(1.0) as usize;
+        if stage == resume.stage && resume.step > 0 {
+            if let Some(state) = resume_optimizer.take() {
+                opt.restore(state)?;
+            }
+        }
         let first_step = if stage == resume.stage {
             resume.step
         } else {
@@ -291,7 +310,7 @@ pub fn train(
                 if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < total {
                     student.set_training(false);
                     student.clear_prompt_cache();
-                    checkpoint(student, TrainState { stage, step })?;
+                    checkpoint(student, TrainState { stage, step }, &opt.state())?;
                     student.set_training(true);
                 }
             }
@@ -336,6 +355,7 @@ pub fn train(
                 stage: stage + 1,
                 step: 0,
             },
+            &opt.state(),
         )?;
         reports.push(StageReport {
             stage,

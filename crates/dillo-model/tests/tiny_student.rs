@@ -70,7 +70,7 @@ fn overfit(mode: VerdictMode) {
         &[],
         &quick(60.0),
         None,
-        |_, _| Ok(()),
+        |_, _, _| Ok(()),
         |l| log.push(l.clone()),
     )
     .unwrap();
@@ -116,7 +116,16 @@ fn head_student_overfits_a_handful_of_tuples() {
 fn save_then_load_gives_identical_predictions_and_bad_inputs_are_refused() {
     let ex = examples();
     let mut s = student(VerdictMode::TokenFirst, &ex);
-    train(&mut s, &ex, &[], &quick(10.0), None, |_, _| Ok(()), |_| {}).unwrap();
+    train(
+        &mut s,
+        &ex,
+        &[],
+        &quick(10.0),
+        None,
+        |_, _, _| Ok(()),
+        |_| {},
+    )
+    .unwrap();
     let opts = EvalOptions {
         describe: DescribeWhich::All,
         ..EvalOptions::default()
@@ -180,7 +189,16 @@ fn save_then_load_gives_identical_predictions_and_bad_inputs_are_refused() {
 fn batched_verdicts_equal_one_by_one_verdicts() {
     let ex = examples();
     let mut s = student(VerdictMode::TokenFirst, &ex);
-    train(&mut s, &ex, &[], &quick(5.0), None, |_, _| Ok(()), |_| {}).unwrap();
+    train(
+        &mut s,
+        &ex,
+        &[],
+        &quick(5.0),
+        None,
+        |_, _, _| Ok(()),
+        |_| {},
+    )
+    .unwrap();
     let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
     let batched = s
         .evaluate("soccer-v3", &ex[1].latent, &chunks, &EvalOptions::default())
@@ -205,7 +223,16 @@ fn batched_verdicts_equal_one_by_one_verdicts() {
 fn groups_of_several_decisions_batch_like_one_call_per_decision() {
     let ex = examples();
     let mut s = student(VerdictMode::TokenFirst, &ex);
-    train(&mut s, &ex, &[], &quick(3.0), None, |_, _| Ok(()), |_| {}).unwrap();
+    train(
+        &mut s,
+        &ex,
+        &[],
+        &quick(3.0),
+        None,
+        |_, _, _| Ok(()),
+        |_| {},
+    )
+    .unwrap();
     let opts = EvalOptions::default();
     let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
     // Three decisions with different latents and candidate counts.
@@ -304,7 +331,16 @@ fn words_outside_the_training_vocabulary_carry_no_loss_instead_of_failing() {
 fn a_checkpoint_continues_with_another_verdict_mode_and_the_head_trains_without_the_llm() {
     let ex = examples();
     let mut s = student(VerdictMode::TokenFirst, &ex);
-    train(&mut s, &ex, &[], &quick(2.0), None, |_, _| Ok(()), |_| {}).unwrap();
+    train(
+        &mut s,
+        &ex,
+        &[],
+        &quick(2.0),
+        None,
+        |_, _, _| Ok(()),
+        |_| {},
+    )
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("stage2");
     s.save(&path, serde_json::json!({})).unwrap();
@@ -335,7 +371,7 @@ fn a_checkpoint_continues_with_another_verdict_mode_and_the_head_trains_without_
         &[],
         &cfg,
         None,
-        |_, _| Ok(()),
+        |_, _, _| Ok(()),
         |l| log.push(l.clone()),
     )
     .unwrap();
@@ -389,7 +425,7 @@ fn a_fractional_epoch_is_still_validated_at_the_end_of_its_stage() {
         &ex,
         &quick(0.5),
         None,
-        |_, _| Ok(()),
+        |_, _, _| Ok(()),
         |l| log.push(l.clone()),
     )
     .unwrap();
@@ -400,5 +436,96 @@ fn a_fractional_epoch_is_still_validated_at_the_end_of_its_stage() {
             .collect();
         assert_eq!(val.len(), 1, "stage {stage}: {log:?}");
         assert!(val[0].val_desc_loss.unwrap().is_finite());
+    }
+}
+
+/// A run interrupted inside a stage and resumed from its checkpoint (the student, the state and
+/// the optimiser's moments) ends with the same weights as a run that was never interrupted;
+/// resumed without the moments, it does not.
+#[test]
+fn a_resumed_run_equals_an_uninterrupted_one() {
+    use dillo_model::optim::OptimizerState;
+    use dillo_model::train::{Resume, TrainState};
+    let ex = examples();
+    let cfg = TrainConfig {
+        stage1: StageConfig {
+            epochs: 0.0,
+            lr: 1e-2,
+        },
+        stage2: StageConfig {
+            epochs: 0.0,
+            lr: 1e-2,
+        },
+        checkpoint_every: 2,
+        ..quick(3.0)
+    };
+    let predictions = |s: &Student| -> Vec<f64> {
+        ex.iter()
+            .map(|e| {
+                s.evaluate(
+                    &e.task,
+                    &e.latent,
+                    std::slice::from_ref(&e.chunk),
+                    &EvalOptions::default(),
+                )
+                .unwrap()[0]
+                    .p_positive
+            })
+            .collect()
+    };
+    let mut straight = student(VerdictMode::TokenFirst, &ex);
+    train(
+        &mut straight,
+        &ex,
+        &[],
+        &cfg,
+        None,
+        |_, _, _| Ok(()),
+        |_| {},
+    )
+    .unwrap();
+    let want = predictions(&straight);
+
+    let dir = tempfile::tempdir().unwrap();
+    let saved = std::cell::RefCell::new(None::<(TrainState, OptimizerState)>);
+    let mut first = student(VerdictMode::TokenFirst, &ex);
+    let stopped = train(
+        &mut first,
+        &ex,
+        &[],
+        &cfg,
+        None,
+        |s, state, opt| {
+            s.save(&dir.path().join("ckpt"), serde_json::json!({}))?;
+            *saved.borrow_mut() = Some((state, opt.clone()));
+            Err(dillo_model::ModelError::Invalid("interrupted".into()))
+        },
+        |_| {},
+    );
+    assert!(stopped.is_err());
+    let (state, opt) = saved.into_inner().unwrap();
+    assert_eq!((state.stage, state.step), (3, 2));
+    let path = dir.path().join("optimizer.safetensors");
+    opt.save(&path).unwrap();
+    for keep_moments in [true, false] {
+        let mut resumed = Student::load(&dir.path().join("ckpt"), backbone()).unwrap();
+        let optimizer =
+            keep_moments.then(|| OptimizerState::load(&path, resumed.device()).unwrap());
+        train(
+            &mut resumed,
+            &ex,
+            &[],
+            &cfg,
+            Some(Resume { state, optimizer }),
+            |_, _, _| Ok(()),
+            |_| {},
+        )
+        .unwrap();
+        let got = predictions(&resumed);
+        if keep_moments {
+            assert_eq!(got, want, "resumed with its moments");
+        } else {
+            assert_ne!(got, want, "resumed without them, AdamW restarts and drifts");
+        }
     }
 }
