@@ -36,6 +36,10 @@ enum CfCommand {
     TrainStudent(TrainStudentArgs),
     /// Within-state AUC, regret and calibration of a saved critic (or student) on candidate groups.
     EvalCritic(EvalCriticArgs),
+    /// The cheap variant of the teacher: fit V(privileged state) on the base policy's own episode
+    /// outcomes (a critic over the state's features), scored on other variants; steer with it by
+    /// `dillo steer eval --controls value-oracle --value-model OUT`.
+    FitValue(FitValueArgs),
     /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
     Ship(ShipCriticArgs),
     /// The markdown table of steering runs (`dillo steer eval` JSON files), arms and controls.
@@ -143,6 +147,45 @@ struct LabelArgs {
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
+}
+
+#[derive(Args)]
+struct FitValueArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// The base policy's checkpoint. Default shipped/<task>/policy.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Base-policy episodes to fit on.
+    #[arg(long, default_value_t = dillo_pipeline::value::ValueFitConfig::default().episodes)]
+    episodes: usize,
+    /// MT1 seed of their variants (42: the training list).
+    #[arg(long, default_value_t = dillo_pipeline::value::ValueFitConfig::default().variant_seed)]
+    variant_seed: u32,
+    /// Episodes on other variants to score the fit on.
+    #[arg(long, default_value_t = dillo_pipeline::value::ValueFitConfig::default().validation_episodes)]
+    validation_episodes: usize,
+    /// MT1 seed of those (2042: the validation variants).
+    #[arg(long, default_value_t = dillo_pipeline::value::ValueFitConfig::default().validation_variant_seed)]
+    validation_variant_seed: u32,
+    /// Discount per environment step to success of the target (1: the plain success).
+    #[arg(long, default_value_t = GroupLoss::default().discount)]
+    discount: f64,
+    /// Epochs.
+    #[arg(long, default_value_t = CriticConfig::default().epochs)]
+    epochs: usize,
+    /// Seed of the policy's sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Groups folders labelled by rollouts (held-out variants) to measure the value labels
+    /// against: their base episodes are replayed, and each state's candidates scored by V after
+    /// their chunks only (written to OUT/agreement.json).
+    #[arg(long, value_delimiter = ',')]
+    agreement: Vec<PathBuf>,
+    /// The saved model's folder.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -275,6 +318,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             Ok(())
         }
         CfCommand::TrainCritic(a) => run_train(a),
+        CfCommand::FitValue(a) => run_fit_value(a),
         CfCommand::Report(a) => {
             let mut runs = Vec::new();
             for r in &a.runs {
@@ -471,6 +515,101 @@ fn run_label(a: LabelArgs) -> Result<()> {
         )),
         &serde_json::to_value(&r)?,
     )?;
+    Ok(())
+}
+
+fn run_fit_value(a: FitValueArgs) -> Result<()> {
+    dillo_policy::set_threads(Some(1));
+    let policy_dir = a
+        .policy
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("shipped/{}/policy", a.task.name())));
+    let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
+        .with_context(|| format!("loading the policy {}", policy_dir.display()))?;
+    let defaults = dillo_pipeline::value::ValueFitConfig::default();
+    let cfg = dillo_pipeline::value::ValueFitConfig {
+        episodes: a.episodes,
+        variant_seed: a.variant_seed,
+        validation_episodes: a.validation_episodes,
+        validation_variant_seed: a.validation_variant_seed,
+        seed: a.seed,
+        train: GroupTrainConfig {
+            critic: CriticConfig {
+                epochs: a.epochs,
+                ..defaults.train.critic.clone()
+            },
+            loss: GroupLoss {
+                discount: a.discount,
+                ..defaults.train.loss
+            },
+            ..defaults.train.clone()
+        },
+    };
+    let pb = indicatif::ProgressBar::new(0);
+    let (value, r) = dillo_pipeline::value::fit_value_model(
+        a.task,
+        policy.as_ref(),
+        &cfg,
+        &a.out,
+        |what, i, n| {
+            pb.set_length(n as u64);
+            pb.set_position(i as u64);
+            pb.set_message(what.to_string());
+        },
+    )?;
+    pb.finish_and_clear();
+    println!(
+        "value model of {} -> {}: {} states of {} episodes (base success {:.1} %); on {} states of \
+         {} other episodes (base success {:.1} %), AUC {} for the episode's success, Brier {:.3}; \
+         {:.1} s",
+        r.task,
+        a.out.display(),
+        r.samples,
+        r.episodes,
+        100.0 * r.base_success,
+        r.validation_samples,
+        r.validation_episodes,
+        100.0 * r.validation_base_success,
+        r.validation_auc
+            .map_or("n/a".to_string(), |v| format!("{v:.3}")),
+        r.validation_brier,
+        r.wall_s
+    );
+    let mut agreements = Vec::new();
+    for groups in &a.agreement {
+        let pb = indicatif::ProgressBar::new(0);
+        let ag = dillo_pipeline::value::value_agreement(
+            a.task,
+            policy.as_ref(),
+            &value,
+            groups,
+            |i, n| {
+                pb.set_length(n as u64);
+                pb.set_position(i as u64);
+            },
+        )?;
+        pb.finish_and_clear();
+        println!(
+            "against the rollouts of {}: {} states, within-state AUC {:.3} over {} pairs, regret \
+             {:.3} (candidate 0: {:.3}, random: {:.3}); {:.0} environment steps per state; {:.1} s",
+            groups.display(),
+            ag.states,
+            ag.metrics.within_state_auc,
+            ag.metrics.pairs,
+            ag.metrics.regret,
+            ag.metrics.regret_first,
+            ag.metrics.regret_random,
+            ag.value_steps_per_state,
+            ag.wall_s
+        );
+        agreements.push(serde_json::json!({"groups": groups, "agreement": ag}));
+    }
+    if !agreements.is_empty() {
+        crate::write_json_atomically(
+            &a.out.join("agreement.json"),
+            &serde_json::Value::Array(agreements),
+        )?;
+    }
     Ok(())
 }
 

@@ -58,10 +58,14 @@ struct EvalArgs {
     #[command(flatten)]
     rule: RuleArgs,
     /// Control arms on the same episodes and decision streams: deterministic (the mean action),
-    /// medoid, random, gripper (largest gripper command) and rollout-oracle (each candidate
-    /// simulated and finished by the base policy: the ceiling).
+    /// medoid, random, gripper (largest gripper command), rollout-oracle (each candidate
+    /// simulated and finished by the base policy: the ceiling) and value-oracle (each candidate
+    /// simulated for its k steps and scored by --value-model: the teacher's cheap variant).
     #[arg(long, value_delimiter = ',')]
     controls: Vec<String>,
+    /// The value model of the value-oracle control (`dillo counterfactual fit-value`).
+    #[arg(long)]
+    value_model: Option<PathBuf>,
     /// Base-policy finishes per candidate of the rollout-oracle control (M).
     #[arg(long, default_value_t = 1)]
     oracle_finishes: usize,
@@ -252,9 +256,29 @@ pub fn run(a: SteerArgs) -> Result<()> {
         ..steerer.config.clone()
     })?;
     let mut oracle = None;
+    let value_model = match (
+        &a.value_model,
+        a.controls.iter().any(|c| c == "value-oracle"),
+    ) {
+        (Some(dir), true) => Some(
+            dillo_model::critic::MlpCritic::load(dir)
+                .with_context(|| format!("loading the value model {}", dir.display()))?,
+        ),
+        (None, true) => bail!("the value-oracle control needs --value-model DIR"),
+        (Some(_), false) => bail!("--value-model is read only by --controls value-oracle"),
+        (None, false) => None,
+    };
+    let mut value_oracle = None;
     let mut simple = Vec::new();
     for name in &a.controls {
-        if name == "rollout-oracle" {
+        if name == "value-oracle" {
+            let env = dillo_sim::MetaWorldEnv::new(a.task)?;
+            value_oracle = Some(dillo_steer::oracle::ValueOracle::new(
+                Box::new(env),
+                value_model.as_ref().expect("loaded above"),
+                policy.action_dim(),
+            )?);
+        } else if name == "rollout-oracle" {
             let env = dillo_sim::MetaWorldEnv::new(a.task)?;
             oracle = Some(dillo_steer::oracle::RolloutOracle::new(
                 Box::new(env),
@@ -271,6 +295,15 @@ pub fn run(a: SteerArgs) -> Result<()> {
         .into_iter()
         .map(|(name, control)| NamedControl { name, control })
         .collect();
+    if let Some(o) = &value_oracle {
+        controls.push(NamedControl {
+            name: "value-oracle",
+            control: Control::Judged {
+                judge: o,
+                steerer: &oracle_steerer,
+            },
+        });
+    }
     if let Some(o) = &oracle {
         controls.push(NamedControl {
             name: "rollout-oracle",

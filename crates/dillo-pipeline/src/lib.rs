@@ -5,10 +5,14 @@
 //!   checksummed, provenance recorded) and their verification before loading;
 //! - [`demo`]: the main job, describe-then-act on one task: a fresh held-out evaluation set, the
 //!   student's verdicts and descriptions scored against the geometric teacher and the simulator's
-//!   true transitions, then paired base vs steered episodes.
+//!   true transitions, then paired base vs steered episodes;
+//! - [`counterfactual`]: critics and student verdicts trained on candidate groups, and their
+//!   ranking metrics;
+//! - [`value`]: the value model of the counterfactual teacher's cheap variant.
 pub mod counterfactual;
 pub mod demo;
 pub mod manifest;
+pub mod value;
 
 use std::path::{Path, PathBuf};
 

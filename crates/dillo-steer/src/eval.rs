@@ -268,7 +268,8 @@ impl Control<'_> {
             "random" => Ok(Control::Random),
             "gripper" => Ok(Control::Gripper),
             _ => Err(SteerError::Config(format!(
-                "unknown control '{name}' (deterministic, medoid, random, gripper, rollout-oracle)"
+                "unknown control '{name}' (deterministic, medoid, random, gripper, rollout-oracle, \
+                 value-oracle)"
             ))),
         }
     }

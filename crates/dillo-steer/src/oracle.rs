@@ -186,3 +186,84 @@ impl Judge for RolloutOracle<'_> {
             .collect())
     }
 }
+
+/// The value-model judge: it looks at the simulator, and for each candidate restores the state,
+/// executes the chunk, and scores the state it leads to with V (a critic over
+/// [`dillo_teacher::value::state_features`], fitted on the base policy's Monte-Carlo outcomes);
+/// a chunk that reaches success scores 1. Within one state this orders the candidates as
+/// `gamma^k V(s_{t+k}) - V(s_t)` does, at the cost of k steps per candidate instead of the
+/// rollout oracle's k plus M finishes. Steer with it under the `argmax` selection.
+pub struct ValueOracle<'a> {
+    env: Mutex<Box<dyn Env + Send + 'a>>,
+    state: Mutex<Option<Snapshot>>,
+    value: &'a dillo_model::critic::MlpCritic,
+    action_dim: usize,
+}
+
+impl<'a> ValueOracle<'a> {
+    /// A judge that simulates in `env` (its own copy of the task) and scores with `value`.
+    pub fn new(
+        env: Box<dyn Env + Send + 'a>,
+        value: &'a dillo_model::critic::MlpCritic,
+        action_dim: usize,
+    ) -> Result<Self, SteerError> {
+        let (features, _) = value.dims();
+        if features != dillo_teacher::value::STATE_FEATURES || action_dim == 0 {
+            return Err(SteerError::Config(format!(
+                "the value model takes {features} features, not the {} of a privileged state \
+                 (fit it with `dillo counterfactual fit-value`)",
+                dillo_teacher::value::STATE_FEATURES
+            )));
+        }
+        Ok(ValueOracle {
+            env: Mutex::new(env),
+            state: Mutex::new(None),
+            value,
+            action_dim,
+        })
+    }
+}
+
+impl Judge for ValueOracle<'_> {
+    fn observe(&self, env: &dyn Env) -> Result<(), SteerError> {
+        *self.state.lock().expect("value oracle state") = Some(env.snapshot().map_err(sim)?);
+        Ok(())
+    }
+
+    fn judge(
+        &self,
+        _task: &str,
+        _latent: &[f32],
+        chunks: &[Vec<f32>],
+    ) -> Result<Vec<Prediction>, SteerError> {
+        let state = self.state.lock().expect("value oracle state");
+        let state = state.as_ref().ok_or_else(|| {
+            SteerError::Judge("the value oracle was not shown the simulator state".into())
+        })?;
+        let mut env = self.env.lock().expect("value oracle env");
+        let max_steps = env.spec().max_episode_steps;
+        let (_, chunk_dim) = self.value.dims();
+        let mut out = Vec::with_capacity(chunks.len());
+        for chunk in chunks {
+            env.restore(state).map_err(sim)?;
+            let end = dillo_sim::step_chunk(&mut **env, chunk, self.action_dim, usize::MAX)
+                .map_err(sim)?;
+            let p = if end.success {
+                1.0
+            } else {
+                let s = env.privileged_state().map_err(sim)?;
+                let f = dillo_teacher::value::state_features(&s, max_steps);
+                self.value
+                    .p_positive(&f, &[vec![0.0; chunk_dim]])
+                    .map_err(|e| SteerError::Judge(e.to_string()))?[0]
+            };
+            out.push(Prediction {
+                positive: p >= 0.5,
+                p_positive: p,
+                description: None,
+            });
+        }
+        env.restore(state).map_err(sim)?;
+        Ok(out)
+    }
+}

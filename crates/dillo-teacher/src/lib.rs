@@ -20,6 +20,7 @@ pub mod labelling;
 pub mod motion;
 pub mod openai;
 pub mod task_info;
+pub mod value;
 
 pub use annotate::{annotate_dataset, AnnotateReport};
 pub use geometric::{GeometricTeacher, VerdictRule};

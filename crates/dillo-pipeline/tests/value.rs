@@ -1,0 +1,83 @@
+//! The value-model variant of the counterfactual teacher on the shipped drawer-open policy: V is
+//! fitted and scored on base episodes, and its labels are measured against a rollout-labelled
+//! groups folder by replaying that run's base episodes (whose candidates must match the stored
+//! ones exactly).
+use std::path::PathBuf;
+
+use dillo_pipeline::value::{fit_value_model, value_agreement, ValueFitConfig};
+use dillo_policy::{checkpoint, Device, Policy};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_teacher::counterfactual::CounterfactualConfig;
+use dillo_teacher::labelling::{label_run, LabelRunConfig};
+
+fn policy() -> Box<dyn Policy> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shipped/drawer-open-v3/policy");
+    checkpoint::load_any(&dir, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn the_value_model_fits_and_its_labels_replay_a_rollout_labelled_run() {
+    let task = Task::DrawerOpen;
+    let p = policy();
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = ValueFitConfig {
+        episodes: 3,
+        validation_episodes: 2,
+        ..ValueFitConfig::default()
+    };
+    cfg.train.critic.epochs = 2;
+    let (value, report) =
+        fit_value_model(task, p.as_ref(), &cfg, &dir.path().join("v"), |_, _, _| {}).unwrap();
+    assert!(
+        report.samples > 3 && report.validation_samples > 2,
+        "{report:?}"
+    );
+    assert!(dir.path().join("v/value.json").is_file());
+
+    // A small rollout-labelled run on held-out variants, then the replay against it.
+    let groups = dir.path().join("groups");
+    let variants = TaskVariant::mt1_all(task, 2042);
+    let run = LabelRunConfig {
+        teacher: CounterfactualConfig {
+            n: 3,
+            finishes: 1,
+            horizon: 20,
+            stride: 2,
+            label_until_step: Some(40),
+            ..CounterfactualConfig::default()
+        },
+        episodes: 2,
+        episodes_per_unit: 1,
+        ..LabelRunConfig::default()
+    };
+    let make_env = || -> Result<Box<dyn Env>, dillo_teacher::TeacherError> {
+        Ok(Box::new(MetaWorldEnv::new(task).unwrap()))
+    };
+    let labelled = label_run(
+        &groups,
+        &make_env,
+        p.as_ref(),
+        task.name(),
+        &variants,
+        serde_json::json!({"policy": "drawer-open-v3/policy", "variant_seed": 2042}),
+        &run,
+        &|_, _| {},
+    )
+    .unwrap();
+    let ag = value_agreement(task, p.as_ref(), &value, &groups, |_, _| {}).unwrap();
+    assert_eq!(ag.states, labelled.groups);
+    assert_eq!(ag.metrics.groups, labelled.groups);
+    // Only the chunks are simulated: at most N x k steps per state.
+    assert!(ag.value_steps_per_state <= (3 * p.k()) as f64, "{ag:?}");
+
+    // Another seed in the folder's record: the replay's candidates differ, and it says so.
+    let info_path = groups.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["config"]["teacher"]["seed"] = serde_json::json!(7);
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let e = value_agreement(task, p.as_ref(), &value, &groups, |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("differ from the stored ones"), "{e}");
+}
