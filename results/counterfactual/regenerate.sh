@@ -40,3 +40,20 @@ $D counterfactual report --run "MT1 1042=$R/drawer-1042.json" --run "MT1 3042=$R
     --run "MT1 3042=$R/sweep3-3042.json" --run "MT1 5042=$R/sweep3-5042.json" \
     --run "MT1 3042, first 40 (ceiling)=$R/sweep3-3042-oracle.json" \
     --out $R/heldout-n5.md --plot $R/heldout-n5.svg --title "held-out steering, N = 5, 200 paired episodes per set"
+
+# The ceiling at the shipped N = 10 (drawer-open and sweep-into): the critic with the controls and
+# the rollout oracle (M = 1) on the same episodes.
+C=$R/ceiling-n10
+$D counterfactual report \
+    --run "MT1 1042, N = 10, critic + controls + ceiling=$C/drawer-open-v3-1042.json" \
+    --run "MT1 3042, N = 10, critic + controls + ceiling=$C/sweep-into-v3-3042.json" \
+    --out $C/ceiling-n10.md --title "the shipped critics against the rollout oracle at N = 10, 200 paired episodes per task"
+
+# The value-model variant of the teacher as a steering control (value-oracle: each candidate
+# simulated for its chunk only and scored by V), beside the shipped critic on the same episodes.
+V=$R/value
+$D counterfactual report \
+    --run "MT1 1042, N = 10, critic + value oracle=$V/drawer-open-v3-1042.json" \
+    --run "MT1 3042, N = 5, critic + value oracle=$V/soccer-v3-3042.json" \
+    --run "MT1 3042, N = 10, critic + value oracle=$V/sweep-into-v3-3042.json" \
+    --out $V/value-oracle.md --title "steering by the value model's labels (value oracle), 200 paired episodes per task"
