@@ -40,6 +40,10 @@ enum CfCommand {
     /// outcomes (a critic over the state's features), scored on other variants; steer with it by
     /// `dillo steer eval --controls value-oracle --value-model OUT`.
     FitValue(FitValueArgs),
+    /// Label a groups folder's states with a value model instead of rollouts: its base episodes
+    /// are replayed, each candidate simulated for its chunk only and scored by V; the copy at OUT
+    /// trains a critic like any groups folder.
+    ValueLabel(ValueLabelArgs),
     /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
     Ship(ShipCriticArgs),
     /// The markdown table of steering runs (`dillo steer eval` JSON files), arms and controls.
@@ -189,6 +193,26 @@ struct FitValueArgs {
 }
 
 #[derive(Args)]
+struct ValueLabelArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// The base policy's checkpoint (the one the groups were labelled with). Default
+    /// shipped/<task>/policy.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// The value model (`dillo counterfactual fit-value`).
+    #[arg(long)]
+    value_model: PathBuf,
+    /// The rollout-labelled groups folder whose states to label.
+    #[arg(long)]
+    groups: PathBuf,
+    /// The value-labelled copy.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
 struct MergeArgs {
     /// The shards' groups folders.
     #[arg(required = true)]
@@ -319,6 +343,41 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
         }
         CfCommand::TrainCritic(a) => run_train(a),
         CfCommand::FitValue(a) => run_fit_value(a),
+        CfCommand::ValueLabel(a) => {
+            dillo_policy::set_threads(Some(1));
+            let policy_dir = a
+                .policy
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(format!("shipped/{}/policy", a.task.name())));
+            let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
+                .with_context(|| format!("loading the policy {}", policy_dir.display()))?;
+            let value = MlpCritic::load(&a.value_model)
+                .with_context(|| format!("loading the value model {}", a.value_model.display()))?;
+            let pb = indicatif::ProgressBar::new(0);
+            let ag = dillo_pipeline::value::value_relabel(
+                a.task,
+                policy.as_ref(),
+                &value,
+                &a.groups,
+                &a.out,
+                |i, n| {
+                    pb.set_length(n as u64);
+                    pb.set_position(i as u64);
+                },
+            )?;
+            pb.finish_and_clear();
+            println!(
+                "{} states of {} labelled by the value model -> {} (within-state AUC against the \
+                 rollouts {:.3}; {:.0} environment steps per state; {:.1} s)",
+                ag.states,
+                a.groups.display(),
+                a.out.display(),
+                ag.metrics.within_state_auc,
+                ag.value_steps_per_state,
+                ag.wall_s
+            );
+            Ok(())
+        }
         CfCommand::Report(a) => {
             let mut runs = Vec::new();
             for r in &a.runs {

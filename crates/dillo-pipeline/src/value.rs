@@ -203,8 +203,77 @@ pub fn value_agreement(
     policy: &dyn Policy,
     value: &MlpCritic,
     groups: &Path,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<ValueAgreement> {
+    Ok(replay_value_scores(task, policy, value, groups, progress)?.0)
+}
+
+/// [`value_agreement`], and a copy of `groups` at `out` whose q are the value model's scores (the
+/// verdicts recomputed with the folder's rule; counts and steps to success dropped): training
+/// labels from V at the cost of the candidates' chunks.
+pub fn value_relabel(
+    task: Task,
+    policy: &dyn Policy,
+    value: &MlpCritic,
+    groups: &Path,
+    out: &Path,
+    progress: impl FnMut(usize, usize),
+) -> Result<ValueAgreement> {
+    use dillo_data::groups::GroupsDir;
+    let (agreement, scores) = replay_value_scores(task, policy, value, groups, progress)?;
+    let src = GroupsDir::open(groups).map_err(|e| PipelineError::artifact(groups, e))?;
+    let mut info = src.info().clone();
+    info.config["value_labels"] = serde_json::json!({
+        "from": groups, "value_model_features": dillo_teacher::value::STATE_FEATURES,
+    });
+    let rule: dillo_teacher::counterfactual::VerdictRule =
+        serde_json::from_value(info.config["teacher"]["rule"].clone()).unwrap_or_default();
+    let dst =
+        GroupsDir::create_or_resume(out, info).map_err(|e| PipelineError::artifact(out, e))?;
+    for unit in 0..src.info().units {
+        let mut rows = src
+            .read_unit(unit)
+            .map_err(|e| PipelineError::artifact(groups, e))?;
+        let mut at = 0;
+        while at < rows.len() {
+            let key = (rows[at].episode_id, rows[at].decision_index);
+            let p = scores.get(&key).ok_or_else(|| {
+                PipelineError::artifact(groups, format!("state {key:?} was not replayed"))
+            })?;
+            let verdicts = rule.verdicts(p);
+            for (j, (q, positive)) in p.iter().zip(verdicts).enumerate() {
+                let r = rows.get_mut(at + j).filter(|r| {
+                    (r.episode_id, r.decision_index, r.candidate as usize) == (key.0, key.1, j)
+                });
+                let Some(r) = r else {
+                    return Err(PipelineError::artifact(
+                        groups,
+                        format!("unit {unit}: the candidates of state {key:?} are not in order"),
+                    ));
+                };
+                r.q = *q;
+                r.positive = positive;
+                r.successes = 0;
+                r.finishes = 0;
+                r.mean_steps_to_success = None;
+            }
+            at += p.len();
+        }
+        dst.write_unit(unit, &rows)
+            .map_err(|e| PipelineError::artifact(out, e))?;
+    }
+    Ok(agreement)
+}
+
+type Scores = std::collections::HashMap<(u64, u32), Vec<f64>>;
+
+fn replay_value_scores(
+    task: Task,
+    policy: &dyn Policy,
+    value: &MlpCritic,
+    groups: &Path,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(ValueAgreement, Scores)> {
     use dillo_data::groups::{by_group, GroupsDir};
     let start = Instant::now();
     let dir = GroupsDir::open(groups).map_err(|e| PipelineError::artifact(groups, e))?;
@@ -234,6 +303,7 @@ pub fn value_agreement(
     let max_steps = env.spec().max_episode_steps;
     let (_, chunk_dim) = value.dims();
     let (mut ranked, mut value_steps) = (Vec::new(), 0u64);
+    let mut scores = Scores::new();
     for episode in 0..episodes {
         let mut obs = env
             .reset(&variants[episode % variants.len()])
@@ -289,9 +359,10 @@ pub fn value_agreement(
                     });
                 }
                 ranked.push(dillo_eval::ranking::RankedGroup {
-                    p,
+                    p: p.clone(),
                     q: group.iter().map(|r| r.q).collect(),
                 });
+                scores.insert(key, p);
             }
             decision += 1;
             let end = dillo_sim::step_chunk(&mut env, &chunks[0], policy.action_dim(), usize::MAX)
@@ -315,10 +386,11 @@ pub fn value_agreement(
             ),
         ));
     }
-    Ok(ValueAgreement {
+    let agreement = ValueAgreement {
         metrics: dillo_eval::ranking::ranking_metrics(&ranked),
         value_steps_per_state: value_steps as f64 / ranked.len().max(1) as f64,
         states: ranked.len(),
         wall_s: start.elapsed().as_secs_f64(),
-    })
+    };
+    Ok((agreement, scores))
 }

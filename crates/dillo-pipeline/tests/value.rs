@@ -70,6 +70,30 @@ fn the_value_model_fits_and_its_labels_replay_a_rollout_labelled_run() {
     // Only the chunks are simulated: at most N x k steps per state.
     assert!(ag.value_steps_per_state <= (3 * p.k()) as f64, "{ag:?}");
 
+    // The same states labelled by V: a groups folder like any other, with the same candidates.
+    let relabelled = dir.path().join("value-groups");
+    dillo_pipeline::value::value_relabel(task, p.as_ref(), &value, &groups, &relabelled, |_, _| {})
+        .unwrap();
+    let open = |d: &std::path::Path| {
+        dillo_data::groups::GroupsDir::open(d)
+            .unwrap()
+            .read_all()
+            .unwrap()
+    };
+    let (before, after) = (open(&groups), open(&relabelled));
+    assert_eq!(before.len(), after.len());
+    for (a, b) in before.iter().zip(&after) {
+        assert_eq!(
+            (a.group_id(), a.candidate, &a.chunk),
+            (b.group_id(), b.candidate, &b.chunk)
+        );
+        assert!((0.0..=1.0).contains(&b.q) && b.finishes == 0);
+    }
+    assert!(
+        after.iter().any(|r| r.q > 0.0 && r.q < 1.0),
+        "V's scores, not counts"
+    );
+
     // Another seed in the folder's record: the replay's candidates differ, and it says so.
     let info_path = groups.join("meta/info.json");
     let mut info: serde_json::Value =
