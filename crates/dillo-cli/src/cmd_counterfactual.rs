@@ -344,13 +344,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
         CfCommand::TrainCritic(a) => run_train(a),
         CfCommand::FitValue(a) => run_fit_value(a),
         CfCommand::ValueLabel(a) => {
-            dillo_policy::set_threads(Some(1));
-            let policy_dir = a
-                .policy
-                .clone()
-                .unwrap_or_else(|| PathBuf::from(format!("shipped/{}/policy", a.task.name())));
-            let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
-                .with_context(|| format!("loading the policy {}", policy_dir.display()))?;
+            let policy = base_policy(a.task, a.policy.as_deref())?;
             let value = MlpCritic::load(&a.value_model)
                 .with_context(|| format!("loading the value model {}", a.value_model.display()))?;
             let pb = indicatif::ProgressBar::new(0);
@@ -577,14 +571,19 @@ fn run_label(a: LabelArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_fit_value(a: FitValueArgs) -> Result<()> {
+/// The base policy at `dir`, else `shipped/<task>/policy`, on one CPU thread (simulation runs
+/// beside it).
+fn base_policy(task: Task, dir: Option<&std::path::Path>) -> Result<Box<dyn dillo_policy::Policy>> {
     dillo_policy::set_threads(Some(1));
-    let policy_dir = a
-        .policy
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("shipped/{}/policy", a.task.name())));
-    let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
-        .with_context(|| format!("loading the policy {}", policy_dir.display()))?;
+    let dir = dir
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(format!("shipped/{}/policy", task.name())));
+    checkpoint::load_any(&dir, &Device::Cpu)
+        .with_context(|| format!("loading the policy {}", dir.display()))
+}
+
+fn run_fit_value(a: FitValueArgs) -> Result<()> {
+    let policy = base_policy(a.task, a.policy.as_deref())?;
     let defaults = dillo_pipeline::value::ValueFitConfig::default();
     let cfg = dillo_pipeline::value::ValueFitConfig {
         episodes: a.episodes,

@@ -486,6 +486,11 @@ fn the_python_client_passes_its_tests_against_the_server() {
         panic!("DILLO_CACHE is not set: run through `make test`, or pass --skip python_client")
     }))
     .join("wheels");
+    // From a copy: building in place would leave build/ and *.egg-info in the source folder.
+    let source = tempfile::tempdir().unwrap();
+    for f in ["pyproject.toml", "README.md", "dillo_client.py"] {
+        std::fs::copy(clients.join(f), source.path().join(f)).unwrap();
+    }
     run(std::process::Command::new(&venv_python)
         .args([
             "-m",
@@ -496,7 +501,7 @@ fn the_python_client_passes_its_tests_against_the_server() {
             "--find-links",
         ])
         .arg(&wheels)
-        .arg(&clients));
+        .arg(source.path()));
     // The installed package, not the source folder: the tests run from a folder without it.
     let elsewhere = tempfile::tempdir().unwrap();
     for f in ["test_client.py", "example_loop.py"] {
