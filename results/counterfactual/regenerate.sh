@@ -57,3 +57,11 @@ $D counterfactual report \
     --run "MT1 3042, N = 5, critic + value oracle=$V/soccer-v3-3042.json" \
     --run "MT1 3042, N = 10, critic + value oracle=$V/sweep-into-v3-3042.json" \
     --out $V/value-oracle.md --title "steering by the value model's labels (value oracle), 200 paired episodes per task"
+
+# Critics trained on the value model's labels of the same training states (dillo counterfactual
+# value-label, then train-critic with the shipped critic's settings), steered like the shipped ones.
+$D counterfactual report \
+    --run "MT1 1042, N = 10, critic on value labels=$V/drawer-critic-v-1042.json" \
+    --run "MT1 3042, N = 5, critic on value labels=$V/soccer-critic-v-3042.json" \
+    --run "MT1 3042, N = 10, critic on value labels=$V/sweep-critic-v-3042.json" \
+    --out $V/critic-on-value-labels.md --title "critics trained on value-model labels, 200 paired episodes per task"
