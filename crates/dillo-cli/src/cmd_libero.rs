@@ -11,7 +11,7 @@ use dillo_bridge::{libero, BridgeCommand, BridgePool};
 use dillo_libero::suites::{self, plan};
 use dillo_libero::{act, collect, rollout, steer};
 use dillo_policy::act::ActConfig;
-use dillo_policy::sac::TrainConfig;
+use dillo_policy::sac::PolicyTrainConfig;
 use dillo_policy::{checkpoint, Device, Policy};
 use dillo_steer::{Describe, Judge};
 
@@ -309,7 +309,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 demo_set.len(),
                 out.display()
             );
-            let tc = TrainConfig {
+            let tc = PolicyTrainConfig {
                 out,
                 eval_every,
                 eval_episodes,
@@ -318,7 +318,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 resume_every,
                 command,
                 progress: !no_progress,
-                ..TrainConfig::default()
+                ..PolicyTrainConfig::default()
             };
             let mut pool = workers.spawn(&tasks)?;
             let per_task = act::train(&mut pool, cfg, &tc, &demo_set, &Device::Cpu)?;

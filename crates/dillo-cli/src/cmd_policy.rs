@@ -6,7 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use dillo_policy::act::{ActConfig, ActTrainer};
 use dillo_policy::checkpoint;
 use dillo_policy::eval::{self, EvalConfig};
-use dillo_policy::sac::{SacConfig, SacTrainer, TrainConfig};
+use dillo_policy::sac::{PolicyTrainConfig, SacConfig, SacTrainer};
 use dillo_policy::select::{self, SelectConfig};
 use dillo_sim::Task;
 
@@ -210,7 +210,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         seed,
                         ..SacConfig::default()
                     };
-                    let tc = TrainConfig {
+                    let tc = PolicyTrainConfig {
                         out,
                         total_env_steps: steps,
                         eval_every: eval_every.unwrap_or(10_000),
@@ -220,7 +220,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         resume_every: resume_every.unwrap_or(25_000),
                         command,
                         progress: !no_progress,
-                        ..TrainConfig::default()
+                        ..PolicyTrainConfig::default()
                     };
                     eprintln!(
                         "training SAC on {task}: k={k}, hidden={hidden}, {n} threads -> {}",
@@ -241,7 +241,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         lr: lr.unwrap_or(ActConfig::default().lr),
                         ..ActConfig::default()
                     };
-                    let tc = TrainConfig {
+                    let tc = PolicyTrainConfig {
                         out,
                         eval_every: eval_every.unwrap_or(500),
                         eval_episodes,
@@ -250,7 +250,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                         resume_every: resume_every.unwrap_or(500),
                         command,
                         progress: !no_progress,
-                        ..TrainConfig::default()
+                        ..PolicyTrainConfig::default()
                     };
                     eprintln!(
                         "training ACT on all tasks (after {task}): {} updates, {n} threads -> {}",

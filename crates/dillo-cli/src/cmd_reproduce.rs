@@ -354,7 +354,7 @@ struct TrainSettings {
 }
 
 /// Who judges the candidates of a steering run.
-enum Judge {
+enum ArmJudge {
     Student(StudentKind),
     Critic,
     Oracle,
@@ -363,7 +363,7 @@ enum Judge {
 /// One steering run of a task: `steer/<tag>.json`.
 struct SteerRun {
     tag: &'static str,
-    judge: Judge,
+    judge: ArmJudge,
     selection: &'static str,
     fallback: &'static str,
     /// What it is, in the report.
@@ -376,35 +376,35 @@ struct SteerRun {
 const STEER_RUNS: [SteerRun; 5] = [
     SteerRun {
         tag: "head-paper",
-        judge: Judge::Student(StudentKind::VerdictOnlyHead),
+        judge: ArmJudge::Student(StudentKind::VerdictOnlyHead),
         selection: "first-positive",
         fallback: "first-candidate",
         label: "verdict head, first positive else first candidate (the paper's rule)",
     },
     SteerRun {
         tag: "head-maxp",
-        judge: Judge::Student(StudentKind::VerdictOnlyHead),
+        judge: ArmJudge::Student(StudentKind::VerdictOnlyHead),
         selection: "max-p-positive",
         fallback: "highest-p",
         label: "verdict head, highest-p positive else highest p",
     },
     SteerRun {
         tag: "multistage-paper",
-        judge: Judge::Student(StudentKind::Multistage),
+        judge: ArmJudge::Student(StudentKind::Multistage),
         selection: "first-positive",
         fallback: "first-candidate",
         label: "multistage student (token-first), the paper's rule",
     },
     SteerRun {
         tag: "critic-paper",
-        judge: Judge::Critic,
+        judge: ArmJudge::Critic,
         selection: "first-positive",
         fallback: "first-candidate",
         label: "MLP critic, the paper's rule",
     },
     SteerRun {
         tag: "oracle",
-        judge: Judge::Oracle,
+        judge: ArmJudge::Oracle,
         selection: "first-positive",
         fallback: "first-candidate",
         label: "oracle diagnostic: simulated outcome + teacher rule",
@@ -578,9 +578,9 @@ fn run_task(task: Task, dir: &Path, plan: &Plan) -> Result<()> {
             &out.display().to_string(),
         ]);
         match run.judge {
-            Judge::Student(kind) => args.extend(strings(&["--student", &kind.checkpoint(dir)])),
-            Judge::Critic => args.extend(strings(&["--critic-data", &p(dir, "data")])),
-            Judge::Oracle => args.push("--oracle".into()),
+            ArmJudge::Student(kind) => args.extend(strings(&["--student", &kind.checkpoint(dir)])),
+            ArmJudge::Critic => args.extend(strings(&["--critic-data", &p(dir, "data")])),
+            ArmJudge::Oracle => args.push("--oracle".into()),
         }
         dillo(&args)?;
     }

@@ -5,7 +5,7 @@ use dillo_bridge::demos::DemoIndex;
 use dillo_bridge::BridgePool;
 use dillo_policy::act::{ActConfig, ActPolicy, ActTrainer, Demos};
 use dillo_policy::eval::PerTaskSuccess;
-use dillo_policy::sac::TrainConfig;
+use dillo_policy::sac::PolicyTrainConfig;
 use dillo_policy::{Device, PolicyError};
 
 use crate::rollout::{evaluate, success_by_task, RolloutSettings};
@@ -128,7 +128,7 @@ pub fn load_demos(dir: &Path, cfg: &ActConfig) -> Result<(Demos, DemoIndex)> {
 pub fn train(
     pool: &mut BridgePool,
     cfg: ActConfig,
-    tc: &TrainConfig,
+    tc: &PolicyTrainConfig,
     demos: &Demos,
     dev: &Device,
 ) -> Result<PerTaskSuccess> {

@@ -14,7 +14,7 @@ use dillo_libero::rollout::{evaluate, success_by_task, CheckpointEval, EvalFile,
 use dillo_libero::suites::plan;
 use dillo_libero::{act, collect, steer};
 use dillo_policy::act::{ActConfig, ActNet};
-use dillo_policy::sac::TrainConfig;
+use dillo_policy::sac::PolicyTrainConfig;
 use dillo_policy::{checkpoint, Device};
 use dillo_steer::{Judge, Prediction, SteerConfig, SteerError, Steerer};
 
@@ -109,7 +109,7 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     );
 
     let run = dir.path().join("act");
-    let tc = TrainConfig {
+    let tc = PolicyTrainConfig {
         out: run.clone(),
         eval_every: 20,
         eval_episodes: 1,
@@ -117,7 +117,7 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
         thresholds: vec![],
         resume_every: 20,
         progress: false,
-        ..TrainConfig::default()
+        ..PolicyTrainConfig::default()
     };
     let per_task = act::train(&mut pool, cfg, &tc, &demo_set, &Device::Cpu).unwrap();
     assert_eq!(per_task.len(), 2);

@@ -896,7 +896,7 @@ impl ActTrainer {
         &mut self,
         dir: &Path,
         label: &str,
-        tc: &crate::sac::TrainConfig,
+        tc: &crate::sac::PolicyTrainConfig,
         demos: &Demos,
         success: Option<SuccessStats>,
     ) -> Result<()> {
@@ -919,7 +919,7 @@ impl ActTrainer {
     }
 
     /// Write the weights, the optimiser moments and the counters to `tc.out/resume`.
-    fn save_resume(&self, tc: &crate::sac::TrainConfig) -> Result<()> {
+    fn save_resume(&self, tc: &crate::sac::PolicyTrainConfig) -> Result<()> {
         let mut t = self.policy.ps.tensors("");
         t.extend(self.opt.tensors(&self.policy.ps, "adam.")?);
         let meta = serde_json::json!({
@@ -961,7 +961,7 @@ impl ActTrainer {
     /// Full MetaWorld run: collect the scripted experts' demonstrations on the training variants,
     /// then [`ActTrainer::train_on`] them, evaluating on MetaWorld's held-out variants
     /// (`tc.eval_variant_seed`). Returns the final per-task success.
-    pub fn train(&mut self, tc: &crate::sac::TrainConfig) -> Result<PerTaskSuccess> {
+    pub fn train(&mut self, tc: &crate::sac::PolicyTrainConfig) -> Result<PerTaskSuccess> {
         std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
         let demos = collect_demos(&self.cfg, tc.train_variant_seed)?;
         eprintln!(
@@ -993,7 +993,7 @@ impl ActTrainer {
     /// the final per-task success.
     pub fn train_on(
         &mut self,
-        tc: &crate::sac::TrainConfig,
+        tc: &crate::sac::PolicyTrainConfig,
         demos: &Demos,
         evaluate: &mut ActEvaluator<'_>,
     ) -> Result<PerTaskSuccess> {

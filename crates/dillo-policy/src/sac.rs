@@ -422,7 +422,7 @@ impl Default for SacConfig {
 
 /// Training-run settings shared by the algorithms (defaults in brackets).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainConfig {
+pub struct PolicyTrainConfig {
     /// Output folder: checkpoints, `resume/`, `evals.jsonl`.
     pub out: PathBuf,
     /// Env steps to train for [300000].
@@ -449,7 +449,7 @@ pub struct TrainConfig {
     pub progress: bool,
 }
 
-impl Default for TrainConfig {
+impl Default for PolicyTrainConfig {
     fn default() -> Self {
         Self {
             out: PathBuf::from("runs/policy"),
@@ -468,7 +468,7 @@ impl Default for TrainConfig {
     }
 }
 
-impl TrainConfig {
+impl PolicyTrainConfig {
     /// Where a run keeps its resume state: `out/resume`.
     pub fn resume_dir(&self) -> PathBuf {
         self.out.join("resume")
@@ -795,7 +795,7 @@ impl SacTrainer {
     fn snapshot_policy(
         &self,
         label: &str,
-        tc: &TrainConfig,
+        tc: &PolicyTrainConfig,
         success: Option<SuccessStats>,
     ) -> Result<SacPolicy> {
         let mut p = SacPolicy::new(self.task.name(), self.policy.net.clone(), 0, &self.dev)?;
@@ -812,7 +812,7 @@ impl SacTrainer {
 
     /// Write everything needed to continue: networks, targets, temperature, optimiser moments,
     /// replay buffer, counters.
-    fn save_resume(&self, tc: &TrainConfig) -> Result<()> {
+    fn save_resume(&self, tc: &PolicyTrainConfig) -> Result<()> {
         let mut t: HashMap<String, Tensor> = self.policy.ps.tensors("");
         t.extend(self.critic_ps.tensors(""));
         t.extend(self.target_ps.tensors("target."));
@@ -866,7 +866,7 @@ impl SacTrainer {
     /// Train: resumes from `tc.out/resume` when present, evaluates every `eval_every` env steps,
     /// saves `threshold-X.XX` checkpoints when evaluated success first reaches each threshold and
     /// `final` at the end. Returns the final evaluation.
-    pub fn train(&mut self, tc: &TrainConfig) -> Result<SuccessStats> {
+    pub fn train(&mut self, tc: &PolicyTrainConfig) -> Result<SuccessStats> {
         let t0 = Instant::now();
         std::fs::create_dir_all(&tc.out).map_err(|e| PolicyError::io(&tc.out, e))?;
         let mut env = MetaWorldEnv::new(self.task)?;

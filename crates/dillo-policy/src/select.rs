@@ -64,7 +64,7 @@ pub struct Candidate {
 
 /// What [`select_best`] decided (also written to `RUN/best/selection.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Selection {
+pub struct CheckpointChoice {
     /// The settings used.
     pub config: SelectConfig,
     /// Every candidate, in the order measured.
@@ -138,7 +138,7 @@ pub fn select_best(
     cfg: &SelectConfig,
     dev: &Device,
     mut on_candidate: impl FnMut(&Candidate),
-) -> Result<Selection> {
+) -> Result<CheckpointChoice> {
     if cfg.validation_episodes == 0 || cfg.held_out_episodes == 0 {
         return Err(PolicyError::InvalidConfig(
             "selection needs at least one validation and one held-out episode".into(),
@@ -186,7 +186,7 @@ pub fn select_best(
     meta.label = "best".into();
     meta.measured_success = Some(held_out);
     let best_dir = run_dir.join("best");
-    let selection = Selection {
+    let selection = CheckpointChoice {
         config: cfg.clone(),
         candidates: measured,
         winner,

@@ -1,7 +1,7 @@
 //! Behaviour of the policies: sampling, encoding, checkpoints, SAC end to end.
 use std::path::Path;
 
-use dillo_policy::sac::{SacConfig, SacNet, SacPolicy, SacTrainer, TrainConfig};
+use dillo_policy::sac::{PolicyTrainConfig, SacConfig, SacNet, SacPolicy, SacTrainer};
 use dillo_policy::{checkpoint, ActionChunk, Device, Latent, Policy, PolicyError};
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use rand::SeedableRng;
@@ -204,7 +204,7 @@ fn tiny_sac(expert_episodes: usize) -> SacConfig {
 fn sac_trains_end_to_end_saves_thresholds_and_resumes() {
     dillo_policy::set_threads(Some(1));
     let dir = tempfile::tempdir().unwrap();
-    let tc = TrainConfig {
+    let tc = PolicyTrainConfig {
         out: dir.path().to_path_buf(),
         total_env_steps: 600,
         eval_every: 300,
@@ -215,7 +215,7 @@ fn sac_trains_end_to_end_saves_thresholds_and_resumes() {
         keep_eval_checkpoints: true,
         command: "test".into(),
         progress: false,
-        ..TrainConfig::default()
+        ..PolicyTrainConfig::default()
     };
     let mut t = SacTrainer::new(Task::DrawerOpen, tiny_sac(1), &Device::Cpu).unwrap();
     let before = t
@@ -256,7 +256,7 @@ fn sac_trains_end_to_end_saves_thresholds_and_resumes() {
     );
 
     // Resume: a new trainer continues from resume/ instead of starting over.
-    let tc2 = TrainConfig {
+    let tc2 = PolicyTrainConfig {
         total_env_steps: 900,
         ..tc
     };
@@ -287,7 +287,7 @@ fn sac_trains_end_to_end_saves_thresholds_and_resumes() {
     )
     .unwrap();
     let e = other
-        .train(&TrainConfig {
+        .train(&PolicyTrainConfig {
             total_env_steps: 1000,
             ..tc2
         })
@@ -311,13 +311,13 @@ fn pure_sac_uses_no_expert_data() {
     );
     assert_eq!(t.buffer_lens(), (0, 0));
     let dir = tempfile::tempdir().unwrap();
-    let tc = TrainConfig {
+    let tc = PolicyTrainConfig {
         out: dir.path().to_path_buf(),
         total_env_steps: 300,
         eval_every: 1000,
         final_eval_episodes: 1,
         progress: false,
-        ..TrainConfig::default()
+        ..PolicyTrainConfig::default()
     };
     t.train(&tc).unwrap();
     let fin = checkpoint::read_meta(&dir.path().join("final")).unwrap();
@@ -461,7 +461,7 @@ fn act_training_evaluates_periodically_saves_thresholds_and_resumes() {
     use dillo_policy::act::{ActConfig, ActEvalRecord, ActTrainer};
     dillo_policy::set_threads(Some(1));
     let dir = tempfile::tempdir().unwrap();
-    let tc = TrainConfig {
+    let tc = PolicyTrainConfig {
         out: dir.path().to_path_buf(),
         eval_every: 10,
         eval_episodes: 1,
@@ -471,7 +471,7 @@ fn act_training_evaluates_periodically_saves_thresholds_and_resumes() {
         keep_eval_checkpoints: true,
         command: "test".into(),
         progress: false,
-        ..TrainConfig::default()
+        ..PolicyTrainConfig::default()
     };
     let mut t = ActTrainer::new(tiny_act(), &Device::Cpu).unwrap();
     let out = t.train(&tc).unwrap();
@@ -544,14 +544,14 @@ fn selection_remeasures_candidates_on_validation_variants_and_copies_the_winner(
         .to_string();
     assert!(e.contains("no checkpoints to select from"), "{e}");
 
-    let tc = TrainConfig {
+    let tc = PolicyTrainConfig {
         out: dir.path().to_path_buf(),
         eval_every: 5,
         eval_episodes: 1,
         final_eval_episodes: 1,
         resume_every: 0,
         progress: false,
-        ..TrainConfig::default()
+        ..PolicyTrainConfig::default()
     };
     ActTrainer::new(tiny_act(), &Device::Cpu)
         .unwrap()
