@@ -138,9 +138,7 @@ pub fn write_annotations(path: &Path, rows: &[Annotation]) -> Result<(), DataErr
         message,
     };
     let batch = RecordBatch::try_new(schema(), columns).map_err(|e| err(e.to_string()))?;
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(format!(".tmp.{}", std::process::id()));
-    let tmp = path.with_file_name(name);
+    let tmp = dillo_atomic::temporary_sibling(path);
     let file = File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
     let mut w = ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| err(e.to_string()))?;
     w.write(&batch).map_err(|e| err(e.to_string()))?;

@@ -139,17 +139,12 @@ impl DatasetInfo {
     }
 }
 
-/// Write `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(|e| DataError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
-}
+pub use dillo_atomic::temporary_sibling;
 
-fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(format!(".tmp.{}", std::process::id()));
-    path.with_file_name(name)
+/// Write `bytes` to `path` through a temporary file in the same folder and a rename
+/// ([`dillo_atomic::write_file`]).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    dillo_atomic::write_file(path, bytes).map_err(|e| DataError::io(&e.path, e.source))
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, DataError> {
@@ -354,7 +349,8 @@ fn write_parquet(path: &Path, rows: &[DecisionStep], dims: &Dims) -> Result<(), 
         path: path.to_path_buf(),
         message,
     })?;
-    let tmp = tmp_path(path);
+    // Streamed to its temporary sibling, then renamed (the helper's naming, so leftovers are found).
+    let tmp = dillo_atomic::temporary_sibling(path);
     let shard_err = |e: parquet::errors::ParquetError| DataError::Shard {
         path: path.to_path_buf(),
         message: e.to_string(),

@@ -106,9 +106,7 @@ pub fn write_predictions(path: &Path, rows: &[PredictionRow]) -> Result<(), Data
     ];
     let batch = RecordBatch::try_new(predictions_schema(), columns)
         .map_err(|e| shard_err(path, e.to_string()))?;
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(format!(".tmp.{}", std::process::id()));
-    let tmp = path.with_file_name(name);
+    let tmp = dillo_atomic::temporary_sibling(path);
     let write = || -> Result<(), DataError> {
         let file = File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
         let mut w = ArrowWriter::try_new(file, batch.schema(), None)

@@ -40,9 +40,7 @@ impl OptimizerState {
         let steps = u32::try_from(self.steps)
             .map_err(|_| ModelError::Invalid(format!("{} optimizer steps", self.steps)))?;
         tensors.insert("steps".into(), Tensor::new(&[steps], &Device::Cpu)?);
-        let mut name = path.file_name().unwrap_or_default().to_os_string();
-        name.push(format!(".tmp.{}", std::process::id()));
-        let tmp = path.with_file_name(name);
+        let tmp = dillo_data::dataset::temporary_sibling(path);
         candle_core::safetensors::save(&tensors, &tmp)?;
         std::fs::rename(&tmp, path).map_err(|e| ModelError::Io {
             path: path.to_path_buf(),

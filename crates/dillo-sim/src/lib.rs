@@ -24,7 +24,7 @@
 //! ```
 
 pub mod assets;
-pub mod atomic;
+pub use dillo_atomic as atomic;
 pub mod env;
 pub mod error;
 pub mod experts;

@@ -39,12 +39,13 @@ impl RecordWriter {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| SteerError::io(dir, e))?;
         }
-        let name = path
-            .file_name()
-            .ok_or_else(|| SteerError::Config(format!("{} is not a file path", path.display())))?;
-        let mut tmp_name = name.to_os_string();
-        tmp_name.push(format!(".tmp.{}", std::process::id()));
-        let tmp = path.with_file_name(tmp_name);
+        if path.file_name().is_none() {
+            return Err(SteerError::Config(format!(
+                "{} is not a file path",
+                path.display()
+            )));
+        }
+        let tmp = dillo_sim::atomic::temporary_sibling(path);
         let f = File::create(&tmp).map_err(|e| SteerError::io(&tmp, e))?;
         Ok(Self {
             path: path.to_path_buf(),

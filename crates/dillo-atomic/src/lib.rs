@@ -1,7 +1,9 @@
+//! # dillo-atomic
+//!
 //! Writing files and folders so that a crash leaves the old version or the new one, never a mixture.
 //!
-//! Every crate that writes results (checkpoints, frames, demonstrations) goes through these two
-//! functions: a file is written to a temporary sibling and renamed into place; a folder is filled
+//! Every crate that writes results (checkpoints, datasets, frames, demonstrations, reports) goes
+//! through these two functions (`dillo_sim::atomic` re-exports them): a file is written to a temporary sibling and renamed into place; a folder is filled
 //! as a temporary sibling, the old folder (if any) renamed aside, the new one renamed into place,
 //! and the old one removed.
 use std::path::{Path, PathBuf};
@@ -28,9 +30,17 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), AtomicError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(err(dir))?;
     }
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+    let tmp = temporary_sibling(path);
     std::fs::write(&tmp, bytes).map_err(err(&tmp))?;
     std::fs::rename(&tmp, path).map_err(err(path))
+}
+
+/// `NAME.tmp.PID` beside `path`: the whole name is kept, so `a.json` and `a.txt` written at once
+/// do not share a temporary file, and a folder's leftovers are found by their `.tmp.` part.
+pub fn temporary_sibling(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".tmp.{}", std::process::id()));
+    path.with_file_name(name)
 }
 
 fn sibling(dir: &Path, tag: &str) -> PathBuf {
