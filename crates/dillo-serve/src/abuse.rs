@@ -314,7 +314,9 @@ pub fn run_abuse(addr: SocketAddr, cfg: &AbuseConfig) -> Result<AbuseReport> {
                     open.push(c);
                 }
             }
-            std::thread::sleep(Duration::from_millis(300));
+            // Time for the service to accept them all (one it has not accepted yet would look
+            // open); well inside any header timeout the test runs with.
+            std::thread::sleep(Duration::from_secs(1));
             // One look at each, without waiting: closed (EOF) or still open.
             let mut held = Vec::new();
             for c in open {

@@ -220,17 +220,17 @@ fn a_client_over_its_rate_gets_429_with_retry_after_and_health_still_answers() {
 
 #[test]
 fn work_is_dropped_unjudged_when_its_client_disconnects() {
-    let judge = CountingJudge::new(Duration::from_millis(800));
+    let judge = CountingJudge::new(Duration::from_millis(2000));
     let server = start(judge.clone(), info(), None);
     let url = server.url();
     let body = request([0.0; DZ], &[[0.2, 0.0, 0.0, 0.0]]).to_string();
-    // The first request occupies the verdict lane for 0.8 s.
+    // The first request occupies the verdict lane for 2 s (the lane starts it at once).
     let busy = {
         let url = url.clone();
         let body: Value = serde_json::from_str(&body).unwrap();
         std::thread::spawn(move || post(&url, &body, None).0)
     };
-    std::thread::sleep(Duration::from_millis(200));
+    std::thread::sleep(Duration::from_millis(500));
     // The second waits in the queue, and its client hangs up.
     let mut gone = std::net::TcpStream::connect(server.addr).unwrap();
     write!(
