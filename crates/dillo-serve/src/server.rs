@@ -3,7 +3,7 @@
 //! A request's deadline counts from the moment its body has been read and checked. When the verdicts
 //! are not ready by then, the answer goes out at the deadline with every verdict null,
 //! `deadline_missed: true` and the fallback rule's candidate (which, with no verdicts, is the first
-//! candidate, or the last one under `last-refused`); when the descriptions are not ready, the verdicts
+//! candidate not refused as out of distribution, or the last one under `last-refused`); when the descriptions are not ready, the verdicts
 //! and the selection stand and the descriptions are null.
 use std::future::Future;
 use std::net::SocketAddr;
@@ -374,10 +374,7 @@ async fn evaluate_inner(
         .map_err(busy)?;
     let Some(verdicts) = until(rx, deadline).await? else {
         // No verdicts in time: the fallback rule over no information.
-        let selected = match opts.fallback {
-            Fallback::LastRefused => n - 1,
-            Fallback::FirstCandidate | Fallback::HighestP => 0,
-        };
+        let selected = blind_choice(&refused, opts.fallback);
         return Ok(EvaluateResponse {
             student_id: st.info.student_id.clone(),
             task: data.task.name().into(),
@@ -467,6 +464,21 @@ async fn evaluate_inner(
     })
 }
 
+/// The fallback rule's candidate without verdicts (a missed deadline, or every candidate refused):
+/// the first candidate not refused as out of distribution, or the last one under `last-refused`;
+/// when all are refused, the first (or last) of all.
+fn blind_choice(refused: &[bool], fallback: Fallback) -> usize {
+    let n = refused.len();
+    let last = matches!(fallback, Fallback::LastRefused);
+    let eligible = |&i: &usize| !refused[i];
+    let found = if last {
+        (0..n).rev().find(eligible)
+    } else {
+        (0..n).find(eligible)
+    };
+    found.unwrap_or(if last { n.saturating_sub(1) } else { 0 })
+}
+
 /// The selection rule over the candidates that are not refused as out of distribution (with
 /// the fallback among them when none passes); with every candidate refused, the fallback rule
 /// over no verdicts, as at a missed deadline. Returns (candidate, whether the fallback chose).
@@ -477,11 +489,7 @@ fn select_in_distribution(
 ) -> (usize, bool) {
     let eligible: Vec<usize> = (0..p.len()).filter(|&i| !refused[i]).collect();
     if eligible.is_empty() {
-        let blind = match opts.fallback {
-            Fallback::LastRefused => p.len() - 1,
-            Fallback::FirstCandidate | Fallback::HighestP => 0,
-        };
-        return (blind, true);
+        return (blind_choice(refused, opts.fallback), true);
     }
     let sub: Vec<f64> = eligible.iter().map(|&i| p[i]).collect();
     match select(&sub, opts.threshold, opts.selection) {
@@ -563,4 +571,23 @@ pub fn serve_blocking(
         on_bound,
     )
     .map_err(|e| ServeError::io(format!("serving on {addr}"), e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_blind_choice_skips_refused_candidates() {
+        let none = [false; 3];
+        assert_eq!(blind_choice(&none, Fallback::FirstCandidate), 0);
+        assert_eq!(blind_choice(&none, Fallback::HighestP), 0);
+        assert_eq!(blind_choice(&none, Fallback::LastRefused), 2);
+        let some = [true, false, true];
+        assert_eq!(blind_choice(&some, Fallback::FirstCandidate), 1);
+        assert_eq!(blind_choice(&some, Fallback::LastRefused), 1);
+        let all = [true; 3];
+        assert_eq!(blind_choice(&all, Fallback::FirstCandidate), 0);
+        assert_eq!(blind_choice(&all, Fallback::LastRefused), 2);
+    }
 }
