@@ -354,10 +354,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
                 &value,
                 &a.groups,
                 &a.out,
-                |i, n| {
-                    pb.set_length(n as u64);
-                    pb.set_position(i as u64);
-                },
+                follow(&pb),
             )?;
             pb.finish_and_clear();
             println!(
@@ -520,10 +517,7 @@ fn run_label(a: LabelArgs) -> Result<()> {
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} units {elapsed} (eta {eta})")
             .expect("progress template"),
     );
-    let progress = |done: usize, total: usize| {
-        pb.set_length(total as u64);
-        pb.set_position(done as u64);
-    };
+    let progress = follow(&pb);
     println!(
         "labelling shard {}/{} of {} episodes ({} per unit), {} worker(s), N = {}, M = {}, horizon {}, stride {}{}",
         shard.index, shard.count, a.episodes, a.episodes_per_unit, a.workers, a.n, a.finishes, a.horizon, a.stride,
@@ -569,6 +563,14 @@ fn run_label(a: LabelArgs) -> Result<()> {
         &serde_json::to_value(&r)?,
     )?;
     Ok(())
+}
+
+/// A progress callback `(done, total)` that moves `pb`.
+fn follow(pb: &indicatif::ProgressBar) -> impl Fn(usize, usize) + Sync + '_ {
+    move |done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    }
 }
 
 /// The base policy at `dir`, else `shipped/<task>/policy`, on one CPU thread (simulation runs
@@ -641,10 +643,7 @@ fn run_fit_value(a: FitValueArgs) -> Result<()> {
             policy.as_ref(),
             &value,
             groups,
-            |i, n| {
-                pb.set_length(n as u64);
-                pb.set_position(i as u64);
-            },
+            follow(&pb),
         )?;
         pb.finish_and_clear();
         println!(

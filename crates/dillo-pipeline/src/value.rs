@@ -301,7 +301,6 @@ fn replay_value_scores(
     let sim = |e: dillo_sim::SimError| PipelineError::stage("value agreement", e);
     let pol = |e: dillo_policy::PolicyError| PipelineError::stage("value agreement", e);
     let max_steps = env.spec().max_episode_steps;
-    let (_, chunk_dim) = value.dims();
     let (mut ranked, mut value_steps) = (Vec::new(), 0u64);
     let mut scores = Scores::new();
     for episode in 0..episodes {
@@ -337,27 +336,15 @@ fn replay_value_scores(
                     ));
                 }
                 let snap = env.snapshot().map_err(sim)?;
-                let mut p = Vec::with_capacity(n);
-                for chunk in &chunks {
-                    judge_env.restore(&snap).map_err(sim)?;
-                    let end = dillo_sim::step_chunk(
-                        &mut judge_env,
-                        chunk,
-                        policy.action_dim(),
-                        usize::MAX,
-                    )
-                    .map_err(sim)?;
-                    value_steps += end.steps as u64;
-                    p.push(if end.success {
-                        1.0
-                    } else {
-                        let s = judge_env.privileged_state().map_err(sim)?;
-                        let f = dillo_teacher::value::state_features(&s, max_steps);
-                        value
-                            .p_positive(&f, &[vec![0.0; chunk_dim]])
-                            .map_err(|e| PipelineError::stage("value agreement", e))?[0]
-                    });
-                }
+                let (p, steps) = dillo_steer::oracle::value_after_chunks(
+                    &mut judge_env,
+                    &snap,
+                    value,
+                    policy.action_dim(),
+                    &chunks,
+                )
+                .map_err(|e| PipelineError::stage("value agreement", e))?;
+                value_steps += steps;
                 ranked.push(dillo_eval::ranking::RankedGroup {
                     p: p.clone(),
                     q: group.iter().map(|r| r.q).collect(),

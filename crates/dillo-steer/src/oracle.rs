@@ -241,29 +241,46 @@ impl Judge for ValueOracle<'_> {
             SteerError::Judge("the value oracle was not shown the simulator state".into())
         })?;
         let mut env = self.env.lock().expect("value oracle env");
-        let max_steps = env.spec().max_episode_steps;
-        let (_, chunk_dim) = self.value.dims();
-        let mut out = Vec::with_capacity(chunks.len());
-        for chunk in chunks {
-            env.restore(state).map_err(sim)?;
-            let end = dillo_sim::step_chunk(&mut **env, chunk, self.action_dim, usize::MAX)
-                .map_err(sim)?;
-            let p = if end.success {
-                1.0
-            } else {
-                let s = env.privileged_state().map_err(sim)?;
-                let f = dillo_teacher::value::state_features(&s, max_steps);
-                self.value
-                    .p_positive(&f, &[vec![0.0; chunk_dim]])
-                    .map_err(|e| SteerError::Judge(e.to_string()))?[0]
-            };
-            out.push(Prediction {
+        let (p, _) = value_after_chunks(&mut **env, state, self.value, self.action_dim, chunks)?;
+        Ok(p.into_iter()
+            .map(|p| Prediction {
                 positive: p >= 0.5,
                 p_positive: p,
                 description: None,
-            });
-        }
-        env.restore(state).map_err(sim)?;
-        Ok(out)
+            })
+            .collect())
     }
+}
+
+/// For each of `chunks`: restore `start` in `env`, execute the chunk, and score the state it
+/// leads to with the value model (1 when the chunk itself reaches success). Returns the scores
+/// and the environment steps taken; `env` is left at `start`. The value oracle's judgement, and
+/// the value-model teacher's labels (`dillo_pipeline::value`).
+pub fn value_after_chunks(
+    env: &mut dyn Env,
+    start: &Snapshot,
+    value: &dillo_model::critic::MlpCritic,
+    action_dim: usize,
+    chunks: &[Vec<f32>],
+) -> Result<(Vec<f64>, u64), SteerError> {
+    let max_steps = env.spec().max_episode_steps;
+    let (_, chunk_dim) = value.dims();
+    let mut scores = Vec::with_capacity(chunks.len());
+    let mut steps = 0u64;
+    for chunk in chunks {
+        env.restore(start).map_err(sim)?;
+        let end = dillo_sim::step_chunk(env, chunk, action_dim, usize::MAX).map_err(sim)?;
+        steps += end.steps as u64;
+        scores.push(if end.success {
+            1.0
+        } else {
+            let s = env.privileged_state().map_err(sim)?;
+            let f = dillo_teacher::value::state_features(&s, max_steps);
+            value
+                .p_positive(&f, &[vec![0.0; chunk_dim]])
+                .map_err(|e| SteerError::Judge(e.to_string()))?[0]
+        });
+    }
+    env.restore(start).map_err(sim)?;
+    Ok((scores, steps))
 }
