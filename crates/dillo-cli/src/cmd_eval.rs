@@ -35,9 +35,59 @@ enum EvalCommand {
     /// Text-observation Zero-Shot / Few-Shot / Few-Shot Captioning baselines on the Gemma backbone
     /// (the appendix prompts); one predictions table per method.
     Baselines(crate::cmd_eval_llm::BaselinesArgs),
+    /// The human validation study's tables from `dillo review`'s ratings: each method's verdict
+    /// agreement with the raters (Wilson interval), its fact scores, Cohen's kappa between raters.
+    Human(HumanArgs),
     /// LLM-judge fact recall of predictions against the teacher's descriptions, and the AI
     /// preference study, through an OpenAI-compatible server.
     Judge(crate::cmd_eval_llm::JudgeArgs),
+}
+
+#[derive(Args)]
+struct HumanArgs {
+    /// The ratings log (`ratings.jsonl`) or the study folder holding it.
+    #[arg(long)]
+    ratings: PathBuf,
+    /// Seed of the kappa bootstrap.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also write the tables (markdown) and the numbers (JSON, beside it).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// The ratings of a log file or a study folder.
+fn read_human(path: &std::path::Path, seed: u64) -> Result<dillo_eval::human::HumanReport> {
+    let log = if path.is_dir() {
+        path.join("ratings.jsonl")
+    } else {
+        path.to_path_buf()
+    };
+    let ratings = dillo_data::ratings::read_ratings_log(&log, |torn| {
+        eprintln!(
+            "warning: {}: a torn last line ({} bytes) is left out",
+            log.display(),
+            torn.len()
+        )
+    })
+    .with_context(|| format!("reading the ratings {}", log.display()))?;
+    if ratings.is_empty() {
+        bail!("{}: no ratings yet", log.display());
+    }
+    Ok(dillo_eval::human::HumanReport::compute(&ratings, seed))
+}
+
+fn run_human(a: HumanArgs) -> Result<()> {
+    let report = read_human(&a.ratings, a.seed)?;
+    let md = report.to_markdown();
+    print!("{md}");
+    if let Some(out) = a.out {
+        crate::write_atomic(&out, md.as_bytes())?;
+        let json = out.with_extension("json");
+        crate::write_atomic(&json, serde_json::to_string_pretty(&report)?.as_bytes())?;
+        println!("tables -> {}, numbers -> {}", out.display(), json.display());
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -92,6 +142,10 @@ struct ReportArgs {
     /// A `dillo steer eval` result (JSON). Repeatable.
     #[arg(long)]
     steer: Vec<PathBuf>,
+    /// Ratings of the human validation study (`dillo review --study`'s ratings.jsonl or its
+    /// folder): adds the agreement tables to the report.
+    #[arg(long)]
+    human: Option<PathBuf>,
     /// Output folder (default results/<task>/).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -162,6 +216,9 @@ fn run_report(a: ReportArgs) -> Result<()> {
         .map(|p| SteerSummary::read(p))
         .collect::<Result<Vec<_>, _>>()?;
     let mut metrics = ReportMetrics::compute(&truth, &rows, steering)?;
+    if let Some(h) = &a.human {
+        metrics.human = Some(read_human(h, 0)?);
+    }
     let written = write_report(&out, &mut metrics)?;
     for r in &metrics.methods {
         let verdict = r.verdict.as_ref().map_or(String::new(), |v| {
@@ -201,6 +258,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(EvalCommand::Report(r)) => run_report(r),
         Some(EvalCommand::Baselines(b)) => crate::cmd_eval_llm::run_baselines(b),
         Some(EvalCommand::Judge(j)) => crate::cmd_eval_llm::run_judge(j),
+        Some(EvalCommand::Human(h)) => run_human(h),
         None => run_report(args.report),
     }
 }

@@ -14,6 +14,7 @@ mod cmd_lm;
 mod cmd_model;
 mod cmd_policy;
 mod cmd_reproduce;
+mod cmd_review;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_steer;
@@ -63,6 +64,9 @@ enum Command {
     Bench(cmd_bench::BenchArgs),
     /// The steering service: judge candidate chunks over HTTP/JSON for policies outside this repo.
     Serve(cmd_serve::ServeArgs),
+    /// The review page in the browser: decision steps with frames, descriptions and verdicts,
+    /// steered episodes, and the rating mode of the human validation study.
+    Review(cmd_review::ReviewArgs),
     /// Qualitative figures: contact sheets of episodes with frames and descriptions.
     Viz(cmd_viz::VizArgs),
     /// Rebuild the paper's tables: `reproduce metaworld` (all stages, cached, resumable).
@@ -130,6 +134,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Lm(args) => cmd_lm::run(args),
         Command::Bench(args) => cmd_bench::run(args),
         Command::Serve(args) => cmd_serve::run(args),
+        Command::Review(args) => cmd_review::run(args),
         Command::Viz(args) => cmd_viz::run(args),
         Command::Reproduce(args) => cmd_reproduce::run(args),
     }

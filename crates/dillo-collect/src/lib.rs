@@ -665,3 +665,105 @@ pub fn collect(
     writer.finish()?;
     Ok(report.into_inner().expect("threads joined"))
 }
+
+/// One episode of a collected dataset, rolled out again: every decision step (also those the
+/// sampling dropped) with the simulator snapshot taken before it.
+#[derive(Debug, Clone)]
+pub struct RegeneratedEpisode {
+    pub rows: Vec<DecisionStep>,
+    /// `snapshots[d]` is the state before decision `d`.
+    pub snapshots: Vec<Snapshot>,
+}
+
+/// Rolls out episode `episode_id` of the dataset at `root` again, from the collection settings its
+/// `meta/info.json` records (policy folder, variant, seed, noise), and checks that every stored row
+/// of the episode is reproduced exactly (the chunk, bit for bit). This is how frames are rendered
+/// for a dataset collected without `--frames`: restore a decision's snapshot and render.
+///
+/// The policy folders are read from the paths recorded at collection time (relative ones from the
+/// working directory), so an error names a policy that has moved.
+pub fn regenerate_episode(
+    dataset: &dillo_data::Dataset,
+    episode_id: u64,
+) -> Result<RegeneratedEpisode, CollectError> {
+    let info = dataset.info();
+    let collect = info.config.get("collect").ok_or_else(|| {
+        CollectError::Config(format!(
+            "{} records no collection settings (not written by `dillo collect`): its episodes cannot be rolled out again",
+            dataset.root().display()
+        ))
+    })?;
+    let mut value = collect.clone();
+    if let Some(o) = value.as_object_mut() {
+        o.insert("workers".into(), serde_json::json!(1));
+    }
+    let cfg: CollectConfig = serde_json::from_value(value).map_err(|e| {
+        CollectError::Config(format!(
+            "{}: the collection settings do not read ({e})",
+            dataset.root().display()
+        ))
+    })?;
+    let unit_index = (episode_id / cfg.episodes_per_shard as u64) as usize;
+    let unit = cfg
+        .units()
+        .into_iter()
+        .find(|u| u.index == unit_index)
+        .filter(|u| episode_id < (u.index * cfg.episodes_per_shard + u.episodes) as u64)
+        .ok_or_else(|| {
+            CollectError::Config(format!(
+                "episode {episode_id} is not in the collection plan of {}",
+                dataset.root().display()
+            ))
+        })?;
+    let j = episode_id as usize - unit.index * cfg.episodes_per_shard;
+    let policy_path = &cfg.policies[unit.policy];
+    if !policy_path.exists() {
+        return Err(CollectError::Config(format!(
+            "the dataset was collected with the policy {}, which is not there (run from the folder the collection ran in)",
+            policy_path.display()
+        )));
+    }
+    let policy = checkpoint::load_any(policy_path, &Device::Cpu)?;
+    let variants = TaskVariant::mt1_all(cfg.task, cfg.variant_seed);
+    let variant = &variants[(unit.first_episode + j) % variants.len()];
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9E37_79B9).wrapping_add(episode_id));
+    let mut env = MetaWorldEnv::new(cfg.task)?;
+    let mut snapshots = Vec::new();
+    let rows = collect_episode_with_snapshots(
+        policy.as_ref(),
+        &policy_id(policy_path),
+        &mut env,
+        variant,
+        episode_id,
+        cfg.obs_noise[unit.noise],
+        &cfg,
+        &mut rng,
+        Some(&mut snapshots),
+    )?;
+    let shard = info
+        .shards
+        .iter()
+        .find(|s| s.unit == unit.index)
+        .ok_or_else(|| {
+            CollectError::Config(format!(
+                "{} has no shard of unit {}",
+                dataset.root().display(),
+                unit.index
+            ))
+        })?;
+    for stored in dataset
+        .read_shard(shard)?
+        .iter()
+        .filter(|r| r.episode_id == episode_id)
+    {
+        let again = rows.get(stored.decision_index as usize);
+        if again.map(|r| &r.chunk) != Some(&stored.chunk) {
+            return Err(CollectError::Config(format!(
+                "episode {episode_id} does not roll out again as stored (decision {} differs): the policy or the simulator changed since collection",
+                stored.decision_index
+            )));
+        }
+    }
+    Ok(RegeneratedEpisode { rows, snapshots })
+}

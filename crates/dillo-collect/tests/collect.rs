@@ -183,3 +183,41 @@ fn frames_replay_each_chunk_and_join_up_between_decisions() {
     let info = Dataset::open(&out).unwrap().info().clone();
     assert_eq!(info.config["collect"]["frames"]["cameras"][1], "topview");
 }
+
+#[test]
+fn an_episode_rolls_out_again_as_stored_with_the_decisions_the_sampling_dropped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = tiny_policy(tmp.path(), "a", 1, 10);
+    let b = tiny_policy(tmp.path(), "b", 2, 10);
+    let cfg = config(vec![a, b.clone()]);
+    let out = tmp.path().join("data");
+    collect(&cfg, &out, |_| true).unwrap();
+    let ds = Dataset::open(&out).unwrap();
+    let rows = ds.read_all().unwrap();
+    // Episode ids are unit * 2 + j: episode 5 is policy a at noise 0.05 (unit 2, its second
+    // episode), episode 9 policy b at noise 0 (unit 4); unit 3 holds one episode, so 7 is none.
+    for episode in [5u64, 9] {
+        let again = dillo_collect::regenerate_episode(&ds, episode).unwrap();
+        assert_eq!(again.rows.len(), again.snapshots.len());
+        let stored: Vec<_> = rows.iter().filter(|r| r.episode_id == episode).collect();
+        assert!(!stored.is_empty() && stored.len() < again.rows.len());
+        for s in stored {
+            assert_eq!(&again.rows[s.decision_index as usize], s);
+        }
+    }
+    assert!(dillo_collect::regenerate_episode(&ds, 7)
+        .unwrap_err()
+        .to_string()
+        .contains("not in the collection plan"));
+    // A policy that changed since collection is caught.
+    tiny_policy(tmp.path(), "b", 3, 10);
+    let e = dillo_collect::regenerate_episode(&ds, 9)
+        .expect_err("a changed policy")
+        .to_string();
+    assert!(e.contains("does not roll out again"), "{e}");
+    std::fs::remove_dir_all(&b).unwrap();
+    let e = dillo_collect::regenerate_episode(&ds, 9)
+        .expect_err("a missing policy")
+        .to_string();
+    assert!(e.contains("is not there"), "{e}");
+}

@@ -7,6 +7,7 @@
 //! - [`fidelity`]: T2O / T2T accumulators, per slot and overall.
 //! - [`judge`]: the LLM judge score (atomic facts of the reference, 1 / 0.5 / 0 support, mean fact
 //!   recall) through any OpenAI-compatible server; [`preference`]: the AI preference study.
+//! - [`human`]: the human validation study's agreement tables (`dillo eval human`).
 //! - [`verdict`]: verdict metrics (accuracy, balanced accuracy, Negative-class precision / recall /
 //!   F1, rank ROC-AUC, calibration curve, ECE).
 //! - [`report`]: a dataset split's truth joined with any methods' predictions
@@ -14,6 +15,7 @@
 //!   writes `report.md` ([`markdown`]), `metrics.json` and SVG plots ([`plots`], [`report_plots`]).
 pub mod extract;
 pub mod fidelity;
+pub mod human;
 pub mod judge;
 pub mod markdown;
 pub mod parse;

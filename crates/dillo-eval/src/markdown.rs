@@ -323,6 +323,13 @@ pub fn render(m: &ReportMetrics) -> String {
     fidelity_section(&mut out, m);
     verdict_section(&mut out, m);
     steering_section(&mut out, m);
+    if let Some(h) = &m.human {
+        out.push_str(
+            &h.to_markdown()
+                .replacen("### Human validation", "## Human validation", 1),
+        );
+        out.push('\n');
+    }
     if !m.plots.is_empty() {
         out.push_str("## Plots\n\n");
         for p in &m.plots {

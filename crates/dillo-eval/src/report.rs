@@ -247,6 +247,9 @@ pub struct ReportMetrics {
     pub steering: Vec<SteerSummary>,
     /// SVG files written beside the report.
     pub plots: Vec<String>,
+    /// The human validation study (`dillo eval report --human`), when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub human: Option<crate::human::HumanReport>,
 }
 
 /// The paper's column order: DILLO, FS, ZS, CAP, then any other method by name.
@@ -390,6 +393,7 @@ impl ReportMetrics {
             methods,
             steering,
             plots: Vec::new(),
+            human: None,
         })
     }
 

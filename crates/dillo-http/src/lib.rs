@@ -311,8 +311,43 @@ impl Drop for BackgroundServer {
     }
 }
 
+/// The bearer-token rule both servers apply: a non-loopback address is served only with a token
+/// (anyone who can reach the port could use it), and a token is never blank or split by
+/// whitespace. `how` names where the token comes from, for the error (e.g. `--token-file`).
+pub fn check_bind(addr: SocketAddr, token: Option<&str>, how: &str) -> Result<(), String> {
+    match token {
+        Some(t) if t.trim().is_empty() || t.chars().any(char::is_whitespace) => {
+            Err("the bearer token is empty or holds whitespace".into())
+        }
+        None if !addr.ip().is_loopback() => Err(format!(
+            "{addr} is not a loopback address: serving it needs a bearer token ({how}), or bind 127.0.0.1"
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// Whether two secrets are equal, in time that does not depend on where they differ.
+pub fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_token_is_needed_off_loopback_and_must_be_solid() {
+        let lo: SocketAddr = "127.0.0.1:1".parse().unwrap();
+        let any: SocketAddr = "0.0.0.0:1".parse().unwrap();
+        assert!(super::check_bind(lo, None, "x").is_ok());
+        assert!(super::check_bind(any, None, "--token-file")
+            .unwrap_err()
+            .contains("--token-file"));
+        assert!(super::check_bind(any, Some("s3cret"), "x").is_ok());
+        assert!(super::check_bind(lo, Some("a b"), "x").is_err());
+        assert!(super::check_bind(lo, Some(" "), "x").is_err());
+        assert!(super::same_secret(b"abc", b"abc"));
+        assert!(!super::same_secret(b"abc", b"abd") && !super::same_secret(b"abc", b"ab"));
+    }
+
     use super::*;
     use axum::routing::get;
 

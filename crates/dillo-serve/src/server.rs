@@ -75,23 +75,13 @@ impl ServeConfig {
                     .into(),
             ));
         }
-        match &self.token {
-            Some(t) if t.trim().is_empty() || t.chars().any(char::is_whitespace) => Err(
-                ServeError::Invalid("the bearer token is empty or holds whitespace".into()),
-            ),
-            None if !self.addr.ip().is_loopback() => Err(ServeError::Invalid(format!(
-                "{} is not a loopback address: serving it needs a bearer token (--token-file, or \
-                 DILLO_SERVE_TOKEN), or bind 127.0.0.1",
-                self.addr
-            ))),
-            _ => Ok(()),
-        }
+        dillo_http::check_bind(
+            self.addr,
+            self.token.as_deref(),
+            "--token-file, or DILLO_SERVE_TOKEN",
+        )
+        .map_err(ServeError::Invalid)
     }
-}
-
-/// Whether two byte strings are equal, in time that does not depend on where they differ.
-fn same_secret(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// Lets `GET /v1/health` through, and every other request only with the bearer token.
@@ -106,7 +96,7 @@ async fn require_token(
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "));
     if req.uri().path() == "/v1/health"
-        || given.is_some_and(|g| same_secret(g.as_bytes(), token.as_bytes()))
+        || given.is_some_and(|g| dillo_http::same_secret(g.as_bytes(), token.as_bytes()))
     {
         return next.run(req).await;
     }
