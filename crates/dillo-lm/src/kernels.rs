@@ -193,7 +193,8 @@ impl Int8Weight {
         w.len() == self.n * self.k && w.iter().enumerate().all(|(i, &v)| self.value(i) == v)
     }
 
-    fn value(&self, i: usize) -> f32 {
+    /// The dequantized weight at flat index `i` (row-major).
+    pub fn value(&self, i: usize) -> f32 {
         let b = i / self.block;
         let off = self.offset.as_ref().map(|o| o[b]).unwrap_or(0.0);
         (self.q[i] as f32).mul_add(self.scale[b], off)
@@ -279,6 +280,17 @@ fn int8_kernel(
     }
 }
 
+/// How many of the `left` input rows the int8 kernel takes in one group. At most 5: two
+/// accumulators per row then fit the 16 ymm registers beside the weights (6 or more rows spill to
+/// the stack on every step); the weight row stays in L1 across the groups.
+fn group_rows(left: usize) -> usize {
+    if left <= 5 {
+        left
+    } else {
+        4
+    }
+}
+
 fn pick_kernel() -> Kernel {
     #[cfg(target_arch = "x86_64")]
     {
@@ -330,7 +342,7 @@ mod avx2 {
             let dst = &mut out[o * m..(o + 1) * m];
             let mut r = 0;
             while r < m {
-                let take = (m - r).min(8);
+                let take = super::group_rows(m - r);
                 macro_rules! go {
                     ($($r:literal)*) => {
                         match take {
@@ -339,7 +351,7 @@ mod avx2 {
                         }
                     };
                 }
-                go!(1 2 3 4 5 6 7 8);
+                go!(1 2 3 4 5);
                 r += take;
             }
         }

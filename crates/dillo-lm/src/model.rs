@@ -655,6 +655,78 @@ impl Backbone {
         Ok((h, c))
     }
 
+    /// Hidden states of `n` candidates that each continue the cached prompt with `t` rows of their
+    /// own (`embeds` (n, t, H) -> (n, t, H)), in one pass outside autograd. The candidates' rows go
+    /// through the layers as one sequence of n * t rows after the prompt's single copy of keys and
+    /// values: each row sits at the position it would have alone (P .. P + t) and its attention mask
+    /// lets it see the prompt (within the sliding window) and its own candidate's rows up to itself,
+    /// never another candidate's. So the result equals [`Backbone::forward_after_prompt`]'s up to
+    /// float rounding, without repeating the prompt's keys and values n times (the cost that made a
+    /// verdict pass grow with n far faster than its n rows of matmul work).
+    pub fn forward_siblings(&self, prompt: &PromptCache, embeds: &Tensor) -> Result<Tensor> {
+        let (n, t, h) = embeds.dims3()?;
+        if h != self.cfg.hidden_size {
+            return Err(LmError::Invalid(format!(
+                "embeddings have width {h}, the model {}",
+                self.cfg.hidden_size
+            )));
+        }
+        if n == 0 || t == 0 {
+            return Err(LmError::Invalid("no candidate rows to run".into()));
+        }
+        let p = prompt.len();
+        let rows = n * t;
+        let dt = embeds.dtype();
+        let hd = self.cfg.head_dim;
+        let global_scale = match &self.cfg.rope_scaling {
+            Some(r) if r.rope_type == "linear" => r.factor,
+            _ => 1.0,
+        };
+        // The same t positions for every candidate, candidate-major like the rows.
+        let tables = |base: f64, scale: f64| -> Result<(Tensor, Tensor)> {
+            let (c, s) = rope_tables(hd, base, scale, p, t, dt, &self.device)?;
+            Ok((c.repeat((n, 1))?, s.repeat((n, 1))?))
+        };
+        let (cos_g, sin_g) = tables(self.cfg.rope_theta, global_scale)?;
+        let (cos_l, sin_l) = tables(self.cfg.rope_local_base_freq, 1.0)?;
+        let sibling_mask = |window: Option<usize>| -> Result<Tensor> {
+            let s = p + rows;
+            let mut m = vec![0f64; rows * s];
+            for r in 0..rows {
+                let (cand, j) = (r / t, r % t);
+                let qp = p + j;
+                for col in 0..s {
+                    let visible = if col < p {
+                        window.is_none_or(|w| qp - col < w)
+                    } else {
+                        let c = col - p;
+                        c / t == cand && c % t <= j && window.is_none_or(|w| j - c % t < w)
+                    };
+                    if !visible {
+                        m[r * s + col] = MASKED;
+                    }
+                }
+            }
+            Ok(Tensor::from_vec(m, (rows, s), &self.device)?.to_dtype(dt)?)
+        };
+        let mask_g = sibling_mask(None)?;
+        let mask_l = sibling_mask(Some(self.cfg.sliding_window))?;
+        let mut cache = prompt.expand(1)?;
+        cache.ensure_layers(self.layers.len());
+        let mut x = embeds.detach().reshape((1, rows, h))?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (cos, sin, mask) = if layer.sliding {
+                (&cos_l, &sin_l, &mask_l)
+            } else {
+                (&cos_g, &sin_g, &mask_g)
+            };
+            let kv = Some(&mut cache.layers[i]);
+            x = self.layer_forward(layer, &x, cos, sin, Some(mask), kv, 1, rows, false)?;
+        }
+        let x = rms_norm(&x, &self.final_norm, self.cfg.rms_norm_eps)?;
+        Ok(x.reshape((n, t, h))?)
+    }
+
     /// Mean next-token cross-entropy of a batch. `embeds` (b, t, H), `targets` (b, t) u32 (target of each
     /// position = the next token), `mask` (b, t) in the model dtype (1 = position carries loss). With a
     /// subset, targets must be positions in the subset (see [`VocabSubset::position`]).

@@ -87,6 +87,38 @@ fn prompt_cache_serves_a_batch_of_soft_candidates() {
 }
 
 #[test]
+fn sibling_rows_after_one_prompt_equal_each_candidate_alone() {
+    // A prompt longer than the sliding window (4), candidates of 1 and of 3 rows: the one-sequence
+    // pass with the sibling mask must give every candidate exactly what it gets on its own.
+    let bb = tiny(DType::F64, 4);
+    let h = bb.hidden_size();
+    let prompt = bb.embed_ids(&ids(6, 7, 263, 300)).unwrap();
+    let (pc, _) = bb.prompt_cache(&prompt).unwrap();
+    for (n, t) in [(5, 1), (3, 3), (1, 2)] {
+        let soft = Tensor::randn(0f64, 1.0, (n, t, h), &Device::Cpu).unwrap();
+        let (alone, _) = bb.forward_after_prompt(&pc, &soft).unwrap();
+        let together = bb.forward_siblings(&pc, &soft).unwrap();
+        assert_eq!(together.dims(), &[n, t, h]);
+        let d = max_diff(&alone, &together);
+        assert!(d < 1e-10, "n {n}, t {t}: {d}");
+    }
+    // A candidate's result does not depend on its siblings.
+    let soft = Tensor::randn(0f64, 1.0, (4, 1, h), &Device::Cpu).unwrap();
+    let all = bb.forward_siblings(&pc, &soft).unwrap();
+    let first = bb
+        .forward_siblings(&pc, &soft.narrow(0, 0, 1).unwrap())
+        .unwrap();
+    assert!(max_diff(&all.narrow(0, 0, 1).unwrap(), &first) < 1e-10);
+    assert_eq!(pc.len(), 6);
+    assert!(bb
+        .forward_siblings(
+            &pc,
+            &Tensor::zeros((2, 1, h + 1), DType::F64, &Device::Cpu).unwrap()
+        )
+        .is_err());
+}
+
+#[test]
 fn text_embeddings_are_scaled_soft_ones_are_not() {
     let bb = tiny(DType::F64, 5);
     let t = [270u32, 280];

@@ -752,7 +752,8 @@ impl Student {
     ) -> Result<Tensor> {
         let n = prefix.dim(0)?;
         let h = match (self.cfg.placement, cache) {
-            (Placement::PromptFirst, Some(c)) => self.backbone.forward_after_prompt(c, prefix)?.0,
+            // The candidates share one copy of the prompt's keys and values (sibling rows).
+            (Placement::PromptFirst, Some(c)) => self.backbone.forward_siblings(c, prefix)?,
             _ => {
                 let prompt = self.backbone.embed_ids(prompt_ids)?;
                 let prompt = prompt
