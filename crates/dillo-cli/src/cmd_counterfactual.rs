@@ -408,7 +408,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
                 &source,
                 dillo_pipeline::manifest::Provenance {
                     command: a.command,
-                    commit: crate::cmd_demo::git_commit(),
+                    commit: dillo_pipeline::commands::git_commit(),
                     data: a.data,
                     wall_s: a.wall_s,
                     source: a.critic.display().to_string(),

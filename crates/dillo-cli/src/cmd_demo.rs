@@ -4,6 +4,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use dillo_pipeline::commands::{strings, DilloCommand};
 use dillo_pipeline::demo::{run_demo, DemoConfig, DemoReport, Progress};
 use dillo_pipeline::manifest::{ship, Provenance, ShipRequest};
 use dillo_sim::Task;
@@ -330,21 +331,9 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
 }
 
 /// Run one of our own subcommands as a child process (so each stage is a command a user can rerun).
-pub(crate) fn dillo(args: &[String]) -> Result<()> {
-    let exe = std::env::current_exe().context("locating the dillo binary")?;
-    eprintln!("+ dillo {}", args.join(" "));
-    let status = std::process::Command::new(exe)
-        .args(args)
-        .status()
-        .context("starting a dillo subcommand")?;
-    if !status.success() {
-        bail!("`dillo {}` failed ({status})", args.join(" "));
-    }
-    Ok(())
-}
-
-pub(crate) fn strings(v: &[&str]) -> Vec<String> {
-    v.iter().map(|s| s.to_string()).collect()
+/// Runs one `dillo` stage as a child process.
+fn dillo(args: &[String]) -> Result<()> {
+    Ok(DilloCommand::current()?.run(args)?)
 }
 
 /// Every stage of the demo's inputs, from nothing, with the project's own commands. Each command is
@@ -360,8 +349,11 @@ fn from_scratch(
     let t0 = Instant::now();
     // 1. policy: SAC over action chunks, checkpoints when success first crosses 0.2 / 0.5 / 0.8
     if !run.join("policy/final/meta.json").is_file() {
-        let args =
-            crate::cmd_reproduce::sac_train_args(task, &r("policy"), a.scratch_policy_steps as u64);
+        let args = dillo_pipeline::reproduce::sac_train_args(
+            task,
+            &r("policy"),
+            a.scratch_policy_steps as u64,
+        );
         dillo(&args)?;
     }
     let spectrum = dillo_policy::checkpoint::spectrum(&run.join("policy"))?;
@@ -455,19 +447,9 @@ pub struct ShipArgs {
     out: Option<PathBuf>,
 }
 
-pub(crate) fn git_commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_default()
-}
-
 pub fn run_ship(a: ShipArgs) -> Result<()> {
     let pmeta = dillo_policy::checkpoint::read_meta(&a.policy)?;
-    let commit = git_commit();
+    let commit = dillo_pipeline::commands::git_commit();
     let student = match &a.student {
         None => None,
         Some(dir) => {

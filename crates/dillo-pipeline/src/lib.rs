@@ -8,10 +8,14 @@
 //!   true transitions, then paired base vs steered episodes;
 //! - [`counterfactual`]: critics and student verdicts trained on candidate groups, and their
 //!   ranking metrics;
-//! - [`value`]: the value model of the counterfactual teacher's cheap variant.
+//! - [`value`]: the value model of the counterfactual teacher's cheap variant;
+//! - [`reproduce`]: the MetaWorld protocol (`dillo reproduce metaworld`): every stage of the three
+//!   tasks as `dillo` commands ([`commands`]), then the report from what they wrote.
+pub mod commands;
 pub mod counterfactual;
 pub mod demo;
 pub mod manifest;
+pub mod reproduce;
 pub mod value;
 
 use std::path::{Path, PathBuf};
