@@ -13,7 +13,6 @@
 //!
 //! and answers with an [`EvaluateResponse`]. Every error is `{"error": {"message", "type", "param"}}`
 //! with a message that names the offending field.
-use dillo_sim::Task;
 use dillo_steer::{Fallback, Selection};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
@@ -182,7 +181,8 @@ pub struct Options {
 /// A checked `POST /v1/evaluate` request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvaluateRequest {
-    pub task: Task,
+    /// The task's canonical registered name (`dillo_tasks`), e.g. `drawer-open-v3`.
+    pub task: String,
     pub latent: Vec<f32>,
     /// Flattened chunks, each `chunk_dim` long.
     pub candidates: Vec<Vec<f32>>,
@@ -522,16 +522,13 @@ impl EvaluateRequest {
                 ))
             }
         };
-        let task: Task = task_name
-            .parse()
-            .map_err(|e: dillo_sim::SimError| ApiError::bad(e.to_string(), Some("task")))?;
-        if !info.tasks.is_empty() && !info.tasks.iter().any(|t| t == task.name()) {
+        // Any task of the registry (MetaWorld, LIBERO), by its canonical name or a MetaWorld
+        // name without `-v3`.
+        let task = dillo_tasks::canonical_name(&task_name)
+            .map_err(|e| ApiError::bad(e.to_string(), Some("task")))?;
+        if !info.tasks.is_empty() && !info.tasks.contains(&task) {
             return Err(ApiError::bad(
-                format!(
-                    "this student serves {}, not {}",
-                    info.tasks.join(", "),
-                    task.name()
-                ),
+                format!("this student serves {}, not {task}", info.tasks.join(", ")),
                 Some("task"),
             ));
         }
@@ -614,6 +611,29 @@ mod tests {
         EvaluateRequest::parse(body.as_bytes(), &info())
     }
 
+    #[test]
+    fn any_registered_task_is_served_not_only_metaworld() {
+        let libero = "libero_object/pick_up_the_ketchup_and_place_it_in_the_basket";
+        let body = format!(r#"{{"task":"{libero}","latent":[1,2,3],"candidates":[[1,2,3,4]]}}"#);
+        let mut i = info();
+        i.tasks = vec![libero.into()];
+        assert_eq!(
+            EvaluateRequest::parse(body.as_bytes(), &i).unwrap().task,
+            libero
+        );
+        // A service without a task list takes any registered task, and refuses the rest by name.
+        i.tasks.clear();
+        assert_eq!(
+            EvaluateRequest::parse(body.as_bytes(), &i).unwrap().task,
+            libero
+        );
+        let unknown =
+            br#"{"task":"libero_object/juggle","latent":[1,2,3],"candidates":[[1,2,3,4]]}"#;
+        let e = EvaluateRequest::parse(unknown, &i).unwrap_err();
+        assert!(e.message.contains("libero_object/juggle"), "{}", e.message);
+        assert_eq!(e.param.as_deref(), Some("task"));
+    }
+
     fn message(body: &str) -> String {
         parse(body).unwrap_err().message
     }
@@ -621,7 +641,7 @@ mod tests {
     #[test]
     fn a_good_request_takes_flat_or_nested_chunks_and_fills_defaults() {
         let r = parse(r#"{"latent":[1,2,3],"candidates":[[1,2,3,4],[[5,6],[7,8]]]}"#).unwrap();
-        assert_eq!(r.task, Task::DrawerOpen);
+        assert_eq!(r.task, "drawer-open-v3");
         assert_eq!(
             r.candidates,
             vec![vec![1., 2., 3., 4.], vec![5., 6., 7., 8.]]

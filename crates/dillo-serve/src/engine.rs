@@ -9,7 +9,6 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use dillo_model::{DescribeGroup, EvalGroup};
-use dillo_sim::Task;
 use dillo_steer::Judge;
 use tokio::sync::oneshot;
 
@@ -41,7 +40,8 @@ impl Default for EngineConfig {
 /// One decision's inputs, shared by the verdict and the description jobs without copies.
 #[derive(Debug)]
 pub struct Candidates {
-    pub task: Task,
+    /// The task's canonical name.
+    pub task: String,
     pub latent: Vec<f32>,
     pub chunks: Vec<Vec<f32>>,
 }
@@ -250,7 +250,7 @@ fn run_lane<T>(
     cfg: &EngineConfig,
     queued: &AtomicUsize,
     dropped: &Dropped,
-    judge_group: impl Fn(Task, &[Job<T>]) -> GroupResult<T>,
+    judge_group: impl Fn(&str, &[Job<T>]) -> GroupResult<T>,
 ) {
     while let Ok(first) = rx.recv() {
         let mut size = first.size();
@@ -283,7 +283,7 @@ fn process<T>(
     batch: Vec<Job<T>>,
     queued: &AtomicUsize,
     dropped: &Dropped,
-    judge_group: &impl Fn(Task, &[Job<T>]) -> GroupResult<T>,
+    judge_group: &impl Fn(&str, &[Job<T>]) -> GroupResult<T>,
 ) {
     let now = Instant::now();
     let n_jobs = batch.len();
@@ -306,10 +306,10 @@ fn process<T>(
     }
     let batch_candidates: usize = live.iter().map(Job::size).sum();
     let batch_requests = live.len();
-    let mut tasks: Vec<Task> = Vec::new();
+    let mut tasks: Vec<String> = Vec::new();
     for j in &live {
         if !tasks.contains(&j.data.task) {
-            tasks.push(j.data.task);
+            tasks.push(j.data.task.clone());
         }
     }
     let start = Instant::now();
@@ -318,7 +318,7 @@ fn process<T>(
     for task in tasks {
         let (mine, others): (Vec<_>, Vec<_>) = rest.into_iter().partition(|j| j.data.task == task);
         rest = others;
-        let r = judge_group(task, &mine);
+        let r = judge_group(&task, &mine);
         groups.push((mine, r));
     }
     let compute = start.elapsed();
@@ -346,16 +346,14 @@ fn process<T>(
 
 fn verdict_batch(
     judge: &(dyn Judge + Send + Sync),
-    task: Task,
+    task: &str,
     jobs: &[Job<Vec<f64>>],
 ) -> GroupResult<Vec<f64>> {
     let groups: Vec<EvalGroup<'_>> = jobs
         .iter()
         .map(|j| (j.data.latent.as_slice(), j.data.chunks.as_slice()))
         .collect();
-    let preds = judge
-        .judge_many(task.name(), &groups)
-        .map_err(|e| e.to_string())?;
+    let preds = judge.judge_many(task, &groups).map_err(|e| e.to_string())?;
     if preds.len() != jobs.len()
         || preds
             .iter()
@@ -386,7 +384,7 @@ fn verdict_batch(
 
 fn describe_batch(
     judge: &(dyn Judge + Send + Sync),
-    task: Task,
+    task: &str,
     jobs: &[Job<Vec<String>>],
 ) -> GroupResult<Vec<String>> {
     // The described chunks are copied once here (the judge takes contiguous slices per group).
@@ -405,7 +403,7 @@ fn describe_batch(
         .map(|(j, (c, p))| (j.data.latent.as_slice(), c.as_slice(), p.as_slice()))
         .collect();
     let texts = judge
-        .describe_many(task.name(), &groups)
+        .describe_many(task, &groups)
         .map_err(|e| e.to_string())?
         .ok_or_else(|| "this judge gives no descriptions".to_string())?;
     if texts.len() != jobs.len()
@@ -456,7 +454,7 @@ mod tests {
 
     fn data(p: f32, n: usize) -> Arc<Candidates> {
         Arc::new(Candidates {
-            task: Task::DrawerOpen,
+            task: "drawer-open-v3".into(),
             latent: vec![p],
             chunks: vec![vec![0.0]; n],
         })

@@ -367,7 +367,7 @@ async fn evaluate_inner(
         let selected = blind_choice(&refused, opts.fallback);
         return Ok(EvaluateResponse {
             student_id: st.info.student_id.clone(),
-            task: data.task.name().into(),
+            task: data.task.clone(),
             selected,
             fallback: true,
             deadline_missed: true,
@@ -419,7 +419,7 @@ async fn evaluate_inner(
     }
     Ok(EvaluateResponse {
         student_id: st.info.student_id.clone(),
-        task: data.task.name().into(),
+        task: data.task.clone(),
         selected,
         fallback,
         deadline_missed,

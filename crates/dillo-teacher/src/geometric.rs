@@ -13,7 +13,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::motion::{sign, ChunkMotion, MotionThresholds};
-use crate::task_info::{ProgressKind, TaskInfo};
+use crate::task_info::ProgressKind;
+use crate::TaskInfo;
 use crate::{Teacher, TeacherError, TeacherOutput};
 
 /// How verdicts are decided.

@@ -19,14 +19,16 @@ pub mod geometric;
 pub mod labelling;
 pub mod motion;
 pub mod openai;
-pub mod task_info;
 pub mod value;
 
 pub use annotate::{annotate_dataset, AnnotateReport};
+/// The registry itself (`dillo_tasks`), for `task_info::ProgressKind` and friends.
+pub use dillo_tasks as task_info;
+/// The task registry's card, under the teacher's historical name.
+pub use dillo_tasks::TaskCard as TaskInfo;
 pub use geometric::{GeometricTeacher, VerdictRule};
 pub use motion::ChunkMotion;
 pub use openai::{OpenAiConfig, OpenAiTeacher, TeacherFrames};
-pub use task_info::TaskInfo;
 
 use dillo_data::{DecisionStep, Verdict};
 
@@ -78,5 +80,11 @@ pub trait Teacher: Send + Sync {
     /// Annotate many; the default is sequential, servers override it with bounded concurrency.
     fn annotate_many(&self, steps: &[DecisionStep]) -> Vec<Result<TeacherOutput, TeacherError>> {
         steps.iter().map(|s| self.annotate(s)).collect()
+    }
+}
+
+impl From<dillo_tasks::UnknownTask> for TeacherError {
+    fn from(e: dillo_tasks::UnknownTask) -> Self {
+        TeacherError::UnknownTask(e.0)
     }
 }

@@ -11,7 +11,7 @@ use std::time::Duration;
 use dillo_data::{ChunkStates, DecisionStep, Verdict};
 use dillo_openai::{parallel_map, ChatClient, ClientConfig, ClientError};
 
-use crate::task_info::TaskInfo;
+use crate::TaskInfo;
 use crate::{Teacher, TeacherError, TeacherOutput};
 
 /// Settings of the OpenAI-compatible teacher.

@@ -1,12 +1,14 @@
-//! What a teacher needs to know about a task: the object's name, the task and goal sentences of the
-//! paper's prompt, and how progress is measured.
+//! # dillo-tasks
+//!
+//! The task registry: what the teacher, the student's prompt, the baselines and the service need
+//! to know about a task (the object's name, the task and goal sentences of the paper's prompt, how
+//! progress is measured, the success radius), in a crate without the simulator, so that anything
+//! taking a task by name can check it without MuJoCo.
 //!
 //! MetaWorld tasks have hand-written facts. LIBERO tasks (`"<suite>/<task_name>"`, the bridge's
 //! names) get theirs from the instruction itself: LIBERO's task names are its language instructions
 //! in snake case, e.g. `libero_object/pick_up_the_ketchup_and_place_it_in_the_basket`.
 use std::borrow::Cow;
-
-use crate::TeacherError;
 
 /// How the task's progress shows in the privileged state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -19,9 +21,30 @@ pub enum ProgressKind {
     PickAndPlace,
 }
 
+/// A name that is no registered task (the message says why).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("no task description for '{0}'")]
+pub struct UnknownTask(pub String);
+
+/// The MetaWorld tasks of the paper, by their canonical names.
+pub const METAWORLD: [&str; 3] = ["soccer-v3", "sweep-into-v3", "drawer-open-v3"];
+
+/// The canonical name of a task given by its canonical name or, for MetaWorld, without its `-v3`
+/// (`drawer-open`); an unregistered name is an error saying why.
+pub fn canonical_name(name: &str) -> Result<String, UnknownTask> {
+    let name = name.trim();
+    if let Some(mw) = METAWORLD
+        .iter()
+        .find(|t| **t == name || t.trim_end_matches("-v3") == name)
+    {
+        return Ok(mw.to_string());
+    }
+    TaskCard::for_task(name).map(|_| name.to_string())
+}
+
 /// Task facts used in descriptions and prompts.
 #[derive(Debug, Clone, PartialEq)]
-pub struct TaskInfo {
+pub struct TaskCard {
     /// Noun for the object: `drawer`, `ball`, `puck`, `alphabet soup`.
     pub object: Cow<'static, str>,
     /// The prompt's "Task:" line.
@@ -38,10 +61,10 @@ pub struct TaskInfo {
     pub success_radius: f64,
 }
 
-impl TaskInfo {
+impl TaskCard {
     /// Facts for a MetaWorld task name or a LIBERO `"<suite>/<task_name>"`.
-    pub fn for_task(name: &str) -> Result<Self, TeacherError> {
-        let fixed = |object, task, goal, target_noun, progress, success_radius| TaskInfo {
+    pub fn for_task(name: &str) -> Result<Self, UnknownTask> {
+        let fixed = |object, task, goal, target_noun, progress, success_radius| TaskCard {
             object: Cow::Borrowed(object),
             task: Cow::Borrowed(task),
             goal: Cow::Borrowed(goal),
@@ -76,9 +99,10 @@ impl TaskInfo {
                 0.05,
             ),
             other => match other.split_once('/') {
-                Some((suite, task)) if suite.starts_with("libero_") => libero(task)
-                    .map_err(|why| TeacherError::UnknownTask(format!("{other} ({why})")))?,
-                _ => return Err(TeacherError::UnknownTask(other.to_string())),
+                Some((suite, task)) if suite.starts_with("libero_") => {
+                    libero(task).map_err(|why| UnknownTask(format!("{other} ({why})")))?
+                }
+                _ => return Err(UnknownTask(other.to_string())),
             },
         })
     }
@@ -103,14 +127,14 @@ fn noun_phrase(words: &[&str]) -> String {
 /// Facts from a LIBERO task name (its instruction in snake case; the all-caps scene prefix of
 /// LIBERO-90 and LIBERO-10 names is dropped). Compound instructions (two objects or two steps,
 /// most of LIBERO-10) and knobs have no single progress measure and are refused with the reason.
-fn libero(task: &str) -> Result<TaskInfo, String> {
+fn libero(task: &str) -> Result<TaskCard, String> {
     let words: Vec<&str> = task
         .split('_')
         .skip_while(|w| w.chars().any(|c| c.is_ascii_uppercase()))
         .filter(|w| !w.is_empty())
         .collect();
     let instruction = words.join(" ");
-    let pick_place = |object: String, placed: &'static str, target: String| TaskInfo {
+    let pick_place = |object: String, placed: &'static str, target: String| TaskCard {
         goal: format!("The {object} should end up {placed} the {target}").into(),
         task: format!("The task is to {instruction}").into(),
         object: object.into(),
@@ -170,7 +194,7 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
                 .ok_or_else(|| unknown("no 'to' target"))?;
             let object = noun_phrase(&rest[..to]);
             let (_, target) = target_of(&rest[to..])?;
-            Ok(TaskInfo {
+            Ok(TaskCard {
                 goal: format!("The {object} should end up at the {target}").into(),
                 task: format!("The task is to {instruction}").into(),
                 object: object.into(),
@@ -182,7 +206,7 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
         }
         ["open", rest @ ..] => {
             let object = noun_phrase(rest);
-            Ok(TaskInfo {
+            Ok(TaskCard {
                 goal: format!("The {object} should be pulled fully open").into(),
                 task: format!("The task is to {instruction}").into(),
                 object: object.into(),
@@ -200,8 +224,22 @@ fn libero(task: &str) -> Result<TaskInfo, String> {
 mod tests {
     use super::*;
 
-    fn info(name: &str) -> TaskInfo {
-        TaskInfo::for_task(name).unwrap_or_else(|e| panic!("{name}: {e}"))
+    fn info(name: &str) -> TaskCard {
+        TaskCard::for_task(name).unwrap_or_else(|e| panic!("{name}: {e}"))
+    }
+
+    #[test]
+    fn names_resolve_to_their_canonical_form_or_say_why_not() {
+        assert_eq!(canonical_name("drawer-open").unwrap(), "drawer-open-v3");
+        assert_eq!(canonical_name(" soccer-v3 ").unwrap(), "soccer-v3");
+        let libero = "libero_object/pick_up_the_ketchup_and_place_it_in_the_basket";
+        assert_eq!(canonical_name(libero).unwrap(), libero);
+        assert!(canonical_name("pick")
+            .unwrap_err()
+            .to_string()
+            .contains("'pick'"));
+        let compound = "libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket";
+        assert!(canonical_name(compound).is_err());
     }
 
     #[test]
@@ -213,7 +251,7 @@ mod tests {
         );
         assert_eq!(t.progress, ProgressKind::ObjectToGoal);
         assert_eq!(info("drawer-open-v3").progress, ProgressKind::DrawerOpen);
-        assert!(TaskInfo::for_task("reach-v3").is_err());
+        assert!(TaskCard::for_task("reach-v3").is_err());
     }
 
     #[test]
@@ -277,7 +315,7 @@ mod tests {
             "libero_90/KITCHEN_SCENE10_put_the_butter_at_the_back_in_the_top_drawer_of_the_cabinet_and_close_it",
             "libero_goal/turn_on_the_stove",
         ] {
-            let e = TaskInfo::for_task(name).unwrap_err().to_string();
+            let e = TaskCard::for_task(name).unwrap_err().to_string();
             assert!(e.contains(name), "{e}");
             assert!(e.contains("two") || e.contains("no progress measure"), "{e}");
         }
