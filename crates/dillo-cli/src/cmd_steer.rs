@@ -332,13 +332,11 @@ pub fn run(a: SteerArgs) -> Result<()> {
         let n = w.finish()?;
         println!("{n} decision records -> {}", path.display());
     }
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
+    dillo_steer::eval::SteerRunFile {
+        judge: judge_name,
+        report: r,
     }
-    crate::write_json_atomically(
-        &a.out,
-        &serde_json::json!({"judge": judge_name, "report": r}),
-    )?;
+    .write(&a.out)?;
     crate::write_atomic(&a.out.with_extension("md"), table.as_bytes())?;
     Ok(())
 }

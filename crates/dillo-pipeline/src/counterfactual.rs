@@ -198,14 +198,8 @@ pub struct SteeringRun {
 
 /// Read a `dillo steer eval` JSON file (`{"judge": ..., "report": PairedReport}`).
 pub fn read_steering(label: &str, path: &Path) -> Result<SteeringRun> {
-    #[derive(serde::Deserialize)]
-    struct File {
-        judge: String,
-        report: dillo_steer::eval::PairedReport,
-    }
-    let text = std::fs::read_to_string(path).map_err(|e| PipelineError::io(path, e))?;
-    let f: File = serde_json::from_str(&text)
-        .map_err(|e| PipelineError::artifact(path, format!("not a steering report: {e}")))?;
+    let f = dillo_steer::eval::SteerRunFile::read(path)
+        .map_err(|e| PipelineError::artifact(path, e))?;
     Ok(SteeringRun {
         label: label.into(),
         judge: f.judge,

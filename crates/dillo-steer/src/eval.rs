@@ -112,6 +112,33 @@ pub struct ControlReport {
     pub steered_vs_p: f64,
 }
 
+/// The file `dillo steer eval --out` writes and every later stage reads: which judge steered, and
+/// the paired report (`{"judge": NAME, "report": PairedReport}`, pretty JSON). `dillo_eval`'s
+/// `SteerSummary` reads the same file for the evaluation report (the fields it needs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SteerRunFile {
+    /// The judge's name (`student`, `critic`, `oracle`, ...).
+    pub judge: String,
+    pub report: PairedReport,
+}
+
+impl SteerRunFile {
+    /// Writes the file atomically (temporary sibling, then rename); creates the parent folder.
+    pub fn write(&self, path: &std::path::Path) -> Result<(), SteerError> {
+        let text = serde_json::to_string_pretty(self).expect("a report serialises");
+        dillo_sim::atomic::write_file(path, text.as_bytes())
+            .map_err(|e| SteerError::Config(e.to_string()))
+    }
+
+    /// Reads a file written by [`SteerRunFile::write`]; an error names the file and what is wrong.
+    pub fn read(path: &std::path::Path) -> Result<Self, SteerError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SteerError::io(path, e))?;
+        serde_json::from_str(&text).map_err(|e| {
+            SteerError::Config(format!("{}: not a steering report ({e})", path.display()))
+        })
+    }
+}
+
 impl PairedReport {
     /// A markdown summary: the success table, then the decision and latency figures.
     pub fn to_markdown(&self, judge: &str, n: usize, rounds: usize) -> String {

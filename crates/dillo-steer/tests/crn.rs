@@ -172,6 +172,25 @@ fn controls_run_on_the_same_episodes_and_are_reported() {
     let json = serde_json::to_value(&r).unwrap();
     assert!(json["controls"]["medoid"]["rate"].is_number());
     assert!(json["controls"]["rollout-oracle"]["successes"].is_number());
+    // The run's file: what `dillo steer eval --out` writes is what the later stages read back.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("steer/run.json");
+    let file = dillo_steer::eval::SteerRunFile {
+        judge: "keep-first".into(),
+        report: r,
+    };
+    file.write(&path).unwrap();
+    let back = dillo_steer::eval::SteerRunFile::read(&path).unwrap();
+    assert_eq!(back.judge, file.judge);
+    assert_eq!(outcomes(&back.report), outcomes(&file.report));
+    std::fs::write(&path, "{\"judge\": 1}").unwrap();
+    let e = dillo_steer::eval::SteerRunFile::read(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("not a steering report") && e.contains("run.json"),
+        "{e}"
+    );
 }
 
 #[test]
