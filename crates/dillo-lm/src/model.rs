@@ -655,6 +655,87 @@ impl Backbone {
         Ok((h, c))
     }
 
+    /// Several sequences packed into one pass, with gradients (training): `x` (1, S, H) holds the
+    /// rows of all of them back to back, and `rows[r] = (segment, position)` says which sequence row
+    /// `r` belongs to and where it sits in it. Segment 0 is a shared prefix (e.g. the task prompt,
+    /// placed first): every row sees the shared rows before it and the earlier rows of its own
+    /// segment, never another segment's (within the sliding window, by position). So each
+    /// sequence's hidden states equal those of running `[shared rows; its rows]` alone, up to float
+    /// rounding, while the shared rows are computed once and no padding is computed at all.
+    pub fn forward_packed(&self, x: &Tensor, rows: &[(u32, usize)]) -> Result<Tensor> {
+        let (b, s, h) = x.dims3()?;
+        if b != 1 || s != rows.len() || h != self.cfg.hidden_size {
+            return Err(LmError::Invalid(format!(
+                "packed input is ({b}, {s}, {h}); expected (1, {}, {})",
+                rows.len(),
+                self.cfg.hidden_size
+            )));
+        }
+        let positions: Vec<usize> = rows.iter().map(|r| r.1).collect();
+        let (cos_g, sin_g, cos_l, sin_l) = self.rope_at(&positions, x.dtype())?;
+        let visible = |r: usize, c: usize, window: Option<usize>| -> bool {
+            let ((sr, pr), (sc, pc)) = (rows[r], rows[c]);
+            c <= r && (sc == 0 || sc == sr) && pc <= pr && window.is_none_or(|w| pr - pc < w)
+        };
+        let mask_g = self.block_mask(s, 0, x.dtype(), |r, c| visible(r, c, None))?;
+        let mask_l = self.block_mask(s, 0, x.dtype(), |r, c| {
+            visible(r, c, Some(self.cfg.sliding_window))
+        })?;
+        let mut x = x.clone();
+        for layer in &self.layers {
+            let (cos, sin, mask) = if layer.sliding {
+                (&cos_l, &sin_l, &mask_l)
+            } else {
+                (&cos_g, &sin_g, &mask_g)
+            };
+            x = self.layer_forward(layer, &x, cos, sin, Some(mask), None, 1, s, true)?;
+        }
+        rms_norm(&x, &self.final_norm, self.cfg.rms_norm_eps)
+    }
+
+    /// Rotary tables (global, then local) for rows at arbitrary positions: (rows, head_dim / 2).
+    fn rope_at(&self, positions: &[usize], dt: DType) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+        let hd = self.cfg.head_dim;
+        let global_scale = match &self.cfg.rope_scaling {
+            Some(r) if r.rope_type == "linear" => r.factor,
+            _ => 1.0,
+        };
+        let table = |base: f64, scale: f64| -> Result<(Tensor, Tensor)> {
+            let max = positions.iter().copied().max().unwrap_or(0);
+            let (c, s) = rope_tables(hd, base, scale, 0, max + 1, dt, &self.device)?;
+            let idx = Tensor::from_vec(
+                positions.iter().map(|&p| p as u32).collect::<Vec<_>>(),
+                positions.len(),
+                &self.device,
+            )?;
+            Ok((c.index_select(&idx, 0)?, s.index_select(&idx, 0)?))
+        };
+        let (cg, sg) = table(self.cfg.rope_theta, global_scale)?;
+        let (cl, sl) = table(self.cfg.rope_local_base_freq, 1.0)?;
+        Ok((cg, sg, cl, sl))
+    }
+
+    /// Additive mask (rows, offset + rows): columns before `offset` (cached rows) and the new rows,
+    /// `visible(row, column)` saying which a row may attend to (column counted from 0).
+    fn block_mask(
+        &self,
+        rows: usize,
+        offset: usize,
+        dt: DType,
+        visible: impl Fn(usize, usize) -> bool,
+    ) -> Result<Tensor> {
+        let s = offset + rows;
+        let mut m = vec![0f64; rows * s];
+        for r in 0..rows {
+            for c in 0..s {
+                if !visible(r, c) {
+                    m[r * s + c] = MASKED;
+                }
+            }
+        }
+        Ok(Tensor::from_vec(m, (rows, s), &self.device)?.to_dtype(dt)?)
+    }
+
     /// Hidden states of `n` candidates that each continue the cached prompt with `t` rows of their
     /// own (`embeds` (n, t, H) -> (n, t, H)), in one pass outside autograd. The candidates' rows go
     /// through the layers as one sequence of n * t rows after the prompt's single copy of keys and
@@ -677,40 +758,23 @@ impl Backbone {
         let p = prompt.len();
         let rows = n * t;
         let dt = embeds.dtype();
-        let hd = self.cfg.head_dim;
-        let global_scale = match &self.cfg.rope_scaling {
-            Some(r) if r.rope_type == "linear" => r.factor,
-            _ => 1.0,
-        };
         // The same t positions for every candidate, candidate-major like the rows.
-        let tables = |base: f64, scale: f64| -> Result<(Tensor, Tensor)> {
-            let (c, s) = rope_tables(hd, base, scale, p, t, dt, &self.device)?;
-            Ok((c.repeat((n, 1))?, s.repeat((n, 1))?))
-        };
-        let (cos_g, sin_g) = tables(self.cfg.rope_theta, global_scale)?;
-        let (cos_l, sin_l) = tables(self.cfg.rope_local_base_freq, 1.0)?;
-        let sibling_mask = |window: Option<usize>| -> Result<Tensor> {
-            let s = p + rows;
-            let mut m = vec![0f64; rows * s];
-            for r in 0..rows {
-                let (cand, j) = (r / t, r % t);
-                let qp = p + j;
-                for col in 0..s {
-                    let visible = if col < p {
-                        window.is_none_or(|w| qp - col < w)
-                    } else {
-                        let c = col - p;
-                        c / t == cand && c % t <= j && window.is_none_or(|w| j - c % t < w)
-                    };
-                    if !visible {
-                        m[r * s + col] = MASKED;
-                    }
-                }
+        let positions: Vec<usize> = (0..rows).map(|r| p + r % t).collect();
+        let (cos_g, sin_g, cos_l, sin_l) = self.rope_at(&positions, dt)?;
+        let visible = |r: usize, col: usize, window: Option<usize>| -> bool {
+            let (cand, j) = (r / t, r % t);
+            let qp = p + j;
+            if col < p {
+                window.is_none_or(|w| qp - col < w)
+            } else {
+                let c = col - p;
+                c / t == cand && c % t <= j && window.is_none_or(|w| j - c % t < w)
             }
-            Ok(Tensor::from_vec(m, (rows, s), &self.device)?.to_dtype(dt)?)
         };
-        let mask_g = sibling_mask(None)?;
-        let mask_l = sibling_mask(Some(self.cfg.sliding_window))?;
+        let mask_g = self.block_mask(rows, p, dt, |r, c| visible(r, c, None))?;
+        let mask_l = self.block_mask(rows, p, dt, |r, c| {
+            visible(r, c, Some(self.cfg.sliding_window))
+        })?;
         let mut cache = prompt.expand(1)?;
         cache.ensure_layers(self.layers.len());
         let mut x = embeds.detach().reshape((1, rows, h))?;

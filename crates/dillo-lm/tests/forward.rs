@@ -119,6 +119,53 @@ fn sibling_rows_after_one_prompt_equal_each_candidate_alone() {
 }
 
 #[test]
+fn packed_sequences_after_a_shared_prompt_equal_each_sequence_alone() {
+    // A shared prompt longer than the window, then three sequences of 2, 4 and 1 rows in one pass.
+    let bb = tiny(DType::F64, 6);
+    let h = bb.hidden_size();
+    let prompt = bb.embed_ids(&ids(6, 11, 263, 300)).unwrap();
+    let lens = [2usize, 4, 1];
+    let seqs: Vec<Tensor> = lens
+        .iter()
+        .map(|&l| Tensor::randn(0f64, 1.0, (1, l, h), &Device::Cpu).unwrap())
+        .collect();
+    let mut parts = vec![prompt.clone()];
+    let mut rows: Vec<(u32, usize)> = (0..6).map(|i| (0, i)).collect();
+    for (i, (sq, &l)) in seqs.iter().zip(&lens).enumerate() {
+        parts.push(sq.clone());
+        rows.extend((0..l).map(|j| (i as u32 + 1, 6 + j)));
+    }
+    let x = Tensor::cat(&parts, 1).unwrap();
+    let packed = bb.forward_packed(&x, &rows).unwrap();
+    let alone_prompt = bb.forward_embeds(&prompt, None).unwrap();
+    assert!(max_diff(&packed.narrow(1, 0, 6).unwrap(), &alone_prompt) < 1e-10);
+    let mut at = 6;
+    for (sq, &l) in seqs.iter().zip(&lens) {
+        let full = bb
+            .forward_embeds(&Tensor::cat(&[&prompt, sq], 1).unwrap(), None)
+            .unwrap();
+        let d = max_diff(
+            &full.narrow(1, 6, l).unwrap(),
+            &packed.narrow(1, at, l).unwrap(),
+        );
+        assert!(d < 1e-10, "sequence of {l}: {d}");
+        at += l;
+    }
+    // Gradients flow through the packed pass.
+    let v = candle_core::Var::from_tensor(&x).unwrap();
+    let loss = bb
+        .forward_packed(v.as_tensor(), &rows)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap();
+    let g = loss.backward().unwrap();
+    assert!(g.get(v.as_tensor()).is_some());
+    assert!(bb.forward_packed(&x, &rows[1..]).is_err());
+}
+
+#[test]
 fn text_embeddings_are_scaled_soft_ones_are_not() {
     let bb = tiny(DType::F64, 5);
     let t = [270u32, 280];

@@ -141,6 +141,14 @@ pub struct Student {
 /// A task prompt's token ids and, with prompt-first placement, its KV cache.
 type TaskPrompt = (Vec<u32>, Option<PromptCache>);
 
+/// Whether training packs a batch behind one copy of its task prompt (prompt-first placement):
+/// on unless `DILLO_PACKED_TRAINING=0` (read once; for A/B measurements against the padded batch
+/// in one binary). Both give the same loss up to float rounding (a test checks it).
+pub fn packed_training() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("DILLO_PACKED_TRAINING").map_or(true, |v| v != "0"))
+}
+
 impl Student {
     /// A fresh student over `backbone` (LoRA attached, verdict tokens added). `vocab_ids` is the
     /// restricted output vocabulary (ignored when `cfg.restricted_vocab` is false): every token the
@@ -430,6 +438,18 @@ impl Student {
         desc_weight: f64,
         verdict_weight: f64,
     ) -> Result<LossParts> {
+        self.loss_with(batch, desc_weight, verdict_weight, packed_training())
+    }
+
+    /// [`Student::loss`] with the batch packed behind one prompt (`packed`, prompt-first placement
+    /// only) or padded.
+    pub(crate) fn loss_with(
+        &self,
+        batch: &[&Encoded],
+        desc_weight: f64,
+        verdict_weight: f64,
+        packed: bool,
+    ) -> Result<LossParts> {
         let task = &batch[0].task;
         if batch.iter().any(|e| &e.task != task) {
             return Err(ModelError::Invalid("a batch must hold one task".into()));
@@ -441,7 +461,7 @@ impl Student {
         )?;
         if desc_weight == 0.0 && self.head.is_some() {
             // Verdict-only training of the head reads the projector output alone: no LLM pass.
-            let vloss = self.verdict_loss(batch, &prefix, None, 0)?;
+            let vloss = self.verdict_loss(batch, &prefix, None, &[])?;
             let vl = vloss.to_scalar::<f32>()? as f64;
             return Ok(LossParts {
                 total: (vloss * verdict_weight)?,
@@ -453,56 +473,83 @@ impl Student {
         let prompt_ids = self.prompt_ids(task)?;
         let tp = prompt_ids.len();
         let p = prefix.dim(1)?;
-        let l = batch.iter().map(|e| e.targets.len()).max().unwrap_or(1);
         let eos = self.backbone.tokenizer().eos_id();
-        // Inputs after the prefix: the targets shifted right (teacher forcing), padded with EOS.
-        let mut inputs = Vec::with_capacity(b * (l - 1));
-        let mut targets = Vec::with_capacity(b * l);
-        let mut desc_mask = Vec::with_capacity(b * l);
         let eos_position = self.subset_position(eos)?;
-        for e in batch {
-            for j in 0..l {
-                let t = e.targets.get(j).copied();
-                if j + 1 < l {
-                    inputs.push(t.unwrap_or(eos));
-                }
+        // Per example: the target positions in the output vocabulary and the description mask.
+        let mut targets = Vec::new();
+        let mut desc_mask = Vec::new();
+        let mut push_targets = |e: &Encoded, len: usize| {
+            for j in 0..len {
                 // A token outside the restricted vocabulary (e.g. a validation word never seen in
                 // training) cannot be scored: it is fed as input but carries no loss.
-                let position = match t {
-                    Some(id) => self.vocab_position(id),
-                    None => None,
-                };
+                let position = e.targets.get(j).and_then(|&id| self.vocab_position(id));
                 targets.push(position.unwrap_or(eos_position));
                 let is_desc = position.is_some() && Some(j) != e.verdict_at;
                 desc_mask.push(if is_desc { 1f32 } else { 0f32 });
             }
-        }
-        let prompt = self.backbone.embed_ids(&prompt_ids)?.broadcast_as((
-            b,
-            tp,
-            self.backbone.hidden_size(),
-        ))?;
-        let mut parts: Vec<Tensor> = match self.cfg.placement {
-            Placement::PromptFirst => vec![prompt.contiguous()?, prefix.clone()],
-            Placement::PrefixFirst => vec![prefix.clone(), prompt.contiguous()?],
         };
-        if l > 1 {
-            let ids = Tensor::from_vec(inputs, (b, l - 1), &self.device)?;
-            parts.push(self.backbone.embed_tokens(&ids)?);
-        }
-        let x = Tensor::cat(&parts, 1)?;
-        let hidden = self.backbone.forward_embeds(&x, None)?;
-        let start = tp + p - 1;
-        let h = hidden.narrow(1, start, l)?;
-        let logits = self.backbone.logits(&h, self.vocab.as_ref())?;
-        let v = logits.dim(D::Minus1)?;
-        let flat = logits.reshape((b * l, v))?;
-        let tg = Tensor::from_vec(targets, b * l, &self.device)?;
-        let mask = Tensor::from_vec(desc_mask.clone(), b * l, &self.device)?;
+        // `starts[i]`: the row of example i's first target in the flattened logits.
+        let (flat, starts) = if self.cfg.placement == Placement::PromptFirst && packed {
+            // The task prompt once, then each example's prefix and inputs, unpadded: one packed
+            // pass in which no example sees another (`Backbone::forward_packed`).
+            let mut parts = vec![self.backbone.embed_ids(&prompt_ids)?];
+            let mut rows: Vec<(u32, usize)> = (0..tp).map(|j| (0, j)).collect();
+            let mut picks = Vec::new();
+            let mut starts = Vec::with_capacity(b);
+            for (i, e) in batch.iter().enumerate() {
+                let len = e.targets.len().max(1);
+                let block = rows.len();
+                parts.push(prefix.narrow(0, i, 1)?);
+                if len > 1 {
+                    let ids = Tensor::new(&e.targets[..len - 1], &self.device)?.unsqueeze(0)?;
+                    parts.push(self.backbone.embed_tokens(&ids)?);
+                }
+                rows.extend((0..p + len - 1).map(|j| (i as u32 + 1, tp + j)));
+                starts.push(picks.len());
+                picks.extend((0..len).map(|j| (block + p - 1 + j) as u32));
+                push_targets(e, len);
+            }
+            let x = Tensor::cat(&parts, 1)?;
+            let hidden = self.backbone.forward_packed(&x, &rows)?.squeeze(0)?;
+            let h = hidden.index_select(&Tensor::new(picks.as_slice(), &self.device)?, 0)?;
+            (self.backbone.logits(&h, self.vocab.as_ref())?, starts)
+        } else {
+            let l = batch.iter().map(|e| e.targets.len()).max().unwrap_or(1);
+            // Inputs after the prefix: the targets shifted right (teacher forcing), padded with EOS.
+            let mut inputs = Vec::with_capacity(b * (l - 1));
+            for e in batch {
+                for j in 0..l.saturating_sub(1) {
+                    inputs.push(e.targets.get(j).copied().unwrap_or(eos));
+                }
+                push_targets(e, l);
+            }
+            let prompt = self.backbone.embed_ids(&prompt_ids)?.broadcast_as((
+                b,
+                tp,
+                self.backbone.hidden_size(),
+            ))?;
+            let mut parts: Vec<Tensor> = match self.cfg.placement {
+                Placement::PromptFirst => vec![prompt.contiguous()?, prefix.clone()],
+                Placement::PrefixFirst => vec![prefix.clone(), prompt.contiguous()?],
+            };
+            if l > 1 {
+                let ids = Tensor::from_vec(inputs, (b, l - 1), &self.device)?;
+                parts.push(self.backbone.embed_tokens(&ids)?);
+            }
+            let x = Tensor::cat(&parts, 1)?;
+            let hidden = self.backbone.forward_embeds(&x, None)?;
+            let h = hidden.narrow(1, tp + p - 1, l)?;
+            let logits = self.backbone.logits(&h, self.vocab.as_ref())?;
+            let v = logits.dim(D::Minus1)?;
+            (logits.reshape((b * l, v))?, (0..b).map(|i| i * l).collect())
+        };
+        let n_rows = targets.len();
+        let tg = Tensor::from_vec(targets, n_rows, &self.device)?;
         let tokens = desc_mask.iter().filter(|&&m| m > 0.0).count();
+        let mask = Tensor::from_vec(desc_mask, n_rows, &self.device)?;
         let desc_loss = dillo_lm::ops::masked_cross_entropy(&flat, &tg, &mask)?;
         let verdict_loss = if verdict_weight > 0.0 {
-            Some(self.verdict_loss(batch, &prefix, Some(&flat), l)?)
+            Some(self.verdict_loss(batch, &prefix, Some(&flat), &starts)?)
         } else {
             None
         };
@@ -528,7 +575,7 @@ impl Student {
         batch: &[&Encoded],
         prefix: &Tensor,
         flat_logits: Option<&Tensor>,
-        l: usize,
+        starts: &[usize],
     ) -> Result<Tensor> {
         let labels: Vec<f32> = batch
             .iter()
@@ -541,7 +588,9 @@ impl Student {
                 let rows: Vec<u32> = batch
                     .iter()
                     .enumerate()
-                    .map(|(i, e)| (i * l + e.verdict_at.expect("mode has a verdict token")) as u32)
+                    .map(|(i, e)| {
+                        (starts[i] + e.verdict_at.expect("mode has a verdict token")) as u32
+                    })
                     .collect();
                 let flat_logits = flat_logits.ok_or_else(|| {
                     ModelError::Invalid("token verdicts need the LLM's logits".into())
@@ -952,6 +1001,71 @@ impl Student {
 #[cfg(test)]
 mod tests {
     use super::task_prompt_text;
+    use crate::{Example, Normalizer, Student, StudentConfig, VerdictMode};
+
+    #[test]
+    fn a_packed_batch_has_the_padded_batch_loss_and_gradients() {
+        use candle_core::{DType, Device};
+        let ex: Vec<Example> = [
+            ("arm goes left", true),
+            ("arm goes up and the ball rolls on to the goal", false),
+            ("ball", true),
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, (d, p))| Example {
+            task: "soccer-v3".into(),
+            latent: (0..6).map(|j| ((i * 7 + j) as f32 * 0.37).sin()).collect(),
+            chunk: (0..8).map(|j| ((i * 3 + j) as f32 * 0.91).cos()).collect(),
+            description: d.to_string(),
+            positive: *p,
+            episode_id: i as u64,
+            decision_index: 0,
+        })
+        .collect();
+        for mode in [VerdictMode::TokenFirst, VerdictMode::AfterDescription] {
+            let bb = dillo_lm::hf::random_backbone(
+                &dillo_lm::GemmaConfig::tiny(),
+                7,
+                DType::F32,
+                &Device::Cpu,
+            )
+            .unwrap();
+            let cfg = StudentConfig {
+                verdict: mode,
+                lora_r: 4,
+                lora_dropout: 0.0,
+                ..StudentConfig::default()
+            };
+            let vocab = Student::description_vocab(&bb, ex.iter().map(|e| e.description.clone()));
+            let s = Student::new(bb, cfg, Normalizer::fit(&ex).unwrap(), vocab).unwrap();
+            let enc = s.encode_all(&ex).unwrap();
+            let refs: Vec<_> = enc.iter().collect();
+            let packed = s.loss_with(&refs, 1.0, 0.5, true).unwrap();
+            let padded = s.loss_with(&refs, 1.0, 0.5, false).unwrap();
+            assert_eq!(packed.tokens, padded.tokens);
+            assert!(
+                (packed.description - padded.description).abs() < 1e-5,
+                "{mode:?}"
+            );
+            assert!((packed.verdict - padded.verdict).abs() < 1e-5, "{mode:?}");
+            let (ga, gb) = (
+                packed.total.backward().unwrap(),
+                padded.total.backward().unwrap(),
+            );
+            for v in s.projector_vars() {
+                let d = (ga.get(v.as_tensor()).unwrap() - gb.get(v.as_tensor()).unwrap())
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(d < 1e-4, "{mode:?}: gradient differs by {d}");
+            }
+        }
+    }
 
     #[test]
     fn task_prompts_name_the_instruction() {
