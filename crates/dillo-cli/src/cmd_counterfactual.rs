@@ -305,6 +305,10 @@ struct TrainStudentArgs {
     /// Seed of the batch order.
     #[arg(long, default_value_t = StudentGroupConfig::default().seed)]
     seed: u64,
+    /// Token-first verdicts: train the LoRA adapters too (the prompt runs in every step's packed
+    /// pass instead of from its cache).
+    #[arg(long)]
+    train_adapters: bool,
     /// Threads of the backbone's matrix products (default: DILLO_THREADS, else 2).
     #[arg(long)]
     threads: Option<usize>,
@@ -756,6 +760,7 @@ fn run_train_student(a: TrainStudentArgs) -> Result<()> {
         epochs: a.epochs,
         lr: a.lr,
         seed: a.seed,
+        train_adapters: a.train_adapters,
         ..StudentGroupConfig::default()
     };
     let start = match &a.init {

@@ -339,15 +339,46 @@ impl Student {
     /// logit, or with a token-first verdict `l(<success>) - l(<failure>)` at the first position after
     /// the prefix, read over the task prompt's KV cache (so the prompt runs once, and the LoRA
     /// adapters, which that cache was computed with, must stay fixed while these logits train).
+    ///
+    /// With `adapters`, the token verdict is read from one packed pass of the prompt and every
+    /// candidate's prefix instead (`Backbone::forward_packed`), so gradients reach the LoRA
+    /// adapters through the prompt's keys and values too.
     pub(crate) fn verdict_logits(
         &self,
         task: &str,
         latents: &[Vec<f32>],
         chunks: &[Vec<f32>],
+        adapters: bool,
     ) -> Result<Tensor> {
         let prefix = self.prefix(latents, chunks)?;
         match (&self.head, self.cfg.verdict, self.cfg.placement) {
             (Some(head), _, _) => head.forward(&prefix),
+            (None, VerdictMode::TokenFirst, Placement::PromptFirst) if adapters => {
+                let prompt_ids = self.prompt_ids(task)?;
+                let (tp, n, p, h) = (
+                    prompt_ids.len(),
+                    prefix.dim(0)?,
+                    prefix.dim(1)?,
+                    prefix.dim(2)?,
+                );
+                let x = Tensor::cat(
+                    &[
+                        self.backbone.embed_ids(&prompt_ids)?,
+                        prefix.reshape((1, n * p, h))?,
+                    ],
+                    1,
+                )?;
+                let mut rows: Vec<(u32, usize)> = (0..tp).map(|j| (0, j)).collect();
+                for i in 0..n {
+                    rows.extend((0..p).map(|j| (i as u32 + 1, tp + j)));
+                }
+                let hidden = self.backbone.forward_packed(&x, &rows)?.squeeze(0)?;
+                let last: Vec<u32> = (0..n).map(|i| (tp + i * p + p - 1) as u32).collect();
+                let last = hidden.index_select(&Tensor::new(last.as_slice(), &self.device)?, 0)?;
+                let sub = self.backbone.vocab_subset(&self.verdict_ids)?;
+                let two = self.backbone.logits(&last, Some(&sub))?;
+                Ok((two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?)
+            }
             (None, VerdictMode::TokenFirst, Placement::PromptFirst) => {
                 let (_, cache) = self.prompt(task)?;
                 let cache = cache.ok_or_else(|| {
@@ -369,11 +400,14 @@ impl Student {
 
     /// The variables [`Student::verdict_logits`] trains: the projectors, and the head or the added
     /// verdict-token rows.
-    pub(crate) fn verdict_vars(&self) -> Vec<Var> {
+    pub(crate) fn verdict_vars(&self, adapters: bool) -> Vec<Var> {
         let mut vars = self.projector_vars();
         match &self.head {
             Some(h) => vars.extend(h.vars()),
             None => vars.extend(self.backbone.added_embeddings().cloned()),
+        }
+        if adapters && self.head.is_none() {
+            vars.extend(self.backbone.lora_vars());
         }
         vars
     }

@@ -5,9 +5,10 @@
 //! Two verdict modes train this way without a description pass:
 //! - `head`: the verdict head on the projector output (no LLM pass at all);
 //! - `token-first`: the LLM reads the task prompt and the soft prefix and answers with its verdict
-//!   token. The prompt's KV cache is computed once and shared, so the LoRA adapters stay as they
-//!   are (a changed adapter would change the prompt's keys and values); the projectors and the
-//!   verdict-token rows learn.
+//!   token. By default the prompt's KV cache is computed once and shared, so the LoRA adapters stay
+//!   as they are (a changed adapter would change the prompt's keys and values) and the projectors
+//!   and the verdict-token rows learn. With [`StudentGroupConfig::train_adapters`] each step runs
+//!   the prompt and the batch's candidates in one packed pass, and the adapters learn too.
 use std::time::Instant;
 
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -34,6 +35,9 @@ pub struct StudentGroupConfig {
     pub groups_per_batch: usize,
     /// Seed of the batch order. Default 42.
     pub seed: u64,
+    /// Token-first verdicts: train the LoRA adapters too (the prompt runs in every step's packed
+    /// pass instead of from its cache). Default false (the earlier recipe; the head ignores it).
+    pub train_adapters: bool,
 }
 
 impl Default for StudentGroupConfig {
@@ -44,6 +48,7 @@ impl Default for StudentGroupConfig {
             lr: 1e-3,
             groups_per_batch: 16,
             seed: 42,
+            train_adapters: false,
         }
     }
 }
@@ -109,7 +114,7 @@ pub fn train_on_groups(
         .collect();
     // No dropout: the prompt cache the token verdict reads was computed without it.
     student.set_training(false);
-    let vars = student.verdict_vars();
+    let vars = student.verdict_vars(cfg.train_adapters);
     let mut opt = AdamW::new(
         vars,
         ParamsAdamW {
@@ -139,7 +144,7 @@ pub fn train_on_groups(
                 .iter()
                 .flat_map(|&g| targets[g].iter().copied())
                 .collect();
-            let logit = student.verdict_logits(task, &z, &a)?;
+            let logit = student.verdict_logits(task, &z, &a, cfg.train_adapters)?;
             let loss = cfg.loss.loss(&logit, &y, b, n, student.device())?;
             let l = loss.to_scalar::<f32>()? as f64;
             if !l.is_finite() {
@@ -163,6 +168,10 @@ pub fn train_on_groups(
             });
         }
         last = sum / batches.max(1) as f64;
+    }
+    if cfg.train_adapters {
+        // The cached prompts were computed with the adapters as they were.
+        student.clear_prompt_cache();
     }
     Ok(last)
 }

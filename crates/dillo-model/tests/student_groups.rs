@@ -69,14 +69,21 @@ fn pair_accuracy(s: &Student, groups: &[QGroup]) -> f64 {
     right as f64 / pairs as f64
 }
 
-fn learns_to_rank(mode: VerdictMode, epochs: usize) {
+fn learns_to_rank(mode: VerdictMode, epochs: usize, train_adapters: bool) {
     let train = groups(96, 1);
     let held_out = groups(40, 2);
     let mut s = student(mode, &train);
     let before = pair_accuracy(&s, &held_out);
+    let lora_before: Vec<f32> = s.backbone().lora_vars()[1]
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     let cfg = StudentGroupConfig {
         epochs,
         lr: 1e-2,
+        train_adapters,
         ..StudentGroupConfig::default()
     };
     let mut losses = Vec::new();
@@ -94,6 +101,17 @@ fn learns_to_rank(mode: VerdictMode, epochs: usize) {
     let first: f64 = losses[..6].iter().sum();
     let last: f64 = losses[losses.len() - 6..].iter().sum();
     assert!(last < first, "loss {first} -> {last}");
+    // The adapters moved exactly when they were trained.
+    let lora_after: Vec<f32> = s.backbone().lora_vars()[1]
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_eq!(
+        lora_after != lora_before,
+        train_adapters && mode == VerdictMode::TokenFirst
+    );
 
     let dir = tempfile::tempdir().unwrap();
     s.save(&dir.path().join("s"), serde_json::json!({}))
@@ -111,12 +129,17 @@ fn learns_to_rank(mode: VerdictMode, epochs: usize) {
 
 #[test]
 fn the_verdict_head_learns_to_rank_candidates_by_q() {
-    learns_to_rank(VerdictMode::Head, 20);
+    learns_to_rank(VerdictMode::Head, 20, false);
 }
 
 #[test]
 fn the_token_verdict_learns_to_rank_candidates_by_q_over_the_prompt_cache() {
-    learns_to_rank(VerdictMode::TokenFirst, 20);
+    learns_to_rank(VerdictMode::TokenFirst, 20, false);
+}
+
+#[test]
+fn the_token_verdict_learns_to_rank_with_its_adapters_trained_too() {
+    learns_to_rank(VerdictMode::TokenFirst, 20, true);
 }
 
 #[test]
