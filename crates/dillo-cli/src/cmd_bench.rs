@@ -1,5 +1,7 @@
 //! `dillo bench steer`: decision-step latency of the student judge (verdicts, + the chosen
-//! candidate's description, + all descriptions; prompt cache on and off).
+//! candidate's description, + all descriptions; prompt cache on and off). `dillo bench train`:
+//! seconds per 1,000 training examples of each stage, packed and padded. `dillo bench serve`: the
+//! service under load.
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
@@ -22,6 +24,87 @@ enum BenchCommand {
     /// Load test of `dillo serve` on loopback: latency p50/p95/p99 and throughput at several client
     /// counts (bounded request count and time per level).
     Serve(ServeBenchArgs),
+    /// Training throughput: seconds per 1,000 examples of each stage's loss on a dataset's
+    /// examples, the batch packed behind one prompt against padded, split into forward, backward
+    /// and optimiser step.
+    Train(TrainBenchArgs),
+}
+
+#[derive(Args)]
+struct TrainBenchArgs {
+    /// Dataset folder (annotated).
+    #[arg(long)]
+    data: PathBuf,
+    /// Annotation set of the descriptions and verdicts.
+    #[arg(long, default_value = "geometric")]
+    annotations: String,
+    /// Student to train from (default: a fresh token-first student on the cached Gemma-3 270M,
+    /// normalised on the examples).
+    #[arg(long)]
+    student: Option<PathBuf>,
+    /// Examples per step.
+    #[arg(long, default_value_t = dillo_model::train_bench::TrainBenchConfig::default().batch)]
+    batch: usize,
+    /// Timed steps per case.
+    #[arg(long, default_value_t = dillo_model::train_bench::TrainBenchConfig::default().steps)]
+    steps: usize,
+    /// CPU threads (default $DILLO_THREADS, else 2).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Write the settings and rows as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn run_train_bench(a: TrainBenchArgs) -> Result<()> {
+    let threads = a
+        .threads
+        .unwrap_or_else(|| dillo_lm::load::threads_from_env(2));
+    dillo_lm::set_threads(threads);
+    let ds = dillo_data::Dataset::open(&a.data)?;
+    let examples =
+        dillo_model::example::load_examples(&ds, &a.annotations, dillo_data::Split::Train)?;
+    let (mut student, which) = match &a.student {
+        Some(dir) => (
+            dillo_pipeline::demo::load_saved_student(dir)
+                .with_context(|| format!("loading {}", dir.display()))?,
+            format!("student {}", dir.display()),
+        ),
+        None => {
+            let bb = dillo_lm::load_default(&dillo_lm::LoadOptions::default())
+                .context("the default backbone (run scripts/setup-models.sh)")?;
+            let vocab =
+                Student::description_vocab(&bb, examples.iter().map(|e| e.description.clone()));
+            let s = Student::new(
+                bb,
+                StudentConfig::default(),
+                Normalizer::fit(&examples)?,
+                vocab,
+            )?;
+            (s, "a fresh student (default config: token-first, prompt-first, LoRA r 16 on all projections)".to_string())
+        }
+    };
+    let cfg = dillo_model::train_bench::TrainBenchConfig {
+        batch: a.batch,
+        steps: a.steps,
+        ..Default::default()
+    };
+    eprintln!(
+        "dillo bench train: {which}, {} train examples of {}, batch {}, {} timed steps after {} warm-up, {threads} threads",
+        examples.len(),
+        a.data.display(),
+        cfg.batch,
+        cfg.steps,
+        cfg.warmup
+    );
+    let rows = dillo_model::train_bench::bench_train(&mut student, &examples, &cfg)?;
+    print!("{}", dillo_model::train_bench::markdown(&rows));
+    if let Some(out) = &a.out {
+        let v = serde_json::json!({"student": which, "data": a.data, "threads": threads,
+            "batch": cfg.batch, "steps": cfg.steps, "warmup": cfg.warmup, "rows": rows});
+        crate::write_json_atomically(out, &v)?;
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -220,6 +303,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     match a.command {
         BenchCommand::Steer(a) => run_steer_bench(a),
         BenchCommand::Serve(a) => run_serve_bench(a),
+        BenchCommand::Train(a) => run_train_bench(a),
     }
 }
 

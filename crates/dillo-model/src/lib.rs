@@ -26,6 +26,7 @@ pub mod projector;
 pub mod student;
 pub mod student_groups;
 pub mod train;
+pub mod train_bench;
 
 pub use config::{Fusion, Placement, ProjectorKind, StudentConfig, TrainConfig, VerdictMode};
 pub use error::{ModelError, Result};
