@@ -64,26 +64,16 @@ fn run_train_bench(a: TrainBenchArgs) -> Result<()> {
     let ds = dillo_data::Dataset::open(&a.data)?;
     let examples =
         dillo_model::example::load_examples(&ds, &a.annotations, dillo_data::Split::Train)?;
-    let (mut student, which) = match &a.student {
-        Some(dir) => (
-            dillo_pipeline::demo::load_saved_student(dir)
-                .with_context(|| format!("loading {}", dir.display()))?,
-            format!("student {}", dir.display()),
-        ),
-        None => {
-            let bb = dillo_lm::load_default(&dillo_lm::LoadOptions::default())
-                .context("the default backbone (run scripts/setup-models.sh)")?;
-            let vocab =
-                Student::description_vocab(&bb, examples.iter().map(|e| e.description.clone()));
-            let s = Student::new(
-                bb,
-                StudentConfig::default(),
-                Normalizer::fit(&examples)?,
-                vocab,
-            )?;
-            (s, "a fresh student (default config: token-first, prompt-first, LoRA r 16 on all projections)".to_string())
-        }
-    };
+    let (mut student, which) = saved_or_fresh(a.student.as_deref(), |bb| {
+        let vocab = Student::description_vocab(&bb, examples.iter().map(|e| e.description.clone()));
+        let s = Student::new(
+            bb,
+            StudentConfig::default(),
+            Normalizer::fit(&examples)?,
+            vocab,
+        )?;
+        Ok((s, "a fresh student (default config: token-first, prompt-first, LoRA r 16 on all projections)".to_string()))
+    })?;
     let cfg = dillo_model::train_bench::TrainBenchConfig {
         batch: a.batch,
         steps: a.steps,
@@ -307,6 +297,24 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
 }
 
+/// The saved student at `dir` with its description, or `fresh` on the cached default backbone.
+fn saved_or_fresh(
+    dir: Option<&std::path::Path>,
+    fresh: impl FnOnce(dillo_lm::Backbone) -> Result<(Student, String)>,
+) -> Result<(Student, String)> {
+    match dir {
+        Some(dir) => Ok((
+            dillo_pipeline::demo::load_saved_student(dir)
+                .with_context(|| format!("loading {}", dir.display()))?,
+            format!("student {}", dir.display()),
+        )),
+        None => fresh(
+            dillo_lm::load_default(&dillo_lm::LoadOptions::default())
+                .context("the default backbone (run scripts/setup-models.sh)")?,
+        ),
+    }
+}
+
 fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
     let threads = a
         .threads
@@ -329,15 +337,8 @@ fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
         "both" => vec![true, false],
         s => bail!("--prompt-cache must be on, off or both, not '{s}'"),
     };
-    let (student, which) = match &a.student {
-        Some(dir) => (
-            dillo_pipeline::demo::load_saved_student(dir)
-                .with_context(|| format!("loading {}", dir.display()))?,
-            format!("student {}", dir.display()),
-        ),
-        None => {
-            let bb = dillo_lm::load_default(&dillo_lm::LoadOptions::default())
-                .context("the default backbone (run scripts/setup-models.sh)")?;
+    let (student, which) = saved_or_fresh(a.student.as_deref(), |bb| {
+        {
             // A restricted vocabulary like a trained student's: the tokens of a few MetaWorld-style
             // descriptions.
             let vocab =
@@ -349,14 +350,14 @@ fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
                 Normalizer::identity(256, 5 * 4),
                 vocab,
             )?;
-            (
+            Ok((
                 s,
                 format!(
                     "UNTRAINED student (default config, D_z 256, k 5 x action_dim 4, identity normaliser, {n_vocab}+ token vocabulary from sample phrases)"
                 ),
-            )
+            ))
         }
-    };
+    })?;
     let mut cfg = StudentBenchConfig {
         n: a.n,
         iters: a.iters,

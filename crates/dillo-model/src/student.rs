@@ -375,9 +375,7 @@ impl Student {
                 let hidden = self.backbone.forward_packed(&x, &rows)?.squeeze(0)?;
                 let last: Vec<u32> = (0..n).map(|i| (tp + i * p + p - 1) as u32).collect();
                 let last = hidden.index_select(&Tensor::new(last.as_slice(), &self.device)?, 0)?;
-                let sub = self.backbone.vocab_subset(&self.verdict_ids)?;
-                let two = self.backbone.logits(&last, Some(&sub))?;
-                Ok((two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?)
+                self.verdict_logit(&last)
             }
             (None, VerdictMode::TokenFirst, Placement::PromptFirst) => {
                 let (_, cache) = self.prompt(task)?;
@@ -387,9 +385,7 @@ impl Student {
                 let mut kv = cache.expand(prefix.dim(0)?)?;
                 let h = self.backbone.forward_embeds(&prefix, Some(&mut kv))?;
                 let last = h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)?;
-                let sub = self.backbone.vocab_subset(&self.verdict_ids)?;
-                let two = self.backbone.logits(&last, Some(&sub))?;
-                Ok((two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?)
+                self.verdict_logit(&last)
             }
             (None, mode, placement) => Err(ModelError::Config(format!(
                 "verdict logits without a description need the verdict head, or a token-first \
@@ -851,6 +847,13 @@ impl Student {
         };
         let t = h.dim(1)?;
         Ok(h.narrow(1, t - 1, 1)?.squeeze(1)?)
+    }
+
+    /// The verdict's logit from hidden states (n, H): `l(<success>) - l(<failure>)`, with gradients.
+    fn verdict_logit(&self, hidden: &Tensor) -> Result<Tensor> {
+        let sub = self.backbone.vocab_subset(&self.verdict_ids)?;
+        let two = self.backbone.logits(hidden, Some(&sub))?;
+        Ok((two.narrow(1, 0, 1)? - two.narrow(1, 1, 1)?)?.squeeze(1)?)
     }
 
     /// p(Positive) from hidden states (n, H): 2-way softmax over the verdict tokens.

@@ -200,11 +200,10 @@ impl Worker {
     }
 
     fn step_frame(&mut self, ep: u64, d: u32, after: bool) -> Result<Vec<u8>, String> {
-        let row = self
-            .catalog
+        let catalog = self.catalog.clone();
+        let row = catalog
             .step((ep, d))
-            .ok_or_else(|| format!("no decision step ({ep}, {d})"))?
-            .clone();
+            .ok_or_else(|| format!("no decision step ({ep}, {d})"))?;
         let offset = if after { row.steps_executed } else { 0 };
         if let Some(p) = self.stored(ep, d, offset) {
             return std::fs::read(&p).map_err(|e| format!("{}: {e}", p.display()));
@@ -249,17 +248,17 @@ impl Worker {
             "steered frames need the run's task and variant seed (--task, --variant-seed)"
                 .to_string()
         })?;
-        let records: Vec<DecisionRecord> = self
-            .catalog
+        // The catalog is shared and immutable: hold it by its own handle while the simulator,
+        // which is ours, is borrowed mutably (no copy of the episode's records).
+        let catalog = self.catalog.clone();
+        let records = catalog
             .steered_records(episode)
-            .ok_or_else(|| format!("no steered episode {episode}"))?
-            .to_vec();
+            .ok_or_else(|| format!("no steered episode {episode}"))?;
         let rec = records
             .get(decision)
-            .ok_or_else(|| format!("steered episode {episode} has no decision {decision}"))?
-            .clone();
+            .ok_or_else(|| format!("steered episode {episode} has no decision {decision}"))?;
         if !self.steered.contains_key(&episode) {
-            let snaps = self.replay(task, seed, episode, &records)?;
+            let snaps = self.replay(task, seed, episode, records)?;
             self.steered.insert(episode, snaps);
         }
         let snap = self.steered[&episode][decision].clone();
@@ -273,8 +272,7 @@ impl Worker {
                     .chunk
             }
         };
-        let actions = actions.to_vec();
-        self.render(task, &snap, &actions)
+        self.render(task, &snap, actions)
     }
 
     /// The snapshot before each steered decision: reset the episode's variant and execute the
