@@ -36,8 +36,10 @@ class Adapter:
         can_snapshot, can_render."""
         raise NotImplementedError
 
-    def reset(self, task, init_state):
-        """Start an episode of `task` from initial state `init_state`; return the observation."""
+    def reset(self, task, init_state, seed=None):
+        """Start an episode of `task` from initial state `init_state`; return the observation.
+        `seed` (an int, only passed when the caller gives one) seeds what the environment still
+        draws at reset; an adapter that draws nothing may ignore it."""
         raise NotImplementedError
 
     def step(self, action):
@@ -95,7 +97,10 @@ def _handle(adapter, op, body, dims):
         return json.dumps(info).encode()
     if op == RESET:
         req = json.loads(body.decode())
-        obs = adapter.reset(req["task"], int(req["init_state"]))
+        if "seed" in req:  # only adapters whose reset takes a seed are sent one
+            obs = adapter.reset(req["task"], int(req["init_state"]), seed=int(req["seed"]))
+        else:
+            obs = adapter.reset(req["task"], int(req["init_state"]))
         return _f64s(obs)
     if op == STEP:
         n = len(body) // 8

@@ -38,7 +38,8 @@ class Toy(dillo_bridge.Adapter):
             "has_expert": True,
         }
 
-    def reset(self, task, init_state):
+    def reset(self, task, init_state, seed=None):
+        # The toy draws nothing at reset; a seed is accepted and changes nothing.
         if task not in RADIUS:
             raise KeyError("unknown task %r (known: %s)" % (task, ", ".join(sorted(RADIUS))))
         a = init_state * 0.7

@@ -301,14 +301,15 @@ class LiberoAdapter(dillo_bridge.Adapter):
         s, i = self.task_index[name]
         return self.suites[s].get_task_init_states(i).shape[0]
 
-    def reset(self, task, init_state):
+    def reset(self, task, init_state, seed=None):
         te = self._env(task)
         n = te.init_states.shape[0]
         if not 0 <= init_state < n:
             raise IndexError("init_state %d out of range: %s has %d" % (init_state, task, n))
         # Fixtures (cabinet, stove, rack) are placed by reset()'s sampler in model.body_pos, which
-        # the init state does not cover: seed it so an (task, init_state) pair is reproducible.
-        te.env.seed(init_state)
+        # the init state does not cover: seed it so an (task, init_state) pair is reproducible
+        # (with the init state's number unless the caller gives a seed).
+        te.env.seed(init_state if seed is None else seed)
         te.env.reset()
         te.env.set_init_state(te.init_states[init_state])
         self.cur = te

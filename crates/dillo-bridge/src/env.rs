@@ -1,7 +1,9 @@
 //! [`BridgeEnv`]: an environment process behind dillo-sim's [`Env`] trait.
 use std::cell::RefCell;
 
-use dillo_sim::{Env, EnvSpec, PrivilegedState, SimError, Snapshot, Step, StepInfo, TaskVariant};
+use dillo_sim::{
+    Contact, Env, EnvSpec, PrivilegedState, Reset, SimError, Snapshot, Step, StepInfo, TaskVariant,
+};
 use serde_json::Value;
 
 use crate::error::{BridgeError, Result};
@@ -21,10 +23,11 @@ pub struct RgbFrame {
 
 /// An environment in another process.
 ///
-/// [`Env::reset`] starts an episode of the current task (see [`BridgeEnv::set_task`]) from initial
-/// state `variant.index`; [`BridgeEnv::reset_task`] names both. The privileged state of
-/// [`Env::privileged_state`] is read from the environment's JSON (missing fields get neutral
-/// values); [`BridgeEnv::privileged_json`] returns all of it (every object's pose for LIBERO).
+/// [`Env::reset`] starts an episode of the current task (see [`BridgeEnv::set_task`]) from the
+/// stored initial state its [`Reset`] names; [`BridgeEnv::reset_task`] names both. The privileged
+/// state of [`Env::privileged_state`] is read from the environment's JSON (missing core fields get
+/// neutral values; the contact part is there only when the JSON reports one of its fields);
+/// [`BridgeEnv::privileged_json`] returns all of it (every object's pose for LIBERO).
 pub struct BridgeEnv {
     proc: RefCell<BridgeProcess>,
     hello: Hello,
@@ -123,10 +126,25 @@ impl BridgeEnv {
         Ok(())
     }
 
-    /// Start an episode of `task` from initial state `init_state`.
+    /// Start an episode of `task` from initial state `init_state`, with the adapter's own seed
+    /// rule.
     pub fn reset_task(&mut self, task: &str, init_state: usize) -> Result<Vec<f64>> {
+        self.reset_task_seeded(task, init_state, None)
+    }
+
+    /// [`BridgeEnv::reset_task`] with an explicit reset seed (sent only when given; an adapter
+    /// whose `reset` takes no seed answers with an error naming it).
+    pub fn reset_task_seeded(
+        &mut self,
+        task: &str,
+        init_state: usize,
+        seed: Option<u64>,
+    ) -> Result<Vec<f64>> {
         self.set_task(task)?;
-        let req = serde_json::json!({"task": task, "init_state": init_state});
+        let mut req = serde_json::json!({"task": task, "init_state": init_state});
+        if let Some(seed) = seed {
+            req["seed"] = seed.into();
+        }
         let body = self
             .proc
             .get_mut()
@@ -338,6 +356,9 @@ pub fn privileged_from_json(v: &Value, steps: usize) -> PrivilegedState {
         + (object_pos[2] - goal[2]).powi(2))
     .sqrt();
     let flag = |k: &str| v.get(k).and_then(Value::as_bool).unwrap_or(false);
+    let reports_contact = ["left_pad", "right_pad", "touching", "near_object"]
+        .iter()
+        .any(|k| v.get(*k).is_some());
     PrivilegedState {
         step: v
             .get("step")
@@ -352,15 +373,17 @@ pub fn privileged_from_json(v: &Value, steps: usize) -> PrivilegedState {
         object_pos,
         object_quat: quat,
         goal,
-        left_pad: vec3(v, "left_pad").unwrap_or(tcp),
-        right_pad: vec3(v, "right_pad").unwrap_or(tcp),
-        touching: flag("touching"),
-        near_object: flag("near_object"),
         obj_to_target: v
             .get("obj_to_target")
             .and_then(Value::as_f64)
             .unwrap_or(dist),
         success: flag("success"),
+        contact: reports_contact.then(|| Contact {
+            left_pad: vec3(v, "left_pad").unwrap_or(tcp),
+            right_pad: vec3(v, "right_pad").unwrap_or(tcp),
+            touching: flag("touching"),
+            near_object: flag("near_object"),
+        }),
     }
 }
 
@@ -369,9 +392,17 @@ impl Env for BridgeEnv {
         &self.spec
     }
 
-    fn reset(&mut self, variant: &TaskVariant) -> std::result::Result<Vec<f64>, SimError> {
+    /// Takes a stored initial state ([`Reset::init_state`], or a variant without a reset vector,
+    /// by its index); the seed, when given, travels with RESET.
+    fn reset(&mut self, reset: &Reset) -> std::result::Result<Vec<f64>, SimError> {
+        let Some(init_state) = reset.init_state_index() else {
+            return Err(SimError::InvalidVariant(format!(
+                "environment `{}` starts from a stored initial state, not from a reset vector",
+                self.hello.name
+            )));
+        };
         let task = self.task.clone();
-        self.reset_task(&task, variant.index)
+        self.reset_task_seeded(&task, init_state, reset.seed)
             .map_err(|e| sim_err(&self.hello.name, e))
     }
 

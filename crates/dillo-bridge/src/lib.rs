@@ -13,10 +13,10 @@
 //!
 //! ```no_run
 //! use dillo_bridge::{BridgeCommand, BridgeEnv};
-//! use dillo_sim::{Env, TaskVariant};
+//! use dillo_sim::{Env, Reset};
 //! let cmd = BridgeCommand::new("python3", &["bridges/toy_env.py"]);
 //! let mut env = BridgeEnv::spawn(&cmd, Some("reach-near"))?;
-//! let obs = env.reset(&TaskVariant::from_params(0, vec![]))?;
+//! let obs = env.reset(&Reset::init_state(0))?;
 //! let step = env.step(&[0.5, 0.0])?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```

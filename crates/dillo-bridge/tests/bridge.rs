@@ -3,6 +3,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use dillo_bridge::{BridgeCommand, BridgeEnv, BridgeError, BridgePool};
+use dillo_sim::Reset;
 use dillo_sim::{Env, TaskVariant};
 
 fn toy(env: &[(&str, &str)]) -> BridgeCommand {
@@ -19,9 +20,7 @@ fn toy(env: &[(&str, &str)]) -> BridgeCommand {
 
 /// Steer the point mass toward the goal until success or the step limit.
 fn run_to_goal(env: &mut BridgeEnv, init_state: usize) -> (bool, usize) {
-    let mut obs = env
-        .reset(&TaskVariant::from_params(init_state, vec![]))
-        .unwrap();
+    let mut obs = env.reset(&Reset::init_state(init_state)).unwrap();
     for t in 1..=100 {
         let a = [
             ((obs[2] - obs[0]) * 5.0) as f32,
@@ -87,7 +86,7 @@ fn hello_reset_step_privileged_and_render_work_end_to_end() {
 #[test]
 fn snapshot_and_restore_replay_identically() {
     let mut env = BridgeEnv::spawn(&toy(&[]), Some("reach-near")).unwrap();
-    env.reset(&TaskVariant::from_params(1, vec![])).unwrap();
+    env.reset(&Reset::init_state(1)).unwrap();
     env.step(&[0.3, -0.2]).unwrap();
     let snap = env.snapshot().unwrap();
     let a = env.step(&[1.0, 1.0]).unwrap();
@@ -125,13 +124,31 @@ fn bad_requests_get_clear_errors_and_the_process_keeps_serving() {
     assert!(e.to_string().contains("refused 'restore'"), "{e}");
     env.reset_task("reach-near", 2).unwrap();
     assert!(env.step(&[0.1, 0.1]).is_ok());
+    // Through the Env trait: a stored initial state (or a variant naming one by its index), a
+    // seed sent along, and a reset vector refused by name.
+    let by_state = env.reset(&Reset::init_state(2)).unwrap();
+    let by_index = env
+        .reset(&Reset::variant(&TaskVariant::from_params(2, vec![])))
+        .unwrap();
+    let seeded = env.reset(&Reset::init_state(2).with_seed(11)).unwrap();
+    assert_eq!(by_state, by_index);
+    assert_eq!(by_state, seeded);
+    let e = env
+        .reset(&Reset::variant(&TaskVariant::from_params(
+            0,
+            vec![0.1, 0.2],
+        )))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not from a reset vector"), "{e}");
+    assert!(env.step(&[0.1, 0.1]).is_ok());
 }
 
 #[test]
 fn a_crash_names_the_exit_status_and_quotes_stderr() {
     let mut env =
         BridgeEnv::spawn(&toy(&[("TOY_CRASH_AT_STEP", "3")]), Some("reach-near")).unwrap();
-    env.reset(&TaskVariant::from_params(0, vec![])).unwrap();
+    env.reset(&Reset::init_state(0)).unwrap();
     env.step(&[0.0, 0.0]).unwrap();
     env.step(&[0.0, 0.0]).unwrap();
     let e = env.step(&[0.0, 0.0]).unwrap_err().to_string();
@@ -150,7 +167,7 @@ fn a_hung_process_is_killed_at_the_deadline() {
     let mut cmd = toy(&[("TOY_HANG_AT_STEP", "1")]);
     cmd.timeout = Duration::from_millis(600);
     let mut env = BridgeEnv::spawn(&cmd, Some("reach-near")).unwrap();
-    env.reset(&TaskVariant::from_params(0, vec![])).unwrap();
+    env.reset(&Reset::init_state(0)).unwrap();
     let t0 = Instant::now();
     let e = env.step(&[0.0, 0.0]).unwrap_err().to_string();
     assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());

@@ -1,6 +1,7 @@
 //! The bridge against the real LIBERO (`make test-libero`; needs `scripts/setup.sh libero`).
 //! Ignored in `make test`: the venv is 2.1 GB and a LIBERO episode takes seconds.
 use dillo_bridge::{libero, BridgeEnv};
+use dillo_sim::Reset;
 use dillo_sim::{Env, TaskVariant};
 
 fn libero_object() -> BridgeEnv {
@@ -34,7 +35,7 @@ fn libero_object_resets_steps_snapshots_and_renders() {
     assert_eq!(env.reset_task(&task, 0).unwrap(), obs);
     assert_ne!(env.reset_task(&task, 1).unwrap(), obs);
 
-    env.reset(&TaskVariant::from_params(0, vec![])).unwrap();
+    env.reset(&Reset::init_state(0)).unwrap();
     let a = [0.3, -0.2, 0.1, 0.0, 0.0, 0.0, -1.0];
     env.step(&a).unwrap();
     let snap = env.snapshot().unwrap();

@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use dillo_sim::experts::ScriptedExpert;
 use dillo_sim::parity;
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 
 /// Tolerance of `dillo sim parity` on observations and rewards.
@@ -134,7 +135,7 @@ fn run_render(
 ) -> Result<()> {
     use dillo_sim::render::{RenderConfig, Renderer};
     let mut env = MetaWorldEnv::new(task)?;
-    let mut obs = env.reset(&TaskVariant::mt1(task, seed, variant)?)?;
+    let mut obs = env.reset(&Reset::variant(&TaskVariant::mt1(task, seed, variant)?))?;
     let expert = ScriptedExpert::new(task);
     for _ in 0..steps {
         obs = env.step(&expert.act(&obs))?.obs;
@@ -181,7 +182,7 @@ struct EpisodeOutcome {
 
 fn scripted_episode(env: &mut MetaWorldEnv, variant: &TaskVariant) -> Result<EpisodeOutcome> {
     let expert = ScriptedExpert::new(env.task());
-    let mut obs = env.reset(variant)?;
+    let mut obs = env.reset(&Reset::variant(variant))?;
     let mut first_success = None;
     loop {
         let step = env.step(&expert.act(&obs))?;
@@ -246,7 +247,7 @@ fn run_bench(task: Task, steps: usize) -> Result<()> {
     let expert = ScriptedExpert::new(task);
     // Record the scripted actions first, so the timed loop only steps the simulator.
     let mut actions = Vec::with_capacity(steps);
-    let mut obs = env.reset(&variants[0])?;
+    let mut obs = env.reset(&Reset::variant(&variants[0]))?;
     let mut episode = 0;
     while actions.len() < steps {
         let a = expert.act(&obs);
@@ -255,16 +256,16 @@ fn run_bench(task: Task, steps: usize) -> Result<()> {
         obs = step.obs;
         if step.truncated {
             episode += 1;
-            obs = env.reset(&variants[episode % variants.len()])?;
+            obs = env.reset(&Reset::variant(&variants[episode % variants.len()]))?;
         }
     }
     let mut current = 0;
-    env.reset(&variants[0])?;
+    env.reset(&Reset::variant(&variants[0]))?;
     let start = Instant::now();
     for (ep, a) in &actions {
         if *ep != current {
             current = *ep;
-            env.reset(&variants[current % variants.len()])?;
+            env.reset(&Reset::variant(&variants[current % variants.len()]))?;
         }
         env.step(a)?;
     }

@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use dillo_data::Dataset;
 use dillo_eval::viz::{contact_sheet, SheetImage, SheetLayout, SheetLine, SheetRow};
+use dillo_sim::Reset;
 
 #[derive(Args)]
 pub struct VizArgs {
@@ -269,7 +270,7 @@ fn run_steer(a: SteerVizArgs) -> Result<()> {
     records.sort_by_key(|r| r.step);
     let variants = TaskVariant::mt1_all(a.task, a.variant_seed);
     let mut env = MetaWorldEnv::new(a.task)?;
-    env.reset(&variants[a.episode % variants.len()])?;
+    env.reset(&Reset::variant(&variants[a.episode % variants.len()]))?;
     let mut renderer = Renderer::new(&mut env, RenderConfig { width, height })
         .context("`dillo viz steer` renders the candidates' outcomes")?;
     let n = records.len().min(a.max_decisions);

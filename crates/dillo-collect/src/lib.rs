@@ -16,6 +16,7 @@ use dillo_data::{ChunkStates, DataError, DatasetWriter, DecisionStep, Dims, Samp
 use dillo_policy::eval::add_obs_noise;
 use dillo_policy::{checkpoint, ActionChunk, Device, Policy, PolicyError};
 use dillo_sim::render::RenderError;
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, SimError, Snapshot, Task, TaskVariant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -204,7 +205,7 @@ fn push_state(s: &mut ChunkStates, p: &PrivilegedState) {
     s.gripper.push(p.gripper_opening);
     s.object_pos.extend(p.object_pos);
     s.object_quat.extend(p.object_quat);
-    s.touching.push(p.touching);
+    s.touching.push(p.touching());
     s.obj_to_target.push(p.obj_to_target);
 }
 
@@ -291,7 +292,7 @@ pub fn roll_out<E: Env + ?Sized>(
 ) -> Result<Vec<DecisionStep>, CollectError> {
     let k = policy.k();
     let max_steps = env.spec().max_episode_steps;
-    let mut obs = env.reset(variant)?;
+    let mut obs = env.reset(&Reset::variant(variant))?;
     let mut rows: Vec<DecisionStep> = Vec::new();
     let mut t = 0usize;
     let mut success_step: Option<usize> = None;

@@ -12,6 +12,7 @@ use dillo_teacher::value::{value_samples, ValueSample};
 use serde::Serialize;
 
 use crate::{PipelineError, Result};
+use dillo_sim::Reset;
 
 /// Settings of a value-model fit.
 #[derive(Debug, Clone)]
@@ -305,7 +306,7 @@ fn replay_value_scores(
     let mut scores = Scores::new();
     for episode in 0..episodes {
         let mut obs = env
-            .reset(&variants[episode % variants.len()])
+            .reset(&Reset::variant(&variants[episode % variants.len()]))
             .map_err(sim)?;
         let (mut steps, mut decision) = (0usize, 0u32);
         while steps < max_steps {

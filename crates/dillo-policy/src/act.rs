@@ -33,6 +33,7 @@ use crate::types::{
     validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
+use dillo_sim::Reset;
 
 /// MetaWorld's observation slices that become tokens.
 const METAWORLD_TOKENS: [(usize, usize); 5] = [(0, 4), (4, 11), (18, 22), (22, 29), (36, 39)];
@@ -771,7 +772,7 @@ pub fn collect_demos(cfg: &ActConfig, variant_seed: u32) -> Result<Demos> {
         let expert = ScriptedExpert::new(task);
         for e in 0..cfg.demos_per_task {
             d.attempted += 1;
-            let mut obs = env.reset(&variants[e % variants.len()])?;
+            let mut obs = env.reset(&Reset::variant(&variants[e % variants.len()]))?;
             let (mut seen, mut labels) = (Vec::new(), Vec::new());
             let mut success_at = None;
             for step in 0..dillo_sim::metaworld::MAX_PATH_LENGTH {

@@ -11,6 +11,7 @@ use crate::error::Result;
 use crate::nn::randn;
 use crate::types::SuccessStats;
 use crate::Policy;
+use dillo_sim::Reset;
 
 /// Default MT1 seed of the held-out evaluation variants (training uses seed 42).
 pub const HELD_OUT_VARIANT_SEED: u32 = 1042;
@@ -116,7 +117,7 @@ pub fn run_episode(
     rng: &mut dyn RngCore,
 ) -> Result<EpisodeOutcome> {
     let task = env.task().name();
-    let mut obs = env.reset(variant)?;
+    let mut obs = env.reset(&Reset::variant(variant))?;
     let mut out = EpisodeOutcome {
         success: false,
         steps: 0,

@@ -10,12 +10,12 @@
 //!
 //! ```no_run
 //! use dillo_policy::{checkpoint, Policy};
-//! use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+//! use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 //! use rand::SeedableRng;
 //! let dev = candle_core::Device::Cpu;
 //! let policy = checkpoint::load_any("runs/sac-drawer/threshold-0.50".as_ref(), &dev)?;
 //! let mut env = MetaWorldEnv::new(Task::DrawerOpen)?;
-//! let obs = env.reset(&TaskVariant::mt1(Task::DrawerOpen, 1042, 0)?)?;
+//! let obs = env.reset(&Reset::variant(&TaskVariant::mt1(Task::DrawerOpen, 1042, 0)?))?;
 //! let z = policy.encode("drawer-open-v3", &obs)?;           // D_z = policy.meta().latent_dim
 //! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
 //! let chunks = policy.propose(&z, "drawer-open-v3", &obs, 5, &mut rng)?; // 5 x [k, 4]

@@ -43,6 +43,7 @@ use crate::types::{
     validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
+use dillo_sim::Reset;
 
 const LOG_STD_MIN: f64 = -5.0;
 const LOG_STD_MAX: f64 = 2.0;
@@ -677,7 +678,7 @@ impl SacTrainer {
         let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
         let mut ok = 0;
         for e in 0..self.cfg.expert_episodes {
-            let mut obs = env.reset(&variants[e % variants.len()])?;
+            let mut obs = env.reset(&Reset::variant(&variants[e % variants.len()]))?;
             let (mut steps, mut success_at) = (0usize, None::<usize>);
             'episode: loop {
                 let start = obs.clone();
@@ -931,7 +932,7 @@ impl SacTrainer {
         while self.progress.env_steps < tc.total_env_steps {
             // One episode.
             let variant = &variants[self.rng.gen_range(0..variants.len())];
-            let mut obs = env.reset(variant)?;
+            let mut obs = env.reset(&Reset::variant(variant))?;
             let (mut steps, mut success_at, mut ep_ret) = (0usize, None::<usize>, 0.0);
             loop {
                 let chunk: Vec<f32> =

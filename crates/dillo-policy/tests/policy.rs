@@ -3,6 +3,7 @@ use std::path::Path;
 
 use dillo_policy::sac::{PolicyTrainConfig, SacConfig, SacNet, SacPolicy, SacTrainer};
 use dillo_policy::{checkpoint, ActionChunk, Device, Latent, Policy, PolicyError};
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -19,7 +20,7 @@ fn tiny_net(k: usize) -> SacNet {
 fn first_obs(task: Task) -> Vec<f64> {
     dillo_policy::set_threads(Some(1));
     let mut env = MetaWorldEnv::new(task).expect("scene loads (run scripts/setup.sh first)");
-    env.reset(&TaskVariant::mt1(task, 1042, 0).unwrap())
+    env.reset(&Reset::variant(&TaskVariant::mt1(task, 1042, 0).unwrap()))
         .unwrap()
 }
 

@@ -16,6 +16,7 @@ use dillo_sim::{Env, MetaWorldEnv, Snapshot, Task, TaskVariant};
 use dillo_steer::records::DecisionRecord;
 
 use crate::catalog::Catalog;
+use dillo_sim::Reset;
 
 /// Which frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -286,7 +287,7 @@ impl Worker {
     ) -> Result<Vec<Snapshot>, String> {
         let variants = TaskVariant::mt1_all(task, seed);
         let (env, _) = self.sim(task)?;
-        env.reset(&variants[episode % variants.len()])
+        env.reset(&Reset::variant(&variants[episode % variants.len()]))
             .map_err(|e| e.to_string())?;
         let dim = env.spec().action_dim;
         let mut snaps = Vec::with_capacity(records.len());

@@ -18,9 +18,18 @@ pub struct EnvSpec {
     pub control_dt: f64,
 }
 
-/// Diagnostics returned with every step (MetaWorld's `info` dict).
+/// Diagnostics returned with every step (Gymnasium's `info` dict): what every environment can
+/// report, plus the parts only one simulator has.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct StepInfo {
+    /// MetaWorld's reward terms and grasp flags; `None` for environments without them (the
+    /// process bridge).
+    pub metaworld: Option<MetaWorldStepInfo>,
+}
+
+/// MetaWorld's `info` dict for one step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct MetaWorldStepInfo {
     /// Tool-centre point within 3 cm of the object.
     pub near_object: bool,
     /// The task's grasp criterion.
@@ -33,6 +42,68 @@ pub struct StepInfo {
     pub obj_to_target: f64,
     /// Reward before any scaling.
     pub unscaled_reward: f64,
+}
+
+/// Where an episode starts: a placement drawn for the task, or one of its stored initial states.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Start {
+    /// A task variant: MetaWorld's reset vector (object and goal placement). A variant with no
+    /// reset vector names a stored initial state by its `index` (how episode plans that mix
+    /// simulators carry LIBERO's initial states).
+    Variant(TaskVariant),
+    /// Stored initial state number `i` (LIBERO's `init_states`).
+    InitState(usize),
+}
+
+/// The argument of [`Env::reset`] (Gymnasium's `reset(seed=, options=)`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Reset {
+    /// Where the episode starts.
+    pub start: Start,
+    /// Seed for whatever the environment still draws at reset once the start is fixed (LIBERO
+    /// places its fixtures by a sampler). `None`: the environment's own rule (LIBERO seeds with
+    /// the initial state's number). MetaWorld draws nothing at reset and ignores it.
+    pub seed: Option<u64>,
+}
+
+impl Reset {
+    /// Start from `variant` (cloned), with the environment's own seed rule.
+    pub fn variant(variant: &TaskVariant) -> Self {
+        Self {
+            start: Start::Variant(variant.clone()),
+            seed: None,
+        }
+    }
+
+    /// Start from stored initial state `index`, with the environment's own seed rule.
+    pub fn init_state(index: usize) -> Self {
+        Self {
+            start: Start::InitState(index),
+            seed: None,
+        }
+    }
+
+    /// The same start with an explicit reset seed.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = Some(seed);
+        self
+    }
+
+    /// The stored initial state this reset names: [`Start::InitState`], or a variant without a
+    /// reset vector (its index). `None` for a placement vector.
+    pub fn init_state_index(&self) -> Option<usize> {
+        match &self.start {
+            Start::InitState(i) => Some(*i),
+            Start::Variant(v) if v.params.is_empty() => Some(v.index),
+            Start::Variant(_) => None,
+        }
+    }
+}
+
+impl From<&TaskVariant> for Reset {
+    fn from(variant: &TaskVariant) -> Self {
+        Self::variant(variant)
+    }
 }
 
 /// What one `step` returns.
@@ -52,7 +123,8 @@ pub struct Step {
     pub info: StepInfo,
 }
 
-/// Privileged simulator state: what the teacher may see and the student never does.
+/// Privileged simulator state: what the teacher may see and the student never does. A core that
+/// every simulator fills, plus [`Contact`] where the simulator exposes its fingers' contacts.
 ///
 /// Positions are metres in the world frame (x right, y forward, z up, seen from the robot).
 /// Quaternions are scalar-first `(w, x, y, z)` whatever the observation vector uses.
@@ -72,6 +144,17 @@ pub struct PrivilegedState {
     pub object_quat: [f64; 4],
     /// Goal position.
     pub goal: [f64; 3],
+    /// Object-to-target distance used by the success test.
+    pub obj_to_target: f64,
+    /// Whether the task's success criterion holds.
+    pub success: bool,
+    /// The fingers' contact state; `None` where the simulator does not report it.
+    pub contact: Option<Contact>,
+}
+
+/// The fingers against the task object (MetaWorld reports it; LIBERO's adapter does not).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Contact {
     /// Left finger pad position.
     pub left_pad: [f64; 3],
     /// Right finger pad position.
@@ -80,10 +163,24 @@ pub struct PrivilegedState {
     pub touching: bool,
     /// Tool-centre point within 3 cm of the object.
     pub near_object: bool,
-    /// Object-to-target distance used by the success test.
-    pub obj_to_target: f64,
-    /// Whether the task's success criterion holds.
-    pub success: bool,
+}
+
+impl PrivilegedState {
+    /// Both pads press on the object; false where contacts are not reported.
+    pub fn touching(&self) -> bool {
+        self.contact.is_some_and(|c| c.touching)
+    }
+
+    /// The contact state, or the neutral one where it is not reported: both pads at the
+    /// tool-centre point, no contact, not near.
+    pub fn contact_or_neutral(&self) -> Contact {
+        self.contact.unwrap_or(Contact {
+            left_pad: self.tcp,
+            right_pad: self.tcp,
+            touching: false,
+            near_object: false,
+        })
+    }
 }
 
 /// A full, restorable copy of an environment's state: physics (MuJoCo's integration state) and the
@@ -109,8 +206,10 @@ pub struct Snapshot {
 pub trait Env {
     /// Static facts: dimensions, step limit.
     fn spec(&self) -> &EnvSpec;
-    /// Start an episode in the given task variant; returns the first observation.
-    fn reset(&mut self, variant: &TaskVariant) -> Result<Vec<f64>, SimError>;
+    /// Start an episode as `reset` says; returns the first observation. A start this
+    /// environment cannot take (a stored initial state on MetaWorld, a placement vector through
+    /// the bridge) is an error naming it.
+    fn reset(&mut self, reset: &Reset) -> Result<Vec<f64>, SimError>;
     /// Apply one action (length `action_dim`, finite values; MetaWorld clips to `[-1, 1]`).
     fn step(&mut self, action: &[f32]) -> Result<Step, SimError>;
     /// Privileged state at the current step.

@@ -10,10 +10,10 @@
 //! `scripts/setup.sh` (see [`assets`]).
 //!
 //! ```no_run
-//! use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+//! use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 //! let mut env = MetaWorldEnv::new(Task::DrawerOpen)?;
 //! let variant = TaskVariant::mt1(Task::DrawerOpen, 42, 0)?;
-//! let mut obs = env.reset(&variant)?;
+//! let mut obs = env.reset(&Reset::variant(&variant))?;
 //! let expert = dillo_sim::experts::ScriptedExpert::new(Task::DrawerOpen);
 //! for _ in 0..500 {
 //!     let step = env.step(&expert.act(&obs))?;
@@ -36,7 +36,10 @@ pub mod render;
 pub mod reward;
 pub mod variants;
 
-pub use env::{step_chunk, ChunkEnd, Env, EnvSpec, PrivilegedState, Snapshot, Step, StepInfo};
+pub use env::{
+    step_chunk, ChunkEnd, Contact, Env, EnvSpec, MetaWorldStepInfo, PrivilegedState, Reset,
+    Snapshot, Start, Step, StepInfo,
+};
 pub use error::SimError;
 pub use metaworld::{MetaWorldEnv, Task};
 pub use variants::TaskVariant;

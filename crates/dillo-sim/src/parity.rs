@@ -9,6 +9,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
+use crate::Reset;
 use crate::{Env, MetaWorldEnv, SimError, Task, TaskVariant};
 
 /// One recorded step.
@@ -200,7 +201,7 @@ pub fn replay(episodes: &[RecordedEpisode]) -> Result<ParityReport, SimError> {
                 &mut envs.last_mut().expect("just pushed").1
             }
         };
-        let obs = env.reset(&ep.variant)?;
+        let obs = env.reset(&Reset::variant(&ep.variant))?;
         let note = |report: &mut ParityReport, step: usize, got: &[f64], want: &[f64]| {
             let (d, i) = max_abs_diff(got, want);
             if d > report.max_obs_abs_diff || report.worst_obs_at.is_none() {

@@ -1,6 +1,7 @@
 //! Behaviour of the MetaWorld environments beyond parity: input validation, observation layout,
 //! snapshots, privileged state, rewards and the scripted experts.
 use dillo_sim::experts::ScriptedExpert;
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, SimError, Task, TaskVariant};
 
 fn env_and_variant(task: Task, index: usize) -> (MetaWorldEnv, TaskVariant) {
@@ -13,7 +14,7 @@ fn bad_actions_are_rejected_with_a_clear_error() {
     let (mut env, v) = env_and_variant(Task::Soccer, 0);
     let err = env.step(&[0.0; 4]).unwrap_err();
     assert!(matches!(err, SimError::NotReady(_)), "{err}");
-    env.reset(&v).unwrap();
+    env.reset(&Reset::variant(&v)).unwrap();
     let err = env.step(&[0.0; 3]).unwrap_err().to_string();
     assert!(err.contains("expected 4 values, got 3"), "{err}");
     let err = env
@@ -29,21 +30,35 @@ fn bad_actions_are_rejected_with_a_clear_error() {
 fn bad_variants_are_rejected() {
     let (mut env, _) = env_and_variant(Task::Soccer, 0);
     let short = TaskVariant::from_params(0, vec![0.0, 0.6, 0.03]);
-    let err = env.reset(&short).unwrap_err().to_string();
+    let err = env.reset(&Reset::variant(&short)).unwrap_err().to_string();
     assert!(err.contains("needs a reset vector of 6 values"), "{err}");
     let too_close = TaskVariant::from_params(0, vec![0.0, 0.7, 0.03, 0.0, 0.8, 0.0]);
-    let err = env.reset(&too_close).unwrap_err().to_string();
+    let err = env
+        .reset(&Reset::variant(&too_close))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("within 0.15 m"), "{err}");
     let nan = TaskVariant::from_params(0, vec![f64::NAN, 0.7, 0.03, 0.0, 0.8, 0.0]);
-    assert!(env.reset(&nan).is_err());
+    assert!(env.reset(&Reset::variant(&nan)).is_err());
     assert!(TaskVariant::mt1(Task::Soccer, 42, 50).is_err());
+    // MetaWorld has no stored initial states to start from.
+    let err = env.reset(&Reset::init_state(3)).unwrap_err().to_string();
+    assert!(err.contains("not from a stored initial state"), "{err}");
+}
+
+#[test]
+fn a_reset_seed_changes_nothing_on_metaworld() {
+    let (mut env, v) = env_and_variant(Task::DrawerOpen, 2);
+    let plain = env.reset(&Reset::variant(&v)).unwrap();
+    let seeded = env.reset(&Reset::variant(&v).with_seed(7)).unwrap();
+    assert_eq!(plain, seeded);
 }
 
 #[test]
 fn observation_layout_matches_metaworld() {
     for task in Task::ALL {
         let (mut env, v) = env_and_variant(task, 3);
-        let obs = env.reset(&v).unwrap();
+        let obs = env.reset(&Reset::variant(&v)).unwrap();
         assert_eq!(obs.len(), 39);
         // Reset: the previous frame is a copy of the current one.
         assert_eq!(obs[0..18], obs[18..36], "{task}");
@@ -70,7 +85,7 @@ fn observation_layout_matches_metaworld() {
 #[test]
 fn drawer_goal_is_in_front_of_the_closed_drawer() {
     let (mut env, v) = env_and_variant(Task::DrawerOpen, 0);
-    let obs = env.reset(&v).unwrap();
+    let obs = env.reset(&Reset::variant(&v)).unwrap();
     let p = &v.params;
     assert!((obs[36] - p[0]).abs() < 1e-12);
     assert!((obs[37] - (p[1] - 0.36)).abs() < 1e-12);
@@ -83,7 +98,7 @@ fn drawer_goal_is_in_front_of_the_closed_drawer() {
 #[test]
 fn episodes_truncate_at_500_steps_and_then_refuse_to_step() {
     let (mut env, v) = env_and_variant(Task::DrawerOpen, 1);
-    env.reset(&v).unwrap();
+    env.reset(&Reset::variant(&v)).unwrap();
     for t in 1..=500 {
         let s = env.step(&[0.0, 0.0, 0.0, 0.0]).unwrap();
         assert_eq!(s.truncated, t == 500);
@@ -97,7 +112,7 @@ fn snapshot_and_restore_replay_bit_for_bit() {
     for task in Task::ALL {
         let (mut env, v) = env_and_variant(task, 5);
         let expert = ScriptedExpert::new(task);
-        let mut obs = env.reset(&v).unwrap();
+        let mut obs = env.reset(&Reset::variant(&v)).unwrap();
         for _ in 0..40 {
             obs = env.step(&expert.act(&obs)).unwrap().obs;
         }
@@ -111,7 +126,7 @@ fn snapshot_and_restore_replay_bit_for_bit() {
         }
         // Restore into a different, freshly reset environment of the same task.
         let (mut other, v2) = env_and_variant(task, 9);
-        other.reset(&v2).unwrap();
+        other.reset(&Reset::variant(&v2)).unwrap();
         other.restore(&snap).unwrap();
         assert_eq!(other.last_obs().unwrap(), obs.as_slice());
         let mut o = obs.clone();
@@ -134,7 +149,7 @@ fn snapshot_and_restore_replay_bit_for_bit() {
 #[test]
 fn snapshots_of_another_task_are_refused() {
     let (mut soccer, v) = env_and_variant(Task::Soccer, 0);
-    soccer.reset(&v).unwrap();
+    soccer.reset(&Reset::variant(&v)).unwrap();
     let snap = soccer.snapshot().unwrap();
     let (mut drawer, _) = env_and_variant(Task::DrawerOpen, 0);
     let err = drawer.restore(&snap).unwrap_err().to_string();
@@ -150,7 +165,7 @@ fn rewards_rise_as_the_expert_works_and_success_is_reported() {
     for task in Task::ALL {
         let (mut env, v) = env_and_variant(task, 0);
         let expert = ScriptedExpert::new(task);
-        let mut obs = env.reset(&v).unwrap();
+        let mut obs = env.reset(&Reset::variant(&v)).unwrap();
         let first = env.step(&expert.act(&obs)).unwrap();
         obs = first.obs.clone();
         let mut best = first.reward;
@@ -178,7 +193,7 @@ fn rewards_rise_as_the_expert_works_and_success_is_reported() {
 fn pushing_the_ball_moves_it_and_the_teacher_can_see_contact_state() {
     let (mut env, v) = env_and_variant(Task::Soccer, 2);
     let expert = ScriptedExpert::new(Task::Soccer);
-    let mut obs = env.reset(&v).unwrap();
+    let mut obs = env.reset(&Reset::variant(&v)).unwrap();
     let start = env.privileged_state().unwrap().object_pos;
     for _ in 0..150 {
         obs = env.step(&expert.act(&obs)).unwrap().obs;

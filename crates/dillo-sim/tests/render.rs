@@ -1,6 +1,7 @@
 //! Offscreen rendering of the three tasks. Where this machine has no EGL/OpenGL the tests fail, saying
 //! what to install (`make setup` does it); `--skip render` deselects them on purpose.
 use dillo_sim::render::{probe, RenderConfig, RenderError, Renderer};
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 
 fn require_renderer() {
@@ -27,7 +28,8 @@ fn each_task_renders_a_deterministic_nontrivial_frame_from_its_cameras() {
     require_renderer();
     for task in Task::ALL {
         let mut env = MetaWorldEnv::new(task).unwrap();
-        env.reset(&TaskVariant::mt1(task, 42, 0).unwrap()).unwrap();
+        env.reset(&Reset::variant(&TaskVariant::mt1(task, 42, 0).unwrap()))
+            .unwrap();
         let cfg = RenderConfig {
             width: 160,
             height: 120,

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::records::DecisionRecord;
 use crate::{Describe, Judge, SteerError, Steerer};
+use dillo_sim::Reset;
 
 /// Sees the evaluation as it runs: every steered decision and every finished episode pair.
 pub trait EvalObserver {
@@ -401,7 +402,7 @@ fn run_arm<E: Env>(
     };
     let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
     let max_steps = env.spec().max_episode_steps;
-    let mut obs = env.reset(variant).map_err(sim)?;
+    let mut obs = env.reset(&Reset::variant(variant)).map_err(sim)?;
     let (mut t, mut decision) = (0usize, 0u64);
     while t < max_steps {
         let mut rng = decision_rng(seed, index as u64, decision);

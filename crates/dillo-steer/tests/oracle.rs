@@ -2,6 +2,7 @@
 //! expert's actions (toward the drawer handle) is Positive, holding still is Negative, and judging
 //! leaves the caller's simulator untouched.
 use dillo_sim::experts::ScriptedExpert;
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use dillo_steer::oracle::OracleJudge;
 use dillo_steer::Judge;
@@ -10,7 +11,9 @@ use dillo_steer::Judge;
 fn the_oracle_accepts_progress_and_refuses_standing_still() {
     let task = Task::DrawerOpen;
     let mut env = MetaWorldEnv::new(task).unwrap();
-    let obs = env.reset(&TaskVariant::mt1(task, 42, 3).unwrap()).unwrap();
+    let obs = env
+        .reset(&Reset::variant(&TaskVariant::mt1(task, 42, 3).unwrap()))
+        .unwrap();
     let oracle = OracleJudge::new(task, 5, 4).unwrap();
     assert!(
         oracle.judge(task.name(), &[0.0], &[vec![0.0; 20]]).is_err(),

@@ -5,6 +5,7 @@ use std::time::Duration;
 use dillo_model::Prediction;
 use dillo_policy::sac::{SacNet, SacPolicy};
 use dillo_policy::Device;
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use dillo_steer::{Fallback, Judge, Selection, SteerConfig, SteerError, Steerer};
 use rand::SeedableRng;
@@ -53,7 +54,9 @@ fn setup() -> (SacPolicy, Vec<f64>) {
     let policy = SacPolicy::new(Task::DrawerOpen.name(), net, 3, &Device::Cpu).unwrap();
     let mut env = MetaWorldEnv::new(Task::DrawerOpen).unwrap();
     let obs = env
-        .reset(&TaskVariant::mt1(Task::DrawerOpen, 42, 0).unwrap())
+        .reset(&Reset::variant(
+            &TaskVariant::mt1(Task::DrawerOpen, 42, 0).unwrap(),
+        ))
         .unwrap();
     (policy, obs)
 }

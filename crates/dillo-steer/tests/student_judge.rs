@@ -8,6 +8,7 @@ use dillo_model::critic::{CriticConfig, MlpCritic};
 use dillo_model::{Example, Normalizer, Student, StudentConfig};
 use dillo_policy::sac::{SacNet, SacPolicy};
 use dillo_policy::{Device as PolicyDevice, Policy};
+use dillo_sim::Reset;
 use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use dillo_steer::bench::{bench_student, BenchCase, StudentBenchConfig};
 use dillo_steer::eval::{paired_eval, EvalObserver};
@@ -27,8 +28,10 @@ fn policy() -> SacPolicy {
 
 fn obs() -> Vec<f64> {
     let mut env = MetaWorldEnv::new(Task::DrawerOpen).unwrap();
-    env.reset(&TaskVariant::mt1(Task::DrawerOpen, 42, 0).unwrap())
-        .unwrap()
+    env.reset(&Reset::variant(
+        &TaskVariant::mt1(Task::DrawerOpen, 42, 0).unwrap(),
+    ))
+    .unwrap()
 }
 
 fn student(p: &SacPolicy) -> Student {

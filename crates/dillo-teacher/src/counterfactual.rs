@@ -14,6 +14,7 @@ use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::TeacherError;
+use dillo_sim::Reset;
 
 /// Settings of the counterfactual teacher.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -290,7 +291,7 @@ pub fn label_episode(
     cfg: &CounterfactualConfig,
 ) -> Result<LabelledEpisode, TeacherError> {
     cfg.validate()?;
-    let mut obs = env.reset(variant).map_err(sim)?;
+    let mut obs = env.reset(&Reset::variant(variant)).map_err(sim)?;
     let max_steps = env.spec().max_episode_steps;
     let mut out = LabelledEpisode {
         groups: Vec::new(),

@@ -13,6 +13,7 @@ use dillo_sim::{step_chunk, Env, PrivilegedState, TaskVariant};
 use serde::{Deserialize, Serialize};
 
 use crate::TeacherError;
+use dillo_sim::Reset;
 
 /// Number of values [`state_features`] returns.
 pub const STATE_FEATURES: usize = 33;
@@ -29,10 +30,11 @@ pub fn state_features(s: &PrivilegedState, max_steps: usize) -> Vec<f32> {
     f.extend(s.object_pos);
     f.extend(s.object_quat);
     f.extend(s.goal);
-    f.extend(s.left_pad);
-    f.extend(s.right_pad);
-    f.push(s.touching as u8 as f64);
-    f.push(s.near_object as u8 as f64);
+    let contact = s.contact_or_neutral();
+    f.extend(contact.left_pad);
+    f.extend(contact.right_pad);
+    f.push(contact.touching as u8 as f64);
+    f.push(contact.near_object as u8 as f64);
     f.push(s.obj_to_target);
     f.extend((0..3).map(|i| s.object_pos[i] - s.tcp[i]));
     f.extend((0..3).map(|i| s.goal[i] - s.object_pos[i]));
@@ -65,7 +67,7 @@ pub fn value_samples(
 ) -> Result<Vec<ValueSample>, TeacherError> {
     let sim = |e: dillo_sim::SimError| TeacherError::Config(format!("simulator: {e}"));
     let pol = |e: dillo_policy::PolicyError| TeacherError::Config(format!("policy: {e}"));
-    let mut obs = env.reset(variant).map_err(sim)?;
+    let mut obs = env.reset(&Reset::variant(variant)).map_err(sim)?;
     let max_steps = env.spec().max_episode_steps;
     let mut at: Vec<(u32, usize, Vec<f32>)> = Vec::new();
     let (mut steps, mut success, mut decision) = (0usize, false, 0u32);
@@ -120,15 +122,23 @@ mod tests {
             object_pos: [0.2, 0.4, 0.25],
             object_quat: [1.0, 0.0, 0.0, 0.0],
             goal: [0.2, 0.6, 0.25],
-            left_pad: [0.09, 0.2, 0.25],
-            right_pad: [0.11, 0.2, 0.25],
-            touching: true,
-            near_object: false,
             obj_to_target: 0.2,
             success: false,
+            contact: Some(dillo_sim::Contact {
+                left_pad: [0.09, 0.2, 0.25],
+                right_pad: [0.11, 0.2, 0.25],
+                touching: true,
+                near_object: false,
+            }),
         };
         let f = state_features(&s, 500);
         assert_eq!(f.len(), STATE_FEATURES);
+        assert_eq!(f[23], 1.0, "touching: {f:?}");
+        // Without contacts (LIBERO), the pads sit at the tool-centre point and nothing touches.
+        let bare = state_features(&PrivilegedState { contact: None, ..s }, 500);
+        assert_eq!(bare.len(), STATE_FEATURES);
+        assert_eq!(&bare[17..20], &bare[3..6]);
+        assert_eq!(bare[23], 0.0);
         assert!(
             (f[26] - 0.1).abs() < 1e-6 && (f[27] - 0.2).abs() < 1e-6,
             "{f:?}"

@@ -11,7 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::validate_action;
 use crate::physics::{Physics, Vec3};
-use crate::{Env, EnvSpec, PrivilegedState, SimError, Snapshot, Step, TaskVariant};
+use crate::{
+    Contact, Env, EnvSpec, PrivilegedState, Reset, SimError, Snapshot, Start, Step, TaskVariant,
+};
 use scene::SceneIds;
 
 /// Observation length of every MetaWorld v3 task.
@@ -274,12 +276,14 @@ impl MetaWorldEnv {
             object_pos,
             object_quat: task::object_quat_wxyz(self.task, &self.physics, &self.ids),
             goal: ep.target,
-            left_pad: self.physics.xpos(self.ids.left_pad),
-            right_pad: self.physics.xpos(self.ids.right_pad),
-            touching: self.touching_object(),
-            near_object: norm(sub(tcp, object_pos)) <= 0.03,
             obj_to_target,
             success: obj_to_target <= self.task.success_radius(),
+            contact: Some(Contact {
+                left_pad: self.physics.xpos(self.ids.left_pad),
+                right_pad: self.physics.xpos(self.ids.right_pad),
+                touching: self.touching_object(),
+                near_object: norm(sub(tcp, object_pos)) <= 0.03,
+            }),
         }
     }
 
@@ -303,7 +307,15 @@ impl Env for MetaWorldEnv {
         &self.spec
     }
 
-    fn reset(&mut self, variant: &TaskVariant) -> Result<Vec<f64>, SimError> {
+    /// Takes a [`Start::Variant`] with its reset vector; MetaWorld has no stored initial states
+    /// and draws nothing at reset, so the seed is not used.
+    fn reset(&mut self, reset: &Reset) -> Result<Vec<f64>, SimError> {
+        let Start::Variant(variant) = &reset.start else {
+            return Err(SimError::InvalidVariant(format!(
+                "{} starts from a task variant (its reset vector), not from a stored initial state",
+                self.spec.name
+            )));
+        };
         variant.validate(self.task)?;
         self.apply_model_edits(variant);
         self.physics.reset_data();

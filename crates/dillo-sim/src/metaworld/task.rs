@@ -3,7 +3,7 @@ use super::scene::SceneIds;
 use super::{norm, sub, Task};
 use crate::physics::{Physics, Vec3};
 use crate::reward::{hamacher_product, tolerance};
-use crate::StepInfo;
+use crate::{MetaWorldStepInfo, StepInfo};
 
 /// Drawer-open: how far the handle must travel (`maxDist`).
 const DRAWER_MAX_DIST: f64 = 0.2;
@@ -220,12 +220,14 @@ fn evaluate_drawer(e: &EvalInput) -> Evaluation {
         reward,
         success: handle_error <= 0.03,
         info: StepInfo {
-            near_object: norm(sub(handle, gripper)) <= 0.03,
-            grasp_success: e.obs[3] > 0.0,
-            grasp_reward: caging,
-            in_place_reward: opening,
-            obj_to_target: handle_error,
-            unscaled_reward: reward,
+            metaworld: Some(MetaWorldStepInfo {
+                near_object: norm(sub(handle, gripper)) <= 0.03,
+                grasp_success: e.obs[3] > 0.0,
+                grasp_reward: caging,
+                in_place_reward: opening,
+                obj_to_target: handle_error,
+                unscaled_reward: reward,
+            }),
         },
     }
 }
@@ -293,12 +295,14 @@ fn evaluate_soccer(e: &EvalInput) -> Evaluation {
         reward,
         success: unscaled_distance <= 0.07,
         info: StepInfo {
-            near_object: tcp_to_obj <= 0.03,
-            grasp_success: e.touching && tcp_opened > 0.0 && obj[2] - 0.02 > e.obj_init[2],
-            grasp_reward: grasped,
-            in_place_reward: in_place,
-            obj_to_target: unscaled_distance,
-            unscaled_reward: reward,
+            metaworld: Some(MetaWorldStepInfo {
+                near_object: tcp_to_obj <= 0.03,
+                grasp_success: e.touching && tcp_opened > 0.0 && obj[2] - 0.02 > e.obj_init[2],
+                grasp_reward: grasped,
+                in_place_reward: in_place,
+                obj_to_target: unscaled_distance,
+                unscaled_reward: reward,
+            }),
         },
     }
 }
@@ -329,12 +333,14 @@ fn evaluate_sweep_into(e: &EvalInput) -> Evaluation {
         reward,
         success: obj_to_target <= 0.05,
         info: StepInfo {
-            near_object: tcp_to_obj <= 0.03,
-            grasp_success: e.touching && tcp_opened > 0.0,
-            grasp_reward: grasped,
-            in_place_reward: in_place,
-            obj_to_target,
-            unscaled_reward: reward,
+            metaworld: Some(MetaWorldStepInfo {
+                near_object: tcp_to_obj <= 0.03,
+                grasp_success: e.touching && tcp_opened > 0.0,
+                grasp_reward: grasped,
+                in_place_reward: in_place,
+                obj_to_target,
+                unscaled_reward: reward,
+            }),
         },
     }
 }

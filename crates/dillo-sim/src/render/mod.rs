@@ -3,9 +3,9 @@
 //!
 //! ```no_run
 //! use dillo_sim::render::{RenderConfig, Renderer};
-//! use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+//! use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 //! let mut env = MetaWorldEnv::new(Task::DrawerOpen)?;
-//! env.reset(&TaskVariant::mt1(Task::DrawerOpen, 42, 0)?)?;
+//! env.reset(&Reset::variant(&TaskVariant::mt1(Task::DrawerOpen, 42, 0)?))?;
 //! let mut r = Renderer::new(&mut env, RenderConfig::default())?;
 //! r.render(&mut env, "corner")?.save_png(std::path::Path::new("frame.png"))?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
