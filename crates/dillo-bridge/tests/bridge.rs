@@ -3,8 +3,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use dillo_bridge::{BridgeCommand, BridgeEnv, BridgeError, BridgePool};
-use dillo_sim::Reset;
-use dillo_sim::{Env, TaskVariant};
+use dillo_sim::{Env, Reset, TaskVariant};
 
 fn toy(env: &[(&str, &str)]) -> BridgeCommand {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../bridges/toy_env.py");

@@ -1,8 +1,7 @@
 //! The bridge against the real LIBERO (`make test-libero`; needs `scripts/setup.sh libero`).
 //! Ignored in `make test`: the venv is 2.1 GB and a LIBERO episode takes seconds.
 use dillo_bridge::{libero, BridgeEnv};
-use dillo_sim::Reset;
-use dillo_sim::{Env, TaskVariant};
+use dillo_sim::{Env, Reset};
 
 fn libero_object() -> BridgeEnv {
     let cmd = libero::libero_command(Some("libero_object")).expect("run scripts/setup.sh libero");

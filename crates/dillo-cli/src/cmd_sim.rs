@@ -6,8 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use dillo_sim::experts::ScriptedExpert;
 use dillo_sim::parity;
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 
 /// Tolerance of `dillo sim parity` on observations and rewards.
 const PARITY_TOLERANCE: f64 = 1e-9;

@@ -16,8 +16,7 @@ use dillo_data::{ChunkStates, DataError, DatasetWriter, DecisionStep, Dims, Samp
 use dillo_policy::eval::add_obs_noise;
 use dillo_policy::{checkpoint, ActionChunk, Device, Policy, PolicyError};
 use dillo_sim::render::RenderError;
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, SimError, Snapshot, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, PrivilegedState, Reset, SimError, Snapshot, Task, TaskVariant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};

@@ -13,6 +13,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use dillo_data::Rating;
+use dillo_stats::wilson_interval;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -74,18 +75,6 @@ pub struct HumanReport {
     pub seed: u64,
 }
 
-fn wilson(k: usize, n: usize) -> (f64, f64) {
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let z = 1.959_963_984_540_054_f64;
-    let (nf, p) = (n as f64, k as f64 / n as f64);
-    let den = 1.0 + z * z / nf;
-    let centre = (p + z * z / (2.0 * nf)) / den;
-    let half = z * (p * (1.0 - p) / nf + z * z / (4.0 * nf * nf)).sqrt() / den;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
-}
-
 /// Cohen's kappa of paired binary answers (None when chance agreement is 1).
 pub fn cohen_kappa(pairs: &[(bool, bool)]) -> Option<f64> {
     if pairs.is_empty() {
@@ -121,7 +110,7 @@ impl HumanReport {
             .into_iter()
             .map(|(method, rs)| {
                 let agree = rs.iter().filter(|r| r.verdict_agree).count();
-                let (lo, hi) = wilson(agree, rs.len());
+                let (lo, hi) = wilson_interval(agree, rs.len());
                 let rater_pos: Vec<_> = rs.iter().filter(|r| r.rater_positive()).collect();
                 let pos_agree = rater_pos.iter().filter(|r| r.shown_positive).count();
                 let scores: Vec<f64> = rs

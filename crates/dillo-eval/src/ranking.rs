@@ -53,6 +53,30 @@ pub struct RankingMetrics {
     pub calibration_error: f64,
 }
 
+/// One line: states, pairs, within-state AUC, regret against its two references, mean q of the
+/// best / chosen / first candidate, calibration error.
+impl std::fmt::Display for RankingMetrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} states ({} with differing q, {} pairs): within-state AUC {:.3}; regret {:.3} \
+             (candidate 1: {:.3}, random: {:.3}); q best {:.3} / chosen {:.3} / candidate 1 {:.3}; \
+             calibration error {:.3}",
+            self.groups,
+            self.groups_with_spread,
+            self.pairs,
+            self.within_state_auc,
+            self.regret,
+            self.regret_first,
+            self.regret_random,
+            self.q_best,
+            self.q_chosen,
+            self.q_first,
+            self.calibration_error
+        )
+    }
+}
+
 /// The metrics of `groups` (see the module docs). Groups with no candidate are skipped.
 pub fn ranking_metrics(groups: &[RankedGroup]) -> RankingMetrics {
     let (mut pairs, mut concordant) = (0usize, 0.0f64);

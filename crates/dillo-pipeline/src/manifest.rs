@@ -186,19 +186,36 @@ pub fn ship(req: &ShipRequest, out: &Path) -> Result<Manifest> {
 
 /// Add (or replace) the counterfactual critic saved in `critic_dir` to the verified shipped folder
 /// `shipped`, as `critic/` (copied as saved, f32), and rewrite the manifest with its checksums and
-/// `provenance`. The critic is loaded first, so a broken one is refused before anything changes.
-pub fn ship_critic(shipped: &Path, critic_dir: &Path, provenance: Provenance) -> Result<Manifest> {
+/// `provenance`. `steer_candidates` sets the N the shipped critic steers with (it travels in the
+/// critic's own config); `None` ships the critic as saved. The critic is loaded first, so a broken
+/// one is refused before anything changes.
+pub fn ship_critic(
+    shipped: &Path,
+    critic_dir: &Path,
+    steer_candidates: Option<usize>,
+    provenance: Provenance,
+) -> Result<Manifest> {
     let mut m = verify(shipped)?;
-    dillo_model::critic::MlpCritic::load(critic_dir)
+    let mut critic = dillo_model::critic::MlpCritic::load(critic_dir)
         .map_err(|e| PipelineError::artifact(critic_dir, e))?;
     let tmp = shipped.join("critic.tmp");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
-    for name in ["config.json", "normalizer.json", "weights.safetensors"] {
-        let from = critic_dir.join(name);
-        std::fs::copy(&from, tmp.join(name)).map_err(|e| PipelineError::io(&from, e))?;
+    match steer_candidates {
+        Some(n) => {
+            critic
+                .set_steer_candidates(Some(n))
+                .and_then(|()| critic.save(&tmp))
+                .map_err(|e| PipelineError::artifact(critic_dir, e))?;
+        }
+        None => {
+            std::fs::create_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
+            for name in ["config.json", "normalizer.json", "weights.safetensors"] {
+                let from = critic_dir.join(name);
+                std::fs::copy(&from, tmp.join(name)).map_err(|e| PipelineError::io(&from, e))?;
+            }
+        }
     }
     m.files.retain(|k, _| !k.starts_with("critic/"));
     for rel in list_files(&tmp)? {

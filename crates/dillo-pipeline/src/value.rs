@@ -7,12 +7,11 @@ use std::time::Instant;
 use dillo_model::critic::{CriticConfig, GroupTrainConfig, MlpCritic, QGroup};
 use dillo_model::groups::GroupLoss;
 use dillo_policy::Policy;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use dillo_teacher::value::{value_samples, ValueSample};
 use serde::Serialize;
 
 use crate::{PipelineError, Result};
-use dillo_sim::Reset;
 
 /// Settings of a value-model fit.
 #[derive(Debug, Clone)]

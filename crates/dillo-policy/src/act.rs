@@ -20,7 +20,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, D};
 use dillo_sim::experts::ScriptedExpert;
 use dillo_sim::metaworld::{ACTION_DIM, OBS_DIM};
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -33,7 +33,6 @@ use crate::types::{
     validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
-use dillo_sim::Reset;
 
 /// MetaWorld's observation slices that become tokens.
 const METAWORLD_TOKENS: [(usize, usize); 5] = [(0, 4), (4, 11), (18, 22), (22, 29), (36, 39)];

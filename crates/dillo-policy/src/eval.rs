@@ -2,7 +2,7 @@
 //! under Gaussian observation noise (added to the observation before the policy sees it; the
 //! environment itself is untouched).
 use dillo_sim::metaworld::MAX_PATH_LENGTH;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -11,29 +11,11 @@ use crate::error::Result;
 use crate::nn::randn;
 use crate::types::SuccessStats;
 use crate::Policy;
-use dillo_sim::Reset;
 
 /// Default MT1 seed of the held-out evaluation variants (training uses seed 42).
 pub const HELD_OUT_VARIANT_SEED: u32 = 1042;
 
-/// The 95 % Wilson score interval of `successes` out of `n` (z = 1.959964); `(0, 1)` for `n = 0`.
-pub fn wilson_interval(successes: usize, n: usize) -> (f64, f64) {
-    wilson_interval_z(successes, n, 1.959_963_984_540_054)
-}
-
-/// The Wilson score interval for a given normal quantile `z`.
-pub fn wilson_interval_z(successes: usize, n: usize, z: f64) -> (f64, f64) {
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let n_f = n as f64;
-    let p = successes as f64 / n_f;
-    let z2 = z * z;
-    let denom = 1.0 + z2 / n_f;
-    let centre = (p + z2 / (2.0 * n_f)) / denom;
-    let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt() / denom;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
-}
+pub use dillo_stats::{wilson_interval, wilson_interval_z};
 
 /// Build [`SuccessStats`] from counts.
 pub fn success_stats(
@@ -210,26 +192,6 @@ pub fn pool_success(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn wilson_matches_known_values() {
-        // Reference values from statsmodels' proportion_confint(method="wilson").
-        let (lo, hi) = wilson_interval(8, 10);
-        assert!(
-            (lo - 0.490_162).abs() < 1e-5 && (hi - 0.943_318).abs() < 1e-5,
-            "{lo} {hi}"
-        );
-        let (lo, hi) = wilson_interval(0, 20);
-        assert!(lo == 0.0 && (hi - 0.161_125).abs() < 1e-5, "{lo} {hi}");
-        let (lo, hi) = wilson_interval(50, 50);
-        assert!((lo - 0.928_652).abs() < 1e-5 && hi == 1.0, "{lo} {hi}");
-        let (lo, hi) = wilson_interval(1, 2);
-        assert!(
-            (lo - 0.094_531).abs() < 1e-5 && (hi - 0.905_469).abs() < 1e-5,
-            "{lo} {hi}"
-        );
-        assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
-    }
 
     #[test]
     fn obs_noise_is_zero_mean_with_the_requested_spread() {

@@ -29,7 +29,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor, Var};
 use dillo_sim::experts::ScriptedExpert;
 use dillo_sim::metaworld::{ACTION_DIM, MAX_PATH_LENGTH, OBS_DIM};
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -43,7 +43,6 @@ use crate::types::{
     validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
 };
 use crate::Policy;
-use dillo_sim::Reset;
 
 const LOG_STD_MIN: f64 = -5.0;
 const LOG_STD_MAX: f64 = 2.0;

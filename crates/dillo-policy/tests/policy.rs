@@ -3,8 +3,7 @@ use std::path::Path;
 
 use dillo_policy::sac::{PolicyTrainConfig, SacConfig, SacNet, SacPolicy, SacTrainer};
 use dillo_policy::{checkpoint, ActionChunk, Device, Latent, Policy, PolicyError};
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 

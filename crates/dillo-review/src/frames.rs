@@ -12,11 +12,10 @@ use std::sync::{mpsc, Arc, Mutex};
 
 use dillo_collect::RegeneratedEpisode;
 use dillo_sim::render::{RenderConfig, Renderer};
-use dillo_sim::{Env, MetaWorldEnv, Snapshot, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Snapshot, Task, TaskVariant};
 use dillo_steer::records::DecisionRecord;
 
 use crate::catalog::Catalog;
-use dillo_sim::Reset;
 
 /// Which frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

@@ -9,8 +9,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::Reset;
-use crate::{Env, MetaWorldEnv, SimError, Task, TaskVariant};
+use crate::{Env, MetaWorldEnv, Reset, SimError, Task, TaskVariant};
 
 /// One recorded step.
 #[derive(Debug, Clone)]

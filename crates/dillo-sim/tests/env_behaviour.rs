@@ -1,8 +1,7 @@
 //! Behaviour of the MetaWorld environments beyond parity: input validation, observation layout,
 //! snapshots, privileged state, rewards and the scripted experts.
 use dillo_sim::experts::ScriptedExpert;
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, SimError, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, SimError, Task, TaskVariant};
 
 fn env_and_variant(task: Task, index: usize) -> (MetaWorldEnv, TaskVariant) {
     let env = MetaWorldEnv::new(task).expect("scene loads (run scripts/setup.sh first)");

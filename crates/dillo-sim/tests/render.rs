@@ -1,8 +1,7 @@
 //! Offscreen rendering of the three tasks. Where this machine has no EGL/OpenGL the tests fail, saying
 //! what to install (`make setup` does it); `--skip render` deselects them on purpose.
 use dillo_sim::render::{probe, RenderConfig, RenderError, Renderer};
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 
 fn require_renderer() {
     match probe() {

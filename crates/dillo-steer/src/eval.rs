@@ -1,7 +1,7 @@
 //! Paired closed-loop evaluation: base and steered policy on the same task variants and seeds.
-use dillo_policy::eval::wilson_interval;
 use dillo_policy::Policy;
-use dillo_sim::{step_chunk, Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{step_chunk, Env, MetaWorldEnv, Reset, Task, TaskVariant};
+use dillo_stats::wilson_interval;
 use std::collections::BTreeMap;
 
 use dillo_policy::decision_rng;
@@ -10,7 +10,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::records::DecisionRecord;
 use crate::{Describe, Judge, SteerError, Steerer};
-use dillo_sim::Reset;
 
 /// Sees the evaluation as it runs: every steered decision and every finished episode pair.
 pub trait EvalObserver {
@@ -235,24 +234,7 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-/// Exact two-sided binomial test of `b` vs `c` discordant pairs (p = 0.5).
-pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
-    let n = b + c;
-    if n == 0 {
-        return 1.0;
-    }
-    let k = b.min(c);
-    // P(X <= k) for X ~ Bin(n, 1/2), computed in logs
-    let ln_choose = |n: usize, k: usize| -> f64 {
-        (1..=k)
-            .map(|i| ((n - k + i) as f64).ln() - (i as f64).ln())
-            .sum()
-    };
-    let tail: f64 = (0..=k)
-        .map(|i| (ln_choose(n, i) - n as f64 * std::f64::consts::LN_2).exp())
-        .sum();
-    (2.0 * tail).min(1.0)
-}
+pub use dillo_stats::mcnemar_exact;
 
 fn arm(successes: usize, episodes: usize, steps: usize) -> ArmReport {
     let (lo, hi) = wilson_interval(successes, episodes);
@@ -616,19 +598,4 @@ pub fn paired_eval(
         pairs.push(pair);
     }
     Ok(summarize_pairs(task.name(), steerer, &pairs))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn mcnemar_exact_matches_known_values() {
-        assert_eq!(mcnemar_exact(0, 0), 1.0);
-        // 10 vs 0 discordant: 2 * 0.5^10
-        assert!((mcnemar_exact(10, 0) - 2.0 / 1024.0).abs() < 1e-12);
-        // symmetric
-        assert_eq!(mcnemar_exact(3, 7), mcnemar_exact(7, 3));
-        assert!((mcnemar_exact(5, 5) - 1.0).abs() < 1e-12);
-    }
 }

@@ -2,8 +2,7 @@
 //! expert's actions (toward the drawer handle) is Positive, holding still is Negative, and judging
 //! leaves the caller's simulator untouched.
 use dillo_sim::experts::ScriptedExpert;
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use dillo_steer::oracle::OracleJudge;
 use dillo_steer::Judge;
 

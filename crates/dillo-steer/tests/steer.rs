@@ -5,8 +5,7 @@ use std::time::Duration;
 use dillo_model::Prediction;
 use dillo_policy::sac::{SacNet, SacPolicy};
 use dillo_policy::Device;
-use dillo_sim::Reset;
-use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
 use dillo_steer::{Fallback, Judge, Selection, SteerConfig, SteerError, Steerer};
 use rand::SeedableRng;
 

@@ -32,14 +32,22 @@ pub const METAWORLD: [&str; 3] = ["soccer-v3", "sweep-into-v3", "drawer-open-v3"
 /// The canonical name of a task given by its canonical name or, for MetaWorld, without its `-v3`
 /// (`drawer-open`); an unregistered name is an error saying why.
 pub fn canonical_name(name: &str) -> Result<String, UnknownTask> {
-    let name = name.trim();
-    if let Some(mw) = METAWORLD
-        .iter()
-        .find(|t| **t == name || t.trim_end_matches("-v3") == name)
-    {
+    if let Some(mw) = metaworld_name(name) {
         return Ok(mw.to_string());
     }
+    let name = name.trim();
     TaskCard::for_task(name).map(|_| name.to_string())
+}
+
+/// The canonical name of a MetaWorld task given as `drawer-open-v3` or `drawer-open` (surrounding
+/// spaces ignored); `None` for any other name. The one alias rule, shared with the simulator's
+/// task parser.
+pub fn metaworld_name(name: &str) -> Option<&'static str> {
+    let name = name.trim();
+    METAWORLD
+        .iter()
+        .find(|t| **t == name || t.trim_end_matches("-v3") == name)
+        .copied()
 }
 
 /// Task facts used in descriptions and prompts.

@@ -9,12 +9,11 @@
 //! The raw counts are kept ([`CandidateOutcome`]), so a verdict rule ([`VerdictRule`]) can change
 //! without simulating again.
 use dillo_policy::{decision_rng, ActionChunk, Policy};
-use dillo_sim::{step_chunk, Env, Snapshot, TaskVariant};
+use dillo_sim::{step_chunk, Env, Reset, Snapshot, TaskVariant};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::TeacherError;
-use dillo_sim::Reset;
 
 /// Settings of the counterfactual teacher.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

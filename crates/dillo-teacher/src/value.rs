@@ -9,11 +9,10 @@
 //! the model is an MLP (`dillo_model::critic::MlpCritic` over the features), and the steering
 //! judge that uses it is `dillo_steer::oracle::ValueOracle`.
 use dillo_policy::{decision_rng, Policy};
-use dillo_sim::{step_chunk, Env, PrivilegedState, TaskVariant};
+use dillo_sim::{step_chunk, Env, PrivilegedState, Reset, TaskVariant};
 use serde::{Deserialize, Serialize};
 
 use crate::TeacherError;
-use dillo_sim::Reset;
 
 /// Number of values [`state_features`] returns.
 pub const STATE_FEATURES: usize = 33;

@@ -77,11 +77,11 @@ impl std::fmt::Display for Task {
 impl FromStr for Task {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let s = s.trim();
+        let canonical = dillo_tasks::metaworld_name(s);
         Task::ALL
             .into_iter()
-            .find(|t| t.name() == s || t.name().trim_end_matches("-v3") == s)
-            .ok_or_else(|| SimError::UnknownTask(s.to_string()))
+            .find(|t| Some(t.name()) == canonical)
+            .ok_or_else(|| SimError::UnknownTask(s.trim().to_string()))
     }
 }
 
@@ -459,4 +459,22 @@ pub(crate) fn sub(a: Vec3, b: Vec3) -> Vec3 {
 
 pub(crate) fn norm(v: Vec3) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_names_follow_the_registry_alias_rule() {
+        assert_eq!(Task::ALL.len(), dillo_tasks::METAWORLD.len());
+        for t in Task::ALL {
+            assert!(dillo_tasks::METAWORLD.contains(&t.name()), "{}", t.name());
+            assert_eq!(t.name().parse::<Task>().unwrap(), t);
+            let short = t.name().trim_end_matches("-v3");
+            assert_eq!(format!(" {short} ").parse::<Task>().unwrap(), t);
+        }
+        let e = "drawer-close-v3".parse::<Task>().unwrap_err().to_string();
+        assert!(e.contains("drawer-close-v3"), "{e}");
+    }
 }

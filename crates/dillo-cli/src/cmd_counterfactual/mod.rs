@@ -1,0 +1,204 @@
+//! `dillo counterfactual`: label candidate groups with the counterfactual teacher (q under the base
+//! policy), merge shards, train and score a critic on them. One file per stage: [`label`],
+//! [`value`] (the value-model variant), [`train`] (critic and student on groups).
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::{Args, Subcommand};
+use dillo_model::critic::MlpCritic;
+use dillo_sim::Task;
+use dillo_teacher::labelling::merge;
+
+mod label;
+mod train;
+mod value;
+
+use label::LabelArgs;
+use train::{TrainCriticArgs, TrainStudentArgs};
+use value::{FitValueArgs, ValueLabelArgs};
+
+#[derive(Args)]
+pub struct CounterfactualArgs {
+    #[command(subcommand)]
+    command: CfCommand,
+}
+
+#[derive(Subcommand)]
+enum CfCommand {
+    /// Roll out the base policy and label the N candidates of its states with q (success fraction of
+    /// M base-policy finishes after each candidate). Resumable; parallel with --workers; one part of
+    /// a bigger run with --shard i/n or a Slurm / Kubernetes array index.
+    Label(LabelArgs),
+    /// Join the groups folders of one run's shards into one folder.
+    Merge(MergeArgs),
+    /// Train the MLP critic on candidate groups (soft-target BCE on q + within-state ranking).
+    TrainCritic(TrainCriticArgs),
+    /// Train the student's verdict (head, or the token-first verdict over the task prompt) on
+    /// candidate groups with the critic's loss; steer with it by `dillo steer eval --student OUT
+    /// --selection argmax`.
+    TrainStudent(TrainStudentArgs),
+    /// Within-state AUC, regret and calibration of a saved critic (or student) on candidate groups.
+    EvalCritic(EvalCriticArgs),
+    /// The cheap variant of the teacher: fit V(privileged state) on the base policy's own episode
+    /// outcomes (a critic over the state's features), scored on other variants; steer with it by
+    /// `dillo steer eval --controls value-oracle --value-model OUT`.
+    FitValue(FitValueArgs),
+    /// Label a groups folder's states with a value model instead of rollouts: its base episodes
+    /// are replayed, each candidate simulated for its chunk only and scored by V; the copy at OUT
+    /// trains a critic like any groups folder.
+    ValueLabel(ValueLabelArgs),
+    /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
+    Ship(ShipCriticArgs),
+    /// The markdown table of steering runs (`dillo steer eval` JSON files), arms and controls.
+    Report(ReportArgs),
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// `LABEL=PATH` of each steering JSON (the label names its variant set).
+    #[arg(long = "run", required = true)]
+    runs: Vec<String>,
+    /// Markdown output (written atomically); printed too.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also draw the runs' arms as an SVG bar chart here (groups: the labels).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Title of the plot.
+    #[arg(long, default_value = "steering")]
+    title: String,
+}
+
+#[derive(Args)]
+struct ShipCriticArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// The critic folder written by `train-critic`.
+    #[arg(long)]
+    critic: PathBuf,
+    /// The command that trained it (recorded in the manifest).
+    #[arg(long)]
+    command: String,
+    /// What it was trained on (recorded in the manifest).
+    #[arg(long)]
+    data: String,
+    /// Training wall time in seconds (recorded in the manifest).
+    #[arg(long)]
+    wall_s: f64,
+    /// The shipped folder (default shipped/<task>).
+    #[arg(long)]
+    shipped: Option<PathBuf>,
+    /// Candidates per decision chosen for steering with this critic on validation variants,
+    /// recorded in its config.json: `dillo steer eval` and `dillo demo` take it when `--n` is not
+    /// given (default: none recorded; they use 10 with argmax).
+    #[arg(long)]
+    candidates: Option<usize>,
+}
+
+#[derive(Args)]
+struct MergeArgs {
+    /// The shards' groups folders.
+    #[arg(required = true)]
+    parts: Vec<PathBuf>,
+    /// The merged folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct EvalCriticArgs {
+    /// A critic saved by `train-critic`.
+    #[arg(long, required_unless_present = "student", conflicts_with = "student")]
+    critic: Option<PathBuf>,
+    /// Or a student saved by `train-student` (or any student: its p is scored against q).
+    #[arg(long)]
+    student: Option<PathBuf>,
+    /// Groups folders to score on.
+    #[arg(long, required = true, value_delimiter = ',')]
+    groups: Vec<PathBuf>,
+    /// Write the metrics as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn run(a: CounterfactualArgs) -> Result<()> {
+    match a.command {
+        CfCommand::Label(a) => label::run_label(a),
+        CfCommand::Merge(a) => {
+            let parts: Vec<&std::path::Path> = a.parts.iter().map(PathBuf::as_path).collect();
+            let units = merge(&parts, &a.out)?;
+            println!("{units} units -> {}", a.out.display());
+            Ok(())
+        }
+        CfCommand::TrainCritic(a) => train::run_train(a),
+        CfCommand::FitValue(a) => value::run_fit_value(a),
+        CfCommand::ValueLabel(a) => value::run_value_label(a),
+        CfCommand::Report(a) => {
+            let mut runs = Vec::new();
+            for r in &a.runs {
+                let Some((label, path)) = r.rsplit_once('=') else {
+                    bail!("--run '{r}': expected LABEL=PATH");
+                };
+                runs.push(dillo_pipeline::counterfactual::read_steering(
+                    label,
+                    std::path::Path::new(path),
+                )?);
+            }
+            let table = dillo_pipeline::counterfactual::steering_table(&runs);
+            print!("{table}");
+            if let Some(p) = &a.plot {
+                let svg = dillo_pipeline::counterfactual::steering_svg(&a.title, &runs)?;
+                crate::write_atomic(p, svg.as_bytes())?;
+            }
+            crate::write_atomic(&a.out, table.as_bytes())
+        }
+        CfCommand::Ship(a) => {
+            let shipped = a
+                .shipped
+                .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
+            let m = dillo_pipeline::manifest::ship_critic(
+                &shipped,
+                &a.critic,
+                a.candidates,
+                dillo_pipeline::manifest::Provenance {
+                    command: a.command,
+                    commit: dillo_pipeline::commands::git_commit(),
+                    data: a.data,
+                    wall_s: a.wall_s,
+                    source: a.critic.display().to_string(),
+                },
+            )?;
+            println!("{} files verified in {}", m.files.len(), shipped.display());
+            Ok(())
+        }
+        CfCommand::TrainStudent(a) => train::run_train_student(a),
+        CfCommand::EvalCritic(a) => {
+            let dirs: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
+            let m = match (&a.critic, &a.student) {
+                (Some(c), _) => {
+                    dillo_pipeline::counterfactual::evaluate_critic(&MlpCritic::load(c)?, &dirs)?
+                }
+                (None, Some(s)) => {
+                    dillo_lm::set_threads(dillo_lm::load::threads_from_env(2));
+                    let student = dillo_pipeline::demo::load_saved_student(s)?;
+                    dillo_pipeline::counterfactual::evaluate_student(&student, &dirs)?
+                }
+                (None, None) => bail!("name --critic or --student"),
+            };
+            println!("{m}");
+            if let Some(out) = &a.out {
+                crate::write_json_atomically(out, &serde_json::to_value(&m)?)?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// A progress callback `(done, total)` that moves `pb`.
+pub(super) fn follow(pb: &indicatif::ProgressBar) -> impl Fn(usize, usize) + Sync + '_ {
+    move |done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    }
+}
