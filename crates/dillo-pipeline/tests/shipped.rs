@@ -111,3 +111,58 @@ fn a_shipped_f16_student_loads_and_predicts_like_the_original() {
         .to_string();
     assert!(e.contains("D_z=16") && e.contains("D_z=24"), "{e}");
 }
+
+/// Copy `from` (a folder of plain files and folders) to `to`.
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_critic_ships_with_its_steering_n_and_a_broken_one_changes_nothing() {
+    let repo = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let root = tempfile::tempdir().unwrap();
+    let shipped = root.path().join("drawer-open-v3");
+    copy_tree(&repo.join("shipped/drawer-open-v3"), &shipped);
+    let critic_dir = repo.join("shipped/drawer-open-v3/critic");
+    let provenance = || Provenance {
+        command: "test".into(),
+        commit: "test".into(),
+        data: "test".into(),
+        wall_s: 0.0,
+        source: critic_dir.display().to_string(),
+    };
+    let m = dillo_pipeline::manifest::ship_critic(&shipped, &critic_dir, Some(7), provenance())
+        .unwrap();
+    assert!(m.files.keys().any(|k| k.starts_with("critic/")));
+    let shipped_critic = dillo_model::critic::MlpCritic::load(&shipped.join("critic")).unwrap();
+    assert_eq!(shipped_critic.steer_candidates(), Some(7));
+    assert!(!shipped.join("critic.tmp").exists());
+    verify(&shipped).unwrap();
+
+    // A folder that is no critic is refused before anything changes.
+    let before = std::fs::read(shipped.join("MANIFEST.json")).unwrap();
+    let broken = root.path().join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::write(broken.join("config.json"), "{").unwrap();
+    assert!(dillo_pipeline::manifest::ship_critic(&shipped, &broken, None, provenance()).is_err());
+    assert_eq!(
+        std::fs::read(shipped.join("MANIFEST.json")).unwrap(),
+        before
+    );
+    verify(&shipped).unwrap();
+    // N = 0 is refused too.
+    assert!(
+        dillo_pipeline::manifest::ship_critic(&shipped, &critic_dir, Some(0), provenance())
+            .is_err()
+    );
+    verify(&shipped).unwrap();
+}
