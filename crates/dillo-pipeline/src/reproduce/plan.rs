@@ -2,7 +2,10 @@
 //! steering runs of one task.
 use std::path::Path;
 
+use dillo_model::config::{Placement, StageConfig, StudentConfig, VerdictMode};
+use dillo_model::TrainConfig;
 use dillo_sim::Task;
+use dillo_steer::{Fallback, Selection};
 
 use super::Budget;
 use crate::commands::strings;
@@ -186,83 +189,108 @@ impl StudentKind {
         self != StudentKind::VerdictOnlyHead
     }
 
-    /// Its `dillo train` configuration.
-    pub(crate) fn config(self, dir: &Path, plan: &Plan) -> String {
+    /// Its `dillo train` configuration, as the training code's own config value.
+    pub(crate) fn config(self, dir: &Path, plan: &Plan) -> TrainConfig {
         let c = &plan.curriculum;
-        // The generating students share the curriculum's budget; they differ in the stages they run.
-        let generating = |what: &'static str, epochs: [f64; 3]| TrainSettings {
-            what,
-            init_from: String::new(),
-            batch: c.batch,
-            max_train: c.max_train,
-            max_val: c.max_val,
-            checkpoint_every: c.checkpoint_every,
-            desc_weight: 1.0,
-            verdict: "token-first",
-            epochs,
-            lrs: c.stages.map(|(_, lr)| lr),
+        let stages = |epochs: [f64; 3], lrs: [f64; 3]| {
+            [0, 1, 2].map(|i| StageConfig {
+                epochs: epochs[i],
+                lr: lrs[i],
+            })
         };
-        let t = match self {
-            StudentKind::Multistage => generating(
-                "the 3-stage curriculum, token-first verdicts",
-                c.stages.map(|(epochs, _)| epochs),
+        let curriculum_lrs = c.stages.map(|(_, lr)| lr);
+        // The generating students share the curriculum's budget; they differ in the stages they run.
+        let (
+            verdict,
+            init_from,
+            batch,
+            max_train,
+            max_val,
+            checkpoint_every,
+            desc_weight,
+            [s1, s2, s3],
+        ) = match self {
+            StudentKind::Multistage => (
+                VerdictMode::TokenFirst,
+                String::new(),
+                c.batch,
+                c.max_train,
+                c.max_val,
+                c.checkpoint_every,
+                1.0,
+                stages(c.stages.map(|(epochs, _)| epochs), curriculum_lrs),
             ),
-            StudentKind::Stage3Only => generating(
-                "stage 3 alone from a fresh student, token-first verdicts",
-                [0.0, 0.0, c.stages[2].0],
+            StudentKind::Stage3Only => (
+                VerdictMode::TokenFirst,
+                String::new(),
+                c.batch,
+                c.max_train,
+                c.max_val,
+                c.checkpoint_every,
+                1.0,
+                stages([0.0, 0.0, c.stages[2].0], curriculum_lrs),
             ),
             // Every training tuple, at the fresh linear layer's own learning rate.
-            StudentKind::VerdictOnlyHead => TrainSettings {
-                what: "the verdict head, verdict-only, from the multistage student's stage-2 checkpoint",
-                init_from: p(dir, "student-main/after-stage2"),
-                batch: 64,
-                max_train: 0,
-                max_val: 64,
-                checkpoint_every: 200,
-                desc_weight: 0.0,
-                verdict: "head",
-                epochs: [0.0, 0.0, plan.head_epochs],
-                lrs: [c.stages[0].1, c.stages[1].1, 1e-3],
-            },
+            StudentKind::VerdictOnlyHead => (
+                VerdictMode::Head,
+                p(dir, "student-main/after-stage2"),
+                64,
+                0,
+                64,
+                200,
+                0.0,
+                stages(
+                    [0.0, 0.0, plan.head_epochs],
+                    [c.stages[0].1, c.stages[1].1, 1e-3],
+                ),
+            ),
         };
-        let stages: String = (0..3)
-            .map(|i| {
-                format!(
-                    "[stage{}]\nepochs = {:?}\nlr = {:e}\n",
-                    i + 1,
-                    t.epochs[i],
-                    t.lrs[i]
-                )
-            })
-            .collect();
+        TrainConfig {
+            student: StudentConfig {
+                placement: Placement::PromptFirst,
+                verdict,
+                max_description_tokens: 48,
+                ..StudentConfig::default()
+            },
+            data: p(dir, "data"),
+            annotations: "geometric".into(),
+            out: p(dir, self.dir()),
+            init_from,
+            stage1: s1,
+            stage2: s2,
+            stage3: s3,
+            desc_weight,
+            batch_size: batch,
+            max_train_examples: max_train,
+            max_val_examples: max_val,
+            checkpoint_every,
+            threads: 1,
+            ..TrainConfig::default()
+        }
+    }
+
+    /// What the student is, in the first line of its TOML.
+    pub(crate) fn what(self) -> &'static str {
+        match self {
+            StudentKind::Multistage => "the 3-stage curriculum, token-first verdicts",
+            StudentKind::Stage3Only => "stage 3 alone from a fresh student, token-first verdicts",
+            StudentKind::VerdictOnlyHead => {
+                "the verdict head, verdict-only, from the multistage student's stage-2 checkpoint"
+            }
+        }
+    }
+
+    /// [`StudentKind::config`] as the TOML file `dillo train --config` reads (every field written).
+    pub(crate) fn config_toml(self, dir: &Path, plan: &Plan) -> String {
+        let body = self
+            .config(dir, plan)
+            .to_toml()
+            .expect("a train config always serialises");
         format!(
-            "# written by `dillo reproduce metaworld`: {}\ndata = \"{}\"\nannotations = \"geometric\"\nout = \"{}\"\ninit_from = \"{}\"\nbatch_size = {}\nmax_train_examples = {}\nmax_val_examples = {}\ncheckpoint_every = {}\nthreads = 1\ndesc_weight = {:.1}\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"{}\"\nmax_description_tokens = 48\n\n{stages}",
-            t.what,
-            p(dir, "data"),
-            p(dir, self.dir()),
-            t.init_from,
-            t.batch,
-            t.max_train,
-            t.max_val,
-            t.checkpoint_every,
-            t.desc_weight,
-            t.verdict
+            "# written by `dillo reproduce metaworld`: {}\n{body}",
+            self.what()
         )
     }
-}
-
-/// The settings of one student's `dillo train` TOML.
-struct TrainSettings {
-    what: &'static str,
-    init_from: String,
-    batch: usize,
-    max_train: usize,
-    max_val: usize,
-    checkpoint_every: usize,
-    desc_weight: f64,
-    verdict: &'static str,
-    epochs: [f64; 3],
-    lrs: [f64; 3],
 }
 
 /// Who judges the candidates of a steering run.
@@ -276,8 +304,8 @@ pub(crate) enum ArmJudge {
 pub(crate) struct SteerRun {
     pub(crate) tag: &'static str,
     pub(crate) judge: ArmJudge,
-    pub(crate) selection: &'static str,
-    pub(crate) fallback: &'static str,
+    pub(crate) selection: Selection,
+    pub(crate) fallback: Fallback,
     /// What it is, in the report.
     pub(crate) label: &'static str,
 }
@@ -289,36 +317,36 @@ pub(crate) const STEER_RUNS: [SteerRun; 5] = [
     SteerRun {
         tag: "head-paper",
         judge: ArmJudge::Student(StudentKind::VerdictOnlyHead),
-        selection: "first-positive",
-        fallback: "first-candidate",
+        selection: Selection::FirstPositive,
+        fallback: Fallback::FirstCandidate,
         label: "verdict head, first positive else first candidate (the paper's rule)",
     },
     SteerRun {
         tag: "head-maxp",
         judge: ArmJudge::Student(StudentKind::VerdictOnlyHead),
-        selection: "max-p-positive",
-        fallback: "highest-p",
+        selection: Selection::MaxPPositive,
+        fallback: Fallback::HighestP,
         label: "verdict head, highest-p positive else highest p",
     },
     SteerRun {
         tag: "multistage-paper",
         judge: ArmJudge::Student(StudentKind::Multistage),
-        selection: "first-positive",
-        fallback: "first-candidate",
+        selection: Selection::FirstPositive,
+        fallback: Fallback::FirstCandidate,
         label: "multistage student (token-first), the paper's rule",
     },
     SteerRun {
         tag: "critic-paper",
         judge: ArmJudge::Critic,
-        selection: "first-positive",
-        fallback: "first-candidate",
+        selection: Selection::FirstPositive,
+        fallback: Fallback::FirstCandidate,
         label: "MLP critic, the paper's rule",
     },
     SteerRun {
         tag: "oracle",
         judge: ArmJudge::Oracle,
-        selection: "first-positive",
-        fallback: "first-candidate",
+        selection: Selection::FirstPositive,
+        fallback: Fallback::FirstCandidate,
         label: "oracle diagnostic: simulated outcome + teacher rule",
     },
 ];
@@ -326,8 +354,6 @@ pub(crate) const STEER_RUNS: [SteerRun; 5] = [
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dillo_model::config::VerdictMode;
-    use dillo_model::TrainConfig;
 
     #[test]
     fn every_student_configuration_parses_as_the_protocol_says() {
@@ -335,8 +361,14 @@ mod tests {
         for budget in [Budget::Small, Budget::Full] {
             let plan = Plan::of(budget);
             for kind in StudentKind::ALL {
-                let text = kind.config(dir, &plan);
+                let text = kind.config_toml(dir, &plan);
                 let cfg = TrainConfig::from_toml(&text).unwrap_or_else(|e| panic!("{e}\n{text}"));
+                assert_eq!(
+                    cfg,
+                    kind.config(dir, &plan),
+                    "the TOML reads back as written"
+                );
+                assert!(text.starts_with("# written by `dillo reproduce metaworld`"));
                 assert_eq!(cfg.data, "runs/x/soccer-v3/data");
                 assert_eq!(cfg.out, format!("runs/x/soccer-v3/{}", kind.dir()));
                 let epochs = [cfg.stage1.epochs, cfg.stage2.epochs, cfg.stage3.epochs];

@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use dillo_sim::Task;
+use dillo_steer::{Fallback, Selection};
 
 use super::plan::{p, sac_train_args, ArmJudge, Plan, StudentKind, STEER_RUNS};
 use super::report::read_json;
@@ -78,7 +79,7 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
             continue;
         }
         let cfg = dir.join(format!("{}.toml", kind.dir()));
-        dillo_sim::atomic::write_file(&cfg, kind.config(dir, plan).as_bytes())
+        dillo_sim::atomic::write_file(&cfg, kind.config_toml(dir, plan).as_bytes())
             .map_err(|e| PipelineError::artifact(&cfg, e))?;
         cmd.run(&strings(&["train", "--config", &cfg.display().to_string()]))?;
     }
@@ -164,22 +165,7 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
         if out.is_file() {
             continue;
         }
-        let mut args = strings(&[
-            "steer",
-            "eval",
-            "--task",
-            name,
-            "--policy",
-            &policy,
-            "--episodes",
-            &episodes,
-            "--selection",
-            run.selection,
-            "--fallback",
-            run.fallback,
-            "--out",
-            &out.display().to_string(),
-        ]);
+        let mut args = steer_eval_args(name, &policy, &episodes, run.selection, run.fallback, &out);
         match run.judge {
             ArmJudge::Student(kind) => args.extend(strings(&["--student", &kind.checkpoint(dir)])),
             ArmJudge::Critic => args.extend(strings(&["--critic-data", &p(dir, "data")])),
@@ -253,26 +239,51 @@ fn counterfactual_stages(
     }
     let out = dir.join(format!("steer/{COUNTERFACTUAL_STEER}.json"));
     if !out.is_file() {
-        cmd.run(&strings(&[
-            "steer",
-            "eval",
-            "--task",
+        let mut args = steer_eval_args(
             task.name(),
-            "--policy",
             policy,
+            &plan.cf_steer_episodes.to_string(),
+            Selection::ArgMax,
+            Fallback::FirstCandidate,
+            &out,
+        );
+        args.extend(strings(&[
             "--critic",
             &critic,
-            "--selection",
-            "argmax",
-            "--episodes",
-            &plan.cf_steer_episodes.to_string(),
             "--controls",
             "deterministic,medoid,random",
-            "--out",
-            &out.display().to_string(),
-        ]))?;
+        ]));
+        cmd.run(&args)?;
     }
     Ok(())
+}
+
+/// The `dillo steer eval` arguments every steering run of the protocol shares; the judge's own
+/// flags follow.
+fn steer_eval_args(
+    task: &str,
+    policy: &str,
+    episodes: &str,
+    selection: Selection,
+    fallback: Fallback,
+    out: &Path,
+) -> Vec<String> {
+    strings(&[
+        "steer",
+        "eval",
+        "--task",
+        task,
+        "--policy",
+        policy,
+        "--episodes",
+        episodes,
+        "--selection",
+        selection.name(),
+        "--fallback",
+        fallback.name(),
+        "--out",
+        &out.display().to_string(),
+    ])
 }
 
 /// The tag of the counterfactual critic's steering run under `steer/`.
