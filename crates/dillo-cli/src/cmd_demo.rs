@@ -2,10 +2,11 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Args;
-use dillo_pipeline::commands::{strings, DilloCommand};
-use dillo_pipeline::demo::{run_demo, DemoConfig, DemoReport, Progress};
+use dillo_pipeline::commands::DilloCommand;
+use dillo_pipeline::demo::scratch::ScratchBudget;
+use dillo_pipeline::demo::{run_demo, DemoConfig, Progress};
 use dillo_pipeline::manifest::{ship, Provenance, ShipRequest};
 use dillo_sim::Task;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -72,7 +73,7 @@ pub struct DemoArgs {
     from_scratch: bool,
     /// Environment steps of the from-scratch SAC run.
     #[arg(long, default_value_t = 80_000)]
-    scratch_policy_steps: usize,
+    scratch_policy_steps: u64,
     /// Training examples of the from-scratch student (each stage sees them once).
     #[arg(long, default_value_t = 240)]
     scratch_student_examples: usize,
@@ -122,145 +123,6 @@ impl Progress for Bars {
     }
 }
 
-fn pct(x: f64) -> String {
-    format!("{:.1} %", 100.0 * x)
-}
-
-fn opt_pct(x: Option<f64>) -> String {
-    x.map(pct).unwrap_or_else(|| "n/a".into())
-}
-
-fn print_report(r: &DemoReport, wall_s: f64) {
-    let s = &r.steering;
-    println!();
-    println!(
-        "## dillo demo: {} ({} paired episodes on held-out variants, N={}, R={})",
-        r.task, s.base.episodes, r.steer_config.n, r.steer_config.rounds
-    );
-    println!();
-    println!("| metric | value |");
-    println!("|---|---|");
-    for (name, arm) in [("base", &s.base), ("steered", &s.steered)] {
-        println!(
-            "| {name} success | {} [{}, {}] ({}/{}) |",
-            pct(arm.rate),
-            pct(arm.wilson_lo),
-            pct(arm.wilson_hi),
-            arm.successes,
-            arm.episodes
-        );
-    }
-    println!(
-        "| gain | {:+.1} pp; steered-only {} / base-only {}, exact McNemar p = {:.2e} |",
-        100.0 * (s.steered.rate - s.base.rate),
-        s.steered_only,
-        s.base_only,
-        s.mcnemar_p
-    );
-    for (name, c) in &s.controls {
-        println!(
-            "| control: {name} (same episodes) | {} [{}, {}]; steered beats it {} / {}, p = {:.2e} |",
-            pct(c.arm.rate),
-            pct(c.arm.wilson_lo),
-            pct(c.arm.wilson_hi),
-            c.steered_only,
-            c.control_only,
-            c.steered_vs_p
-        );
-    }
-    if let Some(m) = &r.ranking {
-        println!(
-            "| critic ranking (held-out states vs the counterfactual teacher) | within-state AUC {:.3} over {} pairs; regret {:.3} (candidate 1: {:.3}); calibration error {:.3} |",
-            m.within_state_auc, m.pairs, m.regret, m.regret_first, m.calibration_error
-        );
-    }
-    if let Some(st) = &r.student {
-        println!(
-            "| verdict accuracy (vs teacher) | {} (balanced {}; majority class {}) over {} steps |",
-            pct(st.verdict_acc),
-            pct(st.verdict_balanced_acc),
-            pct(st
-                .teacher_positive_share
-                .max(1.0 - st.teacher_positive_share)),
-            st.eval_steps
-        );
-        println!(
-            "| T2O (improved / reference parser) | {} / {} over {} descriptions |",
-            opt_pct(st.t2o),
-            opt_pct(st.t2o_reference),
-            st.described_steps
-        );
-        println!("| T2T (vs teacher text) | {} |", opt_pct(st.t2t));
-    } else {
-        println!("| student | none shipped for this task: no verdict accuracy, T2O or T2T |");
-    }
-    println!(
-        "| latency per decision (p50 / p95) | {:.2} / {:.2} ms (policy {:.2} / {:.2} ms, {} verdicts {:.2} / {:.2} ms) |",
-        s.decision_ms.p50, s.decision_ms.p95, s.policy_ms.p50, s.policy_ms.p95,
-        match r.steer_judge { dillo_pipeline::demo::SteerJudge::Critic => "critic", dillo_pipeline::demo::SteerJudge::Student => "student" },
-        s.judge_ms.p50, s.judge_ms.p95
-    );
-    if let Some(st) = &r.student {
-        println!(
-            "| student, one candidate | verdict {:.1} ms, verdict + description {:.0} ms |",
-            st.verdict_ms_mean, st.describe_ms_mean
-        );
-    }
-    println!(
-        "| steering | {} decisions, {:.2} refusals/decision, {} fallbacks, {} deadline misses |",
-        s.decisions, s.refusals_per_decision, s.fallbacks, s.deadline_misses
-    );
-    println!();
-    let examples = r
-        .student
-        .as_ref()
-        .map(|st| st.examples.as_slice())
-        .unwrap_or(&[]);
-    for (i, x) in examples.iter().enumerate() {
-        println!(
-            "example {} (episode {}, decision {}):\n  student: [{} p={:.2}] {}\n  teacher: [{}] {}\n  T2O of the student's description vs the simulator: {}",
-            i + 1,
-            x.episode_id,
-            x.decision_index,
-            if x.positive { "Positive" } else { "Negative" },
-            x.p_positive,
-            x.description,
-            if x.teacher_positive { "Positive" } else { "Negative" },
-            x.teacher_description,
-            opt_pct(x.t2o)
-        );
-    }
-    println!();
-    let times: Vec<String> = r
-        .stages
-        .iter()
-        .map(|t| {
-            format!(
-                "{} {:.1} s{}",
-                t.stage,
-                t.seconds,
-                if t.cached { " (cached)" } else { "" }
-            )
-        })
-        .collect();
-    println!("time: {} ; total {:.1} s", times.join(", "), wall_s);
-    let controls: serde_json::Map<String, serde_json::Value> = s
-        .controls
-        .iter()
-        .map(|(k, c)| (k.clone(), serde_json::json!(c.arm.rate)))
-        .collect();
-    let line = serde_json::json!({
-        "task": r.task, "episodes": s.base.episodes, "base_sr": s.base.rate,
-        "steered_sr": s.steered.rate, "p_value": s.mcnemar_p, "steer_episodes": s.base.episodes,
-        "controls": controls,
-        "within_state_auc": r.ranking.as_ref().map(|m| m.within_state_auc),
-        "verdict_acc": r.student.as_ref().map(|st| st.verdict_acc),
-        "t2o": r.student.as_ref().and_then(|st| st.t2o),
-        "decision_ms_p50": s.decision_ms.p50, "wall_s": wall_s,
-    });
-    println!("DEMO_RESULT {line}");
-}
-
 pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
     let start = Instant::now();
     let threads = dillo_lm::load::threads_from_env(2);
@@ -300,7 +162,16 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
             cfg.run_dir = PathBuf::from("runs/demo-scratch").join(a.task.name());
         }
         cfg.shipped = cfg.run_dir.join("shipped");
-        from_scratch(a.task, &cfg.run_dir, &cfg.shipped, &a)?;
+        dillo_pipeline::demo::scratch::from_scratch(
+            &DilloCommand::current()?,
+            a.task,
+            &cfg.run_dir,
+            &cfg.shipped,
+            ScratchBudget {
+                policy_steps: a.scratch_policy_steps,
+                student_examples: a.scratch_student_examples,
+            },
+        )?;
     }
     if !cfg
         .shipped
@@ -326,100 +197,10 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
         stage: "",
     };
     let report = run_demo(&cfg, &mut bars)?;
-    print_report(&report, start.elapsed().as_secs_f64());
-    Ok(())
-}
-
-/// Run one of our own subcommands as a child process (so each stage is a command a user can rerun).
-/// Runs one `dillo` stage as a child process.
-fn dillo(args: &[String]) -> Result<()> {
-    Ok(DilloCommand::current()?.run(args)?)
-}
-
-/// Every stage of the demo's inputs, from nothing, with the project's own commands. Each command is
-/// resumable or skipped when its output is complete, so a killed run continues.
-fn from_scratch(
-    task: Task,
-    run: &std::path::Path,
-    shipped: &std::path::Path,
-    a: &DemoArgs,
-) -> Result<()> {
-    std::fs::create_dir_all(run)?;
-    let r = |p: &str| run.join(p).display().to_string();
-    let t0 = Instant::now();
-    // 1. policy: SAC over action chunks, checkpoints when success first crosses 0.2 / 0.5 / 0.8
-    if !run.join("policy/final/meta.json").is_file() {
-        let args = dillo_pipeline::reproduce::sac_train_args(
-            task,
-            &r("policy"),
-            a.scratch_policy_steps as u64,
-        );
-        dillo(&args)?;
-    }
-    let spectrum = dillo_policy::checkpoint::spectrum(&run.join("policy"))?;
-    let list = spectrum
-        .iter()
-        .map(|p| p.display().to_string())
-        .collect::<Vec<_>>()
-        .join(",");
-    // 2. data: the spectrum x two noise levels, annotated by the geometric teacher, split by variant
-    // (collect resumes: finished shards are skipped)
-    dillo(&strings(&[
-        "collect",
-        "--policy",
-        &list,
-        "--task",
-        task.name(),
-        "--episodes",
-        "20",
-        "--obs-noise",
-        "0,0.05",
-        "--out",
-        &r("data"),
-    ]))?;
-    dillo(&strings(&["annotate", "--data", &r("data")]))?;
-    if !run.join("data/meta/splits.json").is_file() {
-        dillo(&strings(&["data", "split", &r("data")]))?;
-    }
-    // 3. student: the 3-stage curriculum on a CPU budget
-    let toml = format!(
-        "# written by `dillo demo --from-scratch`\ndata = \"{}\"\nout = \"{}\"\nbatch_size = 8\nmax_train_examples = {}\nmax_val_examples = 32\ncheckpoint_every = 10\nthreads = 0\n\n[student]\nplacement = \"prompt-first\"\nverdict = \"token-first\"\nmax_description_tokens = 48\n\n[stage1]\nepochs = 0.34\nlr = 1e-3\n[stage2]\nepochs = 1.0\nlr = 2e-4\n[stage3]\nepochs = 1.0\nlr = 2e-4\n",
-        r("data"),
-        r("student"),
-        a.scratch_student_examples
-    );
-    let cfg_path = run.join("student.toml");
-    dillo_data::dataset::write_atomic(&cfg_path, toml.as_bytes())?;
-    if !run.join("student/student/config.json").is_file() {
-        dillo(&strings(&[
-            "train",
-            "--config",
-            &cfg_path.display().to_string(),
-        ]))?;
-    }
-    // 4. ship the spectrum's middle checkpoint (room for steering to help) with the student
-    let policy = spectrum
-        .iter()
-        .find(|p| p.ends_with("threshold-0.50"))
-        .or_else(|| spectrum.iter().find(|p| p.ends_with("final")))
-        .context("the SAC run wrote no checkpoint")?;
-    dillo(&strings(&[
-        "ship",
-        "--task",
-        task.name(),
-        "--policy",
-        &policy.display().to_string(),
-        "--student",
-        &r("student/student"),
-        "--student-command",
-        &format!("dillo train --config {}", cfg_path.display()),
-        "--out",
-        &shipped.display().to_string(),
-    ]))?;
-    eprintln!(
-        "from scratch: policy, data and student ready in {:.1} s",
-        t0.elapsed().as_secs_f64()
-    );
+    let wall_s = start.elapsed().as_secs_f64();
+    println!();
+    print!("{}", report.to_markdown(wall_s));
+    println!("DEMO_RESULT {}", report.result_line(wall_s));
     Ok(())
 }
 

@@ -34,6 +34,9 @@ use dillo_teacher::{annotate_dataset, GeometricTeacher, VerdictRule};
 use serde::{Deserialize, Serialize};
 
 use crate::manifest::{verify, Manifest};
+
+pub mod scratch;
+mod summary;
 use crate::{PipelineError, Result};
 
 /// Bumped whenever a cached artifact's contents change meaning (part of every cache key).
