@@ -1,13 +1,12 @@
 //! `dillo collect`, `dillo annotate` and `dillo data inspect|split`: the distillation dataset.
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use dillo_collect::{collect, CollectConfig};
-use dillo_data::annotations::{annotation_dir, load_annotations};
-use dillo_data::{AnnotationStatus, Dataset, SamplingMode, SplitBy, SplitConfig, Splits};
+use dillo_data::annotations::annotation_dir;
+use dillo_data::{Dataset, SamplingMode, SplitBy, SplitConfig, Splits};
 use dillo_sim::Task;
 use dillo_teacher::{
     annotate_dataset, GeometricTeacher, OpenAiConfig, OpenAiTeacher, Teacher, VerdictRule,
@@ -318,7 +317,7 @@ pub fn run_data(a: DataArgs) -> Result<()> {
                 "episode" => SplitBy::Episode,
                 other => bail!("--by must be variant or episode, not '{other}'"),
             };
-            let (splits, rows) = Splits::make_for(
+            let (splits, test_rows, train_rows) = Splits::write_for(
                 &ds,
                 SplitConfig {
                     by,
@@ -326,145 +325,23 @@ pub fn run_data(a: DataArgs) -> Result<()> {
                     seed,
                 },
             )?;
-            let test_rows = rows
-                .iter()
-                .filter(|r| splits.test_episodes.contains(&r.episode_id))
-                .count();
-            let path = dir.join("meta/splits.json");
-            dillo_data::dataset::write_atomic(
-                &path,
-                serde_json::to_string_pretty(&splits)?.as_bytes(),
-            )?;
             println!(
-                "test: {} episodes, {} variants, {test_rows} tuples; train: {} tuples -> {}",
+                "test: {} episodes, {} variants, {test_rows} tuples; train: {train_rows} tuples -> {}",
                 splits.test_episodes.len(),
                 splits.test_variants.len(),
-                rows.len() - test_rows,
-                path.display()
+                dir.join("meta/splits.json").display()
             );
             Ok(())
         }
     }
 }
 
-#[derive(Default)]
-struct Tally {
-    episodes: std::collections::BTreeSet<u64>,
-    success_episodes: std::collections::BTreeSet<u64>,
-    tuples: usize,
-    labelled: BTreeMap<String, (usize, usize)>,
-}
-
-/// Print the summary of a dataset.
+/// Print the summary of a dataset ([`dillo_data::summary`]).
 pub fn inspect(dir: &std::path::Path) -> Result<()> {
     let ds = Dataset::open(dir)?;
-    let rows = ds.read_all().context("reading the shards")?;
-    let info = ds.info();
-    let success_eps: std::collections::BTreeSet<u64> = rows
-        .iter()
-        .filter(|r| r.episode_success)
-        .map(|r| r.episode_id)
-        .collect();
-    println!("dataset {}", dir.display());
-    println!(
-        "  episodes {}  tuples {}  shards {}  D_z {}  k {}  action_dim {}",
-        info.total_episodes,
-        info.total_tuples,
-        info.shards.len(),
-        info.dims.latent,
-        info.dims.chunk_len,
-        info.dims.action_dim
+    print!(
+        "{}",
+        dillo_data::summary::summarize(&ds, dir).context("reading the dataset")?
     );
-    println!(
-        "  successful episodes {} ({:.1} %), tuples from successful episodes {:.1} %",
-        success_eps.len(),
-        100.0 * success_eps.len() as f64 / info.total_episodes.max(1) as f64,
-        100.0 * rows.iter().filter(|r| r.episode_success).count() as f64 / rows.len().max(1) as f64
-    );
-    // Annotation sets present.
-    let mut sets = Vec::new();
-    if let Ok(entries) = std::fs::read_dir(dir.join("annotations")) {
-        for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            match load_annotations(&ds, &name) {
-                Ok(map) => sets.push((name, map)),
-                Err(e) => println!("  annotations '{name}': {e}"),
-            }
-        }
-    }
-    let mut by_policy: BTreeMap<(String, String), Tally> = BTreeMap::new();
-    for r in &rows {
-        let t = by_policy
-            .entry((r.policy_id.clone(), format!("{}", r.obs_noise)))
-            .or_default();
-        t.episodes.insert(r.episode_id);
-        if r.episode_success {
-            t.success_episodes.insert(r.episode_id);
-        }
-        t.tuples += 1;
-        for (name, map) in &sets {
-            if let Some(a) = map.get(&(r.episode_id, r.decision_index)) {
-                if a.status == AnnotationStatus::Ok {
-                    let e = t.labelled.entry(name.clone()).or_default();
-                    e.0 += a.verdict.is_positive() as usize;
-                    e.1 += 1;
-                }
-            }
-        }
-    }
-    println!(
-        "  {:<32} {:>6} {:>9} {:>7} {:>8}  positive share by annotation set",
-        "checkpoint", "noise", "episodes", "success", "tuples"
-    );
-    for ((policy, noise), t) in &by_policy {
-        let labels: Vec<String> = t
-            .labelled
-            .iter()
-            .map(|(n, (p, total))| {
-                format!(
-                    "{n} {:.1} % of {total}",
-                    100.0 * *p as f64 / (*total).max(1) as f64
-                )
-            })
-            .collect();
-        println!(
-            "  {:<32} {:>6} {:>9} {:>6.1}% {:>8}  {}",
-            policy,
-            noise,
-            t.episodes.len(),
-            100.0 * t.success_episodes.len() as f64 / t.episodes.len().max(1) as f64,
-            t.tuples,
-            labels.join(", ")
-        );
-    }
-    for (name, map) in &sets {
-        let failed = map
-            .values()
-            .filter(|a| a.status == AnnotationStatus::Failed)
-            .count();
-        let pos = map
-            .values()
-            .filter(|a| a.status == AnnotationStatus::Ok && a.verdict.is_positive())
-            .count();
-        println!(
-            "  annotations '{name}': {} rows, {pos} positive, {} negative, {failed} failed",
-            map.len(),
-            map.len() - pos - failed
-        );
-    }
-    if let Some(stats) = ds.stats()? {
-        let mean_abs = |v: &[f64]| v.iter().map(|x| x.abs()).sum::<f64>() / v.len().max(1) as f64;
-        println!(
-            "  stats: latent mean|.| {:.3} std {:.3}; chunk mean|.| {:.3} std {:.3}",
-            mean_abs(&stats.latent.mean),
-            mean_abs(&stats.latent.std),
-            mean_abs(&stats.chunk.mean),
-            mean_abs(&stats.chunk.std)
-        );
-    } else {
-        println!(
-            "  stats: not written yet (collection unfinished: rerun `dillo collect` to resume)"
-        );
-    }
     Ok(())
 }

@@ -34,6 +34,7 @@ pub mod record;
 pub mod sampling;
 pub mod split;
 pub mod stats;
+pub mod summary;
 mod table;
 
 pub use annotations::{Annotation, AnnotationStatus, Verdict};

@@ -193,6 +193,23 @@ impl Splits {
         Ok((s, rows))
     }
 
+    /// [`Splits::make_for`], written to the dataset's `meta/splits.json` (atomically); returns
+    /// the split and its test and train tuple counts.
+    pub fn write_for(
+        dataset: &Dataset,
+        config: SplitConfig,
+    ) -> Result<(Self, usize, usize), DataError> {
+        let (splits, rows) = Self::make_for(dataset, config)?;
+        let test_rows = rows
+            .iter()
+            .filter(|r| splits.test_episodes.contains(&r.episode_id))
+            .count();
+        let path = dataset.root().join("meta/splits.json");
+        let text = serde_json::to_string_pretty(&splits).expect("a split serialises");
+        crate::dataset::write_atomic(&path, text.as_bytes())?;
+        Ok((splits, test_rows, rows.len() - test_rows))
+    }
+
     /// The test episodes of `dataset` for reading `split`: those of its split (checked by
     /// [`Splits::read`]); with no split every row is train, and asking for the test side is an error.
     pub fn test_episodes_of(dataset: &Dataset, split: Split) -> Result<BTreeSet<u64>, DataError> {

@@ -415,3 +415,69 @@ fn reopening_a_folder_while_children_are_spawned_does_not_see_a_stale_lock() {
     stop.store(true, Ordering::Relaxed);
     spawner.join().unwrap();
 }
+
+#[test]
+fn the_summary_counts_episodes_successes_and_positive_shares_per_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut w = DatasetWriter::create_or_resume(dir.path(), DIMS, serde_json::json!({})).unwrap();
+    w.write_shard(0, &episode(0, 2, true)).unwrap();
+    let mut other = episode(1, 3, false);
+    for r in &mut other {
+        r.policy_id = "sac-drawer@0.2".into();
+    }
+    w.write_shard(1, &other).unwrap();
+    let ds = w.finish().unwrap();
+    let ann = |ep, d, v| Annotation {
+        episode_id: ep,
+        decision_index: d,
+        description: "The gripper moves forward.".into(),
+        verdict: v,
+        teacher: "geometric".into(),
+        status: AnnotationStatus::Ok,
+        attempts: 1,
+        error: String::new(),
+    };
+    let shards = ds.info().shards.clone();
+    write_annotations(
+        &annotation_shard_path(&ds, "geometric", &shards[0]),
+        &[ann(0, 0, Verdict::Positive), ann(0, 1, Verdict::Positive)],
+    )
+    .unwrap();
+    write_annotations(
+        &annotation_shard_path(&ds, "geometric", &shards[1]),
+        &[
+            ann(1, 0, Verdict::Positive),
+            ann(1, 1, Verdict::Negative),
+            ann(1, 2, Verdict::Negative),
+        ],
+    )
+    .unwrap();
+    let s = dillo_data::summary::summarize(&ds, dir.path()).unwrap();
+    assert_eq!((s.episodes, s.tuples, s.shards), (2, 5, 2));
+    assert_eq!((s.success_episodes, s.success_rows), (1, 2));
+    assert_eq!(s.policies.len(), 2);
+    let weak = &s.policies[0];
+    assert_eq!(weak.policy, "sac-drawer@0.2");
+    assert_eq!(
+        (weak.episodes, weak.success_episodes, weak.tuples),
+        (1, 0, 3)
+    );
+    assert_eq!(weak.positive["geometric"], (1, 3));
+    assert_eq!(s.policies[1].positive["geometric"], (2, 2));
+    assert_eq!(
+        s.annotations["geometric"],
+        dillo_data::summary::AnnotationSummary::Read {
+            rows: 5,
+            positive: 3,
+            failed: 0
+        }
+    );
+    assert!(s.stats.is_some());
+    let text = s.to_string();
+    assert!(text.contains("successful episodes 1 (50.0 %)"), "{text}");
+    assert!(text.contains("geometric 33.3 % of 3"), "{text}");
+    assert!(
+        text.contains("annotations 'geometric': 5 rows, 3 positive, 2 negative, 0 failed"),
+        "{text}"
+    );
+}
