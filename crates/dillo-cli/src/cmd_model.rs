@@ -1,5 +1,4 @@
 //! `dillo train --config FILE` and `dillo predict`: the DILLO student.
-use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -9,8 +8,8 @@ use dillo_data::{write_predictions, Dataset, PredictionRow, Split};
 use dillo_lm::{load_backbone, load_default, LoadOptions};
 use dillo_model::example::load_examples;
 use dillo_model::student::{DescribeWhich, EvalOptions};
-use dillo_model::train::{train, Resume, TrainState};
-use dillo_model::{Normalizer, Student, TrainConfig};
+use dillo_model::train_run::{load_run_examples, run_training, RunFolder, RunStart};
+use dillo_model::{Student, TrainConfig};
 
 /// `dillo train`: the 3-stage curriculum from a TOML configuration.
 #[derive(Args)]
@@ -43,69 +42,13 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
     let text = std::fs::read_to_string(&config)
         .with_context(|| format!("reading {}", config.display()))?;
     let cfg = TrainConfig::from_toml(&text)?;
-    if cfg.data.is_empty() {
-        bail!("the configuration needs `data = \"DATASET_DIR\"`");
-    }
     let threads = if cfg.threads == 0 {
         dillo_lm::load::threads_from_env(2)
     } else {
         cfg.threads
     };
     dillo_lm::set_threads(threads);
-    let ds = Dataset::open(std::path::Path::new(&cfg.data))?;
-    let mut train_ex = load_examples(&ds, &cfg.annotations, Split::Train)?;
-    if cfg.max_train_examples > 0 {
-        train_ex.truncate(cfg.max_train_examples);
-    }
-    let val_ex = load_examples(&ds, &cfg.annotations, Split::Test).unwrap_or_default();
-    let out = PathBuf::from(&cfg.out);
-    std::fs::create_dir_all(&out)?;
-    let ckpt = out.join("checkpoint");
-    let state_path = out.join("train_state.json");
-    let (mut student, resume) = if ckpt.join("config.json").is_file() && state_path.is_file() {
-        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
-        eprintln!(
-            "resuming from {} (stage {}, step {})",
-            ckpt.display(),
-            state.stage,
-            state.step
-        );
-        let student = Student::load(&ckpt, backbone(&cfg.student.backbone)?)?;
-        let opt_path = out.join("optimizer.safetensors");
-        let optimizer = if opt_path.is_file() {
-            Some(dillo_model::optim::OptimizerState::load(
-                &opt_path,
-                student.device(),
-            )?)
-        } else {
-            None
-        };
-        (student, Some(Resume { state, optimizer }))
-    } else if !cfg.init_from.is_empty() {
-        let from = std::path::Path::new(&cfg.init_from);
-        let meta = Student::read_meta(from)?;
-        eprintln!(
-            "starting from {} (its architecture; verdict mode {:?})",
-            from.display(),
-            cfg.student.verdict
-        );
-        let bb = backbone(&meta.student.backbone)?;
-        (Student::load_as(from, bb, Some(cfg.student.verdict))?, None)
-    } else {
-        let bb = backbone(&cfg.student.backbone)?;
-        let vocab = Student::description_vocab(&bb, train_ex.iter().map(|e| e.description.clone()));
-        let norm = Normalizer::fit(&train_ex)?;
-        (Student::new(bb, cfg.student.clone(), norm, vocab)?, None)
-    };
-    let mut log_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(out.join("train_log.jsonl"))?;
-    let provenance = serde_json::json!({
-        "data": cfg.data, "annotations": cfg.annotations, "train_examples": train_ex.len(),
-        "val_examples": val_ex.len(), "config": cfg,
-    });
-    let start = Instant::now();
+    let (train_ex, val_ex) = load_run_examples(&cfg)?;
     let pb = indicatif::ProgressBar::new(0);
     pb.set_style(
         indicatif::ProgressStyle::with_template(
@@ -113,39 +56,28 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
         )
         .expect("template"),
     );
-    let reports = train(
-        &mut student,
+    let load =
+        |name: &str| backbone(name).map_err(|e| dillo_model::ModelError::Config(format!("{e:#}")));
+    let summary = run_training(
+        &cfg,
         &train_ex,
         &val_ex,
-        &cfg,
-        resume,
-        |s, state, optimizer| {
-            s.save(&ckpt, provenance.clone())?;
-            // The optimiser's moments, so that a resumed stage continues exactly; the state file,
-            // written last, is what makes the checkpoint count.
-            optimizer.save(&out.join("optimizer.safetensors"))?;
-            // A finished stage is also kept as `after-stageN` (a later run can start from it).
-            if state.step == 0 && state.stage >= 2 {
-                s.save(
-                    &out.join(format!("after-stage{}", state.stage - 1)),
-                    provenance.clone(),
-                )?;
-            }
-            dillo_sim::atomic::write_file(
-                &state_path,
-                serde_json::to_string(&state).expect("state").as_bytes(),
-            )
-            .map_err(|e| dillo_model::ModelError::Io {
-                path: e.path,
-                source: e.source,
-            })
+        load,
+        |start| match start {
+            RunStart::Resumed(state) => eprintln!(
+                "resuming from {} (stage {}, step {})",
+                RunFolder::new(&cfg.out).checkpoint().display(),
+                state.stage,
+                state.step
+            ),
+            RunStart::InitFrom(from) => eprintln!(
+                "starting from {} (its architecture; verdict mode {:?})",
+                from.display(),
+                cfg.student.verdict
+            ),
+            RunStart::Fresh => {}
         },
         |entry| {
-            let _ = writeln!(
-                log_file,
-                "{}",
-                serde_json::to_string(entry).expect("log line")
-            );
             pb.set_length(entry.steps_in_stage as u64);
             pb.set_position(entry.step as u64);
             pb.set_message(format!(
@@ -164,15 +96,13 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
         },
     )?;
     pb.finish_and_clear();
-    let final_dir = out.join("student");
-    student.save(&final_dir, serde_json::json!({"provenance": provenance, "stages": reports, "wall_s": start.elapsed().as_secs_f64()}))?;
-    for r in &reports {
+    for r in &summary.stages {
         println!(
             "stage {}: {} steps, {:.1} s, {:.0} tokens/s, final loss {:.4}",
             r.stage, r.steps, r.wall_s, r.tokens_per_s, r.final_loss
         );
     }
-    println!("student saved to {}", final_dir.display());
+    println!("student saved to {}", summary.student.display());
     Ok(())
 }
 

@@ -27,6 +27,7 @@ pub mod student;
 pub mod student_groups;
 pub mod train;
 pub mod train_bench;
+pub mod train_run;
 
 pub use config::{Fusion, Placement, ProjectorKind, StudentConfig, TrainConfig, VerdictMode};
 pub use error::{ModelError, Result};

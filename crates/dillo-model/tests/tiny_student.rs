@@ -529,3 +529,76 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
         }
     }
 }
+
+#[test]
+fn a_training_run_lays_out_its_folder_and_a_second_run_resumes_it() {
+    use dillo_model::train_run::{run_training, RunFolder, RunStart};
+    let ex = examples();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        out: dir.path().join("run").display().to_string(),
+        checkpoint_every: 1,
+        student: StudentConfig {
+            lora_r: 4,
+            lora_dropout: 0.0,
+            ..StudentConfig::default()
+        },
+        ..quick(1.0)
+    };
+    let load = |_: &str| Ok(backbone());
+    let mut lines = 0;
+    let mut started = None;
+    let first = run_training(
+        &cfg,
+        &ex,
+        &ex[..2],
+        load,
+        |s| started = Some(s.clone()),
+        |_| lines += 1,
+    )
+    .unwrap();
+    assert_eq!(started, Some(RunStart::Fresh));
+    assert_eq!(first.start, RunStart::Fresh);
+    assert_eq!(first.stages.len(), 3);
+    assert_eq!((first.train_examples, first.val_examples), (4, 2));
+    let folder = RunFolder::new(&cfg.out);
+    for p in [
+        folder.checkpoint().join("config.json"),
+        folder.after_stage(1).join("config.json"),
+        folder.after_stage(2).join("config.json"),
+        folder.student().join("config.json"),
+        folder.optimizer(),
+        folder.state(),
+    ] {
+        assert!(p.is_file(), "{} missing", p.display());
+    }
+    let log = std::fs::read_to_string(folder.log()).unwrap();
+    assert_eq!(log.lines().count(), lines);
+    assert!(lines > 0);
+    let opts = EvalOptions::default();
+    let chunks: Vec<Vec<f32>> = ex.iter().map(|e| e.chunk.clone()).collect();
+    let before = Student::load(&folder.student(), backbone())
+        .unwrap()
+        .evaluate("soccer-v3", &ex[0].latent, &chunks, &opts)
+        .unwrap();
+
+    // A second run finds the finished state and resumes instead of starting over.
+    let second = run_training(&cfg, &ex, &ex[..2], load, |_| {}, |_| {}).unwrap();
+    assert!(
+        matches!(second.start, RunStart::Resumed(s) if s.stage == 4),
+        "{:?}",
+        second.start
+    );
+    let after = Student::load(&folder.student(), backbone())
+        .unwrap()
+        .evaluate("soccer-v3", &ex[0].latent, &chunks, &opts)
+        .unwrap();
+    for (a, b) in before.iter().zip(&after) {
+        assert_eq!(a.p_positive, b.p_positive);
+    }
+    // No dataset named: a clear error.
+    let e = dillo_model::train_run::load_run_examples(&TrainConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("needs `data"), "{e}");
+}
