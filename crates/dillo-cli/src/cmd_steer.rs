@@ -1,16 +1,14 @@
 //! `dillo steer eval`: paired base vs steered episodes on held-out task variants.
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
-use dillo_data::{Dataset, Split};
-use dillo_model::example::load_examples;
-use dillo_policy::{checkpoint, Device};
-use dillo_sim::{Task, TaskVariant};
-use dillo_steer::eval::{paired_eval, Control, EvalObserver, NamedControl};
+use dillo_pipeline::steer_eval::{run_steer_eval, JudgeSpec, RuleSpec, SteerEvalSpec};
+use dillo_sim::Task;
+use dillo_steer::eval::EvalObserver;
 use dillo_steer::records::{DecisionRecord, RecordWriter};
-use dillo_steer::{Describe, Fallback, Judge, Selection, SteerConfig, SteerError, Steerer};
+use dillo_steer::{Describe, Fallback, Selection, SteerError, Steerer};
 
 #[derive(Args)]
 pub struct SteerArgs {
@@ -113,6 +111,22 @@ pub(crate) struct RuleArgs {
 }
 
 impl RuleArgs {
+    /// The rule these settings name, parsed and checked.
+    pub(crate) fn spec(&self) -> Result<RuleSpec> {
+        Ok(RuleSpec {
+            n: self.n,
+            rounds: self.rounds,
+            selection: self
+                .selection
+                .as_deref()
+                .map(str::parse::<Selection>)
+                .transpose()?,
+            fallback: self.fallback.parse::<Fallback>()?,
+            deadline: self.deadline_ms.map(Duration::from_millis),
+            proposal_temperature: self.proposal_temperature,
+        })
+    }
+
     /// The steerer these settings (and `describe`) make, `default_selection` when none is given;
     /// every value is checked.
     pub(crate) fn steerer(
@@ -121,23 +135,9 @@ impl RuleArgs {
         default_selection: Selection,
         default_n: Option<usize>,
     ) -> Result<Steerer> {
-        let selection = match &self.selection {
-            Some(s) => s.parse::<Selection>()?,
-            None => default_selection,
-        };
-        Ok(Steerer::new(SteerConfig {
-            n: self
-                .n
-                .or(default_n)
-                .unwrap_or(SteerConfig::default_n(selection)),
-            rounds: self.rounds,
-            selection,
-            fallback: self.fallback.parse::<Fallback>()?,
-            deadline: self.deadline_ms.map(Duration::from_millis),
-            describe,
-            proposal_temperature: self.proposal_temperature,
-            ..SteerConfig::default()
-        })?)
+        Ok(self
+            .spec()?
+            .steerer(describe, default_selection, default_n)?)
     }
 }
 
@@ -162,181 +162,42 @@ impl EvalObserver for Observer {
 pub fn run(a: SteerArgs) -> Result<()> {
     let SteerCommand::Eval(a) = a.command;
     dillo_policy::set_threads(Some(1));
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    let shipped = PathBuf::from("shipped").join(a.task.name());
-    let policy_dir = a.policy.clone().unwrap_or_else(|| shipped.join("policy"));
-    let policy = checkpoint::load_any(&policy_dir, &Device::Cpu)
-        .with_context(|| format!("loading the policy {}", policy_dir.display()))?;
-    // No judge named: the task's shipped critic, the best measured judge.
-    let critic_path = match (&a.critic, &a.student, &a.critic_data, a.oracle) {
-        (Some(c), ..) => Some(c.clone()),
-        (None, None, None, false) => Some(shipped.join("critic")),
-        _ => None,
+    let judge = match (&a.critic, &a.student, &a.critic_data, a.oracle) {
+        (Some(c), ..) => JudgeSpec::Critic(c.clone()),
+        (None, Some(s), None, _) => JudgeSpec::Student(s.clone()),
+        (None, None, Some(d), _) => JudgeSpec::CriticData(d.clone()),
+        (None, None, None, true) => JudgeSpec::Oracle,
+        (None, None, None, false) => JudgeSpec::Shipped,
+        _ => bail!("give one of --student S, --critic C, --critic-data DIR or --oracle"),
     };
-    // The critic is loaded (and checked against the policy) before the steerer is built: the N
-    // chosen for it on validation variants, when it records one, is the steerer's default.
-    let critic = match &critic_path {
-        Some(path) => {
-            let critic = dillo_model::critic::MlpCritic::load(path).with_context(|| {
-                format!(
-                    "no judge given (--critic, --student, --critic-data or --oracle), and the shipped critic {} does not load",
-                    path.display()
-                )
-            })?;
-            let (dz, da) = critic.dims();
-            if dz != policy.latent_dim() || da != policy.k() * policy.action_dim() {
-                bail!(
-                    "the critic {} takes latents of {dz} and chunks of {da} values; the policy gives {} and {}",
-                    path.display(),
-                    policy.latent_dim(),
-                    policy.k() * policy.action_dim()
-                );
-            }
-            Some((critic, path))
-        }
-        None => None,
+    let spec = SteerEvalSpec {
+        task: a.task,
+        policy: a.policy.clone(),
+        judge,
+        shipped: PathBuf::from("shipped").join(a.task.name()),
+        episodes: a.episodes,
+        seed: a.seed,
+        variant_seed: a.variant_seed,
+        rule: a.rule.spec()?,
+        describe: a.describe,
+        controls: a.controls.clone(),
+        value_model: a.value_model.clone(),
+        oracle_finishes: a.oracle_finishes,
+        oracle_horizon: a.oracle_horizon,
     };
-    let steerer = a.rule.steerer(
-        a.describe,
-        if critic.is_some() {
-            Selection::ArgMax
-        } else {
-            Selection::FirstPositive
-        },
-        critic.as_ref().and_then(|(c, _)| c.steer_candidates()),
-    )?;
-    let (judge, judge_name): (Box<dyn Judge>, String) = match (critic, &a.student, &a.critic_data) {
-        (Some((critic, path)), ..) => (Box::new(critic), format!("critic {}", path.display())),
-        _ if a.oracle => (
-            Box::new(dillo_steer::oracle::OracleJudge::new(
-                a.task,
-                policy.k(),
-                policy.action_dim(),
-            )?),
-            "oracle (simulated outcome, geometric teacher's progress rule)".into(),
-        ),
-        (None, Some(s), None) => (
-            // the same loader as the demo: backbone from the student's config, shapes checked
-            Box::new(dillo_pipeline::demo::load_student(s, policy.as_ref())?),
-            format!("student {}", s.display()),
-        ),
-        (None, None, Some(d)) => {
-            let ds = Dataset::open(d)?;
-            let ex = load_examples(&ds, "geometric", Split::Train)?;
-            let t = Instant::now();
-            let (critic, _) = dillo_model::critic::MlpCritic::train(&ex, &Default::default())?;
-            eprintln!(
-                "trained the MLP critic on {} examples in {:.1} s",
-                ex.len(),
-                t.elapsed().as_secs_f64()
-            );
-            (Box::new(critic), format!("mlp critic on {}", d.display()))
-        }
-        _ => bail!("give --student S, --critic C, --critic-data DIR or --oracle"),
-    };
-    if a.describe != Describe::None && !judge.describes() {
-        eprintln!(
-            "note: the judge ({judge_name}) has no descriptions; --describe {} is ignored",
-            a.describe.name()
-        );
-    }
-    let variants: Vec<TaskVariant> = TaskVariant::mt1_all(a.task, a.variant_seed)
-        .into_iter()
-        .cycle()
-        .take(a.episodes)
-        .collect();
     let mut obs = Observer {
         pb: indicatif::ProgressBar::new(a.episodes as u64),
         records: a.records.as_deref().map(RecordWriter::create).transpose()?,
     };
-    let oracle_steerer = Steerer::new(SteerConfig {
-        selection: Selection::ArgMax,
-        ..steerer.config.clone()
-    })?;
-    let mut oracle = None;
-    let value_model = match (
-        &a.value_model,
-        a.controls.iter().any(|c| c == "value-oracle"),
-    ) {
-        (Some(dir), true) => Some(
-            dillo_model::critic::MlpCritic::load(dir)
-                .with_context(|| format!("loading the value model {}", dir.display()))?,
-        ),
-        (None, true) => bail!("the value-oracle control needs --value-model DIR"),
-        (Some(_), false) => bail!("--value-model is read only by --controls value-oracle"),
-        (None, false) => None,
-    };
-    let mut value_oracle = None;
-    let mut simple = Vec::new();
-    for name in &a.controls {
-        if name == "value-oracle" {
-            let env = dillo_sim::MetaWorldEnv::new(a.task)?;
-            value_oracle = Some(dillo_steer::oracle::ValueOracle::new(
-                Box::new(env),
-                value_model.as_ref().expect("loaded above"),
-                policy.action_dim(),
-            )?);
-        } else if name == "rollout-oracle" {
-            let env = dillo_sim::MetaWorldEnv::new(a.task)?;
-            oracle = Some(dillo_steer::oracle::RolloutOracle::new(
-                Box::new(env),
-                policy.as_ref(),
-                a.oracle_finishes,
-                a.oracle_horizon,
-                a.seed,
-            )?);
-        } else {
-            simple.push((name.as_str(), Control::simple(name)?));
-        }
-    }
-    let mut controls: Vec<NamedControl> = simple
-        .into_iter()
-        .map(|(name, control)| NamedControl { name, control })
-        .collect();
-    if let Some(o) = &value_oracle {
-        controls.push(NamedControl {
-            name: "value-oracle",
-            control: Control::Judged {
-                judge: o,
-                steerer: &oracle_steerer,
-            },
-        });
-    }
-    if let Some(o) = &oracle {
-        controls.push(NamedControl {
-            name: "rollout-oracle",
-            control: Control::Judged {
-                judge: o,
-                steerer: &oracle_steerer,
-            },
-        });
-    }
-    let start = Instant::now();
-    let r = paired_eval(
-        policy.as_ref(),
-        judge.as_ref(),
-        &steerer,
-        a.task,
-        &variants,
-        a.seed,
-        &controls,
-        &mut obs,
-    )?;
+    let run = run_steer_eval(&spec, &mut obs, |n| eprintln!("note: {n}"))?;
     obs.pb.finish_and_clear();
-    let table = r.to_markdown(&judge_name, steerer.config.n, a.rule.rounds);
-    println!("{table}");
-    println!("{:.1} s", start.elapsed().as_secs_f64());
+    println!("{}", run.table);
+    println!("{:.1} s", run.wall_s);
     if let (Some(w), Some(path)) = (obs.records.take(), &a.records) {
         let n = w.finish()?;
         println!("{n} decision records -> {}", path.display());
     }
-    dillo_steer::eval::SteerRunFile {
-        judge: judge_name,
-        report: r,
-    }
-    .write(&a.out)?;
-    crate::write_atomic(&a.out.with_extension("md"), table.as_bytes())?;
+    run.file.write(&a.out)?;
+    crate::write_atomic(&a.out.with_extension("md"), run.table.as_bytes())?;
     Ok(())
 }

@@ -8,6 +8,8 @@
 //!   true transitions, then paired base vs steered episodes;
 //! - [`counterfactual`]: critics and student verdicts trained on candidate groups, and their
 //!   ranking metrics;
+//! - [`steer_eval`]: `dillo steer eval`: the judge and control arms a run names, then paired
+//!   base vs steered episodes;
 //! - [`value`]: the value model of the counterfactual teacher's cheap variant;
 //! - [`reproduce`]: the MetaWorld protocol (`dillo reproduce metaworld`): every stage of the three
 //!   tasks as `dillo` commands ([`commands`]), then the report from what they wrote.
@@ -16,6 +18,7 @@ pub mod counterfactual;
 pub mod demo;
 pub mod manifest;
 pub mod reproduce;
+pub mod steer_eval;
 pub mod value;
 
 use std::path::{Path, PathBuf};
