@@ -11,11 +11,13 @@
 //! - [`steer_eval`]: `dillo steer eval`: the judge and control arms a run names, then paired
 //!   base vs steered episodes;
 //! - [`value`]: the value model of the counterfactual teacher's cheap variant;
+//! - [`figures`]: qualitative figures (`dillo viz`) as SVG contact sheets;
 //! - [`reproduce`]: the MetaWorld protocol (`dillo reproduce metaworld`): every stage of the three
 //!   tasks as `dillo` commands ([`commands`]), then the report from what they wrote.
 pub mod commands;
 pub mod counterfactual;
 pub mod demo;
+pub mod figures;
 pub mod manifest;
 pub mod reproduce;
 pub mod steer_eval;

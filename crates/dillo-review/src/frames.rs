@@ -286,21 +286,26 @@ impl Worker {
     ) -> Result<Vec<Snapshot>, String> {
         let variants = TaskVariant::mt1_all(task, seed);
         let (env, _) = self.sim(task)?;
-        env.reset(&Reset::variant(&variants[episode % variants.len()]))
+        let mut obs = env
+            .reset(&Reset::variant(&variants[episode % variants.len()]))
             .map_err(|e| e.to_string())?;
         let dim = env.spec().action_dim;
         let mut snaps = Vec::with_capacity(records.len());
         for r in records {
             let at = env.privileged_state().map_err(|e| e.to_string())?.step;
-            if at != r.step {
+            // Records that carry their observation are checked against it too: a wrong variant
+            // list can meet every decision at its step and still be in another state.
+            if at != r.step || (!r.obs.is_empty() && r.obs != obs) {
                 return Err(format!(
-                    "the records do not replay: a decision at step {} but the simulator is at step {at} (wrong --task or --variant-seed?)",
+                    "the records do not replay: the decision at step {} was made from another state than the simulator's at step {at} (wrong --task or --variant-seed?)",
                     r.step
                 ));
             }
             snaps.push(env.snapshot().map_err(|e| e.to_string())?);
             for a in r.decision.chunk().chunks(dim) {
-                if env.step(a).map_err(|e| e.to_string())?.truncated {
+                let s = env.step(a).map_err(|e| e.to_string())?;
+                obs = s.obs;
+                if s.truncated {
                     break;
                 }
             }

@@ -403,6 +403,7 @@ fn run_arm<E: Env>(
                         episode: index,
                         arm: "steered".into(),
                         step: t,
+                        obs: obs.clone(),
                         decision: d,
                     });
                 }

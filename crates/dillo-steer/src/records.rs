@@ -18,6 +18,10 @@ pub struct DecisionRecord {
     pub arm: String,
     /// Environment step at which the decision was made.
     pub step: usize,
+    /// The observation the decision was made from, so that a replay can check it is in the same
+    /// state (empty in records written before it was kept).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obs: Vec<f64>,
     /// The decision: candidates (round, chunk, p_positive, positive, description), chosen index,
     /// fallback, deadline, latencies.
     #[serde(flatten)]
@@ -118,6 +122,7 @@ mod tests {
             episode,
             arm: "steered".into(),
             step: 5 * episode,
+            obs: vec![0.5, -0.25],
             decision: Decision {
                 chosen: 1,
                 fallback: false,
