@@ -12,15 +12,6 @@ use dillo_teacher::{
     annotate_dataset, GeometricTeacher, OpenAiConfig, OpenAiTeacher, Teacher, VerdictRule,
 };
 
-fn bar(len: usize, what: &str) -> indicatif::ProgressBar {
-    let b = indicatif::ProgressBar::new(len as u64).with_message(what.to_string());
-    b.set_style(
-        indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} [{elapsed} < {eta}]")
-            .expect("valid template"),
-    );
-    b
-}
-
 #[derive(Clone, Copy, ValueEnum)]
 pub enum Sampling {
     /// Successful episodes: every chunk up to 2 past success; failed ones: a random window of 10.
@@ -126,7 +117,7 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
         });
     }
     let units = cfg.units().len();
-    let pb = bar(units, "collect");
+    let pb = crate::progress_bar(units, "collect");
     let start = Instant::now();
     let report = collect(&cfg, &a.out, |p| {
         pb.set_position(p.done as u64);
@@ -227,7 +218,7 @@ pub fn run_annotate(a: AnnotateArgs) -> Result<()> {
         TeacherKind::Geometric => "geometric".into(),
         TeacherKind::Openai => "openai".into(),
     });
-    let pb = bar(ds.info().shards.len(), "annotate");
+    let pb = crate::progress_bar(ds.info().shards.len(), "annotate");
     let start = Instant::now();
     let report = annotate_dataset(&ds, teacher.as_ref(), &name, |done, _| {
         pb.set_position(done as u64)

@@ -146,6 +146,16 @@ pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     Ok(dillo_sim::atomic::write_file(path, bytes)?)
 }
 
+/// A progress bar of `len` items labelled `what`, with elapsed time and an estimate.
+pub(crate) fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(len as u64).with_message(what.to_string());
+    b.set_style(
+        indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} [{elapsed} < {eta}]")
+            .expect("valid template"),
+    );
+    b
+}
+
 /// [`write_atomic`] of pretty JSON.
 pub(crate) fn write_json_atomically(path: &std::path::Path, v: &serde_json::Value) -> Result<()> {
     write_atomic(path, serde_json::to_string_pretty(v)?.as_bytes())
