@@ -30,6 +30,7 @@ pub mod error;
 pub mod eval;
 pub mod nn;
 pub mod replay;
+pub mod run;
 pub mod sac;
 pub mod select;
 pub mod types;

@@ -1,503 +1,27 @@
-//! Soft actor-critic over action chunks.
-//!
-//! One decision executes a whole chunk of k actions open-loop, so SAC's "action" is the flattened
-//! `k x 4` chunk: the critics read `(o_t, a_{t:t+k})`, the reward of a transition is the (scaled) sum
-//! of the k env rewards, and the bootstrap discount is `gamma^k` (`gamma^len` for a chunk cut short by
-//! the episode end; truncation is bootstrapped, MetaWorld never terminates). Entropy is tuned
-//! automatically towards `-(k * 4)`. The actor is a tanh-squashed Gaussian whose trunk
-//! (`obs -> hidden -> hidden`, ReLU) ends in the latent z_t (D_z = `hidden`); the mean and log-std
-//! heads read only z_t, so [`Policy::propose`] needs nothing but the latent.
-//!
-//! ## Default k = 5
-//! 500 env steps become 100 decisions. Longer chunks shorten the horizon (gamma^k = 0.951 per decision
-//! with gamma = 0.99) and make each critic update cover more env time, which matters on a 2-core CPU
-//! where gradient updates, not physics, dominate the cost (one update per decision); but the action
-//! space grows as 4k and open-loop execution loses reactivity (the drawer handle and the soccer ball
-//! need corrections within ~10 steps, the scripted experts re-plan every step). k = 5 keeps a 20-value
-//! chunk that SAC handles, moves the hand at most 5 cm open-loop, and runs 5x fewer updates per env
-//! step than k = 1.
-//!
-//! ## Expert seeding
-//! With `expert_episodes > 0`, scripted-expert episodes (with Gaussian action noise, chunked the same
-//! way) fill a separate buffer and a fraction `expert_fraction` of every batch comes from it (as in
-//! RLPD); `bc_warm_start_updates > 0` also pre-trains the actor mean by behaviour cloning. Both are
-//! recorded in the checkpoint metadata ([`crate::ExpertSeeding`]). `expert_episodes = 0` is pure SAC.
+//! The SAC trainer: replay, updates, periodic evaluation, threshold checkpoints and resume.
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
 use dillo_sim::experts::ScriptedExpert;
 use dillo_sim::metaworld::{ACTION_DIM, MAX_PATH_LENGTH, OBS_DIM};
 use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
-use rand::{Rng, RngCore, SeedableRng};
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::config::SacConfig;
+use super::net::{Critic, SacNet};
+use super::policy::SacPolicy;
 use crate::checkpoint;
 use crate::error::{PolicyError, Result};
 use crate::eval::{self, EvalConfig};
-use crate::nn::{randn, randn_vec, Adam, Dense, ParamSet};
+use crate::nn::{randn, Adam, ParamSet};
 use crate::replay::ReplayBuffer;
-use crate::types::{
-    validate_obs, ActionChunk, Algo, ExpertSeeding, Latent, PolicyMeta, SuccessStats,
-};
+use crate::run::{log_line, progress_bar, PolicyTrainConfig};
+use crate::types::{ExpertSeeding, SuccessStats};
 use crate::Policy;
-
-const LOG_STD_MIN: f64 = -5.0;
-const LOG_STD_MAX: f64 = 2.0;
-
-/// Network shape of a SAC actor (stored in the checkpoint's `net`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SacNet {
-    /// Observation length (39).
-    pub obs_dim: usize,
-    /// Values per action (4).
-    pub action_dim: usize,
-    /// Chunk length k.
-    pub k: usize,
-    /// Width of both hidden layers; D_z.
-    pub hidden: usize,
-}
-
-impl SacNet {
-    /// Flattened chunk length `k * action_dim`.
-    pub fn chunk_dim(&self) -> usize {
-        self.k * self.action_dim
-    }
-}
-
-/// The tanh-Gaussian actor.
-struct Actor {
-    l1: Dense,
-    l2: Dense,
-    mu: Dense,
-    log_std: Dense,
-}
-
-impl Actor {
-    fn new(ps: &mut ParamSet, net: &SacNet, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
-        Ok(Self {
-            l1: Dense::new(ps, "actor.l1", net.obs_dim, net.hidden, 1.0, rng, dev)?,
-            l2: Dense::new(ps, "actor.l2", net.hidden, net.hidden, 1.0, rng, dev)?,
-            mu: Dense::new(ps, "actor.mu", net.hidden, net.chunk_dim(), 0.1, rng, dev)?,
-            log_std: Dense::new(
-                ps,
-                "actor.log_std",
-                net.hidden,
-                net.chunk_dim(),
-                0.1,
-                rng,
-                dev,
-            )?,
-        })
-    }
-
-    /// Latent `[B, hidden]`.
-    fn trunk(&self, obs: &Tensor) -> Result<Tensor> {
-        Ok(self.l2.forward(&self.l1.forward(obs)?.relu()?)?.relu()?)
-    }
-
-    /// Mean and log-std `[B, A]` from the latent.
-    fn heads(&self, z: &Tensor) -> Result<(Tensor, Tensor)> {
-        let mu = self.mu.forward(z)?;
-        let ls = self.log_std.forward(z)?.tanh()?;
-        let ls = ((ls + 1.0)? * (0.5 * (LOG_STD_MAX - LOG_STD_MIN)))? + LOG_STD_MIN;
-        Ok((mu, ls?))
-    }
-
-    /// A reparameterised sample and its log-probability `[B, 1]`.
-    fn sample(&self, obs: &Tensor, rng: &mut dyn RngCore) -> Result<(Tensor, Tensor)> {
-        let (mu, ls) = self.heads(&self.trunk(obs)?)?;
-        let (b, a) = mu.dims2()?;
-        let eps = Tensor::from_vec(randn_vec(rng, b * a), (b, a), mu.device())?;
-        let act = (&mu + (ls.exp()? * &eps)?)?.tanh()?;
-        let gauss = ((eps.sqr()? * -0.5)? - &ls)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
-        let squash = ((act.sqr()? * -1.0)? + (1.0 + 1e-6))?.log()?;
-        let logp = (gauss?.sum_keepdim(1)? - squash.sum_keepdim(1)?)?;
-        Ok((act, logp))
-    }
-}
-
-/// Twin Q networks on `(obs, chunk)`.
-struct Critic {
-    q: [[Dense; 3]; 2],
-}
-
-impl Critic {
-    fn new(ps: &mut ParamSet, net: &SacNet, rng: &mut dyn RngCore, dev: &Device) -> Result<Self> {
-        let din = net.obs_dim + net.chunk_dim();
-        let mut mk = |i: usize, ps: &mut ParamSet| -> Result<[Dense; 3]> {
-            Ok([
-                Dense::new(ps, &format!("q{i}.l1"), din, net.hidden, 1.0, rng, dev)?,
-                Dense::new(
-                    ps,
-                    &format!("q{i}.l2"),
-                    net.hidden,
-                    net.hidden,
-                    1.0,
-                    rng,
-                    dev,
-                )?,
-                Dense::new(ps, &format!("q{i}.l3"), net.hidden, 1, 1.0, rng, dev)?,
-            ])
-        };
-        let q1 = mk(1, ps)?;
-        let q2 = mk(2, ps)?;
-        Ok(Self { q: [q1, q2] })
-    }
-
-    /// Both Q values; with `constant_weights` no gradient reaches the critic's weights (the actor
-    /// loss only needs gradients with respect to the action).
-    fn forward(
-        &self,
-        obs: &Tensor,
-        act: &Tensor,
-        constant_weights: bool,
-    ) -> Result<(Tensor, Tensor)> {
-        let x = Tensor::cat(&[obs, act], 1)?;
-        let f = |d: &Dense, x: &Tensor| {
-            if constant_weights {
-                d.forward_const(x)
-            } else {
-                d.forward(x)
-            }
-        };
-        let one = |q: &[Dense; 3]| -> Result<Tensor> {
-            let h = f(&q[0], &x)?.relu()?;
-            let h = f(&q[1], &h)?.relu()?;
-            f(&q[2], &h)
-        };
-        Ok((one(&self.q[0])?, one(&self.q[1])?))
-    }
-}
-
-/// A trained SAC actor: the inference half, what a checkpoint holds.
-pub struct SacPolicy {
-    net: SacNet,
-    ps: ParamSet,
-    actor: Actor,
-    meta: PolicyMeta,
-    dev: Device,
-}
-
-impl SacPolicy {
-    /// A freshly initialised actor for the task named `task`.
-    pub fn new(task: &str, net: SacNet, seed: u64, dev: &Device) -> Result<Self> {
-        if net.k == 0 || net.hidden == 0 || net.obs_dim == 0 || net.action_dim == 0 {
-            return Err(PolicyError::InvalidConfig(format!(
-                "SAC network sizes must be positive: {net:?}"
-            )));
-        }
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut ps = ParamSet::default();
-        let actor = Actor::new(&mut ps, &net, &mut rng, dev)?;
-        let meta = PolicyMeta::untrained(
-            Algo::Sac,
-            vec![task.to_string()],
-            (net.obs_dim, net.action_dim, net.k, net.hidden),
-            serde_json::to_value(&net)?,
-        );
-        Ok(Self {
-            net,
-            ps,
-            actor,
-            meta,
-            dev: dev.clone(),
-        })
-    }
-
-    /// The network shape.
-    pub fn net(&self) -> &SacNet {
-        &self.net
-    }
-
-    /// Load a checkpoint folder written by [`Policy::save`], validating every tensor's shape.
-    pub fn load(dir: &Path, dev: &Device) -> Result<Self> {
-        let (tensors, meta_json) = checkpoint::load_folder(dir, dev)?;
-        let meta = checkpoint::parse_meta(dir, &meta_json)?;
-        if meta.algo != Algo::Sac {
-            return Err(PolicyError::ckpt(
-                dir,
-                format!("holds a {} policy, not sac", meta.algo),
-            ));
-        }
-        let net: SacNet = serde_json::from_value(meta.net.clone()).map_err(|e| {
-            PolicyError::ckpt(dir, format!("meta.json 'net' is not a SAC network: {e}"))
-        })?;
-        if net.hidden != meta.latent_dim || net.k != meta.k || net.action_dim != meta.action_dim {
-            return Err(PolicyError::ckpt(
-                dir,
-                "meta.json disagrees with its own 'net' section",
-            ));
-        }
-        let task = meta
-            .tasks
-            .first()
-            .ok_or_else(|| PolicyError::ckpt(dir, "meta.json names no task"))?;
-        let mut p = Self::new(task, net, 0, dev)?;
-        p.ps.load_from(&tensors, "", &dir.join(checkpoint::WEIGHTS))?;
-        p.meta = meta;
-        Ok(p)
-    }
-
-    fn obs_tensor(&self, obs: &[f64]) -> Result<Tensor> {
-        validate_obs(obs, self.net.obs_dim)?;
-        let v: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
-        Ok(Tensor::from_vec(v, (1, self.net.obs_dim), &self.dev)?)
-    }
-
-    fn latent_tensor(&self, latent: &Latent) -> Result<Tensor> {
-        latent.expect_dim(self.net.hidden)?;
-        Ok(Tensor::from_slice(
-            latent.as_slice(),
-            (1, self.net.hidden),
-            &self.dev,
-        )?)
-    }
-
-    fn chunk(&self, v: Vec<f32>) -> Result<ActionChunk> {
-        // tanh can round to exactly +-1 in f32; that is inside the action box.
-        ActionChunk::new(self.net.k, self.net.action_dim, v)
-    }
-
-    /// A stochastic chunk for an observation (exploration during training).
-    fn sample_for_obs(&self, obs: &[f64], rng: &mut dyn RngCore) -> Result<Vec<f32>> {
-        let z = self.actor.trunk(&self.obs_tensor(obs)?)?;
-        let (mu, ls) = self.actor.heads(&z)?;
-        let mu = mu.flatten_all()?.to_vec1::<f32>()?;
-        let ls = ls.flatten_all()?.to_vec1::<f32>()?;
-        Ok(mu
-            .iter()
-            .zip(&ls)
-            .map(|(m, l)| (m + l.exp() * randn(rng)).tanh())
-            .collect())
-    }
-}
-
-impl Policy for SacPolicy {
-    fn meta(&self) -> &PolicyMeta {
-        &self.meta
-    }
-
-    fn meta_mut(&mut self) -> &mut PolicyMeta {
-        &mut self.meta
-    }
-
-    fn encode(&self, task: &str, obs: &[f64]) -> Result<Latent> {
-        crate::check_task(&self.meta, task)?;
-        let z = self.actor.trunk(&self.obs_tensor(obs)?)?;
-        Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
-    }
-
-    fn propose(
-        &self,
-        latent: &Latent,
-        task: &str,
-        obs: &[f64],
-        n: usize,
-        rng: &mut dyn RngCore,
-    ) -> Result<Vec<ActionChunk>> {
-        self.propose_tempered(latent, task, obs, n, 1.0, rng)
-    }
-
-    fn propose_tempered(
-        &self,
-        latent: &Latent,
-        task: &str,
-        _obs: &[f64],
-        n: usize,
-        temperature: f64,
-        rng: &mut dyn RngCore,
-    ) -> Result<Vec<ActionChunk>> {
-        crate::check_task(&self.meta, task)?;
-        crate::check_temperature(temperature)?;
-        let temp = temperature as f32;
-        let (mu, ls) = self.actor.heads(&self.latent_tensor(latent)?)?;
-        let mu = mu.flatten_all()?.to_vec1::<f32>()?;
-        let sd: Vec<f32> = ls
-            .flatten_all()?
-            .to_vec1::<f32>()?
-            .iter()
-            .map(|l| l.exp())
-            .collect();
-        (0..n)
-            .map(|_| {
-                let v = mu
-                    .iter()
-                    .zip(&sd)
-                    .map(|(m, s)| (m + temp * s * randn(rng)).tanh())
-                    .collect();
-                self.chunk(v)
-            })
-            .collect()
-    }
-
-    fn act(&self, latent: &Latent, task: &str, _obs: &[f64]) -> Result<ActionChunk> {
-        crate::check_task(&self.meta, task)?;
-        let (mu, _) = self.actor.heads(&self.latent_tensor(latent)?)?;
-        self.chunk(mu.tanh()?.flatten_all()?.to_vec1::<f32>()?)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        checkpoint::save_folder(
-            dir,
-            &self.ps.tensors(""),
-            &serde_json::to_value(&self.meta)?,
-        )
-    }
-}
-
-/// SAC hyper-parameters (defaults in brackets).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SacConfig {
-    /// Chunk length k [5]; see the module docs.
-    pub k: usize,
-    /// Hidden width of actor and critics; the actor's is D_z [256].
-    pub hidden: usize,
-    /// Per-env-step discount; a chunk is discounted by `gamma^k` [0.99].
-    pub gamma: f64,
-    /// Polyak rate of the target critics [0.005].
-    pub tau: f64,
-    /// Adam learning rate of actor, critics and temperature [3e-4].
-    pub lr: f64,
-    /// Batch size [256].
-    pub batch_size: usize,
-    /// Replay capacity in chunk transitions [200000].
-    pub buffer_capacity: usize,
-    /// Multiplies every env reward before summing over the chunk [0.1] (MetaWorld rewards are in [0, 10]).
-    pub reward_scale: f64,
-    /// Initial entropy temperature alpha [0.1].
-    pub init_alpha: f64,
-    /// Entropy target; `None` = `-(k * action_dim)` [None].
-    pub target_entropy: Option<f64>,
-    /// Decisions with uniformly random chunks before learning starts [1000].
-    pub warmup_decisions: usize,
-    /// Gradient updates per decision [1].
-    pub updates_per_decision: usize,
-    /// Scripted-expert episodes in the expert buffer; 0 = pure SAC [0].
-    pub expert_episodes: usize,
-    /// Std of the Gaussian noise on expert actions [0.1].
-    pub expert_action_noise: f64,
-    /// Fraction of each batch from the expert buffer when it is used [0.5].
-    pub expert_fraction: f64,
-    /// Behaviour-cloning updates of the actor mean on expert data before SAC [0].
-    pub bc_warm_start_updates: usize,
-    /// Weight of a behaviour-cloning term in every actor update [0 = none]: the actor loss becomes
-    /// `(alpha * log pi - Q) / mean|Q| + bc_weight * mean (tanh(mu) - a_expert)^2` on an expert
-    /// mini-batch (TD3+BC's normalisation; 0.4 matches its alpha = 2.5). Needs an expert buffer.
-    #[serde(default)]
-    pub bc_weight: f64,
-    /// A training episode ends this many env steps after its first success (bootstrapped) [50].
-    pub post_success_steps: usize,
-    /// Seed of initialisation, exploration and sampling [0].
-    pub seed: u64,
-}
-
-impl Default for SacConfig {
-    fn default() -> Self {
-        Self {
-            k: 5,
-            hidden: 256,
-            gamma: 0.99,
-            tau: 0.005,
-            lr: 3e-4,
-            batch_size: 256,
-            buffer_capacity: 200_000,
-            reward_scale: 0.1,
-            init_alpha: 0.1,
-            target_entropy: None,
-            warmup_decisions: 1000,
-            updates_per_decision: 1,
-            expert_episodes: 0,
-            expert_action_noise: 0.1,
-            expert_fraction: 0.5,
-            bc_warm_start_updates: 0,
-            bc_weight: 0.0,
-            post_success_steps: 50,
-            seed: 0,
-        }
-    }
-}
-
-/// Training-run settings shared by the algorithms (defaults in brackets).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PolicyTrainConfig {
-    /// Output folder: checkpoints, `resume/`, `evals.jsonl`.
-    pub out: PathBuf,
-    /// Env steps to train for [300000].
-    pub total_env_steps: u64,
-    /// Evaluate every this many env steps [10000].
-    pub eval_every: u64,
-    /// Episodes per periodic evaluation (held-out variants) [20].
-    pub eval_episodes: usize,
-    /// Episodes of the final evaluation [50].
-    pub final_eval_episodes: usize,
-    /// MT1 seed of the training variants [42].
-    pub train_variant_seed: u32,
-    /// MT1 seed of the held-out evaluation variants [1042].
-    pub eval_variant_seed: u32,
-    /// Save a checkpoint when evaluated success first reaches each of these [0.2, 0.5, 0.8].
-    pub thresholds: Vec<f64>,
-    /// Write the resume state every this many env steps [25000].
-    pub resume_every: u64,
-    /// Keep the actor of every periodic evaluation under `evals/` (about 0.4 MB each) [true].
-    pub keep_eval_checkpoints: bool,
-    /// The command line, recorded in the metadata.
-    pub command: String,
-    /// Show a progress bar [true].
-    pub progress: bool,
-}
-
-impl Default for PolicyTrainConfig {
-    fn default() -> Self {
-        Self {
-            out: PathBuf::from("runs/policy"),
-            total_env_steps: 300_000,
-            eval_every: 10_000,
-            eval_episodes: 20,
-            final_eval_episodes: 50,
-            train_variant_seed: 42,
-            eval_variant_seed: eval::HELD_OUT_VARIANT_SEED,
-            thresholds: vec![0.2, 0.5, 0.8],
-            resume_every: 25_000,
-            keep_eval_checkpoints: true,
-            command: String::new(),
-            progress: true,
-        }
-    }
-}
-
-impl PolicyTrainConfig {
-    /// Where a run keeps its resume state: `out/resume`.
-    pub fn resume_dir(&self) -> PathBuf {
-        self.out.join("resume")
-    }
-}
-
-/// A training progress bar over `len` `unit`s (hidden unless `show`).
-pub(crate) fn progress_bar(len: u64, unit: &str, show: bool) -> indicatif::ProgressBar {
-    if !show {
-        return indicatif::ProgressBar::hidden();
-    }
-    let pb = indicatif::ProgressBar::new(len);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template(&format!(
-            "{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}}) {{msg}}"
-        ))
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    pb
-}
-
-/// Print a line above the progress bar, or to stderr when the bar is hidden.
-pub(crate) fn log_line(pb: &indicatif::ProgressBar, msg: String) {
-    if pb.is_hidden() {
-        eprintln!("{msg}");
-    } else {
-        pb.println(msg);
-    }
-}
 
 /// One periodic evaluation (a line of `evals.jsonl`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -522,37 +46,37 @@ pub struct EvalRecord {
 
 /// Counters saved with the resume state.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
-struct Progress {
-    env_steps: u64,
-    decisions: u64,
-    updates: u64,
-    episodes: u64,
-    wall_s: f64,
-    thresholds_hit: Vec<f64>,
-    next_eval: u64,
-    next_resume: u64,
+pub(super) struct Progress {
+    pub(super) env_steps: u64,
+    pub(super) decisions: u64,
+    pub(super) updates: u64,
+    pub(super) episodes: u64,
+    pub(super) wall_s: f64,
+    pub(super) thresholds_hit: Vec<f64>,
+    pub(super) next_eval: u64,
+    pub(super) next_resume: u64,
 }
 
 /// The learner: actor (as a [`SacPolicy`]), critics, targets, temperature, optimisers, buffers.
 pub struct SacTrainer {
-    cfg: SacConfig,
-    task: Task,
-    dev: Device,
-    policy: SacPolicy,
-    critic_ps: ParamSet,
-    critic: Critic,
-    target_ps: ParamSet,
-    target: Critic,
-    log_alpha_ps: ParamSet,
-    log_alpha: Var,
-    opt_actor: Adam,
-    opt_critic: Adam,
-    opt_alpha: Adam,
-    buffer: ReplayBuffer,
-    expert: ReplayBuffer,
-    rng: ChaCha8Rng,
-    target_entropy: f64,
-    progress: Progress,
+    pub(super) cfg: SacConfig,
+    pub(super) task: Task,
+    pub(super) dev: Device,
+    pub(super) policy: SacPolicy,
+    pub(super) critic_ps: ParamSet,
+    pub(super) critic: Critic,
+    pub(super) target_ps: ParamSet,
+    pub(super) target: Critic,
+    pub(super) log_alpha_ps: ParamSet,
+    pub(super) log_alpha: Var,
+    pub(super) opt_actor: Adam,
+    pub(super) opt_critic: Adam,
+    pub(super) opt_alpha: Adam,
+    pub(super) buffer: ReplayBuffer,
+    pub(super) expert: ReplayBuffer,
+    pub(super) rng: ChaCha8Rng,
+    pub(super) target_entropy: f64,
+    pub(super) progress: Progress,
 }
 
 /// Statistics of one gradient update.
@@ -655,7 +179,7 @@ impl SacTrainer {
         (self.buffer.len(), self.expert.len())
     }
 
-    fn expert_seeding(&self) -> Option<ExpertSeeding> {
+    pub(super) fn expert_seeding(&self) -> Option<ExpertSeeding> {
         (self.cfg.expert_episodes > 0).then_some(ExpertSeeding {
             episodes: self.cfg.expert_episodes,
             action_noise: self.cfg.expert_action_noise,
@@ -792,7 +316,7 @@ impl SacTrainer {
         })
     }
 
-    fn snapshot_policy(
+    pub(super) fn snapshot_policy(
         &self,
         label: &str,
         tc: &PolicyTrainConfig,
@@ -812,7 +336,7 @@ impl SacTrainer {
 
     /// Write everything needed to continue: networks, targets, temperature, optimiser moments,
     /// replay buffer, counters.
-    fn save_resume(&self, tc: &PolicyTrainConfig) -> Result<()> {
+    pub(super) fn save_resume(&self, tc: &PolicyTrainConfig) -> Result<()> {
         let mut t: HashMap<String, Tensor> = self.policy.ps.tensors("");
         t.extend(self.critic_ps.tensors(""));
         t.extend(self.target_ps.tensors("target."));
@@ -831,7 +355,7 @@ impl SacTrainer {
     }
 
     /// Continue from `dir` (a `resume/` folder); the configuration must match.
-    fn load_resume(&mut self, dir: &Path) -> Result<()> {
+    pub(super) fn load_resume(&mut self, dir: &Path) -> Result<()> {
         let (t, meta) = checkpoint::load_folder(dir, &self.dev)?;
         let cfg: SacConfig = serde_json::from_value(meta["sac"].clone())
             .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no SAC config: {e}")))?;
