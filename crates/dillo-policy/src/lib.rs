@@ -59,19 +59,11 @@ pub trait Policy: Send + Sync {
     /// [`PolicyMeta::tasks`], e.g. `drawer-open-v3`); deterministic.
     fn encode(&self, task: &str, obs: &[f64]) -> Result<Latent>;
 
-    /// `n` independent samples of a `k x action_dim` chunk.
-    fn propose(
-        &self,
-        latent: &Latent,
-        task: &str,
-        obs: &[f64],
-        n: usize,
-        rng: &mut dyn RngCore,
-    ) -> Result<Vec<ActionChunk>>;
-
-    /// `n` samples with the spread of the action distribution scaled by `temperature` (the
-    /// Gaussian standard deviations, before any squashing or clamping); `1.0` is [`Policy::propose`].
-    /// Steering uses it for more diverse candidates. The default supports only `1.0`.
+    /// `n` independent samples of a `k x action_dim` chunk, with the spread of the action
+    /// distribution scaled by `temperature` (the Gaussian standard deviations, before any
+    /// squashing or clamping; `1.0` is the policy's own distribution). Steering uses `> 1` for more
+    /// diverse candidates. Implementations check the temperature with the crate's rule (finite,
+    /// > 0) and refuse one they cannot apply.
     fn propose_tempered(
         &self,
         latent: &Latent,
@@ -80,15 +72,19 @@ pub trait Policy: Send + Sync {
         n: usize,
         temperature: f64,
         rng: &mut dyn RngCore,
+    ) -> Result<Vec<ActionChunk>>;
+
+    /// `n` independent samples from the policy's own distribution
+    /// ([`Policy::propose_tempered`] at temperature 1).
+    fn propose(
+        &self,
+        latent: &Latent,
+        task: &str,
+        obs: &[f64],
+        n: usize,
+        rng: &mut dyn RngCore,
     ) -> Result<Vec<ActionChunk>> {
-        check_temperature(temperature)?;
-        if temperature != 1.0 {
-            return Err(PolicyError::InvalidInput(format!(
-                "this {} policy cannot scale its sampling spread (temperature {temperature})",
-                self.meta().algo
-            )));
-        }
-        self.propose(latent, task, obs, n, rng)
+        self.propose_tempered(latent, task, obs, n, 1.0, rng)
     }
 
     /// The deterministic chunk.
