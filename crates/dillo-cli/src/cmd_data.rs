@@ -72,9 +72,7 @@ pub struct CollectArgs {
 
 /// The first camera a dataset stores frames of, if it stores any.
 fn stored_frame_camera(ds: &dillo_data::Dataset) -> Option<String> {
-    ds.info().config["collect"]["frames"]["cameras"][0]
-        .as_str()
-        .map(str::to_string)
+    dillo_collect::stored_cameras(ds).into_iter().next()
 }
 
 /// `WIDTHxHEIGHT`.

@@ -480,6 +480,41 @@ fn plan_identity(cfg: &CollectConfig) -> serde_json::Value {
     v
 }
 
+/// The settings a dataset was collected with, as [`collect`] recorded them in `meta/info.json`
+/// (with one worker: the worker count is not part of a collection's identity).
+pub fn recorded_config(dataset: &dillo_data::Dataset) -> Result<CollectConfig, CollectError> {
+    let collect = dataset.info().config.get("collect").ok_or_else(|| {
+        CollectError::Config(format!(
+            "{} records no collection settings (not written by `dillo collect`): its episodes cannot be rolled out again",
+            dataset.root().display()
+        ))
+    })?;
+    let mut value = collect.clone();
+    if let Some(o) = value.as_object_mut() {
+        o.insert("workers".into(), serde_json::json!(1));
+    }
+    serde_json::from_value(value).map_err(|e| {
+        CollectError::Config(format!(
+            "{}: the collection settings do not read ({e})",
+            dataset.root().display()
+        ))
+    })
+}
+
+/// The cameras whose frames a dataset stores, in the order collected (empty without frames).
+/// Read from the recorded frame settings alone, so any collection that records them in
+/// `collect.frames` (MetaWorld's, LIBERO's) answers.
+pub fn stored_cameras(dataset: &dillo_data::Dataset) -> Vec<String> {
+    dataset
+        .info()
+        .config
+        .get("collect")
+        .and_then(|c| c.get("frames"))
+        .and_then(|f| serde_json::from_value::<FrameConfig>(f.clone()).ok())
+        .map(|f| f.cameras)
+        .unwrap_or_default()
+}
+
 /// Run (or resume) a collection into `out`. `on_unit` is called after each unit; returning `false`
 /// stops the run after the shards in flight (as a kill would, but cleanly): a later call resumes.
 /// Resuming requires the same configuration (workers may differ).
@@ -686,23 +721,7 @@ pub fn regenerate_episode(
     dataset: &dillo_data::Dataset,
     episode_id: u64,
 ) -> Result<RegeneratedEpisode, CollectError> {
-    let info = dataset.info();
-    let collect = info.config.get("collect").ok_or_else(|| {
-        CollectError::Config(format!(
-            "{} records no collection settings (not written by `dillo collect`): its episodes cannot be rolled out again",
-            dataset.root().display()
-        ))
-    })?;
-    let mut value = collect.clone();
-    if let Some(o) = value.as_object_mut() {
-        o.insert("workers".into(), serde_json::json!(1));
-    }
-    let cfg: CollectConfig = serde_json::from_value(value).map_err(|e| {
-        CollectError::Config(format!(
-            "{}: the collection settings do not read ({e})",
-            dataset.root().display()
-        ))
-    })?;
+    let cfg = recorded_config(dataset)?;
     let unit_index = (episode_id / cfg.episodes_per_shard as u64) as usize;
     let unit = cfg
         .units()
@@ -741,7 +760,8 @@ pub fn regenerate_episode(
         &mut rng,
         Some(&mut snapshots),
     )?;
-    let shard = info
+    let shard = dataset
+        .info()
         .shards
         .iter()
         .find(|s| s.unit == unit.index)

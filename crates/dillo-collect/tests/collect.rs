@@ -46,6 +46,7 @@ fn collection_writes_a_valid_dataset_and_resumes_identically() {
     assert_eq!(report.units_written, 8);
     assert_eq!(report.episodes, 12);
     let ds = Dataset::open(&full).unwrap();
+    assert!(dillo_collect::stored_cameras(&ds).is_empty(), "collected without frames");
     let rows = ds.read_all().unwrap();
     assert_eq!(rows.len(), ds.info().total_tuples);
     // Untrained policies fail: each episode contributes a window of 4 chunks.
@@ -182,6 +183,10 @@ fn frames_replay_each_chunk_and_join_up_between_decisions() {
     // The frame settings are recorded with the collection.
     let info = Dataset::open(&out).unwrap().info().clone();
     assert_eq!(info.config["collect"]["frames"]["cameras"][1], "topview");
+    assert_eq!(
+        dillo_collect::stored_cameras(&Dataset::open(&out).unwrap()),
+        ["corner3", "topview"]
+    );
 }
 
 #[test]

@@ -85,9 +85,9 @@ pub fn episode_figure(a: &EpisodeFigure) -> Result<Figure> {
     let ds = Dataset::open(&a.data).map_err(|e| at(&a.data)(&e))?;
     let camera = match a.camera.clone() {
         Some(c) => c,
-        None => ds.info().config["collect"]["frames"]["cameras"][0]
-            .as_str()
-            .map(str::to_string)
+        None => dillo_collect::stored_cameras(&ds)
+            .into_iter()
+            .next()
             .ok_or_else(|| {
                 at(&a.data)(&"stores no frames: collect it with `dillo collect --frames`")
             })?,
