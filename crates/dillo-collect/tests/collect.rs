@@ -46,7 +46,10 @@ fn collection_writes_a_valid_dataset_and_resumes_identically() {
     assert_eq!(report.units_written, 8);
     assert_eq!(report.episodes, 12);
     let ds = Dataset::open(&full).unwrap();
-    assert!(dillo_collect::stored_cameras(&ds).is_empty(), "collected without frames");
+    assert!(
+        dillo_collect::stored_cameras(&ds).is_empty(),
+        "collected without frames"
+    );
     let rows = ds.read_all().unwrap();
     assert_eq!(rows.len(), ds.info().total_tuples);
     // Untrained policies fail: each episode contributes a window of 4 chunks.

@@ -15,10 +15,11 @@ use crate::slots::{SlotName, Slots};
 use serde::{Deserialize, Serialize};
 
 /// Which fidelity an accumulator measures.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FidelityKind {
     /// Parsed description vs the true transition.
+    #[default]
     T2O,
     /// Parsed description vs the parsed teacher text.
     T2T,
@@ -57,7 +58,7 @@ pub struct SlotReport {
 }
 
 /// The summary of an accumulator (serializable for reports).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FidelityReport {
     /// T2O or T2T.
     pub kind: FidelityKind,

@@ -176,7 +176,7 @@ impl Truth {
 }
 
 /// T2O and T2T under one `g_parse` mode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FidelityPair {
     /// Parsed description vs `f_extract` of the true transition.
     pub t2o: FidelityReport,
@@ -185,7 +185,7 @@ pub struct FidelityPair {
 }
 
 /// Fidelity under both `g_parse` modes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FidelityByMode {
     /// The paper's parser, traps included.
     pub reference: FidelityPair,
@@ -204,7 +204,7 @@ impl FidelityByMode {
 }
 
 /// Everything measured for one method.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct MethodReport {
     /// The method (the predictions' `method` column).
     pub method: String,
@@ -221,7 +221,7 @@ pub struct MethodReport {
 }
 
 /// Every number of a report (serialized as `metrics.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ReportMetrics {
     /// Dataset folder.
     pub dataset: String,

@@ -100,7 +100,7 @@ pub struct RocPoint {
 }
 
 /// All verdict metrics of one method.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct VerdictMetrics {
     /// Samples scored.
     pub n: u64,

@@ -16,7 +16,7 @@ use crate::student::{Encoded, EvalOptions, LossParts, Student};
 use crate::{ModelError, Result};
 
 /// One line of the JSONL training log.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LogEntry {
     pub stage: u8,
     pub epoch: usize,

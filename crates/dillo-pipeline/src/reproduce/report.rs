@@ -2,8 +2,15 @@
 //! next to the paper's numbers.
 use std::path::{Path, PathBuf};
 
+use dillo_data::stats::Stats;
+use dillo_eval::report::MethodReport;
+use dillo_eval::ReportMetrics;
+use dillo_model::train::LogEntry;
+use dillo_policy::checkpoint::read_meta;
+use dillo_policy::SuccessStats;
 use dillo_sim::Task;
-use serde_json::Value;
+use dillo_steer::eval::{ArmReport, PairedReport, SteerRunFile};
+use serde::de::DeserializeOwned;
 
 use super::plan::{Plan, StudentKind, STEER_RUNS};
 use super::stages::COUNTERFACTUAL_STEER;
@@ -11,14 +18,19 @@ use crate::PipelineError;
 
 type Result<T> = std::result::Result<T, PipelineError>;
 
-/// A JSON file, or None when it is missing or does not parse.
-pub(crate) fn read_json(path: &Path) -> Option<Value> {
+/// A JSON file as the type its stage wrote, or None when it is missing or does not read as one.
+pub(crate) fn read_typed<T: DeserializeOwned>(path: &Path) -> Option<T> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
 }
 
-fn pct(v: &Value) -> String {
-    v.as_f64()
-        .map_or("–".into(), |x| format!("{:.1} %", 100.0 * x))
+/// A percentage with one decimal, or a dash.
+fn pct(v: Option<f64>) -> String {
+    v.map_or("–".into(), |x| format!("{:.1} %", 100.0 * x))
+}
+
+/// A count, or a dash.
+fn count(v: Option<impl std::fmt::Display>) -> String {
+    v.map_or("–".into(), |x| x.to_string())
 }
 
 /// The paper's MetaWorld numbers, as printed in its tables (DILLO-1B / 4B).
@@ -78,19 +90,24 @@ const DESCRIPTION_ROWS: [(&str, &str); 5] = [
 struct TaskRuns {
     task: Task,
     dir: PathBuf,
-    metrics: Value,
+    /// `report/metrics.json` (`dillo eval`).
+    metrics: Option<ReportMetrics>,
 }
 
 impl TaskRuns {
-    fn method(&self, name: &str) -> Option<&Value> {
-        self.metrics["methods"]
-            .as_array()?
+    fn method(&self, name: &str) -> Option<&MethodReport> {
+        self.metrics
+            .as_ref()?
+            .methods
             .iter()
-            .find(|x| x["method"] == name)
+            .find(|m| m.method == name)
     }
 
-    fn steer(&self, tag: &str) -> Option<Value> {
-        read_json(&self.dir.join(format!("steer/{tag}.json")))
+    /// `steer/<tag>.json` (`dillo steer eval`).
+    fn steer(&self, tag: &str) -> Option<PairedReport> {
+        SteerRunFile::read(&self.dir.join(format!("steer/{tag}.json")))
+            .ok()
+            .map(|f| f.report)
     }
 
     /// Where a stage's folder or file really is when it links to an earlier run.
@@ -117,12 +134,10 @@ fn train_wall_s(log: &Path) -> Option<f64> {
     let text = std::fs::read_to_string(log).ok()?;
     let (mut total, mut last) = (0.0, 0.0f64);
     for line in text.lines() {
-        let Some(t) = serde_json::from_str::<Value>(line)
-            .ok()
-            .and_then(|v| v["elapsed_s"].as_f64())
-        else {
+        let Ok(entry) = serde_json::from_str::<LogEntry>(line) else {
             continue;
         };
+        let t = entry.elapsed_s;
         if t < last {
             total += last;
         }
@@ -131,17 +146,22 @@ fn train_wall_s(log: &Path) -> Option<f64> {
     (last > 0.0 || total > 0.0).then_some(total + last)
 }
 
-fn rate_cell(a: &Value) -> String {
+fn rate_cell(a: &ArmReport) -> String {
     format!(
         "{} [{:.1}, {:.1}]",
-        pct(&a["rate"]),
-        100.0 * a["wilson_lo"].as_f64().unwrap_or(f64::NAN),
-        100.0 * a["wilson_hi"].as_f64().unwrap_or(f64::NAN)
+        pct(Some(a.rate)),
+        100.0 * a.wilson_lo,
+        100.0 * a.wilson_hi
     )
 }
 
-fn num3(v: &Value) -> String {
-    v.as_f64().map_or("–".into(), |x| format!("{x:.3}"))
+fn num3(v: Option<f64>) -> String {
+    v.map_or("–".into(), |x| format!("{x:.3}"))
+}
+
+/// A checkpoint's measured success, as `rate (episodes eps`.
+fn measured(m: Option<SuccessStats>) -> (String, String) {
+    (pct(m.map(|m| m.rate)), count(m.map(|m| m.episodes)))
 }
 
 /// Writes `out/report.md` (and copies each task's own report beside it) from the runs under
@@ -157,7 +177,7 @@ pub(crate) fn write_report(
         .iter()
         .map(|&task| {
             let dir = runs.join(task.name());
-            let metrics = read_json(&dir.join("report/metrics.json")).unwrap_or(Value::Null);
+            let metrics = read_typed(&dir.join("report/metrics.json"));
             TaskRuns { task, dir, metrics }
         })
         .collect();
@@ -212,20 +232,18 @@ pub(crate) fn write_report(
         let mut cells = Vec::new();
         let mut wall = 0.0f64;
         for c in dillo_policy::checkpoint::spectrum(&dir).unwrap_or_default() {
-            let m = read_json(&c.join("meta.json")).unwrap_or(Value::Null);
-            wall = wall.max(m["train_wall_s"].as_f64().unwrap_or(0.0));
+            let m = read_meta(&c).ok();
+            wall = wall.max(m.as_ref().map_or(0.0, |m| m.train_wall_s));
+            let (rate, episodes) = measured(m.and_then(|m| m.measured_success));
             cells.push(format!(
-                "{} {} ({} eps)",
+                "{} {rate} ({episodes} eps)",
                 c.file_name().unwrap_or_default().to_string_lossy(),
-                pct(&m["measured_success"]["rate"]),
-                m["measured_success"]["episodes"]
             ));
         }
-        if let Some(m) = read_json(&dir.join("best/meta.json")) {
+        if let Ok(m) = read_meta(&dir.join("best")) {
+            let (rate, episodes) = measured(m.measured_success);
             cells.push(format!(
-                "**best** {} ({} eps; chosen on validation variants, MT1 seed 2042)",
-                pct(&m["measured_success"]["rate"]),
-                m["measured_success"]["episodes"]
+                "**best** {rate} ({episodes} eps; chosen on validation variants, MT1 seed 2042)"
             ));
         }
         s.push_str(&format!(
@@ -237,16 +255,17 @@ pub(crate) fn write_report(
     }
     s.push_str("\n## Distillation data\n\n| task | tuples (all splits) | test steps | test episodes | teacher positive (test) |\n|---|---|---|---|---|\n");
     for r in &all {
-        let stats = read_json(&r.dir.join("data/meta/stats.json")).unwrap_or(Value::Null);
-        let m = &r.metrics;
-        let positive = m["teacher_positive"].as_f64().unwrap_or(f64::NAN)
-            / m["teacher_labelled"].as_f64().unwrap_or(f64::NAN);
+        let stats: Option<Stats> = read_typed(&r.dir.join("data/meta/stats.json"));
+        let m = r.metrics.as_ref();
+        let positive = m.map_or(f64::NAN, |m| {
+            m.teacher_positive as f64 / m.teacher_labelled as f64
+        });
         s.push_str(&format!(
             "| {} | {} | {} | {} | {:.1} % |\n",
             r.task.name(),
-            stats["tuples"],
-            m["decision_steps"],
-            m["episodes"],
+            count(stats.map(|s| s.tuples)),
+            count(m.map(|m| m.decision_steps)),
+            count(m.map(|m| m.episodes)),
             100.0 * positive
         ));
     }
@@ -255,32 +274,32 @@ pub(crate) fn write_report(
         let pn = paper(r.task);
         for (name, label) in DESCRIPTION_ROWS {
             let Some(m) = r.method(name) else { continue };
-            let fid = &m["fidelity"]["reference"];
+            let fid = m.fidelity.as_ref().map(|f| &f.reference);
             let paper_cell = match name {
                 "dillo-token-first" => pn.t2o,
                 "cap" => pn.cap_t2o,
                 _ => "",
             };
-            let claims = fid["t2o"]["per_slot"].as_array().map(|slots| {
-                let scored: f64 = slots.iter().filter_map(|x| x["scored"].as_f64()).sum();
-                scored / fid["t2o"]["examples"].as_f64().unwrap_or(f64::NAN)
+            let claims = fid.map(|f| {
+                let scored: u64 = f.t2o.per_slot.iter().map(|x| x.counts.scored).sum();
+                scored as f64 / f.t2o.examples as f64
             });
             s.push_str(&format!(
                 "| {} | {label} | {} | {} | {} | {} | {paper_cell} |\n",
                 r.task.name(),
-                m["descriptions"],
+                m.descriptions,
                 claims.map_or("–".into(), |c| format!("{c:.1}")),
-                num3(&fid["t2o"]["overall"]),
-                num3(&fid["t2t"]["overall"]),
+                num3(fid.and_then(|f| f.t2o.overall)),
+                num3(fid.and_then(|f| f.t2t.as_ref()?.overall)),
             ));
         }
-        let t = &r.metrics["teacher_fidelity"]["reference"]["t2o"];
-        if !t.is_null() {
+        let teacher = r.metrics.as_ref().and_then(|m| m.teacher_fidelity.as_ref());
+        if let Some(t) = teacher.map(|f| &f.reference.t2o) {
             s.push_str(&format!(
                 "| {} | the geometric teacher itself | {} | – | {} | – | |\n",
                 r.task.name(),
-                t["examples"],
-                num3(&t["overall"])
+                t.examples,
+                num3(t.overall)
             ));
         }
     }
@@ -289,14 +308,14 @@ pub(crate) fn write_report(
     for r in &all {
         for (name, label) in VERDICT_ROWS {
             let Some(m) = r.method(name) else { continue };
-            let v = &m["verdict"];
+            let v = m.verdict.as_ref();
             s.push_str(&format!(
                 "| {} | {label} | {} | {} | {} | {} | {} |\n",
                 r.task.name(),
-                v["n"],
-                pct(&v["accuracy"]),
-                pct(&v["balanced_accuracy"]),
-                num3(&v["roc_auc"]),
+                count(v.map(|v| v.n)),
+                pct(v.and_then(|v| v.accuracy)),
+                pct(v.and_then(|v| v.balanced_accuracy)),
+                num3(v.and_then(|v| v.roc_auc)),
                 if name == "dillo-token-first" {
                     paper(r.task).verdict
                 } else {
@@ -308,21 +327,22 @@ pub(crate) fn write_report(
     s.push_str("\n## Steering (paired episodes, 95 % Wilson intervals, exact McNemar test)\n\n| task | judge and rule | episodes | base | steered | steered-only / base-only | McNemar p | fallbacks per decision | verdicts p50 | paper (1B / 4B) |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &all {
         for run in &STEER_RUNS {
-            let Some(v) = r.steer(run.tag) else { continue };
-            let rep = &v["report"];
-            let decisions = rep["decisions"].as_f64().unwrap_or(0.0).max(1.0);
+            let Some(rep) = r.steer(run.tag) else {
+                continue;
+            };
+            let decisions = (rep.decisions as f64).max(1.0);
             s.push_str(&format!(
                 "| {} | {} | {} | {} | {} | {} / {} | {:.3} | {:.2} | {:.2} ms | {} |\n",
                 r.task.name(),
                 run.label,
-                rep["base"]["episodes"],
-                rate_cell(&rep["base"]),
-                rate_cell(&rep["steered"]),
-                rep["steered_only"],
-                rep["base_only"],
-                rep["mcnemar_p"].as_f64().unwrap_or(f64::NAN),
-                rep["fallbacks"].as_f64().unwrap_or(0.0) / decisions,
-                rep["judge_ms"]["p50"].as_f64().unwrap_or(f64::NAN),
+                rep.base.episodes,
+                rate_cell(&rep.base),
+                rate_cell(&rep.steered),
+                rep.steered_only,
+                rep.base_only,
+                rep.mcnemar_p,
+                rep.fallbacks as f64 / decisions,
+                rep.judge_ms.p50,
                 paper(r.task).steering
             ));
         }
@@ -341,16 +361,10 @@ pub(crate) fn write_report(
     }
     s.push_str("\n## Ablations (the paper's ablation table: steered success with each judge, the paper's rule; verdict accuracy on the test split)\n\n| task | base | multistage | stage-3 only | verdict only (head) | MLP critic |\n|---|---|---|---|---|---|\n");
     for r in &all {
-        let base = r
-            .steer("head-paper")
-            .map_or("–".into(), |v| pct(&v["report"]["base"]["rate"]));
+        let base = pct(r.steer("head-paper").map(|v| v.base.rate));
         let cell = |tag: &str, method: &str| {
-            let sr = r
-                .steer(tag)
-                .map_or("–".into(), |v| pct(&v["report"]["steered"]["rate"]));
-            let acc = r
-                .method(method)
-                .map_or("–".into(), |m| pct(&m["verdict"]["accuracy"]));
+            let sr = pct(r.steer(tag).map(|v| v.steered.rate));
+            let acc = pct(r.method(method).and_then(|m| m.verdict.as_ref()?.accuracy));
             format!("{sr} (verdicts {acc})")
         };
         s.push_str(&format!(
@@ -369,7 +383,7 @@ pub(crate) fn write_report(
         let policy = dillo_policy::checkpoint::spectrum(&r.dir.join("policy"))
             .unwrap_or_default()
             .iter()
-            .filter_map(|c| read_json(&c.join("meta.json"))?["train_wall_s"].as_f64())
+            .filter_map(|c| read_meta(c).ok().map(|m| m.train_wall_s))
             .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
         let secs = |v: Option<f64>| v.map_or("–".into(), |x| format!("{x:.0} s"));
         let students: Vec<String> = StudentKind::ALL
@@ -440,7 +454,6 @@ fn chrono_date() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use serde_json::json;
 
     #[test]
     fn the_date_is_a_civil_date() {
@@ -449,15 +462,74 @@ mod tests {
         assert!(d.starts_with("20"), "{d}");
     }
 
-    fn write(path: &Path, v: &Value) {
+    fn write<T: serde::Serialize>(path: &Path, v: &T) {
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
         std::fs::write(path, serde_json::to_string(v).unwrap()).unwrap();
     }
 
-    fn arm(successes: u32) -> Value {
+    fn arm(successes: u32) -> ArmReport {
         let rate = successes as f64 / 50.0;
-        json!({"episodes": 50, "successes": successes, "rate": rate,
-               "wilson_lo": rate - 0.1, "wilson_hi": rate + 0.1})
+        ArmReport {
+            episodes: 50,
+            successes: successes as usize,
+            rate,
+            wilson_lo: rate - 0.1,
+            wilson_hi: rate + 0.1,
+            ..ArmReport::default()
+        }
+    }
+
+    fn verdict(acc: f64) -> dillo_eval::verdict::VerdictMetrics {
+        dillo_eval::verdict::VerdictMetrics {
+            n: 100,
+            accuracy: Some(acc),
+            balanced_accuracy: Some(acc - 0.01),
+            roc_auc: Some(0.9),
+            ..Default::default()
+        }
+    }
+
+    fn fidelity(t2o: f64) -> dillo_eval::report::FidelityByMode {
+        use dillo_eval::fidelity::{FidelityReport, SlotReport};
+        use dillo_eval::report::FidelityPair;
+        let slot = |scored| SlotReport {
+            slot: dillo_eval::slots::SlotName::RobotX,
+            counts: dillo_eval::SlotCounts {
+                scored,
+                ..Default::default()
+            },
+            accuracy: None,
+        };
+        dillo_eval::report::FidelityByMode {
+            reference: FidelityPair {
+                t2o: FidelityReport {
+                    overall: Some(t2o),
+                    examples: 4,
+                    per_slot: vec![slot(6), slot(4)],
+                    ..Default::default()
+                },
+                t2t: Some(FidelityReport {
+                    overall: Some(t2o + 0.1),
+                    ..Default::default()
+                }),
+            },
+            ..Default::default()
+        }
+    }
+
+    fn method(
+        name: &str,
+        descriptions: u64,
+        fidelity: Option<dillo_eval::report::FidelityByMode>,
+        verdict: Option<dillo_eval::verdict::VerdictMetrics>,
+    ) -> MethodReport {
+        MethodReport {
+            method: name.into(),
+            descriptions,
+            fidelity,
+            verdict,
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -469,46 +541,79 @@ mod tests {
         let task = runs.join("soccer-v3");
         write(
             &task.join("data/meta/stats.json"),
-            &json!({"tuples": 21234}),
+            &Stats {
+                tuples: 21234,
+                ..Stats::compute(&[])
+            },
         );
-        let verdict = |acc: f64| json!({"n": 100, "accuracy": acc, "balanced_accuracy": acc - 0.01, "roc_auc": 0.9});
-        let fid = |t2o: f64| {
-            json!({"reference": {"t2o": {"overall": t2o, "examples": 4,
-            "per_slot": [{"scored": 6}, {"scored": 4}]}, "t2t": {"overall": t2o + 0.1}}})
-        };
+        let mut teacher = fidelity(0.97);
+        teacher.reference.t2o.examples = 1800;
         write(
             &task.join("report/metrics.json"),
-            &json!({
-                "decision_steps": 1800, "episodes": 160, "teacher_labelled": 1800, "teacher_positive": 900,
-                "teacher_fidelity": {"reference": {"t2o": {"examples": 1800, "overall": 0.97}}},
-                "methods": [
-                    {"method": "dillo-token-first", "descriptions": 300, "fidelity": fid(0.611), "verdict": verdict(0.712)},
-                    {"method": "dillo-head", "descriptions": 0, "fidelity": null, "verdict": verdict(0.803)},
-                    {"method": "dillo-stage3-only", "descriptions": 300, "fidelity": fid(0.432), "verdict": verdict(0.654)},
-                    {"method": "mlp-critic", "descriptions": 0, "fidelity": null, "verdict": verdict(0.771)},
-                    {"method": "cap", "descriptions": 40, "fidelity": fid(0.529), "verdict": null},
-                ]
-            }),
+            &ReportMetrics {
+                decision_steps: 1800,
+                episodes: 160,
+                teacher_labelled: 1800,
+                teacher_positive: 900,
+                teacher_fidelity: Some(teacher),
+                methods: vec![
+                    method(
+                        "dillo-token-first",
+                        300,
+                        Some(fidelity(0.611)),
+                        Some(verdict(0.712)),
+                    ),
+                    method("dillo-head", 0, None, Some(verdict(0.803))),
+                    method(
+                        "dillo-stage3-only",
+                        300,
+                        Some(fidelity(0.432)),
+                        Some(verdict(0.654)),
+                    ),
+                    method("mlp-critic", 0, None, Some(verdict(0.771))),
+                    method("cap", 40, Some(fidelity(0.529)), None),
+                ],
+                ..Default::default()
+            },
         );
         for (tag, steered) in [
             ("head-paper", 17),
             ("multistage-paper", 23),
             ("critic-paper", 19),
         ] {
+            let mut report = PairedReport {
+                base: arm(20),
+                steered: arm(steered),
+                steered_only: 3,
+                base_only: 2,
+                mcnemar_p: 1.0,
+                decisions: 100,
+                fallbacks: 50,
+                ..PairedReport::default()
+            };
+            report.judge_ms.p50 = 0.5;
             write(
                 &task.join(format!("steer/{tag}.json")),
-                &json!({"report": {"base": arm(20), "steered": arm(steered), "steered_only": 3,
-                        "base_only": 2, "mcnemar_p": 1.0, "decisions": 100, "fallbacks": 50,
-                        "judge_ms": {"p50": 0.5}}}),
+                &SteerRunFile {
+                    judge: tag.into(),
+                    report,
+                },
             );
         }
         // Two runs of the multistage student (the second resumed): 30 s + 50 s.
+        let log: String = [10.0, 30.0, 5.0, 50.0]
+            .iter()
+            .map(|&elapsed_s| {
+                serde_json::to_string(&LogEntry {
+                    elapsed_s,
+                    ..LogEntry::default()
+                })
+                .unwrap()
+                    + "\n"
+            })
+            .collect();
         std::fs::create_dir_all(task.join("student-main")).unwrap();
-        std::fs::write(
-            task.join("student-main/train_log.jsonl"),
-            "{\"elapsed_s\": 10}\n{\"elapsed_s\": 30}\n{\"elapsed_s\": 5}\n{\"elapsed_s\": 50}\n",
-        )
-        .unwrap();
+        std::fs::write(task.join("student-main/train_log.jsonl"), log).unwrap();
         std::fs::create_dir_all(root.join("earlier-policy")).unwrap();
         std::os::unix::fs::symlink("../../earlier-policy", task.join("policy")).unwrap();
         std::fs::write(root.join("earlier-critic.parquet"), "").unwrap();
@@ -528,6 +633,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(std::fs::read_to_string(out.join("report.md")).unwrap(), md);
+        // DILLO_DUMP_REPORT=FILE keeps the report, to diff two versions of this code.
+        if let Some(dump) = std::env::var_os("DILLO_DUMP_REPORT") {
+            std::fs::write(dump, &md).unwrap();
+        }
         // Data, fidelity, verdicts, steering and the ablation table all carry the runs' numbers.
         assert!(
             md.contains("| soccer-v3 | 21234 | 1800 | 160 | 50.0 % |"),

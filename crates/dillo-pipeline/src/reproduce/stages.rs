@@ -6,7 +6,7 @@ use dillo_sim::Task;
 use dillo_steer::{Fallback, Selection};
 
 use super::plan::{p, sac_train_args, ArmJudge, Plan, StudentKind, STEER_RUNS};
-use super::report::read_json;
+use super::report::read_typed;
 use crate::commands::{strings, DilloCommand};
 use crate::PipelineError;
 
@@ -53,9 +53,8 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
             "1",
         ]))?;
     }
-    let tuples = read_json(&dir.join("data/meta/stats.json"))
-        .and_then(|s| s["tuples"].as_u64())
-        .unwrap_or(0) as usize;
+    let tuples = read_typed::<dillo_data::stats::Stats>(&dir.join("data/meta/stats.json"))
+        .map_or(0, |s| s.tuples);
     if tuples < plan.min_tuples {
         eprintln!(
             "warning: {name} has {tuples} tuples, fewer than the protocol's {}",
