@@ -1,19 +1,15 @@
 //! `dillo viz`'s figures on the shipped drawer-open policy: a collected episode with its frames,
 //! and a steered episode replayed from its decision records.
-use std::path::PathBuf;
-
 use dillo_pipeline::figures::{
     episode_figure, evenly_spread, steer_figure, EpisodeFigure, SteerFigure,
 };
-use dillo_pipeline::steer_eval::{run_steer_eval, JudgeSpec, RuleSpec, SteerEvalSpec};
+use dillo_pipeline::steer_eval::run_steer_eval;
 use dillo_sim::Task;
 use dillo_steer::eval::EvalObserver;
 use dillo_steer::records::{DecisionRecord, RecordWriter};
-use dillo_steer::{Describe, Fallback, SteerError};
+use dillo_steer::SteerError;
 
-fn shipped() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shipped/drawer-open-v3")
-}
+mod common;
 
 fn require_renderer() {
     if let Err(e) = dillo_sim::render::probe() {
@@ -45,28 +41,7 @@ fn figures_steered_episode_shows_every_candidates_outcome() {
     dillo_policy::set_threads(Some(1));
     let tmp = tempfile::tempdir().unwrap();
     let records = tmp.path().join("records.jsonl");
-    let spec = SteerEvalSpec {
-        task: Task::DrawerOpen,
-        policy: None,
-        judge: JudgeSpec::Shipped,
-        shipped: shipped(),
-        episodes: 1,
-        seed: 3,
-        variant_seed: 1042,
-        rule: RuleSpec {
-            n: Some(3),
-            rounds: 1,
-            selection: None,
-            fallback: Fallback::FirstCandidate,
-            deadline: None,
-            proposal_temperature: 1.0,
-        },
-        describe: Describe::None,
-        controls: vec![],
-        value_model: None,
-        oracle_finishes: 1,
-        oracle_horizon: 100,
-    };
+    let spec = common::shipped_critic_run(1, 3);
     let mut obs = Records(RecordWriter::create(&records).unwrap());
     run_steer_eval(&spec, &mut obs, |_| {}).unwrap();
     let decisions = obs.0.finish().unwrap();
@@ -116,8 +91,11 @@ fn figures_collected_episode_shows_its_frames_and_outcome() {
     require_renderer();
     dillo_policy::set_threads(Some(1));
     let tmp = tempfile::tempdir().unwrap();
-    let mut cfg =
-        dillo_collect::CollectConfig::new(Task::DrawerOpen, vec![shipped().join("policy")], 1);
+    let mut cfg = dillo_collect::CollectConfig::new(
+        Task::DrawerOpen,
+        vec![common::shipped_drawer().join("policy")],
+        1,
+    );
     cfg.workers = 1;
     cfg.frames = Some(dillo_collect::FrameConfig {
         cameras: vec!["corner3".into()],

@@ -1,32 +1,15 @@
 //! `dillo steer eval` as a library, on the shipped drawer-open policy and critic.
 use std::path::PathBuf;
 
-use dillo_pipeline::steer_eval::{run_steer_eval, JudgeSpec, RuleSpec, SteerEvalSpec};
-use dillo_sim::Task;
-use dillo_steer::{Describe, Fallback};
+use dillo_pipeline::steer_eval::{run_steer_eval, JudgeSpec, SteerEvalSpec};
+use dillo_steer::Describe;
+
+mod common;
 
 fn spec() -> SteerEvalSpec {
     SteerEvalSpec {
-        task: Task::DrawerOpen,
-        policy: None,
-        judge: JudgeSpec::Shipped,
-        shipped: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shipped/drawer-open-v3"),
-        episodes: 2,
-        seed: 0,
-        variant_seed: 1042,
-        rule: RuleSpec {
-            n: Some(3),
-            rounds: 1,
-            selection: None,
-            fallback: Fallback::FirstCandidate,
-            deadline: None,
-            proposal_temperature: 1.0,
-        },
-        describe: Describe::None,
         controls: vec!["deterministic".into(), "medoid".into()],
-        value_model: None,
-        oracle_finishes: 1,
-        oracle_horizon: 100,
+        ..common::shipped_critic_run(2, 0)
     }
 }
 

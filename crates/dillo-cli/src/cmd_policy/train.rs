@@ -168,7 +168,20 @@ pub(super) fn run(a: TrainArgs) -> Result<()> {
     } = a;
     let n = dillo_policy::set_threads(threads);
     let defaults = algo.defaults();
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    // The run settings, shared by both algorithms (ACT counts updates in its own config and
+    // leaves the environment-step budget unused).
+    let tc = PolicyTrainConfig {
+        out,
+        total_env_steps: steps,
+        eval_every: eval_every.unwrap_or(defaults.eval_every),
+        eval_episodes,
+        final_eval_episodes,
+        thresholds,
+        resume_every: resume_every.unwrap_or(defaults.resume_every),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        progress: !no_progress,
+        ..PolicyTrainConfig::default()
+    };
     match algo {
         AlgoArg::Sac => {
             let cfg = SacConfig {
@@ -186,18 +199,6 @@ pub(super) fn run(a: TrainArgs) -> Result<()> {
                 init_alpha,
                 seed,
                 ..SacConfig::default()
-            };
-            let tc = PolicyTrainConfig {
-                out,
-                total_env_steps: steps,
-                eval_every: eval_every.unwrap_or(defaults.eval_every),
-                eval_episodes,
-                final_eval_episodes,
-                thresholds,
-                resume_every: resume_every.unwrap_or(defaults.resume_every),
-                command,
-                progress: !no_progress,
-                ..PolicyTrainConfig::default()
             };
             eprintln!(
                 "training SAC on {task}: k={k}, hidden={hidden}, {n} threads -> {}",
@@ -217,17 +218,6 @@ pub(super) fn run(a: TrainArgs) -> Result<()> {
                 seed,
                 lr: lr.unwrap_or(defaults.lr),
                 ..ActConfig::default()
-            };
-            let tc = PolicyTrainConfig {
-                out,
-                eval_every: eval_every.unwrap_or(defaults.eval_every),
-                eval_episodes,
-                final_eval_episodes,
-                thresholds,
-                resume_every: resume_every.unwrap_or(defaults.resume_every),
-                command,
-                progress: !no_progress,
-                ..PolicyTrainConfig::default()
             };
             eprintln!(
                 "training ACT on all tasks (after {task}): {} updates, {n} threads -> {}",

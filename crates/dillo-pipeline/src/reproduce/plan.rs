@@ -200,72 +200,55 @@ impl StudentKind {
         };
         let curriculum_lrs = c.stages.map(|(_, lr)| lr);
         // The generating students share the curriculum's budget; they differ in the stages they run.
-        let (
-            verdict,
-            init_from,
-            batch,
-            max_train,
-            max_val,
-            checkpoint_every,
-            desc_weight,
-            [s1, s2, s3],
-        ) = match self {
-            StudentKind::Multistage => (
-                VerdictMode::TokenFirst,
-                String::new(),
-                c.batch,
-                c.max_train,
-                c.max_val,
-                c.checkpoint_every,
-                1.0,
-                stages(c.stages.map(|(epochs, _)| epochs), curriculum_lrs),
-            ),
-            StudentKind::Stage3Only => (
-                VerdictMode::TokenFirst,
-                String::new(),
-                c.batch,
-                c.max_train,
-                c.max_val,
-                c.checkpoint_every,
-                1.0,
-                stages([0.0, 0.0, c.stages[2].0], curriculum_lrs),
-            ),
-            // Every training tuple, at the fresh linear layer's own learning rate.
-            StudentKind::VerdictOnlyHead => (
-                VerdictMode::Head,
-                p(dir, "student-main/after-stage2"),
-                64,
-                0,
-                64,
-                200,
-                0.0,
-                stages(
-                    [0.0, 0.0, plan.head_epochs],
-                    [c.stages[0].1, c.stages[1].1, 1e-3],
-                ),
-            ),
-        };
-        TrainConfig {
+        let generating = |[stage1, stage2, stage3]: [StageConfig; 3]| TrainConfig {
             student: StudentConfig {
                 placement: Placement::PromptFirst,
-                verdict,
+                verdict: VerdictMode::TokenFirst,
                 max_description_tokens: 48,
                 ..StudentConfig::default()
             },
             data: p(dir, "data"),
             annotations: "geometric".into(),
             out: p(dir, self.dir()),
-            init_from,
-            stage1: s1,
-            stage2: s2,
-            stage3: s3,
-            desc_weight,
-            batch_size: batch,
-            max_train_examples: max_train,
-            max_val_examples: max_val,
-            checkpoint_every,
+            stage1,
+            stage2,
+            stage3,
+            desc_weight: 1.0,
+            batch_size: c.batch,
+            max_train_examples: c.max_train,
+            max_val_examples: c.max_val,
+            checkpoint_every: c.checkpoint_every,
             threads: 1,
             ..TrainConfig::default()
+        };
+        match self {
+            StudentKind::Multistage => {
+                generating(stages(c.stages.map(|(epochs, _)| epochs), curriculum_lrs))
+            }
+            StudentKind::Stage3Only => {
+                generating(stages([0.0, 0.0, c.stages[2].0], curriculum_lrs))
+            }
+            // Every training tuple, at the fresh linear layer's own learning rate.
+            StudentKind::VerdictOnlyHead => {
+                let [stage1, stage2, stage3] = stages(
+                    [0.0, 0.0, plan.head_epochs],
+                    [c.stages[0].1, c.stages[1].1, 1e-3],
+                );
+                let base = generating([stage1, stage2, stage3]);
+                TrainConfig {
+                    student: StudentConfig {
+                        verdict: VerdictMode::Head,
+                        ..base.student.clone()
+                    },
+                    init_from: p(dir, "student-main/after-stage2"),
+                    batch_size: 64,
+                    max_train_examples: 0,
+                    max_val_examples: 64,
+                    checkpoint_every: 200,
+                    desc_weight: 0.0,
+                    ..base
+                }
+            }
         }
     }
 
@@ -372,6 +355,17 @@ mod tests {
                 assert_eq!(cfg.data, "runs/x/soccer-v3/data");
                 assert_eq!(cfg.out, format!("runs/x/soccer-v3/{}", kind.dir()));
                 let epochs = [cfg.stage1.epochs, cfg.stage2.epochs, cfg.stage3.epochs];
+                assert_eq!(cfg.threads, 1);
+                assert_eq!(cfg.annotations, "geometric");
+                assert_eq!(cfg.student.max_description_tokens, 48);
+                if kind.describes() {
+                    let c = &plan.curriculum;
+                    assert_eq!(
+                        (cfg.batch_size, cfg.max_train_examples, cfg.max_val_examples),
+                        (c.batch, c.max_train, c.max_val)
+                    );
+                    assert_eq!(cfg.checkpoint_every, c.checkpoint_every);
+                }
                 match kind {
                     StudentKind::Multistage => {
                         assert!(epochs.iter().all(|&e| e > 0.0), "{epochs:?}");
@@ -384,6 +378,11 @@ mod tests {
                         assert_eq!(cfg.init_from, "runs/x/soccer-v3/student-main/after-stage2");
                         assert_eq!(cfg.desc_weight, 0.0);
                         assert_eq!(cfg.stage3.lr, 1e-3);
+                        assert_eq!(
+                            (cfg.batch_size, cfg.max_train_examples, cfg.max_val_examples),
+                            (64, 0, 64)
+                        );
+                        assert_eq!(cfg.checkpoint_every, 200);
                     }
                     StudentKind::Stage3Only => {
                         assert_eq!(epochs, [0.0, 0.0, plan.curriculum.stages[2].0]);
