@@ -318,7 +318,7 @@ pub fn run_data(a: DataArgs) -> Result<()> {
                 "test: {} episodes, {} variants, {test_rows} tuples; train: {train_rows} tuples -> {}",
                 splits.test_episodes.len(),
                 splits.test_variants.len(),
-                dir.join("meta/splits.json").display()
+                dir.join(dillo_data::dataset::SPLITS_FILE).display()
             );
             Ok(())
         }

@@ -141,6 +141,13 @@ impl DatasetInfo {
 
 pub use dillo_atomic::temporary_sibling;
 
+/// The dataset's description (features, counts, config, shards), relative to its folder.
+pub const INFO_FILE: &str = "meta/info.json";
+/// Per-feature statistics, written when a collection finishes, relative to the folder.
+pub const STATS_FILE: &str = "meta/stats.json";
+/// The train/test split (`dillo data split`), relative to the folder.
+pub const SPLITS_FILE: &str = "meta/splits.json";
+
 /// Write `bytes` to `path` through a temporary file in the same folder and a rename
 /// ([`dillo_atomic::write_file`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
@@ -261,7 +268,7 @@ impl DatasetWriter {
         }
         // Before anything is read or cleaned: a live writer's temporary files are its own.
         let lock = lock_for_writing(root)?;
-        let info_path = root.join("meta/info.json");
+        let info_path = root.join(INFO_FILE);
         let info = if info_path.exists() {
             let info: DatasetInfo = read_json(&info_path)?;
             if info.dims != dims {
@@ -331,7 +338,7 @@ impl DatasetWriter {
         self.info.shards.sort_by_key(|s| s.unit);
         self.info.total_episodes = self.info.shards.iter().map(|s| s.episodes).sum();
         self.info.total_tuples = self.info.shards.iter().map(|s| s.tuples).sum();
-        write_json(&self.root.join("meta/info.json"), &self.info)
+        write_json(&self.root.join(INFO_FILE), &self.info)
     }
 
     /// Compute `meta/stats.json` over all shards and return the opened dataset.
@@ -339,7 +346,7 @@ impl DatasetWriter {
         let ds = Dataset::open(&self.root)?;
         let rows = ds.read_all()?;
         let stats = Stats::compute(&rows);
-        write_json(&self.root.join("meta/stats.json"), &stats)?;
+        write_json(&self.root.join(STATS_FILE), &stats)?;
         Ok(ds)
     }
 }
@@ -375,7 +382,7 @@ pub struct Dataset {
 impl Dataset {
     /// Open and check the metadata: format, every listed shard present, counts consistent.
     pub fn open(root: &Path) -> Result<Self, DataError> {
-        let info_path = root.join("meta/info.json");
+        let info_path = root.join(INFO_FILE);
         if !info_path.is_file() {
             return Err(DataError::NotADataset(root.to_path_buf()));
         }
@@ -486,7 +493,7 @@ impl Dataset {
 
     /// `meta/stats.json`, if the collection finished.
     pub fn stats(&self) -> Result<Option<Stats>, DataError> {
-        let p = self.root.join("meta/stats.json");
+        let p = self.root.join(STATS_FILE);
         if p.is_file() {
             read_json(&p).map(Some)
         } else {

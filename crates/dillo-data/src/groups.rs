@@ -181,7 +181,7 @@ impl GroupsDir {
     /// Create the folder, or reopen it when its `meta/info.json` matches `info` exactly (a resumed
     /// or sharded run); a different configuration is refused, naming the folder.
     pub fn create_or_resume(root: &Path, info: GroupsInfo) -> Result<Self, DataError> {
-        let meta = root.join("meta/info.json");
+        let meta = root.join(crate::dataset::INFO_FILE);
         if meta.is_file() {
             let old = Self::open(root)?;
             if old.info != info {
@@ -205,7 +205,7 @@ impl GroupsDir {
 
     /// Open an existing groups folder (its `meta/info.json` checked).
     pub fn open(root: &Path) -> Result<Self, DataError> {
-        let meta = root.join("meta/info.json");
+        let meta = root.join(crate::dataset::INFO_FILE);
         let bytes = std::fs::read(&meta).map_err(|e| DataError::io(&meta, e))?;
         let info: GroupsInfo = serde_json::from_slice(&bytes)
             .map_err(|e| err(&meta, format!("not a groups info file: {e}")))?;

@@ -204,7 +204,7 @@ impl Splits {
             .iter()
             .filter(|r| splits.test_episodes.contains(&r.episode_id))
             .count();
-        let path = dataset.root().join("meta/splits.json");
+        let path = dataset.root().join(crate::dataset::SPLITS_FILE);
         let text = serde_json::to_string_pretty(&splits).expect("a split serialises");
         crate::dataset::write_atomic(&path, text.as_bytes())?;
         Ok((splits, test_rows, rows.len() - test_rows))
@@ -226,7 +226,7 @@ impl Splits {
     /// `meta/splits.json` of `dataset`, or `None` when it has none. A split whose basis no longer
     /// matches the dataset is an error that says what changed.
     pub fn read(dataset: &Dataset) -> Result<Option<Self>, DataError> {
-        let path = dataset.root().join("meta/splits.json");
+        let path = dataset.root().join(crate::dataset::SPLITS_FILE);
         if !path.is_file() {
             return Ok(None);
         }

@@ -1,7 +1,7 @@
 //! `dillo demo --from-scratch`: every input of the demo (policy, data, student, the shipped
 //! folder) made from nothing with the project's own commands, each a `dillo` child process that a
-//! user can rerun. Each command is resumable or skipped when its output is complete, so a killed
-//! run continues.
+//! user can rerun, under the resume rule of [`DilloCommand::run_stage`] (collection and annotation
+//! resume inside their commands), so a killed run continues.
 use std::path::Path;
 use std::time::Instant;
 
@@ -61,13 +61,11 @@ pub fn from_scratch(
     let r = |p: &str| run.join(p).display().to_string();
     let t0 = Instant::now();
     // 1. policy: SAC over action chunks, checkpoints when success first crosses 0.2 / 0.5 / 0.8
-    if !run.join("policy/final/meta.json").is_file() {
-        cmd.run(&crate::reproduce::sac_train_args(
-            task,
-            &r("policy"),
-            budget.policy_steps,
-        ))?;
-    }
+    cmd.run_stage(
+        &run.join("policy/final")
+            .join(dillo_policy::checkpoint::META),
+        &crate::reproduce::sac_train_args(task, &r("policy"), budget.policy_steps),
+    )?;
     let spectrum = dillo_policy::checkpoint::spectrum(&run.join("policy"))
         .map_err(|e| PipelineError::artifact(&run.join("policy"), e))?;
     let list = spectrum
@@ -90,9 +88,10 @@ pub fn from_scratch(
         &r("data"),
     ]))?;
     cmd.run(&strings(&["annotate", "--data", &r("data")]))?;
-    if !run.join("data/meta/splits.json").is_file() {
-        cmd.run(&strings(&["data", "split", &r("data")]))?;
-    }
+    cmd.run_stage(
+        &run.join("data").join(dillo_data::dataset::SPLITS_FILE),
+        &strings(&["data", "split", &r("data")]),
+    )?;
     // 3. student: the 3-stage curriculum on a CPU budget
     let cfg = student_config(
         &run.join("data"),
@@ -108,13 +107,10 @@ pub fn from_scratch(
         format!("# written by `dillo demo --from-scratch`\n{toml}").as_bytes(),
     )
     .map_err(|e| PipelineError::artifact(&cfg_path, e))?;
-    if !run.join("student/student/config.json").is_file() {
-        cmd.run(&strings(&[
-            "train",
-            "--config",
-            &cfg_path.display().to_string(),
-        ]))?;
-    }
+    cmd.run_stage(
+        &run.join("student/student/config.json"),
+        &strings(&["train", "--config", &cfg_path.display().to_string()]),
+    )?;
     // 4. ship the spectrum's middle checkpoint with the student
     let policy = spectrum
         .iter()

@@ -1,5 +1,7 @@
 //! The stages of one task, each a `dillo` command run as a child process (so a user can rerun any
-//! of them by hand), each skipped when its output is complete.
+//! of them by hand) under the one resume rule of [`DilloCommand::run_stage`]: skipped when its
+//! output is there, an error when it exits without it. Collection, annotation and labelling
+//! resume inside their own commands and always run.
 use std::path::Path;
 
 use dillo_sim::Task;
@@ -7,6 +9,9 @@ use dillo_steer::{Fallback, Selection};
 
 use super::plan::{p, sac_train_args, ArmJudge, Plan, StudentKind, STEER_RUNS};
 use super::report::read_typed;
+use dillo_data::dataset::{SPLITS_FILE, STATS_FILE};
+use dillo_policy::checkpoint::META;
+
 use crate::commands::{strings, DilloCommand};
 use crate::PipelineError;
 
@@ -16,28 +21,28 @@ type Result<T> = std::result::Result<T, PipelineError>;
 pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| PipelineError::io(dir, e))?;
     let name = task.name();
-    if !dir.join("policy/final/meta.json").is_file() {
-        let mut args = sac_train_args(task, &p(dir, "policy"), plan.sac_steps);
-        args.push("--no-progress".into());
-        cmd.run(&args)?;
-    }
+    let mut args = sac_train_args(task, &p(dir, "policy"), plan.sac_steps);
+    args.push("--no-progress".into());
+    cmd.run_stage(&dir.join("policy/final").join(META), &args)?;
     // The run's best checkpoint, chosen on validation variants (reported, not used for data).
-    if !dir.join("policy/best/meta.json").is_file() {
-        cmd.run(&strings(&[
+    cmd.run_stage(
+        &dir.join("policy/best").join(META),
+        &strings(&[
             "policy",
             "select",
             "--run",
             &p(dir, "policy"),
             "--threads",
             "1",
-        ]))?;
-    }
+        ]),
+    )?;
     let spec = dillo_policy::checkpoint::spectrum(&dir.join("policy"))
         .map_err(|e| PipelineError::stage("reproduce", e))?;
     let list: Vec<String> = spec.iter().map(|p| p.display().to_string()).collect();
     // A finished collection (meta/stats.json) is kept as it is; an unfinished one resumes.
-    if !dir.join("data/meta/stats.json").is_file() {
-        cmd.run(&strings(&[
+    cmd.run_stage(
+        &dir.join("data").join(STATS_FILE),
+        &strings(&[
             "collect",
             "--policy",
             &list.join(","),
@@ -51,9 +56,9 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
             &p(dir, "data"),
             "--workers",
             "1",
-        ]))?;
-    }
-    let tuples = read_typed::<dillo_data::stats::Stats>(&dir.join("data/meta/stats.json"))
+        ]),
+    )?;
+    let tuples = read_typed::<dillo_data::stats::Stats>(&dir.join("data").join(STATS_FILE))
         .map_or(0, |s| s.tuples);
     if tuples < plan.min_tuples {
         eprintln!(
@@ -62,25 +67,23 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
         );
     }
     cmd.run(&strings(&["annotate", "--data", &p(dir, "data")]))?;
-    if !dir.join("data/meta/splits.json").is_file() {
-        cmd.run(&strings(&[
-            "data",
-            "split",
-            &p(dir, "data"),
-            "--by",
-            "variant",
-        ]))?;
-    }
+    cmd.run_stage(
+        &dir.join("data").join(SPLITS_FILE),
+        &strings(&["data", "split", &p(dir, "data"), "--by", "variant"]),
+    )?;
     // Students: the multistage one first (the head starts from its stage-2 checkpoint).
     for kind in StudentKind::ALL {
-        let out = dir.join(kind.dir());
-        if out.join("student/config.json").is_file() {
+        let done = dir.join(kind.dir()).join("student/config.json");
+        if done.is_file() {
             continue;
         }
         let cfg = dir.join(format!("{}.toml", kind.dir()));
         dillo_sim::atomic::write_file(&cfg, kind.config_toml(dir, plan).as_bytes())
             .map_err(|e| PipelineError::artifact(&cfg, e))?;
-        cmd.run(&strings(&["train", "--config", &cfg.display().to_string()]))?;
+        cmd.run_stage(
+            &done,
+            &strings(&["train", "--config", &cfg.display().to_string()]),
+        )?;
     }
     // Predictions on the test split: the generating students on an evenly spread sample with
     // descriptions, the head and the critic on every step.
@@ -88,9 +91,6 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
     for kind in StudentKind::ALL {
         let out = dir.join(format!("eval/{}.parquet", kind.method()));
         predictions.push(out.display().to_string());
-        if out.is_file() {
-            continue;
-        }
         let mut args = strings(&[
             "predict",
             "--student",
@@ -111,18 +111,19 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
                 &plan.describe_limit.to_string(),
             ]));
         }
-        cmd.run(&args)?;
+        cmd.run_stage(&out, &args)?;
     }
     let critic = dir.join("eval/mlp-critic.parquet");
-    if !critic.is_file() {
-        cmd.run(&strings(&[
+    cmd.run_stage(
+        &critic,
+        &strings(&[
             "critic",
             "--data",
             &p(dir, "data"),
             "--out",
             &critic.display().to_string(),
-        ]))?;
-    }
+        ]),
+    )?;
     predictions.push(critic.display().to_string());
     // The ZS / FS / CAP baselines on the same backbone (resumable per example).
     let methods = ["zs", "fs", "cap"];
@@ -161,16 +162,13 @@ pub(crate) fn run_task(task: Task, dir: &Path, plan: &Plan, cmd: &DilloCommand) 
     for run in &STEER_RUNS {
         let out = dir.join(format!("steer/{}.json", run.tag));
         steers.push(out.display().to_string());
-        if out.is_file() {
-            continue;
-        }
         let mut args = steer_eval_args(name, &policy, &episodes, run.selection, run.fallback, &out);
         match run.judge {
             ArmJudge::Student(kind) => args.extend(strings(&["--student", &kind.checkpoint(dir)])),
             ArmJudge::Critic => args.extend(strings(&["--critic-data", &p(dir, "data")])),
             ArmJudge::Oracle => args.push("--oracle".into()),
         }
-        cmd.run(&args)?;
+        cmd.run_stage(&out, &args)?;
     }
     counterfactual_stages(task, dir, plan, &policy, cmd)?;
     let mut args = strings(&[
@@ -226,34 +224,33 @@ fn counterfactual_stages(
         &groups,
         "--no-progress",
     ]))?;
-    if !dir.join("cf/critic/config.json").is_file() {
-        cmd.run(&strings(&[
+    cmd.run_stage(
+        &dir.join("cf/critic/config.json"),
+        &strings(&[
             "counterfactual",
             "train-critic",
             "--groups",
             &groups,
             "--out",
             &critic,
-        ]))?;
-    }
+        ]),
+    )?;
     let out = dir.join(format!("steer/{COUNTERFACTUAL_STEER}.json"));
-    if !out.is_file() {
-        let mut args = steer_eval_args(
-            task.name(),
-            policy,
-            &plan.cf_steer_episodes.to_string(),
-            Selection::ArgMax,
-            Fallback::FirstCandidate,
-            &out,
-        );
-        args.extend(strings(&[
-            "--critic",
-            &critic,
-            "--controls",
-            "deterministic,medoid,random",
-        ]));
-        cmd.run(&args)?;
-    }
+    let mut args = steer_eval_args(
+        task.name(),
+        policy,
+        &plan.cf_steer_episodes.to_string(),
+        Selection::ArgMax,
+        Fallback::FirstCandidate,
+        &out,
+    );
+    args.extend(strings(&[
+        "--critic",
+        &critic,
+        "--controls",
+        "deterministic,medoid,random",
+    ]));
+    cmd.run_stage(&out, &args)?;
     Ok(())
 }
 
