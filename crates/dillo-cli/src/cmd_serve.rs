@@ -42,13 +42,13 @@ pub struct ServiceArgs {
     #[arg(long)]
     fallback: Option<Fallback>,
     /// Default verdict threshold on p_positive.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = dillo_steer::SteerConfig::default().threshold)]
     threshold: f64,
     /// Default deadline (ms) of a request that gives none (default: none).
     #[arg(long)]
     deadline_ms: Option<f64>,
     /// Most candidates per request.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = Limits::default().max_candidates)]
     max_candidates: usize,
     /// Largest |value| of a candidate's action; a chunk outside [-bound, bound] is refused.
     #[arg(long, default_value_t = Limits::default().max_abs_action)]
@@ -61,16 +61,16 @@ pub struct ServiceArgs {
     #[arg(long, default_value_t = Limits::default().body_timeout_ms)]
     body_timeout_ms: f64,
     /// Largest request body, KiB.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = Limits::default().max_body_bytes / 1024)]
     max_body_kib: usize,
     /// Most candidates judged in one batch (requests of several clients together).
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = dillo_serve::EngineConfig::default().max_batch_candidates)]
     max_batch_candidates: usize,
     /// Requests that may wait per lane before the service answers 429.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = dillo_serve::EngineConfig::default().max_queue)]
     max_queue: usize,
-    /// Wait this long (ms) after a request for more to batch with it (default 0: batch what is queued).
-    #[arg(long, default_value_t = 0.0)]
+    /// Wait this long (ms) after a request for more to batch with it (0: batch what is queued).
+    #[arg(long, default_value_t = dillo_serve::EngineConfig::default().batch_window.as_secs_f64() * 1e3)]
     batch_window_ms: f64,
     /// CPU threads of the student (default $DILLO_THREADS, else 2).
     #[arg(long)]

@@ -8,7 +8,7 @@ use dillo_pipeline::steer_eval::{run_steer_eval, JudgeSpec, RuleSpec, SteerEvalS
 use dillo_sim::Task;
 use dillo_steer::eval::EvalObserver;
 use dillo_steer::records::{DecisionRecord, RecordWriter};
-use dillo_steer::{Describe, Fallback, Selection, SteerError, Steerer};
+use dillo_steer::{Describe, Fallback, Selection, SteerConfig, SteerError, Steerer};
 
 #[derive(Args)]
 pub struct SteerArgs {
@@ -51,7 +51,7 @@ struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// MT1 seed of the held-out variants (42 is the training list).
-    #[arg(long, default_value_t = 1042)]
+    #[arg(long, default_value_t = dillo_policy::eval::HELD_OUT_VARIANT_SEED)]
     variant_seed: u32,
     #[command(flatten)]
     rule: RuleArgs,
@@ -91,7 +91,7 @@ pub(crate) struct RuleArgs {
     #[arg(long)]
     pub n: Option<usize>,
     /// Rounds.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = SteerConfig::default().rounds)]
     pub rounds: usize,
     /// Selection rule: first-positive, max-p-positive or argmax (the highest p, no threshold, no
     /// fallback: for critics whose p predicts q). Default argmax for a critic, else first-positive
@@ -99,14 +99,14 @@ pub(crate) struct RuleArgs {
     #[arg(long)]
     selection: Option<String>,
     /// Fallback: first-candidate, last-refused or highest-p.
-    #[arg(long, default_value = "first-candidate")]
+    #[arg(long, default_value = SteerConfig::default().fallback.name())]
     fallback: String,
     /// Deadline per decision in milliseconds.
     #[arg(long)]
     deadline_ms: Option<u64>,
     /// Scale of the policy's sampling spread for every candidate but the first of each round
     /// (1 = the policy's own samples, the paper; > 1 = more diverse candidates to choose from).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = SteerConfig::default().proposal_temperature)]
     proposal_temperature: f64,
 }
 

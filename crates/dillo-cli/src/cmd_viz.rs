@@ -31,7 +31,7 @@ struct SteerVizArgs {
     #[arg(long)]
     task: dillo_sim::Task,
     /// The run's --variant-seed.
-    #[arg(long, default_value_t = 1042)]
+    #[arg(long, default_value_t = dillo_policy::eval::HELD_OUT_VARIANT_SEED)]
     variant_seed: u32,
     /// Episode index in the run.
     #[arg(long, default_value_t = 0)]

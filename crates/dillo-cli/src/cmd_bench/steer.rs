@@ -16,19 +16,19 @@ pub(super) struct SteerBenchArgs {
     #[arg(long)]
     student: Option<PathBuf>,
     /// Candidates per decision.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = StudentBenchConfig::default().n)]
     n: usize,
     /// Timed decisions per case.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = StudentBenchConfig::default().iters)]
     iters: usize,
     /// Untimed decisions before them.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = StudentBenchConfig::default().warmup)]
     warmup: usize,
     /// Seed of the random inputs.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = StudentBenchConfig::default().seed)]
     seed: u64,
     /// Task whose prompt is used.
-    #[arg(long, default_value = "drawer-open-v3")]
+    #[arg(long, default_value_t = StudentBenchConfig::default().task)]
     task: Task,
     /// CPU threads (default $DILLO_THREADS, else 2).
     #[arg(long)]
