@@ -202,7 +202,10 @@ pub fn run_steer_eval(
             ));
             (Box::new(critic), format!("mlp critic on {}", d.display()))
         }
-        (None, JudgeSpec::Shipped | JudgeSpec::Critic(_)) => unreachable!("loaded above"),
+        // named_critic loads these or fails; kept as an error rather than a panic.
+        (None, JudgeSpec::Shipped | JudgeSpec::Critic(_)) => {
+            return Err(cfg_err("the named critic was not loaded"))
+        }
     };
     if spec.describe != Describe::None && !judge.describes() {
         note(&format!(
