@@ -5,6 +5,10 @@ Suites: libero_object, libero_spatial, libero_goal (env LIBERO_SUITES=a,b restri
 Tasks are named "<suite>/<task_name>", e.g.
 libero_object/pick_up_the_alphabet_soup_and_place_it_in_the_basket; init_state indexes the
 suite's fixed initial states (50 per task, the ``.pruned_init`` files LIBERO evaluates on).
+An init_state of 50 or more is a *sampled* initial state: the object placement LIBERO's own
+reset() draws (the distribution the fixed states came from), seeded by the index (or the RESET's
+seed), so demonstrations can start from as many states as they need without touching the 50 that
+evaluation, collection and steering use.
 
 Observation: 24 float64, the same layout for every task (one multi-task policy can read it):
   [0:3]   end-effector position (robosuite robot0_eef_pos: the grip site between the fingertips), m
@@ -65,6 +69,8 @@ EXPERT = 10
 SNAPSHOT_FORMAT = 1.0
 MAX_CACHED_ENVS = int(os.environ.get("LIBERO_MAX_ENVS", "4"))
 DRAWER_OPEN_QPOS = -0.15
+# init_state n..SAMPLED_LIMIT (n = the task's fixed states, 50): a fresh placement (see reset)
+SAMPLED_LIMIT = 1_000_000
 
 
 def _wxyz(q):
@@ -304,14 +310,18 @@ class LiberoAdapter(dillo_bridge.Adapter):
     def reset(self, task, init_state, seed=None):
         te = self._env(task)
         n = te.init_states.shape[0]
-        if not 0 <= init_state < n:
-            raise IndexError("init_state %d out of range: %s has %d" % (init_state, task, n))
+        if not 0 <= init_state < SAMPLED_LIMIT:
+            raise IndexError("init_state %d out of range: %s has %d fixed ones (0..%d) and "
+                             "sampled ones (%d..%d)" % (init_state, task, n, n, n, SAMPLED_LIMIT))
         # Fixtures (cabinet, stove, rack) are placed by reset()'s sampler in model.body_pos, which
         # the init state does not cover: seed it so an (task, init_state) pair is reproducible
         # (with the init state's number unless the caller gives a seed).
         te.env.seed(init_state if seed is None else seed)
         te.env.reset()
-        te.env.set_init_state(te.init_states[init_state])
+        if init_state < n:
+            te.env.set_init_state(te.init_states[init_state])
+        # else: a sampled initial state, the placement reset() just drew with LIBERO's own sampler
+        # (the distribution the fixed ones were drawn from), reproducible from the seed
         self.cur = te
         self.steps = 0
         self.expert = self.experts.make_expert(te)

@@ -132,10 +132,24 @@ pub fn record_episode(
 
 /// Record every (task, init state) of `cfg` on the pool's workers; returns all episodes (failed
 /// ones included, so success rates can be reported), in task-then-init-state order.
-/// `on_episode` is called as each finishes (progress).
+/// `on_episode` is called as each finishes (progress). The initial states are 0, 1, ...
+/// ([`record_from`] starts elsewhere).
 pub fn record(
     pool: &mut BridgePool,
     cfg: &DemoConfig,
+    on_episode: impl Fn(&DemoEpisode) + Sync,
+) -> Result<Vec<DemoEpisode>> {
+    record_from(pool, cfg, 0, on_episode)
+}
+
+/// [`record`] from initial states `first_init .. first_init + cfg.episodes_per_task` of every
+/// task. On LIBERO, states from 50 on are sampled placements (`bridges/libero/libero_adapter.py`),
+/// disjoint from the 50 fixed ones that evaluation, collection and steering use. Each episode's
+/// initial state is in its [`DemoEpisode::init_state`] (and so in `demos.json`).
+pub fn record_from(
+    pool: &mut BridgePool,
+    cfg: &DemoConfig,
+    first_init: usize,
     on_episode: impl Fn(&DemoEpisode) + Sync,
 ) -> Result<Vec<DemoEpisode>> {
     if cfg.tasks.is_empty() || cfg.episodes_per_task == 0 {
@@ -152,7 +166,7 @@ pub fn record(
     let items: Vec<(String, usize)> = cfg
         .tasks
         .iter()
-        .flat_map(|t| (0..cfg.episodes_per_task).map(move |i| (t.clone(), i)))
+        .flat_map(|t| (first_init..first_init + cfg.episodes_per_task).map(move |i| (t.clone(), i)))
         .collect();
     pool.map(items, |env, (task, i)| {
         let ep = record_episode(env, &task, i, cfg)?;
