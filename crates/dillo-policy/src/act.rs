@@ -78,21 +78,63 @@ pub struct ActNet {
     /// Observation slices `[start, end)` that become one token each [MetaWorld's five].
     #[serde(default = "default_tokens")]
     pub tokens: Vec<(usize, usize)>,
-    /// Per-value observation normalisation `(mean, std)`, applied before the tokens [none: the
-    /// MetaWorld policies read raw observations]. [`Demos::normalization`] computes it from the
+    /// Per-value normalisation `(mean, std)` of the features ([`ActNet::features`]: the
+    /// observation, then the relative features), applied before the tokens [none: the MetaWorld
+    /// policies read raw observations]. [`Demos::feature_normalization`] computes it from the
     /// demonstrations.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_norm: Option<(Vec<f32>, Vec<f32>)>,
+    /// Relative features `(a, b, n)`: the `n` values `obs[a..a + n] - obs[b..b + n]` (e.g. the
+    /// object's position minus the hand's), appended to the observation before normalisation and
+    /// read as one extra token each [none]. A difference of raw positions keeps metric precision
+    /// that two separately normalised tokens would have to recover.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rel: Vec<(usize, usize, usize)>,
 }
 
 impl ActNet {
-    /// Normalise one observation in place with [`ActNet::obs_norm`] (a no-op without it).
+    /// Normalise one feature vector in place with [`ActNet::obs_norm`] (a no-op without it).
     pub fn normalize(&self, obs: &mut [f32]) {
         if let Some((mean, std)) = &self.obs_norm {
             for ((x, m), s) in obs.iter_mut().zip(mean).zip(std) {
                 *x = (*x - m) / s;
             }
         }
+    }
+
+    /// Length of the feature vector: the observation plus every relative feature.
+    pub fn feature_dim(&self) -> usize {
+        self.obs_dim + self.rel.iter().map(|r| r.2).sum::<usize>()
+    }
+
+    /// The raw (unnormalised) features of one observation: the observation, then each relative
+    /// feature of [`ActNet::rel`].
+    pub fn raw_features(&self, obs: &[f32]) -> Vec<f32> {
+        let mut f = Vec::with_capacity(self.feature_dim());
+        f.extend_from_slice(obs);
+        for &(a, b, n) in &self.rel {
+            f.extend((0..n).map(|i| obs[a + i] - obs[b + i]));
+        }
+        f
+    }
+
+    /// The network's input for one observation: [`ActNet::raw_features`], normalised.
+    pub fn features(&self, obs: &[f32]) -> Vec<f32> {
+        let mut f = self.raw_features(obs);
+        self.normalize(&mut f);
+        f
+    }
+
+    /// Feature slices `[start, end)` that become one token each: [`ActNet::tokens`], then one
+    /// per relative feature.
+    pub fn token_ranges(&self) -> Vec<(usize, usize)> {
+        let mut out = self.tokens.clone();
+        let mut at = self.obs_dim;
+        for &(_, _, n) in &self.rel {
+            out.push((at, at + n));
+            at += n;
+        }
+        out
     }
 }
 
@@ -111,6 +153,7 @@ impl Default for ActNet {
             action_dim: ACTION_DIM,
             tokens: default_tokens(),
             obs_norm: None,
+            rel: Vec::new(),
         }
     }
 }
@@ -265,7 +308,7 @@ impl ActModel {
             (0..n).map(|_| 0.02 * randn(rng)).collect()
         };
         let tok = net
-            .tokens
+            .token_ranges()
             .iter()
             .enumerate()
             .map(|(i, (a, b))| Dense::new(ps, &format!("tok{i}"), b - a, d, 1.0, rng, dev))
@@ -274,7 +317,7 @@ impl ActModel {
             "task_emb",
             Tensor::from_vec(small(net.tasks.len() * d, rng), (net.tasks.len(), d), dev)?,
         )?;
-        let n_tok = net.tokens.len() + 1;
+        let n_tok = net.token_ranges().len() + 1;
         let pos = ps.add(
             "pos",
             Tensor::from_vec(small(n_tok * d, rng), (1, n_tok, d), dev)?,
@@ -313,7 +356,7 @@ impl ActModel {
         })
     }
 
-    /// Encoder memory `[B, tokens + 1, d]` for observations `[B, obs_dim]` and task indices `[B]`
+    /// Encoder memory `[B, tokens + 1, d]` for features `[B, feature_dim]` and task indices `[B]`
     /// (u32).
     fn encode(&self, obs: &Tensor, task_idx: &Tensor, net: &ActNet) -> Result<Tensor> {
         let mut toks = vec![self
@@ -321,7 +364,7 @@ impl ActModel {
             .as_tensor()
             .index_select(task_idx, 0)?
             .unsqueeze(1)?];
-        for (i, (a, b)) in net.tokens.iter().enumerate() {
+        for (i, (a, b)) in net.token_ranges().iter().enumerate() {
             toks.push(
                 self.tok[i]
                     .forward(&obs.narrow(1, *a, b - a)?)?
@@ -383,9 +426,13 @@ impl ActPolicy {
             || net.action_dim == 0
             || net.tokens.is_empty()
             || net.tokens.iter().any(|&(a, b)| a >= b || b > net.obs_dim)
+            || net
+                .rel
+                .iter()
+                .any(|&(a, b, n)| n == 0 || a + n > net.obs_dim || b + n > net.obs_dim)
             || net.obs_norm.as_ref().is_some_and(|(m, s)| {
-                m.len() != net.obs_dim
-                    || s.len() != net.obs_dim
+                m.len() != net.feature_dim()
+                    || s.len() != net.feature_dim()
                     || m.iter().chain(s).any(|v| !v.is_finite())
                     || s.iter().any(|&v| v <= 0.0)
             })
@@ -454,9 +501,9 @@ impl ActPolicy {
 
     fn memory(&self, task: &str, obs: &[f64]) -> Result<Tensor> {
         validate_obs(obs, self.net.obs_dim)?;
-        let mut o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
-        self.net.normalize(&mut o);
-        let o = Tensor::from_vec(o, (1, self.net.obs_dim), &self.dev)?;
+        let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        let o = self.net.features(&o);
+        let o = Tensor::from_vec(o, (1, self.net.feature_dim()), &self.dev)?;
         let ti = Tensor::new(&[self.task_index(task)?], &self.dev)?;
         self.model.encode(&o, &ti, &self.net)
     }
@@ -668,13 +715,31 @@ impl Demos {
     /// Per-value mean and standard deviation of the observations (a floor of 1e-3 on the std,
     /// so constant values such as an unused articulation stay finite), for [`ActNet::obs_norm`].
     pub fn normalization(&self) -> Option<(Vec<f32>, Vec<f32>)> {
-        let n = self.len();
-        if n == 0 || self.obs_dim == 0 {
+        self.normalization_of(self.obs_dim, |row| row.to_vec())
+    }
+
+    /// [`Demos::normalization`] of the features of `net` ([`ActNet::raw_features`]: the
+    /// observation and its relative features), for [`ActNet::obs_norm`].
+    pub fn feature_normalization(&self, net: &ActNet) -> Option<(Vec<f32>, Vec<f32>)> {
+        if net.obs_dim != self.obs_dim {
             return None;
         }
-        let mut mean = vec![0f64; self.obs_dim];
-        let mut sq = vec![0f64; self.obs_dim];
-        for row in self.obs.chunks_exact(self.obs_dim) {
+        self.normalization_of(net.feature_dim(), |row| net.raw_features(row))
+    }
+
+    fn normalization_of(
+        &self,
+        dim: usize,
+        features: impl Fn(&[f32]) -> Vec<f32>,
+    ) -> Option<(Vec<f32>, Vec<f32>)> {
+        let n = self.len();
+        if n == 0 || self.obs_dim == 0 || dim == 0 {
+            return None;
+        }
+        let mut mean = vec![0f64; dim];
+        let mut sq = vec![0f64; dim];
+        for raw in self.obs.chunks_exact(self.obs_dim) {
+            let row = features(raw);
             for (j, &x) in row.iter().enumerate() {
                 mean[j] += x as f64;
                 sq[j] += (x as f64).powi(2);
@@ -867,19 +932,18 @@ impl ActTrainer {
             net.obs_dim,
             net.action_dim,
         );
+        let fd = net.feature_dim();
         let (mut o, mut ti, mut tg, mut mk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..b {
             let i = self.rng.gen_range(0..demos.len());
-            let first = o.len();
-            o.extend_from_slice(&demos.obs[i * od..(i + 1) * od]);
-            net.normalize(&mut o[first..]);
+            o.extend(net.features(&demos.obs[i * od..(i + 1) * od]));
             ti.push(demos.task[i]);
             tg.extend_from_slice(&demos.target[i * k * ad..(i + 1) * k * ad]);
             mk.extend_from_slice(&demos.mask[i * k..(i + 1) * k]);
         }
         let dev = self.policy.dev.clone();
         let loss = self.policy.nll(
-            &Tensor::from_vec(o, (b, od), &dev)?,
+            &Tensor::from_vec(o, (b, fd), &dev)?,
             &Tensor::from_vec(ti, b, &dev)?,
             &Tensor::from_vec(tg, (b, k, ad), &dev)?,
             &Tensor::from_vec(mk, (b, k), &dev)?,
@@ -1117,3 +1181,71 @@ pub struct ActEvalRecord {
 /// pooled success.
 pub type ActEvaluator<'a> =
     dyn FnMut(&ActPolicy, usize) -> Result<(PerTaskSuccess, SuccessStats)> + 'a;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn without_relative_features_the_input_is_the_normalised_observation() {
+        let mut net = ActNet {
+            obs_dim: 3,
+            tokens: vec![(0, 3)],
+            ..ActNet::default()
+        };
+        assert_eq!(net.feature_dim(), 3);
+        assert_eq!(net.features(&[1.0, 2.0, 3.0]), vec![1.0, 2.0, 3.0]);
+        assert_eq!(net.token_ranges(), vec![(0, 3)]);
+        net.obs_norm = Some((vec![1.0, 0.0, 1.0], vec![2.0, 1.0, 0.5]));
+        assert_eq!(net.features(&[1.0, 2.0, 3.0]), vec![0.0, 2.0, 4.0]);
+        // the default network serialises exactly as before the option existed
+        let json = serde_json::to_value(ActNet::default()).unwrap();
+        assert!(json.get("rel").is_none());
+    }
+
+    #[test]
+    fn relative_features_become_tokens_and_are_normalised() {
+        let net = ActNet {
+            obs_dim: 4,
+            tokens: vec![(0, 2), (2, 4)],
+            rel: vec![(2, 0, 2)],
+            modes: 2,
+            chunk: 3,
+            action_dim: 2,
+            ..ActNet::default()
+        };
+        assert_eq!(net.feature_dim(), 6);
+        assert_eq!(
+            net.raw_features(&[1.0, 2.0, 4.0, 7.0]),
+            vec![1.0, 2.0, 4.0, 7.0, 3.0, 5.0]
+        );
+        assert_eq!(net.token_ranges(), vec![(0, 2), (2, 4), (4, 6)]);
+        let mut d = Demos::for_net(&net);
+        let obs = vec![vec![0.0, 0.0, 1.0, 1.0], vec![0.0, 0.0, 3.0, 3.0]];
+        let labels = vec![vec![0.1, 0.2], vec![0.3, 0.4]];
+        d.add_episode(0, &obs, &labels).unwrap();
+        let (mean, std) = d.feature_normalization(&net).unwrap();
+        assert_eq!(mean, vec![0.0, 0.0, 2.0, 2.0, 2.0, 2.0]);
+        assert_eq!(&std[2..], &[1.0, 1.0, 1.0, 1.0]);
+        let normed = ActNet {
+            obs_norm: Some((mean, std)),
+            ..net.clone()
+        };
+        let p = ActPolicy::new(normed, 0, &Device::Cpu).unwrap();
+        let z = p.encode("soccer-v3", &[0.0, 0.0, 1.0, 1.0]).unwrap();
+        let c = p.act(&z, "soccer-v3", &[0.0, 0.0, 1.0, 1.0]).unwrap();
+        assert_eq!(c.into_vec().len(), 6);
+        // a normalisation of the observation alone no longer fits the network's input
+        let short = ActNet {
+            obs_norm: d.normalization(),
+            ..net.clone()
+        };
+        assert!(ActPolicy::new(short, 0, &Device::Cpu).is_err());
+        // a relative feature must lie inside the observation
+        let bad = ActNet {
+            rel: vec![(3, 0, 2)],
+            ..net
+        };
+        assert!(ActPolicy::new(bad, 0, &Device::Cpu).is_err());
+    }
+}
