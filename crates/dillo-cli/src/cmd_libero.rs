@@ -59,6 +59,34 @@ impl Workers {
 
 #[derive(Subcommand)]
 enum LiberoCommand {
+    /// Record scripted-expert demonstrations (as `dillo bridge demos --libero`) from sampled
+    /// initial states (50 and above: fresh placements from LIBERO's own sampler), so that no
+    /// demonstration starts where an evaluation, the collection or steering does.
+    Demos {
+        /// Tasks (comma-separated; default: every task of `--suites`).
+        #[arg(long, value_delimiter = ',')]
+        tasks: Vec<String>,
+        /// Suites whose tasks to record when `--tasks` is not given (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "libero_object")]
+        suites: Vec<String>,
+        /// Episodes (initial states) per task.
+        #[arg(long, default_value_t = 40)]
+        episodes_per_task: usize,
+        /// First initial state (below 50: LIBERO's fixed states, which later stages use).
+        #[arg(long, default_value_t = suites::SAMPLED_FIRST_INIT)]
+        first_init: usize,
+        /// Std of the Gaussian noise on executed actions.
+        #[arg(long, default_value_t = 0.05)]
+        action_noise: f64,
+        /// Seed of the noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output folder (replaced atomically).
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        workers: Workers,
+    },
     /// Train the ACT policy on all tasks of a demonstration folder (`dillo bridge demos --libero`),
     /// evaluating through the bridge on initial states no demonstration used; checkpoints at the
     /// success thresholds, every periodic evaluation's weights under OUT/evals, and OUT/final.
@@ -103,6 +131,28 @@ enum LiberoCommand {
         /// saved with the network).
         #[arg(long)]
         raw_obs: bool,
+        /// Leave out the relative-position tokens (object - hand, target - object).
+        #[arg(long)]
+        no_rel: bool,
+        /// Chunk length k (steps predicted and executed per decision).
+        #[arg(long, default_value_t = 20)]
+        chunk: usize,
+        /// Embedding width.
+        #[arg(long, default_value_t = 64)]
+        embed: usize,
+        /// Encoder and decoder layers (each).
+        #[arg(long, default_value_t = 2)]
+        layers: usize,
+        /// Feed-forward width.
+        #[arg(long, default_value_t = 256)]
+        ff: usize,
+        /// Mixture modes of the action head.
+        #[arg(long, default_value_t = 5)]
+        modes: usize,
+        /// Evaluate with sampled chunks (as collection does) instead of the most likely mode's
+        /// mean.
+        #[arg(long)]
+        stochastic_eval: bool,
         /// No progress bar.
         #[arg(long)]
         no_progress: bool,
@@ -129,6 +179,9 @@ enum LiberoCommand {
         /// Seed of the policy's sampling.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Execute the most likely mode's mean chunk instead of a sampled one.
+        #[arg(long)]
+        deterministic: bool,
         /// JSON report.
         #[arg(long)]
         out: PathBuf,
@@ -258,6 +311,68 @@ fn ensure_parent(path: &Path) -> Result<()> {
 pub fn run(args: LiberoArgs) -> Result<()> {
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     match args.command {
+        LiberoCommand::Demos {
+            tasks,
+            suites: suite_names,
+            episodes_per_task,
+            first_init,
+            action_noise,
+            seed,
+            out,
+            workers,
+        } => {
+            if workers.workers == 0 {
+                bail!("--workers must be at least 1");
+            }
+            let mut cmd: BridgeCommand = libero::libero_command(Some(&suite_names.join(",")))?;
+            crate::cmd_bridge::set_timeouts(&mut cmd, workers.startup_timeout, workers.timeout)?;
+            let mut pool =
+                BridgePool::spawn(&cmd, workers.workers, None).with_context(|| cmd.display())?;
+            let hello = pool.envs_mut()[0].hello().clone();
+            let tasks = if tasks.is_empty() {
+                hello.tasks.clone()
+            } else {
+                if let Some(t) = tasks.iter().find(|t| !hello.tasks.contains(t)) {
+                    bail!("LIBERO (suites {suite_names:?}) has no task '{t}'");
+                }
+                tasks
+            };
+            let cfg = dillo_bridge::demos::DemoConfig {
+                tasks,
+                episodes_per_task,
+                action_noise,
+                seed,
+                ..Default::default()
+            };
+            let pb = progress(cfg.tasks.len() * episodes_per_task, "episodes");
+            let ok = std::sync::atomic::AtomicUsize::new(0);
+            let t0 = Instant::now();
+            let episodes = dillo_bridge::demos::record_from(&mut pool, &cfg, first_init, |e| {
+                if e.success {
+                    ok.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                pb.inc(1);
+                pb.set_message(format!(
+                    "{} successful",
+                    ok.load(std::sync::atomic::Ordering::Relaxed)
+                ));
+            })?;
+            pb.finish_and_clear();
+            let index = dillo_bridge::demos::save(&out, &hello, &cfg, &episodes, &command)?;
+            let steps: usize = episodes.iter().map(|e| e.steps).sum();
+            println!(
+                "{} of {} episodes successful (initial states {first_init}..{}), {steps} steps in {:.0} s -> {}",
+                ok.into_inner(),
+                episodes.len(),
+                first_init + episodes_per_task,
+                t0.elapsed().as_secs_f64(),
+                out.display()
+            );
+            for (t, kept, n) in &index.per_task {
+                println!("  {t}: {kept}/{n}");
+            }
+            Ok(())
+        }
         LiberoCommand::TrainAct {
             demos,
             out,
@@ -272,6 +387,13 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             seed,
             threads,
             raw_obs,
+            no_rel,
+            chunk,
+            embed,
+            layers,
+            ff,
+            modes,
+            stochastic_eval,
             no_progress,
             workers,
         } => {
@@ -287,8 +409,18 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             let index: dillo_bridge::demos::DemoIndex = serde_json::from_str(&index_text)
                 .with_context(|| format!("{}/demos.json", demos.display()))?;
             let tasks = act::demo_tasks(&index);
+            let mut net = suites::act_net(tasks.clone());
+            net.chunk = chunk;
+            net.embed = embed;
+            net.enc_layers = layers;
+            net.dec_layers = layers;
+            net.ff = ff;
+            net.modes = modes;
+            if no_rel {
+                net.rel.clear();
+            }
             let mut cfg = ActConfig {
-                net: suites::act_net(tasks.clone()),
+                net,
                 demos_per_task: index.config.episodes_per_task,
                 action_noise: index.config.action_noise,
                 updates,
@@ -299,7 +431,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             };
             let (demo_set, _) = act::load_demos(&demos, &cfg)?;
             if !raw_obs {
-                cfg.net.obs_norm = demo_set.normalization();
+                cfg.net.obs_norm = demo_set.feature_normalization(&cfg.net);
             }
             eprintln!(
                 "ACT on {} LIBERO tasks: {} demonstrations ({} attempted), {} samples; {updates} updates -> {}",
@@ -321,9 +453,25 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 ..PolicyTrainConfig::default()
             };
             let mut pool = workers.spawn(&tasks)?;
-            let per_task = act::train(&mut pool, cfg, &tc, &demo_set, &Device::Cpu)?;
+            let out_dir = tc.out.clone();
+            let per_task = act::train(
+                &mut pool,
+                cfg,
+                &tc,
+                &demo_set,
+                stochastic_eval,
+                &Device::Cpu,
+            )?;
             for (t, st) in &per_task {
                 println!("ACT {t}: {st}");
+            }
+            if let Some(best) = act::keep_best(&out_dir)? {
+                println!(
+                    "best periodic evaluation: update {} ({:.1} %) -> {}",
+                    best.updates,
+                    100.0 * best.success.rate,
+                    out_dir.join(act::BEST).display()
+                );
             }
             Ok(())
         }
@@ -334,6 +482,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             first_init,
             obs_noise,
             seed,
+            deterministic,
             out,
             workers,
         } => {
@@ -347,7 +496,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
             let settings = rollout::RolloutSettings {
                 obs_noise,
                 seed,
-                ..Default::default()
+                stochastic: !deterministic,
             };
             let mut results = Vec::new();
             for path in &policy {

@@ -3,7 +3,7 @@ use std::path::Path;
 
 use dillo_bridge::demos::DemoIndex;
 use dillo_bridge::BridgePool;
-use dillo_policy::act::{ActConfig, ActPolicy, ActTrainer, Demos};
+use dillo_policy::act::{ActConfig, ActEvalRecord, ActPolicy, ActTrainer, Demos};
 use dillo_policy::eval::PerTaskSuccess;
 use dillo_policy::sac::PolicyTrainConfig;
 use dillo_policy::{Device, PolicyError};
@@ -124,12 +124,15 @@ pub fn load_demos(dir: &Path, cfg: &ActConfig) -> Result<(Demos, DemoIndex)> {
 
 /// Train ACT on `demos` ([`ActTrainer::train_on`]): checkpoints, thresholds and resume as on
 /// MetaWorld, every evaluation run through `pool` on LIBERO's initial states from
-/// [`EVAL_FIRST_INIT`] (never a demonstration's). Returns the final per-task success.
+/// [`EVAL_FIRST_INIT`] (never a demonstration's), with sampled chunks when `stochastic_eval`
+/// (as collection runs the policy) or the most likely mode's mean chunk. Returns the final
+/// per-task success.
 pub fn train(
     pool: &mut BridgePool,
     cfg: ActConfig,
     tc: &PolicyTrainConfig,
     demos: &Demos,
+    stochastic_eval: bool,
     dev: &Device,
 ) -> Result<PerTaskSuccess> {
     let tasks = cfg.net.tasks.clone();
@@ -140,6 +143,7 @@ pub fn train(
             .map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
         let settings = RolloutSettings {
             seed,
+            stochastic: stochastic_eval,
             ..RolloutSettings::default()
         };
         let outcomes = evaluate(pool, policy, &episodes_plan, &settings, |_| {}).map_err(|e| {
@@ -148,4 +152,108 @@ pub fn train(
         Ok(success_by_task(&outcomes, 0.0))
     };
     Ok(trainer.train_on(tc, demos, &mut evaluator)?)
+}
+
+/// Folder under a training run where [`keep_best`] copies the best periodic checkpoint.
+pub const BEST: &str = "best";
+
+/// The best of a run's periodic evaluations: the highest pooled success, the later one on a tie
+/// (more updates behind the same measured success). `None` without evaluations.
+pub fn best_eval(records: &[ActEvalRecord]) -> Option<&ActEvalRecord> {
+    records
+        .iter()
+        .fold(None, |best: Option<&ActEvalRecord>, r| match best {
+            Some(b) if b.success.rate > r.success.rate => Some(b),
+            _ => Some(r),
+        })
+}
+
+/// Read a run's `evals.jsonl` (one [`ActEvalRecord`] a line).
+pub fn read_evals(out: &Path) -> Result<Vec<ActEvalRecord>> {
+    let path = out.join("evals.jsonl");
+    let text = std::fs::read_to_string(&path).map_err(|e| file_err(&path, e.to_string()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| file_err(&path, format!("line {}: not an evaluation: {e}", i + 1)))
+        })
+        .collect()
+}
+
+/// Copy the checkpoint of the best periodic evaluation ([`best_eval`]; its weights are
+/// `OUT/evals/step-N`) to `OUT/best`, replacing an older copy. Returns that evaluation, or
+/// `None` when the run has none (or kept no periodic checkpoints).
+pub fn keep_best(out: &Path) -> Result<Option<ActEvalRecord>> {
+    let records = match read_evals(out) {
+        Ok(r) => r,
+        Err(_) if !out.join("evals.jsonl").exists() => return Ok(None),
+        Err(e) => return Err(e),
+    };
+    let Some(best) = best_eval(&records) else {
+        return Ok(None);
+    };
+    let src = out.join("evals").join(format!("step-{:09}", best.updates));
+    if !src.is_dir() {
+        return Ok(None);
+    }
+    let dst = out.join(BEST);
+    if dst.exists() {
+        std::fs::remove_dir_all(&dst).map_err(|e| file_err(&dst, e.to_string()))?;
+    }
+    std::fs::create_dir_all(&dst).map_err(|e| file_err(&dst, e.to_string()))?;
+    for entry in std::fs::read_dir(&src).map_err(|e| file_err(&src, e.to_string()))? {
+        let entry = entry.map_err(|e| file_err(&src, e.to_string()))?;
+        if entry.path().is_file() {
+            std::fs::copy(entry.path(), dst.join(entry.file_name()))
+                .map_err(|e| file_err(&entry.path(), e.to_string()))?;
+        }
+    }
+    Ok(Some(best.clone()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dillo_policy::eval::success_stats;
+
+    fn rec(updates: u64, wins: usize) -> ActEvalRecord {
+        ActEvalRecord {
+            updates,
+            wall_s: 0.0,
+            nll: 0.0,
+            lr: 1e-3,
+            success: success_stats(wins, 10, 0.0, 0),
+            per_task: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_best_evaluation_is_the_highest_and_the_latest_on_a_tie() {
+        assert!(best_eval(&[]).is_none());
+        let r = [rec(500, 2), rec(1000, 7), rec(1500, 5), rec(2000, 7)];
+        assert_eq!(best_eval(&r).unwrap().updates, 2000);
+        assert_eq!(best_eval(&r[..3]).unwrap().updates, 1000);
+    }
+
+    #[test]
+    fn keep_best_copies_that_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        assert!(keep_best(out).unwrap().is_none());
+        let lines: Vec<String> = [rec(500, 2), rec(1000, 7), rec(1500, 5)]
+            .iter()
+            .map(|r| serde_json::to_string(r).unwrap())
+            .collect();
+        std::fs::write(out.join("evals.jsonl"), lines.join("\n") + "\n").unwrap();
+        for u in [500, 1000, 1500] {
+            let d = out.join("evals").join(format!("step-{u:09}"));
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("meta.json"), format!("{u}")).unwrap();
+        }
+        assert_eq!(keep_best(out).unwrap().unwrap().updates, 1000);
+        let kept = std::fs::read_to_string(out.join(BEST).join("meta.json")).unwrap();
+        assert_eq!(kept, "1000");
+    }
 }

@@ -10,17 +10,27 @@ pub const ACTION_DIM: usize = 7;
 /// articulation joint (drawer slide or stove knob; 0 for the other tasks).
 pub const OBS_TOKENS: [(usize, usize); 4] = [(0, 9), (9, 16), (16, 23), (23, 24)];
 
+/// The observation's relative features `(a, b, n)` ([`ActNet::rel`]): the object's position
+/// minus the end effector's, and the target's minus the object's. Where to go next is a
+/// difference of positions; as raw differences (normalised afterwards) they keep the centimetre
+/// precision a grasp needs.
+pub const REL_FEATURES: [(usize, usize, usize); 2] = [(9, 0, 3), (16, 9, 3)];
+
 /// LIBERO keeps 50 fixed initial states per task. The scripted demonstrations use the first
-/// ten (`dillo bridge demos --episodes-per-task 10`); every later stage starts from states no
-/// earlier stage used:
+/// ten (`dillo bridge demos --episodes-per-task 10`) or, with `dillo libero demos`, sampled
+/// placements from [`SAMPLED_FIRST_INIT`] on; every later stage starts from states no earlier
+/// stage used:
 ///
 /// | stage | initial states |
 /// |---|---|
-/// | demonstrations | 0-9 |
+/// | demonstrations | 0-9, or sampled ones from 50 |
 /// | ACT evaluation while training and per checkpoint | from 10 |
 /// | decision-step collection | from 20 |
 /// | steering (base vs steered) | from 35 |
 pub const INIT_STATES: usize = 50;
+/// First sampled initial state: from here on the adapter draws a fresh placement with LIBERO's
+/// own sampler (seeded by the index) instead of loading a fixed state.
+pub const SAMPLED_FIRST_INIT: usize = INIT_STATES;
 /// First initial state of the ACT evaluations.
 pub const EVAL_FIRST_INIT: usize = 10;
 /// First initial state of the collection.
@@ -34,13 +44,15 @@ pub fn suite_of(task: &str) -> &str {
 }
 
 /// The ACT network for LIBERO's tasks: the MetaWorld defaults (64-wide, 2 + 2 layers, 20-step
-/// chunks, 5 mixture modes) on the adapter's observation and action.
+/// chunks, 5 mixture modes) on the adapter's observation and action, plus the relative-position
+/// tokens of [`REL_FEATURES`].
 pub fn act_net(tasks: Vec<String>) -> ActNet {
     ActNet {
         tasks,
         obs_dim: OBS_DIM,
         action_dim: ACTION_DIM,
         tokens: OBS_TOKENS.to_vec(),
+        rel: REL_FEATURES.to_vec(),
         ..ActNet::default()
     }
 }
@@ -134,5 +146,19 @@ mod tests {
         assert_eq!(covered, OBS_DIM);
         assert_eq!(net.tokens.last().unwrap().1, net.obs_dim);
         assert_eq!(net.action_dim, ACTION_DIM);
+        // the relative features read the positions: hand [0:3], object [9:12], target [16:19]
+        let mut obs = [0f32; OBS_DIM];
+        obs[0..3].copy_from_slice(&[0.1, 0.2, 0.3]);
+        obs[9..12].copy_from_slice(&[0.5, 0.2, 0.0]);
+        obs[16..19].copy_from_slice(&[0.5, 0.6, 0.1]);
+        let f = net.raw_features(&obs);
+        assert_eq!(f.len(), OBS_DIM + 6);
+        let rel: Vec<f32> = f[OBS_DIM..]
+            .iter()
+            .map(|x| (x * 1e4).round() / 1e4)
+            .collect();
+        assert_eq!(rel, vec![0.4, 0.0, -0.3, 0.0, 0.4, 0.1]);
+        assert_eq!(net.token_ranges().len(), OBS_TOKENS.len() + 2);
+        assert!(dillo_policy::act::ActPolicy::new(net, 0, &dillo_policy::Device::Cpu).is_ok());
     }
 }

@@ -95,7 +95,7 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     // ACT from them; a network that does not fit the demonstrations is refused by name
     let mut cfg = act_config();
     let (demo_set, index) = act::load_demos(&demo_dir, &cfg).unwrap();
-    cfg.net.obs_norm = demo_set.normalization();
+    cfg.net.obs_norm = demo_set.feature_normalization(&cfg.net);
     let (mean, std) = cfg.net.obs_norm.clone().unwrap();
     assert!(mean.len() == 4 && std.iter().all(|&s| s > 0.0));
     assert_eq!(act::demo_tasks(&index), tasks());
@@ -119,7 +119,7 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
         progress: false,
         ..PolicyTrainConfig::default()
     };
-    let per_task = act::train(&mut pool, cfg, &tc, &demo_set, &Device::Cpu).unwrap();
+    let per_task = act::train(&mut pool, cfg, &tc, &demo_set, true, &Device::Cpu).unwrap();
     assert_eq!(per_task.len(), 2);
     assert!(per_task.iter().all(|(_, s)| s.episodes == 2));
     let evals = std::fs::read_to_string(run.join("evals.jsonl")).unwrap();
