@@ -45,6 +45,7 @@ fn act_config() -> ActConfig {
             action_dim: 2,
             tokens: vec![(0, 2), (2, 4)],
             obs_norm: None,
+            rel: Vec::new(),
         },
         updates: 40,
         batch_size: 32,
