@@ -563,17 +563,6 @@ impl Policy for ActPolicy {
         Latent::new(z.flatten_all()?.to_vec1::<f32>()?)
     }
 
-    fn propose(
-        &self,
-        latent: &Latent,
-        task: &str,
-        obs: &[f64],
-        n: usize,
-        rng: &mut dyn RngCore,
-    ) -> Result<Vec<ActionChunk>> {
-        self.propose_tempered(latent, task, obs, n, 1.0, rng)
-    }
-
     fn propose_tempered(
         &self,
         latent: &Latent,
