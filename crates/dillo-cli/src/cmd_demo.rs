@@ -207,9 +207,9 @@ pub fn run_demo_cmd(a: DemoArgs) -> Result<()> {
 /// `dillo ship`: pack a policy and a student checkpoint (f16, checksummed, with provenance).
 #[derive(Args)]
 pub struct ShipArgs {
-    /// Task.
+    /// Task the policy was trained on, or the suite of a multi-task policy (`libero_object`).
     #[arg(long)]
-    task: Task,
+    task: String,
     /// Policy checkpoint folder.
     #[arg(long)]
     policy: PathBuf,
@@ -230,6 +230,7 @@ pub struct ShipArgs {
 
 pub fn run_ship(a: ShipArgs) -> Result<()> {
     let pmeta = dillo_policy::checkpoint::read_meta(&a.policy)?;
+    let task = dillo_pipeline::manifest::shipped_task(&a.task, &pmeta)?;
     let commit = dillo_pipeline::commands::git_commit();
     let student = match &a.student {
         None => None,
@@ -261,29 +262,20 @@ pub fn run_ship(a: ShipArgs) -> Result<()> {
         }
     };
     let req = ShipRequest {
-        task: a.task.name().into(),
+        task: task.clone(),
         policy_dir: a.policy.clone(),
         student,
         policy: Provenance {
             command: pmeta.command.clone(),
             commit,
-            data: format!(
-                "online RL on {} ({} env steps{})",
-                a.task,
-                pmeta.train_env_steps,
-                if pmeta.expert_seeding.is_some() {
-                    ", replay seeded with scripted-expert episodes"
-                } else {
-                    ""
-                }
-            ),
+            data: dillo_pipeline::manifest::policy_data(&task, &pmeta),
             wall_s: pmeta.train_wall_s,
             source: a.policy.display().to_string(),
         },
     };
     let out = a
         .out
-        .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
+        .unwrap_or_else(|| PathBuf::from("shipped").join(&task));
     let m = ship(&req, &out)?;
     let bytes: u64 = m
         .files

@@ -131,6 +131,51 @@ pub struct ShipRequest {
     pub policy: Provenance,
 }
 
+/// The task name a shipped folder is for: one the policy was trained on (MetaWorld names also
+/// without `-v3`), or a benchmark suite whose name prefixes every task of a multi-task policy
+/// (`libero_object` for a LIBERO-Object ACT). Anything else is an error listing the policy's tasks.
+pub fn shipped_task(name: &str, meta: &dillo_policy::PolicyMeta) -> Result<String> {
+    let canonical =
+        dillo_tasks::metaworld_name(name).map_or_else(|| name.trim().to_string(), str::to_string);
+    if meta.tasks.contains(&canonical) {
+        return Ok(canonical);
+    }
+    let prefix = format!("{canonical}/");
+    if !meta.tasks.is_empty() && meta.tasks.iter().all(|t| t.starts_with(&prefix)) {
+        return Ok(canonical);
+    }
+    Err(PipelineError::Config(format!(
+        "the policy was trained on {:?}: '{name}' is none of them, nor the suite of all of them",
+        meta.tasks
+    )))
+}
+
+/// What a policy checkpoint was trained on, in words, for its manifest: online RL for SAC (with
+/// the environment steps and any expert seeding), imitation of scripted demonstrations for ACT.
+pub fn policy_data(task: &str, meta: &dillo_policy::PolicyMeta) -> String {
+    match meta.algo {
+        dillo_policy::Algo::Sac => format!(
+            "online RL on {task} ({} env steps{})",
+            meta.train_env_steps,
+            if meta.expert_seeding.is_some() {
+                ", replay seeded with scripted-expert episodes"
+            } else {
+                ""
+            }
+        ),
+        dillo_policy::Algo::Act => match &meta.expert_seeding {
+            Some(e) => format!(
+                "imitation of {} scripted-expert demonstrations on {task} (action noise {}), {} updates",
+                e.episodes, e.action_noise, meta.train_updates
+            ),
+            None => format!(
+                "imitation of scripted-expert demonstrations on {task}, {} updates",
+                meta.train_updates
+            ),
+        },
+    }
+}
+
 /// Pack a policy and a student checkpoint into `out` (replaced atomically): weights in f16, the
 /// manifest with checksums and provenance. Training-only files (`train_log.jsonl`, resume state)
 /// are not shipped.
@@ -277,6 +322,43 @@ pub fn verify(dir: &Path) -> Result<Manifest> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shipped_folder_is_named_for_a_task_of_the_policy_or_its_suite() {
+        use dillo_policy::{Algo, PolicyMeta};
+        let sac = PolicyMeta::untrained(
+            Algo::Sac,
+            vec!["drawer-open-v3".into()],
+            (39, 4, 5, 256),
+            serde_json::Value::Null,
+        );
+        assert_eq!(shipped_task("drawer-open", &sac).unwrap(), "drawer-open-v3");
+        let e = shipped_task("soccer-v3", &sac).unwrap_err().to_string();
+        assert!(
+            e.contains("drawer-open-v3") && e.contains("soccer-v3"),
+            "{e}"
+        );
+        assert!(policy_data("drawer-open-v3", &sac).starts_with("online RL on drawer-open-v3"));
+        let act = PolicyMeta::untrained(
+            Algo::Act,
+            vec![
+                "libero_object/pick_up_the_ketchup_and_place_it_in_the_basket".into(),
+                "libero_object/pick_up_the_milk_and_place_it_in_the_basket".into(),
+            ],
+            (24, 7, 10, 64),
+            serde_json::Value::Null,
+        );
+        assert_eq!(
+            shipped_task("libero_object", &act).unwrap(),
+            "libero_object"
+        );
+        assert!(shipped_task("libero_spatial", &act).is_err());
+        assert!(
+            shipped_task("libero", &act).is_err(),
+            "a prefix of the suite is not the suite"
+        );
+        assert!(policy_data("libero_object", &act).starts_with("imitation of"));
+    }
     use candle_core::Tensor;
 
     fn fake_checkpoint(dir: &Path) {
