@@ -166,3 +166,33 @@ fn a_critic_ships_with_its_steering_n_and_a_broken_one_changes_nothing() {
     );
     verify(&shipped).unwrap();
 }
+
+/// The shipped LIBERO-Object ACT (`shipped/libero-object`, measured in
+/// `results/libero/act-notes.md`) verifies, loads without LIBERO, and proposes chunks of its
+/// declared shape for every task it lists.
+#[test]
+fn the_shipped_libero_object_policy_verifies_and_loads() {
+    let dir =
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shipped/libero-object");
+    let m = verify(&dir).unwrap();
+    assert_eq!(m.task, "libero_object");
+    assert!(
+        m.policy.data.starts_with("imitation of"),
+        "{}",
+        m.policy.data
+    );
+    let policy = checkpoint::load_any(&dir.join("policy"), &Device::Cpu).unwrap();
+    let meta = policy.meta().clone();
+    assert_eq!(meta.tasks.len(), 10);
+    assert!(meta.tasks.iter().all(|t| t.starts_with("libero_object/")));
+    let obs = vec![0.0; meta.obs_dim];
+    let mut rng = dillo_policy::decision_rng(7, 0, 0);
+    for task in &meta.tasks {
+        let z = policy.encode(task, &obs).unwrap();
+        let chunks = policy.propose(&z, task, &obs, 2, &mut rng).unwrap();
+        assert_eq!(chunks.len(), 2);
+        assert_eq!(chunks[0].as_slice().len(), meta.k * meta.action_dim);
+        assert!(chunks[0].as_slice().iter().all(|x| x.is_finite()));
+    }
+    assert!(policy.encode("libero_spatial/pick_up_x", &obs).is_err());
+}
