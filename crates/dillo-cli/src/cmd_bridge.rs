@@ -161,25 +161,14 @@ pub fn run(args: BridgeArgs) -> Result<()> {
                 )
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
-            let ok = std::sync::atomic::AtomicUsize::new(0);
             let t0 = Instant::now();
-            let episodes = demos::record(&mut pool, &cfg, |e| {
-                if e.success {
-                    ok.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                }
-                pb.inc(1);
-                pb.set_message(format!(
-                    "{} successful",
-                    ok.load(std::sync::atomic::Ordering::Relaxed)
-                ));
-            })?;
-            pb.finish_and_clear();
+            let (episodes, ok) = record_demos(&mut pool, &cfg, 0, &pb)?;
             let command = std::env::args().collect::<Vec<_>>().join(" ");
             let index = demos::save(&out, &hello, &cfg, &episodes, &command)?;
             let steps: usize = episodes.iter().map(|e| e.steps).sum();
             println!(
                 "{} of {} episodes successful, {steps} steps in {:.0} s ({:.1} ms/step with {} workers) -> {}",
-                ok.into_inner(),
+                ok,
                 episodes.len(),
                 t0.elapsed().as_secs_f64(),
                 1e3 * t0.elapsed().as_secs_f64() / steps.max(1) as f64,
@@ -304,4 +293,27 @@ pub fn run(args: BridgeArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// Record `cfg`'s demonstrations from initial state `first_init` on, moving `pb` per episode
+/// and counting the successful ones in its message; returns the episodes and that count.
+pub(crate) fn record_demos(
+    pool: &mut dillo_bridge::BridgePool,
+    cfg: &demos::DemoConfig,
+    first_init: usize,
+    pb: &indicatif::ProgressBar,
+) -> Result<(Vec<demos::DemoEpisode>, usize)> {
+    let ok = std::sync::atomic::AtomicUsize::new(0);
+    let episodes = demos::record_from(pool, cfg, first_init, |e| {
+        if e.success {
+            ok.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        pb.inc(1);
+        pb.set_message(format!(
+            "{} successful",
+            ok.load(std::sync::atomic::Ordering::Relaxed)
+        ));
+    })?;
+    pb.finish_and_clear();
+    Ok((episodes, ok.into_inner()))
 }

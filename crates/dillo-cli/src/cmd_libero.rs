@@ -345,24 +345,13 @@ pub fn run(args: LiberoArgs) -> Result<()> {
                 ..Default::default()
             };
             let pb = progress(cfg.tasks.len() * episodes_per_task, "episodes");
-            let ok = std::sync::atomic::AtomicUsize::new(0);
             let t0 = Instant::now();
-            let episodes = dillo_bridge::demos::record_from(&mut pool, &cfg, first_init, |e| {
-                if e.success {
-                    ok.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                }
-                pb.inc(1);
-                pb.set_message(format!(
-                    "{} successful",
-                    ok.load(std::sync::atomic::Ordering::Relaxed)
-                ));
-            })?;
-            pb.finish_and_clear();
+            let (episodes, ok) = crate::cmd_bridge::record_demos(&mut pool, &cfg, first_init, &pb)?;
             let index = dillo_bridge::demos::save(&out, &hello, &cfg, &episodes, &command)?;
             let steps: usize = episodes.iter().map(|e| e.steps).sum();
             println!(
                 "{} of {} episodes successful (initial states {first_init}..{}), {steps} steps in {:.0} s -> {}",
-                ok.into_inner(),
+                ok,
                 episodes.len(),
                 first_init + episodes_per_task,
                 t0.elapsed().as_secs_f64(),
