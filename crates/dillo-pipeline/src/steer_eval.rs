@@ -122,27 +122,15 @@ fn named_critic(spec: &SteerEvalSpec, policy: &dyn Policy) -> Result<Option<(Mlp
         JudgeSpec::Shipped => spec.shipped.join("critic"),
         _ => return Ok(None),
     };
-    let critic = MlpCritic::load(&path).map_err(|e| {
-        PipelineError::artifact(
-            &path,
-            if spec.judge == JudgeSpec::Shipped {
-                format!("no judge named (--critic, --student, --critic-data or --oracle), and the shipped critic does not load: {e}")
-            } else {
-                e.to_string()
-            },
-        )
-    })?;
-    let (dz, da) = critic.dims();
-    let chunk = policy.k() * policy.action_dim();
-    if dz != policy.latent_dim() || da != chunk {
-        return Err(PipelineError::artifact(
+    let critic = crate::demo::load_critic_for(&path, policy).map_err(|e| match spec.judge {
+        JudgeSpec::Shipped => PipelineError::artifact(
             &path,
             format!(
-                "the critic takes latents of {dz} and chunks of {da} values; the policy gives {} and {chunk}",
-                policy.latent_dim()
+                "no judge named (--critic, --student, --critic-data or --oracle), and the shipped critic does not load: {e}"
             ),
-        ));
-    }
+        ),
+        _ => e,
+    })?;
     Ok(Some((critic, path)))
 }
 

@@ -321,6 +321,11 @@ pub fn load_critic(dir: &Path, policy: &dyn Policy) -> Result<MlpCritic> {
              (dillo counterfactual ship)",
         ));
     }
+    load_critic_for(dir, policy)
+}
+
+/// Load the critic saved in `dir` and check that it takes `policy`'s latents and chunks.
+pub(crate) fn load_critic_for(dir: &Path, policy: &dyn Policy) -> Result<MlpCritic> {
     let c = MlpCritic::load(dir).map_err(|e| PipelineError::artifact(dir, e))?;
     let (dz, da) = c.dims();
     if dz != policy.latent_dim() || da != policy.k() * policy.action_dim() {
