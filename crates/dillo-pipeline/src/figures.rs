@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use dillo_data::Dataset;
 use dillo_eval::viz::{contact_sheet, SheetImage, SheetLayout, SheetLine, SheetRow};
 use dillo_sim::render::{RenderConfig, Renderer};
-use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
+use dillo_steer::records::replay_steered;
 
 use crate::{PipelineError, Result};
 
@@ -244,41 +245,28 @@ pub fn steer_figure(a: &SteerFigure) -> Result<Figure> {
     records.sort_by_key(|r| r.step);
     let variants = TaskVariant::mt1_all(a.task, a.variant_seed);
     let mut env = MetaWorldEnv::new(a.task).map_err(sim)?;
-    let mut obs = env
-        .reset(&Reset::variant(&variants[a.episode % variants.len()]))
-        .map_err(sim)?;
     let mut renderer = Renderer::new(&mut env, RenderConfig { width, height }).map_err(render)?;
     let picks = evenly_spread(records.len(), records.len().min(a.max_decisions));
     let action_dim = env.spec().action_dim;
-    // Steps `chunk`; the last observation, and whether the episode ended.
-    let run_chunk = |env: &mut MetaWorldEnv, chunk: &[f32]| -> Result<(Vec<f64>, bool)> {
-        let mut last = Vec::new();
+    // Steps a candidate's whole chunk (to the episode's end at most), for the frame it leads to.
+    let run_chunk = |env: &mut MetaWorldEnv, chunk: &[f32]| -> Result<()> {
         for act in chunk.chunks(action_dim) {
-            let s = env.step(act).map_err(sim)?;
-            last = s.obs;
-            if s.truncated {
-                return Ok((last, true));
+            if env.step(act).map_err(sim)?.truncated {
+                break;
             }
         }
-        Ok((last, false))
+        Ok(())
     };
     let mut sheet = Vec::new();
-    let mut success = false;
-    for (i, rec) in records.iter().enumerate() {
-        let now = env.privileged_state().map_err(sim)?.step;
-        if now != rec.step || (!rec.obs.is_empty() && rec.obs != obs) {
-            return Err(at(&a.records)(&format!(
-                "does not replay: the decision at step {} was made from another state than the simulator's at step {now} (wrong task, variant seed or episode?)",
-                rec.step
-            )));
-        }
+    let variant = &variants[a.episode % variants.len()];
+    let replayed = replay_steered(&mut env, variant, &records, |i, rec, env| {
         let d = &rec.decision;
         if picks.contains(&i) {
             let before = env.snapshot().map_err(sim)?;
             let mut images = vec![SheetImage {
                 caption: format!("o_t (step {})", rec.step),
                 jpeg: renderer
-                    .render(&mut env, &a.camera)
+                    .render(env, &a.camera)
                     .and_then(|f| f.to_jpeg(90))
                     .map_err(render)?,
                 border: None,
@@ -286,7 +274,7 @@ pub fn steer_figure(a: &SteerFigure) -> Result<Figure> {
             let mut lines = Vec::new();
             for (j, c) in d.candidates.iter().enumerate() {
                 env.restore(&before).map_err(sim)?;
-                run_chunk(&mut env, &c.chunk)?;
+                run_chunk(env, &c.chunk)?;
                 let chosen = j == d.chosen;
                 let (tag, color) = match (chosen, c.positive) {
                     (true, _) => ("executed", "#1e7b34"),
@@ -296,7 +284,7 @@ pub fn steer_figure(a: &SteerFigure) -> Result<Figure> {
                 images.push(SheetImage {
                     caption: format!("candidate {j}: {tag}"),
                     jpeg: renderer
-                        .render(&mut env, &a.camera)
+                        .render(env, &a.camera)
                         .and_then(|f| f.to_jpeg(90))
                         .map_err(render)?,
                     border: Some(color.into()),
@@ -330,13 +318,15 @@ pub fn steer_figure(a: &SteerFigure) -> Result<Figure> {
                 lines,
             });
         }
-        let (next, ended) = run_chunk(&mut env, d.chunk())?;
-        obs = next;
-        if ended {
-            break;
-        }
-        success |= env.privileged_state().map_err(sim)?.success;
-    }
+        Ok::<(), PipelineError>(())
+    });
+    let success = replayed.map_err(|e| match e {
+        PipelineError::Stage {
+            stage: "steer",
+            message,
+        } => at(&a.records)(&message),
+        e => e,
+    })?;
     let heading = format!(
         "{} steered episode {} (variant seed {}), {} decisions, {}",
         a.task,

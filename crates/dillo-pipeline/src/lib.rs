@@ -67,5 +67,12 @@ impl PipelineError {
     }
 }
 
+/// A steering error met inside a pipeline stage (replaying records, evaluating).
+impl From<dillo_steer::SteerError> for PipelineError {
+    fn from(e: dillo_steer::SteerError) -> Self {
+        PipelineError::stage("steer", e)
+    }
+}
+
 /// Result with [`PipelineError`].
 pub type Result<T, E = PipelineError> = std::result::Result<T, E>;

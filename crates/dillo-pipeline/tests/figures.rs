@@ -70,6 +70,22 @@ fn figures_steered_episode_shows_every_candidates_outcome() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("does not replay"), "{e}");
+    // A record after the episode's end cannot come from this run.
+    let lines: Vec<String> = std::fs::read_to_string(&records)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
+    let padded = tmp.path().join("padded.jsonl");
+    let last = lines.last().unwrap().clone();
+    std::fs::write(&padded, [lines, vec![last]].concat().join("\n") + "\n").unwrap();
+    let e = steer_figure(&SteerFigure {
+        records: padded,
+        ..fig_spec.clone()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("records 1 more decisions"), "{e}");
     let e = steer_figure(&SteerFigure {
         episode: 5,
         ..fig_spec.clone()

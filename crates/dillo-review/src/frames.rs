@@ -12,8 +12,9 @@ use std::sync::{mpsc, Arc, Mutex};
 
 use dillo_collect::RegeneratedEpisode;
 use dillo_sim::render::{RenderConfig, Renderer};
-use dillo_sim::{Env, MetaWorldEnv, Reset, Snapshot, Task, TaskVariant};
-use dillo_steer::records::DecisionRecord;
+use dillo_sim::{Env, MetaWorldEnv, Snapshot, Task, TaskVariant};
+use dillo_steer::records::{replay_steered, DecisionRecord};
+use dillo_steer::SteerError;
 
 use crate::catalog::Catalog;
 
@@ -275,8 +276,8 @@ impl Worker {
         self.render(task, &snap, actions)
     }
 
-    /// The snapshot before each steered decision: reset the episode's variant and execute the
-    /// chosen chunks, checking that each decision is met at its recorded step.
+    /// The snapshot before each steered decision ([`replay_steered`]: the episode's variant reset,
+    /// each decision checked against its record, the chosen chunks executed).
     fn replay(
         &mut self,
         task: Task,
@@ -286,30 +287,20 @@ impl Worker {
     ) -> Result<Vec<Snapshot>, String> {
         let variants = TaskVariant::mt1_all(task, seed);
         let (env, _) = self.sim(task)?;
-        let mut obs = env
-            .reset(&Reset::variant(&variants[episode % variants.len()]))
-            .map_err(|e| e.to_string())?;
-        let dim = env.spec().action_dim;
         let mut snaps = Vec::with_capacity(records.len());
-        for r in records {
-            let at = env.privileged_state().map_err(|e| e.to_string())?.step;
-            // Records that carry their observation are checked against it too: a wrong variant
-            // list can meet every decision at its step and still be in another state.
-            if at != r.step || (!r.obs.is_empty() && r.obs != obs) {
-                return Err(format!(
-                    "the records do not replay: the decision at step {} was made from another state than the simulator's at step {at} (wrong --task or --variant-seed?)",
-                    r.step
-                ));
-            }
-            snaps.push(env.snapshot().map_err(|e| e.to_string())?);
-            for a in r.decision.chunk().chunks(dim) {
-                let s = env.step(a).map_err(|e| e.to_string())?;
-                obs = s.obs;
-                if s.truncated {
-                    break;
-                }
-            }
-        }
+        replay_steered(
+            env,
+            &variants[episode % variants.len()],
+            records,
+            |_, _, env| {
+                let snap = env
+                    .snapshot()
+                    .map_err(|e| SteerError::Config(e.to_string()))?;
+                snaps.push(snap);
+                Ok::<(), SteerError>(())
+            },
+        )
+        .map_err(|e| e.to_string())?;
         Ok(snaps)
     }
 }

@@ -4,6 +4,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use dillo_sim::{step_chunk, Env, Reset, TaskVariant};
 use serde::{Deserialize, Serialize};
 
 use crate::{Decision, SteerError};
@@ -110,6 +111,53 @@ pub fn read_records(path: &Path) -> Result<Vec<DecisionRecord>, SteerError> {
         })?);
     }
     Ok(out)
+}
+
+/// Replay one steered episode from its records (in decision order) on `env`, reset to `variant`:
+/// before each decision, check that the simulator is where the record says (its step, and its
+/// observation when the record keeps one; a wrong variant list can meet every step and still be
+/// elsewhere), call `at_decision(i, record, env)`, then execute the chosen chunk as the
+/// evaluation did ([`step_chunk`], the episode over at success or at its end). Returns whether the
+/// task succeeded.
+pub fn replay_steered<E, X>(
+    env: &mut E,
+    variant: &TaskVariant,
+    records: &[DecisionRecord],
+    mut at_decision: impl FnMut(usize, &DecisionRecord, &mut E) -> Result<(), X>,
+) -> Result<bool, X>
+where
+    E: Env,
+    X: From<SteerError>,
+{
+    let sim = |e: dillo_sim::SimError| SteerError::Config(e.to_string());
+    let mut obs = env.reset(&Reset::variant(variant)).map_err(sim)?;
+    let action_dim = env.spec().action_dim;
+    for (i, rec) in records.iter().enumerate() {
+        let now = env.privileged_state().map_err(sim)?.step;
+        if now != rec.step || (!rec.obs.is_empty() && rec.obs != obs) {
+            return Err(SteerError::Config(format!(
+                "the steered episode does not replay: the decision at step {} was made from another state than the simulator's at step {now} (wrong task, variant seed or episode?)",
+                rec.step
+            ))
+            .into());
+        }
+        at_decision(i, rec, env)?;
+        let end = step_chunk(env, rec.decision.chunk(), action_dim, usize::MAX).map_err(sim)?;
+        if end.success || end.ended {
+            // The evaluation stops an episode here; a record after it cannot come from this run.
+            if i + 1 < records.len() {
+                return Err(SteerError::Config(format!(
+                    "the steered episode does not replay: it ends at step {} and records {} more decisions",
+                    now + end.steps,
+                    records.len() - i - 1
+                ))
+                .into());
+            }
+            return Ok(end.success);
+        }
+        obs = end.obs;
+    }
+    Ok(false)
 }
 
 #[cfg(test)]
