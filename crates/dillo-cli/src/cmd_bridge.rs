@@ -95,10 +95,10 @@ enum BridgeCommandArg {
         #[arg(long, value_delimiter = ',')]
         tasks: Vec<String>,
         /// Initial states per task.
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = dillo_bridge::demos::DemoConfig::default().episodes_per_task)]
         episodes_per_task: usize,
         /// Std of the Gaussian noise on executed actions.
-        #[arg(long, default_value_t = 0.05)]
+        #[arg(long, default_value_t = dillo_bridge::demos::DemoConfig::default().action_noise)]
         action_noise: f64,
         /// Seed of the noise.
         #[arg(long, default_value_t = 0)]

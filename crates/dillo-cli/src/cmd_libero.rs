@@ -76,7 +76,7 @@ enum LiberoCommand {
         #[arg(long, default_value_t = suites::SAMPLED_FIRST_INIT)]
         first_init: usize,
         /// Std of the Gaussian noise on executed actions.
-        #[arg(long, default_value_t = 0.05)]
+        #[arg(long, default_value_t = dillo_bridge::demos::DemoConfig::default().action_noise)]
         action_noise: f64,
         /// Seed of the noise.
         #[arg(long, default_value_t = 0)]
