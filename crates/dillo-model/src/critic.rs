@@ -1,16 +1,15 @@
 //! The MLP critic ablation: latent + chunk -> verdict, no language (256 hidden, 2 layers, LayerNorm +
 //! GELU, positive-weighted BCE; the authors: lr 1e-3, 20 epochs).
-use candle_core::{Device, Tensor, Var, D};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_core::{Device, Tensor, D};
+use candle_nn::{Linear, Module, ParamsAdamW};
+use dillo_nn::{layer_norm, AdamW, LayerNorm, Params};
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
 use crate::example::Example;
 pub use crate::groups::QGroup;
 use crate::groups::{check_groups, discount_in_range, softplus, GroupLoss};
 use crate::normalize::Normalizer;
-use crate::projector::layer_norm;
+use crate::projector::zero_bias_linear;
 use crate::{ModelError, Result};
 
 /// Critic settings.
@@ -83,63 +82,60 @@ pub struct MlpCritic {
     /// The N this critic was chosen to steer with, when one was ([`MlpCritic::steer_candidates`]).
     steer_candidates: Option<usize>,
     norm: Normalizer,
-    /// [`PARAMS_PER_NET`] parameters per member network, member after member.
-    params: Vec<Var>,
+    /// The member networks (their mean logit is the critic's).
+    members: Vec<CriticNet>,
     device: Device,
 }
 
-fn init(rows: usize, cols: usize, rng: &mut ChaCha8Rng, dev: &Device) -> Result<Var> {
-    let b = 1.0 / (cols as f64).sqrt();
-    let v: Vec<f32> = (0..rows * cols)
-        .map(|_| rng.gen_range(-b..b) as f32)
-        .collect();
-    Ok(Var::from_tensor(&Tensor::from_vec(v, (rows, cols), dev)?)?)
+/// One member network: (Linear, LayerNorm, GELU) twice, then a linear output. Saved as
+/// `l1`, `ln1`, `l2`, `ln2`, `out` (each `.weight`, `.bias`); member `m > 0` under `member{m}.`,
+/// so that a one-network critic reads as before ensembles existed.
+struct CriticNet {
+    l1: Linear,
+    ln1: LayerNorm,
+    l2: Linear,
+    ln2: LayerNorm,
+    out: Linear,
+    params: Params,
 }
 
-/// The ten parameters of the 2-layer network: (W, b, LayerNorm gain, bias) twice, then the output.
-fn init_params(d: usize, h: usize, rng: &mut ChaCha8Rng, dev: &Device) -> Result<Vec<Var>> {
-    let ones = |n| Var::from_tensor(&Tensor::ones(n, candle_core::DType::F32, dev)?);
-    let zeros = |n| Var::from_tensor(&Tensor::zeros(n, candle_core::DType::F32, dev)?);
-    Ok(vec![
-        init(h, d, rng, dev)?,
-        zeros(h)?,
-        ones(h)?,
-        zeros(h)?,
-        init(h, h, rng, dev)?,
-        zeros(h)?,
-        ones(h)?,
-        zeros(h)?,
-        init(1, h, rng, dev)?,
-        zeros(1)?,
-    ])
-}
+impl CriticNet {
+    /// Member `member` over `d` inputs with `h` hidden units, drawn from `seed`.
+    fn new(d: usize, h: usize, member: usize, seed: u64, dev: &Device) -> Result<Self> {
+        let params = Params::new(seed, dev);
+        let root = params.builder();
+        let vb = if member == 0 {
+            root
+        } else {
+            root.pp(format!("member{member}"))
+        };
+        Ok(Self {
+            l1: zero_bias_linear(d, h, vb.pp("l1"))?,
+            ln1: layer_norm(h, vb.pp("ln1"))?,
+            l2: zero_bias_linear(h, h, vb.pp("l2"))?,
+            ln2: layer_norm(h, vb.pp("ln2"))?,
+            out: zero_bias_linear(h, 1, vb.pp("out"))?,
+            params,
+        })
+    }
 
-/// Parameters of one member network.
-const PARAMS_PER_NET: usize = 10;
+    /// The logit of each input row.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.ln1.forward(&self.l1.forward(x)?)?.gelu()?;
+        let h = self.ln2.forward(&self.l2.forward(&h)?)?.gelu()?;
+        Ok(self.out.forward(&h)?.squeeze(D::Minus1)?)
+    }
 
-/// The saved name of parameter `name` of member `m` (member 0 keeps the bare names, so a
-/// one-network critic reads as before).
-fn member_param_name(m: usize, name: &str) -> String {
-    if m == 0 {
-        name.to_string()
-    } else {
-        format!("member{m}.{name}")
+    fn optimizer(&self, lr: f64) -> Result<AdamW> {
+        Ok(AdamW::new(
+            self.params.vars(),
+            ParamsAdamW {
+                lr,
+                ..ParamsAdamW::default()
+            },
+        )?)
     }
 }
-
-/// Parameter names in a saved critic.
-const PARAM_NAMES: [&str; 10] = [
-    "l1.weight",
-    "l1.bias",
-    "ln1.weight",
-    "ln1.bias",
-    "l2.weight",
-    "l2.bias",
-    "ln2.weight",
-    "ln2.bias",
-    "out.weight",
-    "out.bias",
-];
 
 /// `config.json` of a saved critic.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -247,7 +243,7 @@ impl MlpCritic {
             target: CriticTarget::Q,
             discount: cfg.loss.discount,
             steer_candidates: None,
-            params: Vec::with_capacity(cfg.members * PARAMS_PER_NET),
+            members: Vec::with_capacity(cfg.members),
             norm,
             device: dev.clone(),
         };
@@ -257,16 +253,12 @@ impl MlpCritic {
             .collect();
         let mut last = f64::NAN;
         for member in 0..cfg.members {
-            let mut rng = ChaCha8Rng::seed_from_u64(cfg.critic.seed.wrapping_add(member as u64));
-            let params = init_params(d, cfg.critic.hidden, &mut rng, &dev)?;
-            critic.params.extend(params.iter().cloned());
-            let mut opt = AdamW::new(
-                params,
-                ParamsAdamW {
-                    lr: cfg.critic.lr,
-                    ..ParamsAdamW::default()
-                },
-            )?;
+            let seed = cfg.critic.seed.wrapping_add(member as u64);
+            let net = CriticNet::new(d, cfg.critic.hidden, member, seed, &dev)?;
+            // The shuffles go on from where the initial weights left the generator.
+            let mut rng = net.params.generator();
+            let mut opt = net.optimizer(cfg.critic.lr)?;
+            critic.members.push(net);
             let mut order: Vec<usize> = (0..groups.len()).collect();
             for _ in 0..cfg.critic.epochs {
                 order.shuffle(&mut rng);
@@ -282,7 +274,7 @@ impl MlpCritic {
                         .iter()
                         .flat_map(|&g| targets[g].iter().map(|&v| v as f32))
                         .collect();
-                    let logit = critic.forward_member(&x, member)?;
+                    let logit = critic.members[member].forward(&x)?;
                     let loss = cfg.loss.loss(&logit, &q, b, n, &dev)?;
                     opt.backward_step(&loss)?;
                     sum += loss.to_scalar::<f32>()? as f64;
@@ -309,11 +301,11 @@ impl MlpCritic {
         let cfg = SavedConfig {
             format: CRITIC_FORMAT.into(),
             target: self.target,
-            hidden: self.params[1].as_tensor().dims1()?,
+            hidden: self.members[0].ln1.weight().dims1()?,
             latent_dim: self.norm.latent_dim(),
             chunk_dim: self.norm.chunk_dim(),
             discount: self.discount,
-            members: self.params.len() / PARAMS_PER_NET,
+            members: self.members.len(),
             steer_candidates: self.steer_candidates,
         };
         let cfg_json = serde_json::to_vec_pretty(&cfg).expect("config serialises");
@@ -321,15 +313,9 @@ impl MlpCritic {
         std::fs::write(tmp.join("config.json"), cfg_json).map_err(io)?;
         std::fs::write(tmp.join("normalizer.json"), norm_json).map_err(io)?;
         let tensors: std::collections::HashMap<String, Tensor> = self
-            .params
-            .chunks(PARAMS_PER_NET)
-            .enumerate()
-            .flat_map(|(m, net)| {
-                PARAM_NAMES
-                    .iter()
-                    .zip(net)
-                    .map(move |(n, v)| (member_param_name(m, n), v.as_tensor().clone()))
-            })
+            .members
+            .iter()
+            .flat_map(|net| net.params.tensors(""))
             .collect();
         candle_core::safetensors::save(&tensors, tmp.join("weights.safetensors"))?;
         if dir.exists() {
@@ -359,21 +345,8 @@ impl MlpCritic {
             ));
         }
         let dev = Device::Cpu;
-        let mut tensors = candle_core::safetensors::load(dir.join("weights.safetensors"), &dev)
+        let tensors = candle_core::safetensors::load(dir.join("weights.safetensors"), &dev)
             .map_err(|e| bad(format!("weights.safetensors: {e}")))?;
-        let (h, d) = (cfg.hidden, cfg.latent_dim + cfg.chunk_dim);
-        let shapes: [&[usize]; 10] = [
-            &[h, d],
-            &[h],
-            &[h],
-            &[h],
-            &[h, h],
-            &[h],
-            &[h],
-            &[h],
-            &[1, h],
-            &[1],
-        ];
         if cfg.steer_candidates == Some(0) {
             return Err(bad(
                 "config.json: steer_candidates must be at least 1".into()
@@ -385,67 +358,37 @@ impl MlpCritic {
         if !discount_in_range(cfg.discount) {
             return Err(bad(format!("discount {} outside (0, 1]", cfg.discount)));
         }
-        let mut params = Vec::with_capacity(cfg.members * PARAMS_PER_NET);
-        let names = (0..cfg.members).flat_map(|m| {
-            PARAM_NAMES
-                .iter()
-                .zip(shapes)
-                .map(move |(n, shape)| (member_param_name(m, n), shape))
-        });
-        for (name, shape) in names {
-            let t = tensors
-                .remove(&name)
-                .ok_or_else(|| bad(format!("weights.safetensors has no '{name}'")))?;
-            if t.dims() != shape {
-                return Err(bad(format!(
-                    "'{name}' has shape {:?}, expected {shape:?}",
-                    t.dims()
-                )));
-            }
-            let t = t.to_dtype(candle_core::DType::F32)?;
-            if t.flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .any(|v| !v.is_finite())
-            {
-                return Err(bad(format!("'{name}' holds a NaN or infinite value")));
-            }
-            params.push(Var::from_tensor(&t)?);
-        }
+        let d = cfg.latent_dim + cfg.chunk_dim;
+        let members = (0..cfg.members)
+            .map(|m| {
+                let net = CriticNet::new(d, cfg.hidden, m, 0, &dev)?;
+                net.params
+                    .load(&tensors, "")
+                    .map_err(|e| bad(format!("weights.safetensors: {e}")))?;
+                Ok(net)
+            })
+            .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             target: cfg.target,
             discount: cfg.discount,
             steer_candidates: cfg.steer_candidates,
             norm,
-            params,
+            members,
             device: dev,
         })
     }
 
     /// The mean logit of the member networks.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let members = self.params.len() / PARAMS_PER_NET;
-        let mut sum = self.forward_member(x, 0)?;
-        for m in 1..members {
-            sum = (sum + self.forward_member(x, m)?)?;
+        let mut sum = self.members[0].forward(x)?;
+        for net in &self.members[1..] {
+            sum = (sum + net.forward(x)?)?;
         }
-        Ok(if members > 1 {
-            sum.affine(1.0 / members as f64, 0.0)?
+        Ok(if self.members.len() > 1 {
+            sum.affine(1.0 / self.members.len() as f64, 0.0)?
         } else {
             sum
         })
-    }
-
-    /// The logit of member network `m`.
-    fn forward_member(&self, x: &Tensor, m: usize) -> Result<Tensor> {
-        let p = &self.params[m * PARAMS_PER_NET..(m + 1) * PARAMS_PER_NET];
-        let lin = |x: &Tensor, w: &Var, b: &Var| -> Result<Tensor> {
-            Ok(x.matmul(&w.as_tensor().t()?)?
-                .broadcast_add(b.as_tensor())?)
-        };
-        let h = layer_norm(&lin(x, &p[0], &p[1])?, &p[2], &p[3])?.gelu()?;
-        let h = layer_norm(&lin(&h, &p[4], &p[5])?, &p[6], &p[7])?.gelu()?;
-        Ok(lin(&h, &p[8], &p[9])?.squeeze(D::Minus1)?)
     }
 
     fn inputs(&self, examples: &[&Example]) -> Result<Tensor> {
@@ -467,26 +410,21 @@ impl MlpCritic {
         let dev = Device::Cpu;
         let norm = Normalizer::fit(examples)?;
         let d = norm.latent_dim() + norm.chunk_dim();
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let params = init_params(d, cfg.hidden, &mut rng, &dev)?;
+        let net = CriticNet::new(d, cfg.hidden, 0, cfg.seed, &dev)?;
+        // The shuffles go on from where the initial weights left the generator.
+        let mut rng = net.params.generator();
+        let mut opt = net.optimizer(cfg.lr)?;
         let critic = Self {
             target: CriticTarget::Verdict,
             discount: 1.0,
             steer_candidates: None,
             norm,
-            params,
+            members: vec![net],
             device: dev.clone(),
         };
         let pos = examples.iter().filter(|e| e.positive).count().max(1) as f64;
         let neg = (examples.len() as f64 - pos).max(1.0);
         let pos_weight = neg / pos;
-        let mut opt = AdamW::new(
-            critic.params.clone(),
-            ParamsAdamW {
-                lr: cfg.lr,
-                ..ParamsAdamW::default()
-            },
-        )?;
         let mut order: Vec<&Example> = examples.iter().collect();
         let mut last = f64::NAN;
         for _ in 0..cfg.epochs {
@@ -546,6 +484,8 @@ impl MlpCritic {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     /// States whose best candidate is the one with the largest first chunk value.
     fn groups(count: usize, seed: u64) -> Vec<QGroup> {
@@ -703,7 +643,7 @@ mod tests {
         let p3 = three.p_positive(&g.latent, &g.chunks).unwrap();
         assert_ne!(p1, p3);
         let x = three.candidate_inputs(&g.latent, &g.chunks).unwrap();
-        let member0: Vec<f32> = three.forward_member(&x, 0).unwrap().to_vec1().unwrap();
+        let member0: Vec<f32> = three.members[0].forward(&x).unwrap().to_vec1().unwrap();
         let solo: Vec<f32> = one.forward(&x).unwrap().to_vec1().unwrap();
         assert_eq!(member0, solo);
         let dir = tempfile::tempdir().unwrap();

@@ -9,6 +9,9 @@ pub enum ModelError {
     /// Tensor errors.
     #[error("tensor: {0}")]
     Tensor(#[from] candle_core::Error),
+    /// Parameter and optimiser errors (a missing, misshapen or non-finite tensor).
+    #[error(transparent)]
+    Nn(#[from] dillo_nn::NnError),
     /// Dataset errors.
     #[error(transparent)]
     Data(#[from] dillo_data::DataError),

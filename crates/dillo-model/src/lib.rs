@@ -21,7 +21,6 @@ pub mod error;
 pub mod example;
 pub mod groups;
 pub mod normalize;
-pub mod optim;
 pub mod projector;
 pub mod student;
 pub mod student_groups;

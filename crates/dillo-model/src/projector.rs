@@ -1,53 +1,40 @@
-//! Projectors `P_z`, `P_a` into the backbone's embedding space, and the verdict head. Built from
-//! candle `Var`s with differentiable ops only (matmul, GELU, a hand-written LayerNorm).
+//! Projectors `P_z`, `P_a` into the backbone's embedding space, and the verdict head, built with
+//! the dillo-nn toolkit (candle_nn layers on seeded [`Params`]).
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Tensor, Var, D};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use candle_core::{Device, Tensor, Var};
+use candle_nn::{Init, Linear, Module};
+use dillo_nn::{layer_norm, linear_with, torch_uniform, LayerNorm, Params};
 
 use crate::config::ProjectorKind;
-use crate::{ModelError, Result};
+use crate::Result;
 
-fn init(rows: usize, cols: usize, rng: &mut ChaCha8Rng, dev: &Device) -> Result<Var> {
-    // Uniform(-1/sqrt(cols), 1/sqrt(cols)), as torch.nn.Linear.
-    let bound = 1.0 / (cols as f64).sqrt();
-    let v: Vec<f32> = (0..rows * cols)
-        .map(|_| rng.gen_range(-bound..bound) as f32)
-        .collect();
-    Ok(Var::from_tensor(&Tensor::from_vec(v, (rows, cols), dev)?)?)
+/// A linear layer as the student's networks draw them: PyTorch's uniform weights, zero bias.
+pub(crate) fn zero_bias_linear(
+    din: usize,
+    dout: usize,
+    vb: dillo_nn::VarBuilder,
+) -> Result<Linear> {
+    Ok(linear_with(
+        din,
+        dout,
+        torch_uniform(din, 1.0),
+        Init::Const(0.0),
+        vb,
+    )?)
 }
 
-fn filled(n: usize, value: f32, dev: &Device) -> Result<Var> {
-    Ok(Var::from_tensor(&Tensor::full(value, n, dev)?)?)
-}
-
-/// `y = x W^T + b`: x (n, in), W (out, in), b (out).
-fn linear(x: &Tensor, w: &Var, b: &Var) -> Result<Tensor> {
-    Ok(x.matmul(&w.as_tensor().t()?)?
-        .broadcast_add(b.as_tensor())?)
-}
-
-/// LayerNorm over the last dimension with learned scale and shift (eps 1e-5).
-pub fn layer_norm(x: &Tensor, gamma: &Var, beta: &Var) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-    Ok(normed
-        .broadcast_mul(gamma.as_tensor())?
-        .broadcast_add(beta.as_tensor())?)
-}
-
-/// A projector from `input` values to `hidden`.
+/// A projector from `input` values to `hidden`: `fc1`, or `fc1 -> GELU -> fc2 -> norm`.
 pub struct Projector {
-    kind: ProjectorKind,
     input: usize,
-    params: Vec<(String, Var)>,
+    fc1: Linear,
+    /// `fc2` and `norm` of [`ProjectorKind::Mlp2xGelu`].
+    mlp: Option<(Linear, LayerNorm)>,
+    params: Params,
 }
 
 impl Projector {
-    /// Fresh weights.
+    /// Fresh weights drawn from `seed`.
     pub fn new(
         kind: ProjectorKind,
         input: usize,
@@ -55,34 +42,22 @@ impl Projector {
         seed: u64,
         dev: &Device,
     ) -> Result<Self> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut params = vec![
-            (
-                "fc1.weight".to_string(),
-                init(hidden, input, &mut rng, dev)?,
-            ),
-            ("fc1.bias".to_string(), filled(hidden, 0.0, dev)?),
-        ];
-        if kind == ProjectorKind::Mlp2xGelu {
-            params.push(("fc2.weight".into(), init(hidden, hidden, &mut rng, dev)?));
-            params.push(("fc2.bias".into(), filled(hidden, 0.0, dev)?));
-            params.push(("norm.weight".into(), filled(hidden, 1.0, dev)?));
-            params.push(("norm.bias".into(), filled(hidden, 0.0, dev)?));
-        }
+        let params = Params::new(seed, dev);
+        let vb = params.builder();
+        let fc1 = zero_bias_linear(input, hidden, vb.pp("fc1"))?;
+        let mlp = match kind {
+            ProjectorKind::Linear => None,
+            ProjectorKind::Mlp2xGelu => Some((
+                zero_bias_linear(hidden, hidden, vb.pp("fc2"))?,
+                layer_norm(hidden, vb.pp("norm"))?,
+            )),
+        };
         Ok(Self {
-            kind,
             input,
+            fc1,
+            mlp,
             params,
         })
-    }
-
-    fn p(&self, name: &str) -> &Var {
-        &self
-            .params
-            .iter()
-            .find(|(n, _)| n == name)
-            .expect("known parameter")
-            .1
     }
 
     /// Input width.
@@ -92,115 +67,116 @@ impl Projector {
 
     /// `x` (n, input) -> (n, hidden).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = linear(x, self.p("fc1.weight"), self.p("fc1.bias"))?;
-        match self.kind {
-            ProjectorKind::Linear => Ok(h),
-            ProjectorKind::Mlp2xGelu => {
-                let h = linear(&h.gelu()?, self.p("fc2.weight"), self.p("fc2.bias"))?;
-                layer_norm(&h, self.p("norm.weight"), self.p("norm.bias"))
-            }
-        }
+        let h = self.fc1.forward(x)?;
+        Ok(match &self.mlp {
+            None => h,
+            Some((fc2, norm)) => norm.forward(&fc2.forward(&h.gelu()?)?)?,
+        })
     }
 
     /// Trainable variables.
     pub fn vars(&self) -> Vec<Var> {
-        self.params.iter().map(|(_, v)| v.clone()).collect()
+        self.params.vars()
     }
 
     /// Named tensors under `prefix.`.
     pub fn tensors(&self, prefix: &str) -> HashMap<String, Tensor> {
-        self.params
-            .iter()
-            .map(|(n, v)| (format!("{prefix}.{n}"), v.as_tensor().clone()))
-            .collect()
+        self.params.tensors(&format!("{prefix}."))
     }
 
-    /// Load values saved by [`Projector::tensors`] (shapes are checked).
+    /// Load values saved by [`Projector::tensors`] (names, shapes and values are checked).
     pub fn load(&self, prefix: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        let named: Vec<(&str, &Var)> = self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
-        load_named(&named, prefix, tensors)
+        Ok(self.params.load(tensors, &format!("{prefix}."))?)
     }
-}
-
-/// Set each `prefix.name` variable from `tensors`, checking presence and shape.
-fn load_named(
-    named: &[(&str, &Var)],
-    prefix: &str,
-    tensors: &HashMap<String, Tensor>,
-) -> Result<()> {
-    for (n, v) in named {
-        let key = format!("{prefix}.{n}");
-        let t = tensors
-            .get(&key)
-            .ok_or_else(|| ModelError::Invalid(format!("missing tensor {key}")))?;
-        if t.dims() != v.dims() {
-            return Err(ModelError::Invalid(format!(
-                "tensor {key} has shape {:?}, expected {:?}",
-                t.dims(),
-                v.dims()
-            )));
-        }
-        v.set(&t.to_dtype(DType::F32)?.to_device(v.device())?)?;
-    }
-    Ok(())
 }
 
 /// The verdict head: LayerNorm(H) + Linear(H, 1) on the mean of the prefix tokens.
 pub struct VerdictHead {
-    norm_w: Var,
-    norm_b: Var,
-    w: Var,
-    b: Var,
+    norm: LayerNorm,
+    fc: Linear,
+    params: Params,
 }
 
+/// The prefix of the head's saved tensors.
+const HEAD_PREFIX: &str = "head.";
+
 impl VerdictHead {
-    /// Fresh weights.
+    /// Fresh weights drawn from `seed`.
     pub fn new(hidden: usize, seed: u64, dev: &Device) -> Result<Self> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let params = Params::new(seed, dev);
+        let vb = params.builder();
         Ok(Self {
-            norm_w: filled(hidden, 1.0, dev)?,
-            norm_b: filled(hidden, 0.0, dev)?,
-            w: init(1, hidden, &mut rng, dev)?,
-            b: filled(1, 0.0, dev)?,
+            norm: layer_norm(hidden, vb.pp("norm"))?,
+            fc: zero_bias_linear(hidden, 1, vb.pp("fc"))?,
+            params,
         })
     }
 
     /// Logit of Positive: prefix (n, P, H) -> (n).
     pub fn forward(&self, prefix: &Tensor) -> Result<Tensor> {
         let pooled = prefix.mean(1)?;
-        let h = layer_norm(&pooled, &self.norm_w, &self.norm_b)?;
-        Ok(linear(&h, &self.w, &self.b)?.squeeze(1)?)
+        Ok(self.fc.forward(&self.norm.forward(&pooled)?)?.squeeze(1)?)
     }
 
     /// Trainable variables.
     pub fn vars(&self) -> Vec<Var> {
-        vec![
-            self.norm_w.clone(),
-            self.norm_b.clone(),
-            self.w.clone(),
-            self.b.clone(),
-        ]
-    }
-
-    fn named(&self) -> [(&'static str, &Var); 4] {
-        [
-            ("norm.weight", &self.norm_w),
-            ("norm.bias", &self.norm_b),
-            ("fc.weight", &self.w),
-            ("fc.bias", &self.b),
-        ]
+        self.params.vars()
     }
 
     /// Named tensors under `head.`.
     pub fn tensors(&self) -> HashMap<String, Tensor> {
-        self.named()
-            .iter()
-            .map(|(n, v)| (format!("head.{n}"), v.as_tensor().clone()))
-            .collect()
+        self.params.tensors(HEAD_PREFIX)
     }
 
     /// Load values saved by [`VerdictHead::tensors`].
     pub fn load(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        load_named(&self.named(), "head", tensors)
+        Ok(self.params.load(tensors, HEAD_PREFIX)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saved_names_are_stable_and_a_load_reproduces_the_outputs() {
+        let dev = Device::Cpu;
+        let p = Projector::new(ProjectorKind::Mlp2xGelu, 3, 8, 1, &dev).unwrap();
+        let mut names: Vec<String> = p.tensors("proj_z").into_keys().collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "proj_z.fc1.bias",
+                "proj_z.fc1.weight",
+                "proj_z.fc2.bias",
+                "proj_z.fc2.weight",
+                "proj_z.norm.bias",
+                "proj_z.norm.weight"
+            ]
+        );
+        let q = Projector::new(ProjectorKind::Mlp2xGelu, 3, 8, 2, &dev).unwrap();
+        let x = Tensor::new(&[[0.3f32, -1.0, 2.0]], &dev).unwrap();
+        let before = q.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        q.load("proj_z", &p.tensors("proj_z")).unwrap();
+        let (a, b) = (
+            p.forward(&x).unwrap().to_vec2::<f32>().unwrap(),
+            q.forward(&x).unwrap().to_vec2::<f32>().unwrap(),
+        );
+        assert_eq!(a, b);
+        assert_ne!(before, b);
+        let h = VerdictHead::new(8, 3, &dev).unwrap();
+        let mut names: Vec<String> = h.tensors().into_keys().collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "head.fc.bias",
+                "head.fc.weight",
+                "head.norm.bias",
+                "head.norm.weight"
+            ]
+        );
+        assert!(h.load(&p.tensors("proj_z")).is_err());
     }
 }

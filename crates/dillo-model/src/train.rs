@@ -11,9 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{TrainConfig, VerdictMode};
 use crate::example::Example;
-use crate::optim::{AdamW, OptimizerState};
 use crate::student::{Encoded, EvalOptions, LossParts, Student};
 use crate::{ModelError, Result};
+use dillo_nn::{AdamW, OptimizerState};
 
 /// One line of the JSONL training log.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]

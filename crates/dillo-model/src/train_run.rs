@@ -17,9 +17,9 @@ use std::time::Instant;
 use dillo_data::{Dataset, Split};
 
 use crate::example::load_examples;
-use crate::optim::OptimizerState;
 use crate::train::{train, LogEntry, Resume, StageReport, TrainState};
 use crate::{Example, ModelError, Normalizer, Result, Student, TrainConfig};
+use dillo_nn::OptimizerState;
 
 /// The files of a run folder.
 #[derive(Debug, Clone, PartialEq)]

@@ -444,8 +444,8 @@ fn a_fractional_epoch_is_still_validated_at_the_end_of_its_stage() {
 /// resumed without the moments, it does not.
 #[test]
 fn a_resumed_run_equals_an_uninterrupted_one() {
-    use dillo_model::optim::OptimizerState;
     use dillo_model::train::{Resume, TrainState};
+    use dillo_nn::OptimizerState;
     let ex = examples();
     let cfg = TrainConfig {
         stage1: StageConfig {
