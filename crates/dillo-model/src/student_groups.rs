@@ -11,7 +11,8 @@
 //!   the prompt and the batch's candidates in one packed pass, and the adapters learn too.
 use std::time::Instant;
 
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
+use dillo_nn::AdamW;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -4,7 +4,8 @@
 //! the backward pass and the optimiser step. A benchmark: it measures and reports, never asserts.
 use std::time::Instant;
 
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
+use dillo_nn::AdamW;
 use serde::Serialize;
 
 use crate::example::Example;

@@ -20,7 +20,13 @@ pub fn torch_uniform(fan_in: usize, scale: f64) -> Init {
 /// `y = x W^T + b` with `W: (out, in)` at `vb/weight` and `b: (out)` at `vb/bias`, drawn as PyTorch
 /// draws them (both uniform in `±1 / sqrt(in)`).
 pub fn linear(din: usize, dout: usize, vb: VarBuilder) -> Result<Linear> {
-    let init = torch_uniform(din, 1.0);
+    linear_scaled(din, dout, 1.0, vb)
+}
+
+/// [`linear`] with both initial ranges scaled by `scale` (a small `scale` makes a head start near
+/// zero).
+pub fn linear_scaled(din: usize, dout: usize, scale: f64, vb: VarBuilder) -> Result<Linear> {
+    let init = torch_uniform(din, scale);
     linear_with(din, dout, init, init, vb)
 }
 

@@ -23,7 +23,10 @@ pub mod random;
 
 pub use candle_nn::{Linear, Module, ParamsAdamW, VarBuilder};
 pub use error::{NnError, Result};
-pub use layers::{layer_norm, linear, linear_with, torch_uniform, LayerNorm, LAYER_NORM_EPS};
+pub use layers::{
+    frozen, layer_norm, linear, linear_scaled, linear_with, torch_uniform, LayerNorm,
+    LAYER_NORM_EPS,
+};
 pub use optim::{AdamW, OptimizerState};
 pub use params::Params;
 pub use random::{randn, randn_vec};

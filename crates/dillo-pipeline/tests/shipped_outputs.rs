@@ -92,7 +92,7 @@ fn record(folder: &str) -> Record {
     }
 }
 
-fn max_diff<'a>(a: impl Iterator<Item = f64>, b: impl Iterator<Item = f64>) -> f64 {
+fn max_diff(a: impl Iterator<Item = f64>, b: impl Iterator<Item = f64>) -> f64 {
     a.zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
 }
 

@@ -72,7 +72,71 @@ pub fn load_folder(
     }
     let tensors = candle_core::safetensors::load(&w, dev)
         .map_err(|e| PolicyError::ckpt(&w, format!("corrupt or unreadable safetensors: {e}")))?;
-    Ok((tensors, meta))
+    Ok((upgrade_legacy_names(tensors)?, meta))
+}
+
+/// Checkpoints written before the policies moved onto the dillo-nn toolkit named a dense layer's
+/// weights `X.w` with shape `[in, out]`, its bias `X.b` with shape `[1, out]`, and a LayerNorm's
+/// gain and shift `X.g`, `X.b` with shape `[1, 1, d]`. Today's names are candle_nn's: `X.weight`
+/// `(out, in)` and `X.bias`, `(d)` for a norm. This renames (and transposes or flattens) every
+/// old-style tensor whose new name is absent, so that old checkpoints, the shipped ones among
+/// them, load unchanged; other tensors pass through.
+pub fn upgrade_legacy_names(tensors: HashMap<String, Tensor>) -> Result<HashMap<String, Tensor>> {
+    let mut out = HashMap::with_capacity(tensors.len());
+    let mut legacy = Vec::new();
+    for (name, t) in tensors {
+        let renamed = [(".w", ".weight"), (".g", ".weight"), (".b", ".bias")]
+            .iter()
+            .find_map(|(old, new)| {
+                name.strip_suffix(old)
+                    .map(|stem| (*old, format!("{stem}{new}")))
+            });
+        match renamed {
+            Some(r) => legacy.push((name, r, t)),
+            None => {
+                out.insert(name, t);
+            }
+        }
+    }
+    for (name, (old, new), t) in legacy {
+        if out.contains_key(&new) {
+            out.insert(name, t);
+            continue;
+        }
+        let t = if old == ".w" {
+            t.t()?.contiguous()?
+        } else {
+            t.flatten_all()?
+        };
+        out.insert(new, t);
+    }
+    Ok(out)
+}
+
+/// Overwrite `params` from `tensors[prefix + name]`, every name, shape and value checked; errors
+/// name `file`.
+pub fn load_params(
+    params: &dillo_nn::Params,
+    tensors: &HashMap<String, Tensor>,
+    prefix: &str,
+    file: &Path,
+) -> Result<()> {
+    params
+        .load(tensors, prefix)
+        .map_err(|e| PolicyError::ckpt(file, e.to_string()))
+}
+
+/// Resume states written before the dillo-nn toolkit kept Adam's moments by parameter name
+/// (`…m.<name>`, `…step`); those cannot continue a run exactly, so they are refused by name.
+pub fn refuse_legacy_optimizer(tensors: &HashMap<String, Tensor>, file: &Path) -> Result<()> {
+    if tensors.keys().any(|k| k.ends_with(".step")) {
+        return Err(PolicyError::ckpt(
+            file,
+            "this resume state was written by an older dillo (optimiser moments by parameter \
+             name); start the run again in a new folder, or finish it with the older build",
+        ));
+    }
+    Ok(())
 }
 
 /// Parse and check the policy metadata of a checkpoint's JSON.

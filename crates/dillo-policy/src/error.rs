@@ -7,6 +7,9 @@ pub enum PolicyError {
     /// A tensor operation failed.
     #[error("tensor error: {0}")]
     Candle(#[from] candle_core::Error),
+    /// Building, loading or training parameters failed.
+    #[error(transparent)]
+    Nn(#[from] dillo_nn::NnError),
     /// The simulator failed.
     #[error("simulator error: {0}")]
     Sim(#[from] dillo_sim::SimError),

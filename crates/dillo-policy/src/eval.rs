@@ -8,9 +8,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::nn::randn;
 use crate::types::SuccessStats;
 use crate::Policy;
+use dillo_nn::randn;
 
 /// Default MT1 seed of the held-out evaluation variants (training uses seed 42).
 pub const HELD_OUT_VARIANT_SEED: u32 = 1042;

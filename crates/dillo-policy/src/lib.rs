@@ -28,7 +28,6 @@ pub mod act;
 pub mod checkpoint;
 pub mod error;
 pub mod eval;
-pub mod nn;
 pub mod replay;
 pub mod run;
 pub mod sac;

@@ -173,7 +173,7 @@ fn corrupt_or_mismatched_checkpoints_give_clear_errors() {
     std::fs::write(wide.join("meta.json"), v.to_string()).unwrap();
     let e = load_err(&wide);
     assert!(
-        e.contains("actor.l1.w") && e.contains("[39, 16]") && e.contains("[39, 32]"),
+        e.contains("actor.l1.weight") && e.contains("[16, 39]") && e.contains("[32, 39]"),
         "{e}"
     );
 
@@ -184,6 +184,80 @@ fn corrupt_or_mismatched_checkpoints_give_clear_errors() {
     std::fs::write(wide.join("meta.json"), "{not json").unwrap();
     let e = load_err(&wide);
     assert!(e.contains("invalid JSON"), "{e}");
+}
+
+/// Rewrite a checkpoint's weights with the names and shapes used before the nn toolkit: a dense
+/// layer's `X.w` `[in, out]` and `X.b` `[1, out]`, a LayerNorm's `X.g`, `X.b` `[1, 1, d]`.
+fn write_legacy_copy(good: &Path, old: &Path) {
+    let t = candle_core::safetensors::load(good.join(checkpoint::WEIGHTS), &Device::Cpu).unwrap();
+    let norms: Vec<String> = t
+        .iter()
+        .filter(|(k, v)| k.ends_with(".weight") && v.rank() == 1)
+        .map(|(k, _)| k.trim_end_matches(".weight").to_string())
+        .collect();
+    let legacy: std::collections::HashMap<String, candle_core::Tensor> = t
+        .into_iter()
+        .map(|(k, v)| {
+            if let Some(stem) = k.strip_suffix(".weight") {
+                if norms.iter().any(|n| n == stem) {
+                    let d = v.dims1().unwrap();
+                    (format!("{stem}.g"), v.reshape((1, 1, d)).unwrap())
+                } else {
+                    (format!("{stem}.w"), v.t().unwrap().contiguous().unwrap())
+                }
+            } else if let Some(stem) = k.strip_suffix(".bias") {
+                let d = v.dims1().unwrap();
+                let shape: Vec<usize> = if norms.iter().any(|n| n == stem) {
+                    vec![1, 1, d]
+                } else {
+                    vec![1, d]
+                };
+                (format!("{stem}.b"), v.reshape(shape).unwrap())
+            } else {
+                (k, v)
+            }
+        })
+        .collect();
+    assert!(legacy.keys().any(|k| k.ends_with(".w")));
+    std::fs::create_dir_all(old).unwrap();
+    candle_core::safetensors::save(&legacy, old.join(checkpoint::WEIGHTS)).unwrap();
+    std::fs::copy(good.join(checkpoint::META), old.join(checkpoint::META)).unwrap();
+}
+
+#[test]
+fn checkpoints_written_with_the_old_parameter_names_load_to_the_same_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let obs = first_obs(Task::DrawerOpen);
+    let task = Task::DrawerOpen.name();
+    let sac = SacPolicy::new(task, tiny_net(5), 4, &Device::Cpu).unwrap();
+    let act_net = dillo_policy::act::ActNet {
+        embed: 8,
+        heads: 2,
+        ff: 16,
+        chunk: 3,
+        modes: 2,
+        ..Default::default()
+    };
+    let act = dillo_policy::act::ActPolicy::new(act_net, 4, &Device::Cpu).unwrap();
+    for (name, policy) in [("sac", &sac as &dyn Policy), ("act", &act as &dyn Policy)] {
+        let (good, old) = (
+            dir.path().join(name),
+            dir.path().join(format!("{name}-old")),
+        );
+        policy.save(&good).unwrap();
+        write_legacy_copy(&good, &old);
+        let (a, b) = (
+            checkpoint::load_any(&good, &Device::Cpu).unwrap(),
+            checkpoint::load_any(&old, &Device::Cpu).unwrap(),
+        );
+        let (za, zb) = (a.encode(task, &obs).unwrap(), b.encode(task, &obs).unwrap());
+        assert_eq!(za, zb, "{name}");
+        assert_eq!(
+            a.act(&za, task, &obs).unwrap().as_slice(),
+            b.act(&zb, task, &obs).unwrap().as_slice(),
+            "{name}"
+        );
+    }
 }
 
 fn tiny_sac(expert_episodes: usize) -> SacConfig {

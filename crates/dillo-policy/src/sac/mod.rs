@@ -28,7 +28,7 @@
 //! The run settings both algorithms share are [`crate::run`].
 
 mod config;
-mod net;
+pub(crate) mod net;
 mod policy;
 mod train;
 

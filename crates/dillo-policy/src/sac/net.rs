@@ -1,10 +1,11 @@
 //! The actor (trunk -> latent z_t -> tanh-squashed Gaussian heads) and the twin critics.
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
+use candle_nn::{Linear, Module};
+use dillo_nn::{frozen, linear_scaled, randn_vec, VarBuilder};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::nn::{randn_vec, Dense, ParamSet};
 
 pub(super) const LOG_STD_MIN: f64 = -5.0;
 pub(super) const LOG_STD_MAX: f64 = 2.0;
@@ -29,34 +30,24 @@ impl SacNet {
     }
 }
 
-/// The tanh-Gaussian actor.
+/// The tanh-Gaussian actor (`actor.{l1,l2,mu,log_std}`). The heads start small (a tenth of the
+/// usual initialisation), so that the first chunks are near zero.
 pub(super) struct Actor {
-    pub(super) l1: Dense,
-    pub(super) l2: Dense,
-    pub(super) mu: Dense,
-    pub(super) log_std: Dense,
+    pub(super) l1: Linear,
+    pub(super) l2: Linear,
+    pub(super) mu: Linear,
+    pub(super) log_std: Linear,
 }
 
 impl Actor {
-    pub(super) fn new(
-        ps: &mut ParamSet,
-        net: &SacNet,
-        rng: &mut dyn RngCore,
-        dev: &Device,
-    ) -> Result<Self> {
+    pub(super) fn new(net: &SacNet, vb: VarBuilder) -> Result<Self> {
+        let vb = vb.pp("actor");
+        let (h, c) = (net.hidden, net.chunk_dim());
         Ok(Self {
-            l1: Dense::new(ps, "actor.l1", net.obs_dim, net.hidden, 1.0, rng, dev)?,
-            l2: Dense::new(ps, "actor.l2", net.hidden, net.hidden, 1.0, rng, dev)?,
-            mu: Dense::new(ps, "actor.mu", net.hidden, net.chunk_dim(), 0.1, rng, dev)?,
-            log_std: Dense::new(
-                ps,
-                "actor.log_std",
-                net.hidden,
-                net.chunk_dim(),
-                0.1,
-                rng,
-                dev,
-            )?,
+            l1: linear_scaled(net.obs_dim, h, 1.0, vb.pp("l1"))?,
+            l2: linear_scaled(h, h, 1.0, vb.pp("l2"))?,
+            mu: linear_scaled(h, c, 0.1, vb.pp("mu"))?,
+            log_std: linear_scaled(h, c, 0.1, vb.pp("log_std"))?,
         })
     }
 
@@ -86,37 +77,24 @@ impl Actor {
     }
 }
 
-/// Twin Q networks on `(obs, chunk)`.
+/// Twin Q networks on `(obs, chunk)` (`q1.{l1,l2,l3}`, `q2.{l1,l2,l3}`).
 pub(super) struct Critic {
-    pub(super) q: [[Dense; 3]; 2],
+    pub(super) q: [[Linear; 3]; 2],
 }
 
 impl Critic {
-    pub(super) fn new(
-        ps: &mut ParamSet,
-        net: &SacNet,
-        rng: &mut dyn RngCore,
-        dev: &Device,
-    ) -> Result<Self> {
+    pub(super) fn new(net: &SacNet, vb: VarBuilder) -> Result<Self> {
         let din = net.obs_dim + net.chunk_dim();
-        let mut mk = |i: usize, ps: &mut ParamSet| -> Result<[Dense; 3]> {
+        let h = net.hidden;
+        let q = |i: usize| -> Result<[Linear; 3]> {
+            let vb = vb.pp(format!("q{i}"));
             Ok([
-                Dense::new(ps, &format!("q{i}.l1"), din, net.hidden, 1.0, rng, dev)?,
-                Dense::new(
-                    ps,
-                    &format!("q{i}.l2"),
-                    net.hidden,
-                    net.hidden,
-                    1.0,
-                    rng,
-                    dev,
-                )?,
-                Dense::new(ps, &format!("q{i}.l3"), net.hidden, 1, 1.0, rng, dev)?,
+                linear_scaled(din, h, 1.0, vb.pp("l1"))?,
+                linear_scaled(h, h, 1.0, vb.pp("l2"))?,
+                linear_scaled(h, 1, 1.0, vb.pp("l3"))?,
             ])
         };
-        let q1 = mk(1, ps)?;
-        let q2 = mk(2, ps)?;
-        Ok(Self { q: [q1, q2] })
+        Ok(Self { q: [q(1)?, q(2)?] })
     }
 
     /// Both Q values; with `constant_weights` no gradient reaches the critic's weights (the actor
@@ -128,17 +106,17 @@ impl Critic {
         constant_weights: bool,
     ) -> Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[obs, act], 1)?;
-        let f = |d: &Dense, x: &Tensor| {
+        let f = |d: &Linear, x: &Tensor| {
             if constant_weights {
-                d.forward_const(x)
+                frozen(d).forward(x)
             } else {
                 d.forward(x)
             }
         };
-        let one = |q: &[Dense; 3]| -> Result<Tensor> {
+        let one = |q: &[Linear; 3]| -> Result<Tensor> {
             let h = f(&q[0], &x)?.relu()?;
             let h = f(&q[1], &h)?.relu()?;
-            f(&q[2], &h)
+            Ok(f(&q[2], &h)?)
         };
         Ok((one(&self.q[0])?, one(&self.q[1])?))
     }

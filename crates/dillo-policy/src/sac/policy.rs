@@ -2,20 +2,19 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use rand::{RngCore, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use dillo_nn::{randn, Params};
+use rand::RngCore;
 
 use super::net::{Actor, SacNet};
 use crate::checkpoint;
 use crate::error::{PolicyError, Result};
-use crate::nn::{randn, ParamSet};
 use crate::types::{validate_obs, ActionChunk, Algo, Latent, PolicyMeta};
 use crate::Policy;
 
 /// A trained SAC actor: the inference half, what a checkpoint holds.
 pub struct SacPolicy {
     pub(super) net: SacNet,
-    pub(super) ps: ParamSet,
+    pub(super) ps: Params,
     pub(super) actor: Actor,
     pub(super) meta: PolicyMeta,
     pub(super) dev: Device,
@@ -29,9 +28,8 @@ impl SacPolicy {
                 "SAC network sizes must be positive: {net:?}"
             )));
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut ps = ParamSet::default();
-        let actor = Actor::new(&mut ps, &net, &mut rng, dev)?;
+        let ps = Params::new(seed, dev);
+        let actor = Actor::new(&net, ps.builder())?;
         let meta = PolicyMeta::untrained(
             Algo::Sac,
             vec![task.to_string()],
@@ -76,7 +74,7 @@ impl SacPolicy {
             .first()
             .ok_or_else(|| PolicyError::ckpt(dir, "meta.json names no task"))?;
         let mut p = Self::new(task, net, 0, dev)?;
-        p.ps.load_from(&tensors, "", &dir.join(checkpoint::WEIGHTS))?;
+        checkpoint::load_params(&p.ps, &tensors, "", &dir.join(checkpoint::WEIGHTS))?;
         p.meta = meta;
         Ok(p)
     }

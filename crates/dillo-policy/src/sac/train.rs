@@ -4,6 +4,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
+use dillo_nn::{randn, AdamW, OptimizerState, Params};
 use dillo_sim::experts::ScriptedExpert;
 use dillo_sim::metaworld::{ACTION_DIM, MAX_PATH_LENGTH, OBS_DIM};
 use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
@@ -17,11 +18,15 @@ use super::policy::SacPolicy;
 use crate::checkpoint;
 use crate::error::{PolicyError, Result};
 use crate::eval::{self, EvalConfig};
-use crate::nn::{randn, Adam, ParamSet};
 use crate::replay::ReplayBuffer;
 use crate::run::{log_line, progress_bar, PolicyTrainConfig};
 use crate::types::{ExpertSeeding, SuccessStats};
 use crate::Policy;
+
+/// Where the resume state keeps each optimiser's moments.
+const OPT_ACTOR: &str = "adam.actor.";
+const OPT_CRITIC: &str = "adam.critic.";
+const OPT_ALPHA: &str = "adam.alpha.";
 
 /// One periodic evaluation (a line of `evals.jsonl`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -63,15 +68,15 @@ pub struct SacTrainer {
     pub(super) task: Task,
     pub(super) dev: Device,
     pub(super) policy: SacPolicy,
-    pub(super) critic_ps: ParamSet,
+    pub(super) critic_ps: Params,
     pub(super) critic: Critic,
-    pub(super) target_ps: ParamSet,
+    pub(super) target_ps: Params,
     pub(super) target: Critic,
-    pub(super) log_alpha_ps: ParamSet,
+    pub(super) log_alpha_ps: Params,
     pub(super) log_alpha: Var,
-    pub(super) opt_actor: Adam,
-    pub(super) opt_critic: Adam,
-    pub(super) opt_alpha: Adam,
+    pub(super) opt_actor: AdamW,
+    pub(super) opt_critic: AdamW,
+    pub(super) opt_alpha: AdamW,
     pub(super) buffer: ReplayBuffer,
     pub(super) expert: ReplayBuffer,
     pub(super) rng: ChaCha8Rng,
@@ -123,20 +128,22 @@ impl SacTrainer {
             hidden: cfg.hidden,
         };
         let policy = SacPolicy::new(task.name(), net.clone(), cfg.seed, dev)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_c417);
-        let mut critic_ps = ParamSet::default();
-        let critic = Critic::new(&mut critic_ps, &net, &mut rng, dev)?;
-        let mut target_ps = ParamSet::default();
-        let target = Critic::new(&mut target_ps, &net, &mut rng, dev)?;
+        let critic_ps = Params::new(cfg.seed ^ 0x5eed_c417, dev);
+        let critic = Critic::new(&net, critic_ps.builder())?;
+        // The target starts as a copy of the critic.
+        let target_ps = Params::new(0, dev);
+        let target = Critic::new(&net, target_ps.builder())?;
         target_ps.soft_update_from(&critic_ps, 1.0)?;
-        let mut log_alpha_ps = ParamSet::default();
-        let log_alpha = log_alpha_ps.add(
+        let log_alpha_ps = Params::new(0, dev);
+        log_alpha_ps.builder().get_with_hints(
+            1,
             "log_alpha",
-            Tensor::new(&[cfg.init_alpha.ln() as f32], dev)?,
+            candle_nn::Init::Const(cfg.init_alpha.ln()),
         )?;
-        let opt_actor = Adam::new(&policy.ps, cfg.lr)?;
-        let opt_critic = Adam::new(&critic_ps, cfg.lr)?;
-        let opt_alpha = Adam::new(&log_alpha_ps, cfg.lr)?;
+        let log_alpha = log_alpha_ps.var("log_alpha").expect("just created");
+        let opt_actor = AdamW::adam(policy.ps.vars(), cfg.lr)?;
+        let opt_critic = AdamW::adam(critic_ps.vars(), cfg.lr)?;
+        let opt_alpha = AdamW::adam(log_alpha_ps.vars(), cfg.lr)?;
         let chunk_dim = net.chunk_dim();
         Ok(Self {
             target_entropy: cfg.target_entropy.unwrap_or(-(chunk_dim as f64)),
@@ -257,7 +264,7 @@ impl SacTrainer {
             let (mu, _) = self.policy.actor.heads(&self.policy.actor.trunk(&b.obs)?)?;
             let loss = (mu.tanh()? - &b.act)?.sqr()?.mean_all()?;
             last = loss.to_scalar::<f32>()?;
-            self.opt_actor.backward_step(&self.policy.ps, &loss)?;
+            self.opt_actor.backward_step(&loss)?;
         }
         Ok(last)
     }
@@ -284,8 +291,7 @@ impl SacTrainer {
         let y = (&b.rew + (&b.discount * soft)?)?.detach();
         let (q1, q2) = self.critic.forward(&b.obs, &b.act, false)?;
         let critic_loss = ((q1 - &y)?.sqr()?.mean_all()? + (q2 - &y)?.sqr()?.mean_all()?)?;
-        self.opt_critic
-            .backward_step(&self.critic_ps, &critic_loss)?;
+        self.opt_critic.backward_step(&critic_loss)?;
         // Actor: the critic's weights enter as constants (their gradients would be discarded).
         let (a, logp) = self.policy.actor.sample(&b.obs, &mut self.rng)?;
         let (p1, p2) = self.critic.forward(&b.obs, &a, true)?;
@@ -300,12 +306,11 @@ impl SacTrainer {
             let bc = (mu.tanh()? - &e.act)?.sqr()?.mean_all()?;
             actor_loss = ((actor_loss / scale)? + (bc * self.cfg.bc_weight)?)?;
         }
-        self.opt_actor.backward_step(&self.policy.ps, &actor_loss)?;
+        self.opt_actor.backward_step(&actor_loss)?;
         // Temperature.
         let gap = (logp.detach() + self.target_entropy)?;
         let alpha_loss = (gap.broadcast_mul(self.log_alpha.as_tensor())?.mean_all()? * -1.0)?;
-        self.opt_alpha
-            .backward_step(&self.log_alpha_ps, &alpha_loss)?;
+        self.opt_alpha.backward_step(&alpha_loss)?;
         self.target_ps
             .soft_update_from(&self.critic_ps, self.cfg.tau)?;
         self.progress.updates += 1;
@@ -341,9 +346,9 @@ impl SacTrainer {
         t.extend(self.critic_ps.tensors(""));
         t.extend(self.target_ps.tensors("target."));
         t.extend(self.log_alpha_ps.tensors(""));
-        t.extend(self.opt_actor.tensors(&self.policy.ps, "adam.actor.")?);
-        t.extend(self.opt_critic.tensors(&self.critic_ps, "adam.critic.")?);
-        t.extend(self.opt_alpha.tensors(&self.log_alpha_ps, "adam.alpha.")?);
+        t.extend(self.opt_actor.state().to_tensors(OPT_ACTOR)?);
+        t.extend(self.opt_critic.state().to_tensors(OPT_CRITIC)?);
+        t.extend(self.opt_alpha.state().to_tensors(OPT_ALPHA)?);
         t.extend(self.buffer.tensors("replay.")?);
         let meta = serde_json::json!({
             "kind": "dillo-policy/sac-resume",
@@ -371,16 +376,20 @@ impl SacTrainer {
             ));
         }
         let w = dir.join(checkpoint::WEIGHTS);
-        self.policy.ps.load_from(&t, "", &w)?;
-        self.critic_ps.load_from(&t, "", &w)?;
-        self.target_ps.load_from(&t, "target.", &w)?;
-        self.log_alpha_ps.load_from(&t, "", &w)?;
-        self.opt_actor
-            .load_from(&self.policy.ps, &t, "adam.actor.", &w)?;
-        self.opt_critic
-            .load_from(&self.critic_ps, &t, "adam.critic.", &w)?;
-        self.opt_alpha
-            .load_from(&self.log_alpha_ps, &t, "adam.alpha.", &w)?;
+        checkpoint::refuse_legacy_optimizer(&t, &w)?;
+        checkpoint::load_params(&self.policy.ps, &t, "", &w)?;
+        checkpoint::load_params(&self.critic_ps, &t, "", &w)?;
+        checkpoint::load_params(&self.target_ps, &t, "target.", &w)?;
+        checkpoint::load_params(&self.log_alpha_ps, &t, "", &w)?;
+        for (opt, prefix) in [
+            (&mut self.opt_actor, OPT_ACTOR),
+            (&mut self.opt_critic, OPT_CRITIC),
+            (&mut self.opt_alpha, OPT_ALPHA),
+        ] {
+            OptimizerState::from_tensors(&t, prefix)
+                .and_then(|s| opt.restore(s))
+                .map_err(|e| PolicyError::ckpt(&w, e.to_string()))?;
+        }
         self.buffer.load_from(&t, "replay.", &w)?;
         self.progress = serde_json::from_value(meta["progress"].clone())?;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(self.progress.env_steps));
