@@ -122,6 +122,101 @@ pub fn load_demos(dir: &Path, cfg: &ActConfig) -> Result<(Demos, DemoIndex)> {
     Ok((demos, index))
 }
 
+/// How `dillo libero train-act` shapes and trains the network; the defaults are the per-suite
+/// network of [`crate::suites::act_net`] and [`ActConfig`]'s schedule, with 10-step chunks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainOptions {
+    /// Gradient updates [3000].
+    pub updates: usize,
+    /// Batch size [64].
+    pub batch: usize,
+    /// Peak learning rate [1e-3].
+    pub lr: f64,
+    /// Seed of the initialisation and the batches [0].
+    pub seed: u64,
+    /// Chunk length k, steps predicted and executed per decision [10].
+    pub chunk: usize,
+    /// Embedding width [64].
+    pub embed: usize,
+    /// Encoder and decoder layers, each [2].
+    pub layers: usize,
+    /// Feed-forward width [256].
+    pub ff: usize,
+    /// Mixture modes of the action head [5].
+    pub modes: usize,
+    /// The relative-position tokens (object - hand, target - object) [true].
+    pub relative_tokens: bool,
+    /// Normalise the features by the demonstrations' mean and std, saved with the network [true].
+    pub normalize: bool,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        let net = crate::suites::act_net(Vec::new());
+        let act = ActConfig::default();
+        Self {
+            updates: act.updates,
+            batch: act.batch_size,
+            lr: act.lr,
+            seed: act.seed,
+            chunk: 10,
+            embed: net.embed,
+            layers: net.enc_layers,
+            ff: net.ff,
+            modes: net.modes,
+            relative_tokens: true,
+            normalize: true,
+        }
+    }
+}
+
+/// The training configuration and samples for the demonstration folder `dir` with `opts`: every
+/// task with a kept episode, the network sized by `opts`, the features normalised over the
+/// demonstrations unless `opts.normalize` is off.
+pub fn prepare_training(dir: &Path, opts: &TrainOptions) -> Result<(ActConfig, Demos)> {
+    if opts.updates == 0 || opts.batch == 0 {
+        return Err(LiberoError::Invalid(
+            "ACT training needs at least one update and a batch of at least one".into(),
+        ));
+    }
+    if !(opts.lr.is_finite() && opts.lr > 0.0) {
+        return Err(LiberoError::Invalid(format!(
+            "the learning rate must be a finite value > 0, got {}",
+            opts.lr
+        )));
+    }
+    let index_path = dir.join("demos.json");
+    let text =
+        std::fs::read_to_string(&index_path).map_err(|e| file_err(&index_path, e.to_string()))?;
+    let index: DemoIndex = serde_json::from_str(&text)
+        .map_err(|e| file_err(&index_path, format!("not a demonstration index: {e}")))?;
+    let mut net = crate::suites::act_net(demo_tasks(&index));
+    net.chunk = opts.chunk;
+    net.embed = opts.embed;
+    net.enc_layers = opts.layers;
+    net.dec_layers = opts.layers;
+    net.ff = opts.ff;
+    net.modes = opts.modes;
+    if !opts.relative_tokens {
+        net.rel.clear();
+    }
+    let mut cfg = ActConfig {
+        net,
+        demos_per_task: index.config.episodes_per_task,
+        action_noise: index.config.action_noise,
+        updates: opts.updates,
+        batch_size: opts.batch,
+        lr: opts.lr,
+        seed: opts.seed,
+        ..ActConfig::default()
+    };
+    let (demos, _) = load_demos(dir, &cfg)?;
+    if opts.normalize {
+        cfg.net.obs_norm = demos.feature_normalization(&cfg.net);
+    }
+    Ok((cfg, demos))
+}
+
 /// Train ACT on `demos` ([`ActTrainer::train_on`]): checkpoints, thresholds and resume as on
 /// MetaWorld, every evaluation run through `pool` on LIBERO's initial states from
 /// [`EVAL_FIRST_INIT`] (never a demonstration's), with sampled chunks when `stochastic_eval`

@@ -143,6 +143,31 @@ pub fn evaluate(
     })
 }
 
+/// Evaluate the checkpoint at `path` on every episode of `plan` ([`evaluate`]) and summarise it
+/// per task and per suite.
+pub fn evaluate_checkpoint(
+    pool: &mut BridgePool,
+    path: &std::path::Path,
+    plan: &[Episode],
+    settings: &RolloutSettings,
+    on_episode: impl Fn(&EpisodeOutcome) + Sync,
+) -> Result<CheckpointEval> {
+    let policy = dillo_policy::checkpoint::load_any(path, &dillo_policy::Device::Cpu)?;
+    let t0 = std::time::Instant::now();
+    let outcomes = evaluate(pool, policy.as_ref(), plan, settings, on_episode)?;
+    let (per_task, pooled) = success_by_task(&outcomes, settings.obs_noise);
+    Ok(CheckpointEval {
+        policy: path.to_path_buf(),
+        label: policy.meta().label.clone(),
+        train_updates: policy.meta().train_updates,
+        pooled,
+        per_suite: success_by_suite(&outcomes, settings.obs_noise),
+        per_task,
+        episodes: outcomes,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
 /// Success per task (in order of first appearance) and pooled over every episode.
 pub fn success_by_task(
     outcomes: &[EpisodeOutcome],

@@ -73,3 +73,14 @@ pub fn reports_by_suite(steerer: &Steerer, pairs: &[EpisodePair]) -> Vec<PairedR
     out.push(summarize_pairs("all", steerer, pairs));
     out
 }
+
+/// The per-suite tables of [`reports_by_suite`] as markdown, one section per suite.
+pub fn reports_markdown(reports: &[PairedReport], judge: &str, n: usize, rounds: usize) -> String {
+    let mut md = String::new();
+    for r in reports {
+        md.push_str(&format!("## {}\n\n", r.task));
+        md.push_str(&r.to_markdown(judge, n, rounds));
+        md.push('\n');
+    }
+    md
+}

@@ -108,6 +108,20 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
         e.contains("2-value actions") && e.contains("takes 4 and 7"),
         "{e}"
     );
+    // `dillo libero train-act`'s preparation sizes LIBERO's network (24 / 7 values), which the
+    // toy's demonstrations do not fit; bad settings are refused before the folder is read
+    let e = act::prepare_training(&demo_dir, &act::TrainOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("2-value actions"), "{e}");
+    let zero = act::TrainOptions {
+        updates: 0,
+        ..Default::default()
+    };
+    let e = act::prepare_training(&dir.path().join("absent"), &zero)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("at least one update"), "{e}");
 
     let run = dir.path().join("act");
     let tc = PolicyTrainConfig {

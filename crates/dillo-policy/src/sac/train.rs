@@ -205,51 +205,34 @@ impl SacTrainer {
     ) -> Result<usize> {
         let expert = ScriptedExpert::new(self.task);
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x00e4_be27);
-        let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
+        let (k, gamma) = (self.cfg.k, self.cfg.gamma);
+        let noise = self.cfg.expert_action_noise as f32;
         let mut ok = 0;
         for e in 0..self.cfg.expert_episodes {
             let mut obs = env.reset(&Reset::variant(&variants[e % variants.len()]))?;
-            let (mut steps, mut success_at) = (0usize, None::<usize>);
-            'episode: loop {
+            let mut clock = EpisodeClock::default();
+            loop {
                 let start = obs.clone();
                 let mut chunk = Vec::with_capacity(k * ACTION_DIM);
-                let mut rew = 0.0;
-                let mut len = 0;
-                let mut end = false;
-                for _ in 0..k {
-                    let a = expert.act(&obs);
-                    let a: Vec<f32> = a
+                let ran = execute_chunk(env, &mut obs, &mut clock, &self.cfg, |obs, _| {
+                    let a: Vec<f32> = expert
+                        .act(obs)
                         .iter()
-                        .map(|&x| {
-                            (x + self.cfg.expert_action_noise as f32 * randn(&mut rng))
-                                .clamp(-1.0, 1.0)
-                        })
+                        .map(|&x| (x + noise * randn(&mut rng)).clamp(-1.0, 1.0))
                         .collect();
-                    let s = env.step(&a)?;
                     chunk.extend_from_slice(&a);
-                    rew += s.reward * scale;
-                    len += 1;
-                    steps += 1;
-                    obs = s.obs;
-                    if s.success && success_at.is_none() {
-                        success_at = Some(steps);
-                    }
-                    if s.truncated
-                        || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps)
-                    {
-                        end = true;
-                        break;
-                    }
-                }
+                    a
+                })?;
                 // Pad a chunk cut short with zeros (never executed; the discount covers its length).
                 chunk.resize(k * ACTION_DIM, 0.0);
+                let discount = gamma.powi(ran.len as i32) as f32;
                 self.expert
-                    .push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
-                if end {
-                    break 'episode;
+                    .push(&start, &chunk, ran.scaled_reward as f32, &obs, discount);
+                if ran.ended {
+                    break;
                 }
             }
-            ok += success_at.is_some() as usize;
+            ok += clock.success_at.is_some() as usize;
         }
         Ok(ok)
     }
@@ -446,7 +429,7 @@ impl SacTrainer {
         }
         let wall_base = self.progress.wall_s;
         pb.set_position(self.progress.env_steps);
-        let (k, scale, gamma) = (self.cfg.k, self.cfg.reward_scale, self.cfg.gamma);
+        let (k, gamma) = (self.cfg.k, self.cfg.gamma);
         let eval_cfg = |episodes: usize| EvalConfig {
             episodes,
             variant_seed: tc.eval_variant_seed,
@@ -465,7 +448,7 @@ impl SacTrainer {
             // One episode.
             let variant = &variants[self.rng.gen_range(0..variants.len())];
             let mut obs = env.reset(&Reset::variant(variant))?;
-            let (mut steps, mut success_at, mut ep_ret) = (0usize, None::<usize>, 0.0);
+            let (mut clock, mut ep_ret) = (EpisodeClock::default(), 0.0);
             loop {
                 let chunk: Vec<f32> =
                     if (self.progress.decisions as usize) < self.cfg.warmup_decisions {
@@ -476,26 +459,14 @@ impl SacTrainer {
                         self.policy.sample_for_obs(&obs, &mut self.rng)?
                     };
                 let start = obs.clone();
-                let (mut rew, mut len, mut end) = (0.0, 0, false);
-                for a in chunk.chunks_exact(ACTION_DIM) {
-                    let s = env.step(a)?;
-                    rew += s.reward * scale;
-                    ep_ret += s.reward;
-                    len += 1;
-                    steps += 1;
-                    obs = s.obs;
-                    if s.success && success_at.is_none() {
-                        success_at = Some(steps);
-                    }
-                    if s.truncated
-                        || success_at.is_some_and(|t| steps >= t + self.cfg.post_success_steps)
-                    {
-                        end = true;
-                        break;
-                    }
-                }
+                let ran = execute_chunk(&mut env, &mut obs, &mut clock, &self.cfg, |_, i| {
+                    chunk[i * ACTION_DIM..(i + 1) * ACTION_DIM].to_vec()
+                })?;
+                let (len, end) = (ran.len, ran.ended);
+                ep_ret += ran.reward;
+                let discount = gamma.powi(len as i32) as f32;
                 self.buffer
-                    .push(&start, &chunk, rew as f32, &obs, gamma.powi(len) as f32);
+                    .push(&start, &chunk, ran.scaled_reward as f32, &obs, discount);
                 self.progress.decisions += 1;
                 self.progress.env_steps += len as u64;
                 pb.inc(len as u64);
@@ -583,4 +554,60 @@ impl SacTrainer {
         );
         Ok(st)
     }
+}
+
+/// Where an episode stands: steps taken and the step of its first success.
+#[derive(Debug, Default)]
+struct EpisodeClock {
+    steps: usize,
+    success_at: Option<usize>,
+}
+
+/// What executing one chunk did.
+struct ChunkRun {
+    /// Reward times [`SacConfig::reward_scale`], summed over the steps.
+    scaled_reward: f64,
+    /// Reward, summed over the steps.
+    reward: f64,
+    /// Steps executed (fewer than k when the episode ended).
+    len: usize,
+    /// Whether the episode ended: truncated, or `post_success_steps` after its first success.
+    ended: bool,
+}
+
+/// Execute up to `cfg.k` actions, `action(obs, i)` giving the `i`-th from the current
+/// observation, and stop early when the episode ends. `obs` becomes the last observation.
+fn execute_chunk(
+    env: &mut MetaWorldEnv,
+    obs: &mut Vec<f64>,
+    clock: &mut EpisodeClock,
+    cfg: &SacConfig,
+    mut action: impl FnMut(&[f64], usize) -> Vec<f32>,
+) -> Result<ChunkRun> {
+    let mut run = ChunkRun {
+        scaled_reward: 0.0,
+        reward: 0.0,
+        len: 0,
+        ended: false,
+    };
+    for i in 0..cfg.k {
+        let s = env.step(&action(obs, i))?;
+        run.scaled_reward += s.reward * cfg.reward_scale;
+        run.reward += s.reward;
+        run.len += 1;
+        clock.steps += 1;
+        *obs = s.obs;
+        if s.success && clock.success_at.is_none() {
+            clock.success_at = Some(clock.steps);
+        }
+        if s.truncated
+            || clock
+                .success_at
+                .is_some_and(|t| clock.steps >= t + cfg.post_success_steps)
+        {
+            run.ended = true;
+            break;
+        }
+    }
+    Ok(run)
 }
