@@ -354,26 +354,12 @@ impl Student {
         match (&self.head, self.cfg.verdict, self.cfg.placement) {
             (Some(head), _, _) => head.forward(&prefix),
             (None, VerdictMode::TokenFirst, Placement::PromptFirst) if adapters => {
-                let prompt_ids = self.prompt_ids(task)?;
-                let (tp, n, p, h) = (
-                    prompt_ids.len(),
-                    prefix.dim(0)?,
-                    prefix.dim(1)?,
-                    prefix.dim(2)?,
-                );
-                let x = Tensor::cat(
-                    &[
-                        self.backbone.embed_ids(&prompt_ids)?,
-                        prefix.reshape((1, n * p, h))?,
-                    ],
-                    1,
-                )?;
-                let mut rows: Vec<(u32, usize)> = (0..tp).map(|j| (0, j)).collect();
-                for i in 0..n {
-                    rows.extend((0..p).map(|j| (i as u32 + 1, tp + j)));
-                }
-                let hidden = self.backbone.forward_packed(&x, &rows)?.squeeze(0)?;
-                let last: Vec<u32> = (0..n).map(|i| (tp + i * p + p - 1) as u32).collect();
+                let (n, p) = (prefix.dim(0)?, prefix.dim(1)?);
+                let blocks = (0..n)
+                    .map(|i| Ok(vec![prefix.narrow(0, i, 1)?]))
+                    .collect::<Result<Vec<_>>>()?;
+                let (hidden, starts) = self.forward_packed_blocks(&self.prompt_ids(task)?, blocks)?;
+                let last: Vec<u32> = starts.iter().map(|&s| (s + p - 1) as u32).collect();
                 let last = hidden.index_select(&Tensor::new(last.as_slice(), &self.device)?, 0)?;
                 self.verdict_logit(&last)
             }
@@ -392,6 +378,32 @@ impl Student {
                  verdict after the prompt (prompt-first); this student has {mode:?} with {placement:?}"
             ))),
         }
+    }
+
+    /// One packed pass (`Backbone::forward_packed`) of the task prompt followed by `blocks`, each
+    /// the pieces `(1, len, H)` of one example's input: no block sees another, every block sees the
+    /// prompt, and each block's positions continue after the prompt. Returns the hidden states
+    /// `(rows, H)` and the row at which each block starts.
+    fn forward_packed_blocks(
+        &self,
+        prompt_ids: &[u32],
+        blocks: Vec<Vec<Tensor>>,
+    ) -> Result<(Tensor, Vec<usize>)> {
+        let tp = prompt_ids.len();
+        let mut rows: Vec<(u32, usize)> = (0..tp).map(|j| (0, j)).collect();
+        let mut starts = Vec::with_capacity(blocks.len());
+        let mut parts = vec![self.backbone.embed_ids(prompt_ids)?];
+        for (i, block) in blocks.into_iter().enumerate() {
+            let len: usize = block
+                .iter()
+                .map(|t| t.dim(1))
+                .sum::<candle_core::Result<_>>()?;
+            starts.push(rows.len());
+            rows.extend((0..len).map(|j| (i as u32 + 1, tp + j)));
+            parts.extend(block);
+        }
+        let x = Tensor::cat(&parts, 1)?;
+        Ok((self.backbone.forward_packed(&x, &rows)?.squeeze(0)?, starts))
     }
 
     /// The variables [`Student::verdict_logits`] trains: the projectors, and the head or the added
@@ -522,25 +534,25 @@ impl Student {
         let (flat, starts) = if self.cfg.placement == Placement::PromptFirst && packed {
             // The task prompt once, then each example's prefix and inputs, unpadded: one packed
             // pass in which no example sees another (`Backbone::forward_packed`).
-            let mut parts = vec![self.backbone.embed_ids(&prompt_ids)?];
-            let mut rows: Vec<(u32, usize)> = (0..tp).map(|j| (0, j)).collect();
-            let mut picks = Vec::new();
-            let mut starts = Vec::with_capacity(b);
+            let mut blocks = Vec::with_capacity(b);
             for (i, e) in batch.iter().enumerate() {
                 let len = e.targets.len().max(1);
-                let block = rows.len();
-                parts.push(prefix.narrow(0, i, 1)?);
+                let mut block = vec![prefix.narrow(0, i, 1)?];
                 if len > 1 {
                     let ids = Tensor::new(&e.targets[..len - 1], &self.device)?.unsqueeze(0)?;
-                    parts.push(self.backbone.embed_tokens(&ids)?);
+                    block.push(self.backbone.embed_tokens(&ids)?);
                 }
-                rows.extend((0..p + len - 1).map(|j| (i as u32 + 1, tp + j)));
-                starts.push(picks.len());
-                picks.extend((0..len).map(|j| (block + p - 1 + j) as u32));
+                blocks.push(block);
                 push_targets(e, len);
             }
-            let x = Tensor::cat(&parts, 1)?;
-            let hidden = self.backbone.forward_packed(&x, &rows)?.squeeze(0)?;
+            let (hidden, block_starts) = self.forward_packed_blocks(&prompt_ids, blocks)?;
+            let mut picks = Vec::new();
+            let mut starts = Vec::with_capacity(b);
+            for (e, block) in batch.iter().zip(block_starts) {
+                starts.push(picks.len());
+                let len = e.targets.len().max(1);
+                picks.extend((0..len).map(|j| (block + p - 1 + j) as u32));
+            }
             let h = hidden.index_select(&Tensor::new(picks.as_slice(), &self.device)?, 0)?;
             (self.backbone.logits(&h, self.vocab.as_ref())?, starts)
         } else {
