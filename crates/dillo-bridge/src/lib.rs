@@ -20,6 +20,7 @@
 //! let step = env.step(&[0.5, 0.0])?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
+pub mod bench;
 pub mod demos;
 pub mod env;
 pub mod error;

@@ -319,3 +319,18 @@ fn expert_demonstrations_are_recorded_deterministically_and_saved() {
         .to_string()
         .contains("finite"));
 }
+
+#[test]
+fn the_benchmark_times_both_ways_and_its_report_reads_back() {
+    let r = dillo_bridge::bench::run_bench(&toy(&[]), None, 30, 2).unwrap();
+    assert_eq!((r.steps, r.workers), (30, 2));
+    assert!(r.bridged_ms_per_step > 0.0 && r.in_process_ms_per_step >= 0.0);
+    let d = r.bridged_ms_per_step - r.in_process_ms_per_step;
+    assert!((r.overhead_ms_per_step - d).abs() < 1e-9);
+    assert!(r.pool_steps_per_s.is_some_and(|s| s > 0.0));
+    let back: dillo_bridge::bench::BenchReport =
+        serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+    assert_eq!(back, r);
+    assert!(r.to_string().contains("bridge overhead"));
+    assert!(dillo_bridge::bench::run_bench(&toy(&[]), None, 0, 0).is_err());
+}

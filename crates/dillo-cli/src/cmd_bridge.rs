@@ -214,81 +214,12 @@ pub fn run(args: BridgeArgs) -> Result<()> {
                 bail!("--steps must be at least 1");
             }
             let cmd = target.command()?;
-            let t0 = Instant::now();
-            let mut env = BridgeEnv::spawn(&cmd, task.as_deref()).with_context(|| cmd.display())?;
-            let startup_s = t0.elapsed().as_secs_f64();
-            let task = env.task().to_string();
-            let h = env.hello().clone();
-            // Episodes end at max_steps; stay below it and reset between rounds.
-            let per_episode = h.max_steps.saturating_sub(1).clamp(1, steps);
-            let zero = vec![0.0; h.action_dim];
-            let (mut bridged_s, mut inproc_s, mut done) = (0.0, 0.0, 0);
-            while done < steps {
-                let n = per_episode.min(steps - done);
-                env.reset_task(&task, 0)?;
-                let t = Instant::now();
-                for _ in 0..n {
-                    env.step_raw(&zero)?;
-                }
-                bridged_s += t.elapsed().as_secs_f64();
-                env.reset_task(&task, 0)?;
-                inproc_s += env.bench_in_process(n)? * n as f64;
-                done += n;
-            }
-            let bridged = bridged_s / steps as f64;
-            let inproc = inproc_s / steps as f64;
-            env.close();
-            let mut throughput = None;
-            if workers > 0 {
-                let mut pool = BridgePool::spawn(&cmd, workers, Some(&task))?;
-                let per_worker = per_episode.min(steps);
-                let t = Instant::now();
-                pool.map(
-                    (0..workers).collect(),
-                    |env, i| -> dillo_bridge::Result<()> {
-                        env.reset_task(&task, i)?;
-                        for _ in 0..per_worker {
-                            env.step_raw(&zero)?;
-                        }
-                        Ok(())
-                    },
-                )?;
-                throughput = Some((workers * per_worker) as f64 / t.elapsed().as_secs_f64());
-            }
-            let report = serde_json::json!({
-                "env": h.name,
-                "task": task,
-                "steps": steps,
-                "startup_s": startup_s,
-                "bridged_ms_per_step": 1e3 * bridged,
-                "in_process_ms_per_step": 1e3 * inproc,
-                "overhead_ms_per_step": 1e3 * (bridged - inproc),
-                "workers": workers,
-                "pool_steps_per_s": throughput,
-                "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-            });
+            let report = dillo_bridge::bench::run_bench(&cmd, task.as_deref(), steps, workers)
+                .with_context(|| cmd.display())?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                println!(
-                    "{} / {task}: {steps} zero-action steps each way (start-up {startup_s:.1} s)",
-                    h.name
-                );
-                println!("  through the bridge   {:>8.3} ms/step", 1e3 * bridged);
-                println!(
-                    "  in-process (Python)  {:>8.3} ms/step (timed by the environment itself)",
-                    1e3 * inproc
-                );
-                println!(
-                    "  bridge overhead      {:>8.3} ms/step",
-                    1e3 * (bridged - inproc)
-                );
-                if let Some(tp) = throughput {
-                    println!(
-                        "  {workers} worker processes: {tp:.0} steps/s in all ({} cores here)",
-                        report["cores"]
-                    );
-                }
+                println!("{report}");
             }
             Ok(())
         }

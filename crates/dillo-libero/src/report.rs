@@ -125,7 +125,7 @@ pub struct Report {
     /// Steering per judge and suite.
     pub steering: Vec<SteerRow>,
     /// The bridge benchmark, as `dillo bridge bench --json` wrote it.
-    pub bridge: Option<serde_json::Value>,
+    pub bridge: Option<dillo_bridge::bench::BenchReport>,
     /// The input files, for the record.
     pub sources: Vec<String>,
 }
@@ -506,17 +506,16 @@ pub fn to_markdown(r: &Report) -> String {
         md.push('\n');
     }
     if let Some(b) = &r.bridge {
-        let f = |k: &str| b.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
         md.push_str(&format!(
             "## The bridge\n\nOn `{}`, {} zero-action steps each way: {:.3} ms a step through the \
              bridge, {:.3} ms stepping inside the Python process, so {:.3} ms of overhead a step \
              ({:.1} %).\n\n",
-            b.get("task").and_then(|v| v.as_str()).unwrap_or("?"),
-            b.get("steps").and_then(|v| v.as_u64()).unwrap_or(0),
-            f("bridged_ms_per_step"),
-            f("in_process_ms_per_step"),
-            f("overhead_ms_per_step"),
-            100.0 * f("overhead_ms_per_step") / f("in_process_ms_per_step")
+            b.task,
+            b.steps,
+            b.bridged_ms_per_step,
+            b.in_process_ms_per_step,
+            b.overhead_ms_per_step,
+            100.0 * b.overhead_ms_per_step / b.in_process_ms_per_step
         ));
     }
     md.push_str("## Sources\n\n");
