@@ -1,25 +1,24 @@
 //! `dillo serve`: the steering service for policies outside this repo, and the student it serves
 //! (shared with `dillo bench serve`).
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use dillo_serve::api::{Defaults, Descriptions, Limits, ServiceInfo};
-use dillo_serve::engine::{EngineConfig, SharedJudge};
+use dillo_pipeline::service::{JudgeChoice, Service, ServiceSpec};
+use dillo_serve::api::Limits;
+use dillo_serve::engine::EngineConfig;
 use dillo_serve::observe::RateLimit;
-use dillo_serve::student::{critic_info, student_info, PolicyShape};
 use dillo_serve::{ConnectionLimits, ServeConfig};
 use dillo_steer::{Fallback, Selection};
 
-/// Which student to serve, with which defaults and limits.
+/// Which judge to serve, with which defaults and limits (`dillo_pipeline::service::ServiceSpec`).
 #[derive(Args, Clone)]
 pub struct ServiceArgs {
     /// A shipped folder (policy + student, checksums verified before loading).
     #[arg(
         long,
-        default_value = "shipped/drawer-open-v3",
+        default_value_os_t = ServiceSpec::default().shipped,
         conflicts_with = "student"
     )]
     shipped: PathBuf,
@@ -32,7 +31,7 @@ pub struct ServiceArgs {
     /// The judge of a shipped folder: critic (the counterfactual critic, p = predicted q) or
     /// student. Default: the critic when the folder ships one, else the student.
     #[arg(long)]
-    judge: Option<String>,
+    judge: Option<JudgeChoice>,
     /// Default selection rule of a request that names none: argmax, first-positive or
     /// max-p-positive. Default argmax for the critic, max-p-positive for a student.
     #[arg(long)]
@@ -42,7 +41,7 @@ pub struct ServiceArgs {
     #[arg(long)]
     fallback: Option<Fallback>,
     /// Default verdict threshold on p_positive.
-    #[arg(long, default_value_t = dillo_steer::SteerConfig::default().threshold)]
+    #[arg(long, default_value_t = ServiceSpec::default().threshold)]
     threshold: f64,
     /// Default deadline (ms) of a request that gives none (default: none).
     #[arg(long)]
@@ -64,153 +63,71 @@ pub struct ServiceArgs {
     #[arg(long, default_value_t = Limits::default().max_body_bytes / 1024)]
     max_body_kib: usize,
     /// Most candidates judged in one batch (requests of several clients together).
-    #[arg(long, default_value_t = dillo_serve::EngineConfig::default().max_batch_candidates)]
+    #[arg(long, default_value_t = EngineConfig::default().max_batch_candidates)]
     max_batch_candidates: usize,
     /// Requests that may wait per lane before the service answers 429.
-    #[arg(long, default_value_t = dillo_serve::EngineConfig::default().max_queue)]
+    #[arg(long, default_value_t = EngineConfig::default().max_queue)]
     max_queue: usize,
     /// Wait this long (ms) after a request for more to batch with it (0: batch what is queued).
-    #[arg(long, default_value_t = dillo_serve::EngineConfig::default().batch_window.as_secs_f64() * 1e3)]
+    #[arg(long, default_value_t = EngineConfig::default().batch_window.as_secs_f64() * 1e3)]
     batch_window_ms: f64,
     /// CPU threads of the student (default $DILLO_THREADS, else 2).
     #[arg(long)]
     threads: Option<usize>,
 }
 
-/// The loaded judge, what `/v1/info` says about it, and the engine settings.
-pub struct Service {
-    pub judge: SharedJudge,
-    pub info: ServiceInfo,
-    pub engine: EngineConfig,
-}
-
-fn policy_shape(dir: &Path) -> Result<PolicyShape> {
-    let meta = dillo_policy::checkpoint::read_meta(dir)
-        .with_context(|| format!("reading the policy {}", dir.display()))?;
-    Ok(PolicyShape {
-        k: Some(meta.k),
-        action_dim: Some(meta.action_dim),
-        tasks: meta.tasks.clone(),
-    })
-}
-
-/// Load the student named by `a` and describe it.
-pub fn load_service(a: &ServiceArgs) -> Result<Service> {
-    if !(0.0..=1.0).contains(&a.threshold) {
-        bail!("--threshold {} is outside [0, 1]", a.threshold);
-    }
-    if a.deadline_ms.is_some_and(|d| !d.is_finite() || d <= 0.0)
-        || !a.batch_window_ms.is_finite()
-        || a.batch_window_ms < 0.0
-    {
-        bail!("--deadline-ms must be positive and --batch-window-ms not negative");
-    }
-    if !(a.max_abs_action.is_finite() && a.max_abs_action > 0.0) {
-        bail!(
-            "--max-abs-action {} must be a finite value > 0",
-            a.max_abs_action
-        );
-    }
-    if a.max_candidates == 0 || a.max_batch_candidates == 0 || a.max_queue == 0 {
-        bail!("--max-candidates, --max-batch-candidates and --max-queue must be at least 1");
-    }
-    let threads = a
-        .threads
-        .unwrap_or_else(|| dillo_lm::load::threads_from_env(2));
-    dillo_lm::set_threads(threads);
-    let (student_dir, shape) = match &a.student {
-        Some(s) => (
-            s.clone(),
-            match &a.policy {
-                Some(p) => policy_shape(p)?,
-                None => PolicyShape::default(),
-            },
-        ),
-        None => {
-            dillo_pipeline::manifest::verify(&a.shipped)
-                .with_context(|| format!("verifying {}", a.shipped.display()))?;
-            (
-                a.shipped.join("student"),
-                policy_shape(&a.shipped.join("policy"))?,
-            )
+impl ServiceArgs {
+    /// The service these flags describe.
+    fn spec(&self) -> Result<ServiceSpec> {
+        if !(self.batch_window_ms.is_finite() && self.batch_window_ms >= 0.0) {
+            bail!("--batch-window-ms must be a finite value >= 0");
         }
-    };
-    let critic_dir = a.shipped.join("critic");
-    let use_critic = match a.judge.as_deref() {
-        Some("critic") if a.student.is_some() => {
-            bail!("--judge critic serves a shipped folder's critic: leave out --student")
-        }
-        Some("critic") => true,
-        Some("student") => false,
-        Some(other) => bail!("unknown --judge '{other}' (critic or student)"),
-        None => a.student.is_none() && critic_dir.is_dir(),
-    };
-    let defaults = Defaults {
-        threshold: a.threshold,
-        selection: a.selection.unwrap_or(if use_critic {
-            Selection::ArgMax
-        } else {
-            Selection::MaxPPositive
-        }),
-        fallback: a.fallback.unwrap_or(if use_critic {
-            Fallback::FirstCandidate
-        } else {
-            Fallback::HighestP
-        }),
-        descriptions: Descriptions::None,
-        deadline_ms: a.deadline_ms,
-    };
-    let limits = Limits {
-        max_candidates: a.max_candidates,
-        max_body_bytes: a
+        let max_body_bytes = self
             .max_body_kib
             .checked_mul(1024)
             .filter(|&b| b > 0)
             .ok_or_else(|| {
                 anyhow::anyhow!(
                     "--max-body-kib {}: must be at least 1 and at most {} KiB",
-                    a.max_body_kib,
+                    self.max_body_kib,
                     usize::MAX / 1024
                 )
-            })?,
-        max_abs_action: a.max_abs_action,
-        body_timeout_ms: a.body_timeout_ms,
-        max_ood_score: a.max_ood_score,
-        ..Limits::default()
-    };
-    if !(limits.max_ood_score.is_finite() && limits.max_ood_score > 0.0) {
-        bail!(
-            "--max-ood-score {}: must be finite and > 0",
-            limits.max_ood_score
-        );
+            })?;
+        Ok(ServiceSpec {
+            shipped: self.shipped.clone(),
+            student: self.student.clone(),
+            policy: self.policy.clone(),
+            judge: self.judge,
+            selection: self.selection,
+            fallback: self.fallback,
+            threshold: self.threshold,
+            deadline_ms: self.deadline_ms,
+            limits: Limits {
+                max_candidates: self.max_candidates,
+                max_body_bytes,
+                max_abs_action: self.max_abs_action,
+                body_timeout_ms: self.body_timeout_ms,
+                max_ood_score: self.max_ood_score,
+                ..Limits::default()
+            },
+            engine: EngineConfig {
+                max_batch_candidates: self.max_batch_candidates,
+                max_queue: self.max_queue,
+                batch_window: Duration::from_secs_f64(self.batch_window_ms / 1e3),
+            },
+        })
     }
-    if !(limits.body_timeout_ms.is_finite() && limits.body_timeout_ms > 0.0) {
-        bail!(
-            "--body-timeout-ms {}: must be finite and > 0",
-            limits.body_timeout_ms
-        );
-    }
-    let (judge, info): (SharedJudge, ServiceInfo) = if use_critic {
-        let critic = dillo_model::critic::MlpCritic::load(&critic_dir)
-            .with_context(|| format!("loading the critic {}", critic_dir.display()))?;
-        let info = critic_info(&critic_dir, &critic, shape, defaults, limits)?;
-        (Arc::new(critic), info)
-    } else {
-        let student = dillo_pipeline::demo::load_saved_student(&student_dir)
-            .with_context(|| format!("loading the student {}", student_dir.display()))?;
-        let info = student_info(&student_dir, shape, defaults, limits)?
-            .with_ood_stats(student.normalizer().clone())?;
-        (Arc::new(student), info)
-    };
-    Ok(Service {
-        judge,
-        info,
-        engine: EngineConfig {
-            max_batch_candidates: a.max_batch_candidates,
-            max_queue: a.max_queue,
-            batch_window: Duration::from_secs_f64(a.batch_window_ms / 1e3),
-        },
-    })
+}
+
+/// Load the judge named by `a` (after checking its settings) with the thread count it asks for.
+pub fn load_service(a: &ServiceArgs) -> Result<Service> {
+    let spec = a.spec()?;
+    spec.validate()?;
+    dillo_lm::set_threads(
+        a.threads
+            .unwrap_or_else(|| dillo_lm::load::threads_from_env(2)),
+    );
+    Ok(dillo_pipeline::service::load_service(&spec)?)
 }
 
 #[derive(Args)]

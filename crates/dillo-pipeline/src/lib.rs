@@ -20,6 +20,7 @@ pub mod demo;
 pub mod figures;
 pub mod manifest;
 pub mod reproduce;
+pub mod service;
 pub mod steer_eval;
 pub mod value;
 

@@ -113,7 +113,7 @@ pub(super) fn run_serve_bench(a: ServeBenchArgs) -> Result<()> {
 /// `dillo bench serve --abuse`: the abuse test against the service with its default limits.
 fn run_abuse_bench(
     a: &ServeBenchArgs,
-    service: crate::cmd_serve::Service,
+    service: dillo_pipeline::service::Service,
     what: &str,
 ) -> Result<()> {
     if !(a.abuse_phase_s.is_finite() && a.abuse_phase_s > 0.0) {
