@@ -235,29 +235,17 @@ pub fn run_ship(a: ShipArgs) -> Result<()> {
     let student = match &a.student {
         None => None,
         Some(dir) => {
-            let smeta = dillo_model::Student::read_meta(dir)?;
-            let sjson = &smeta.provenance;
             let Some(command) = a.student_command.clone() else {
                 bail!("--student needs --student-command (the command that trained it)");
             };
             Some((
                 dir.clone(),
-                Provenance {
+                dillo_pipeline::manifest::student_provenance(
+                    dir,
                     command,
-                    commit: commit.clone(),
-                    data: format!(
-                        "{} (annotations {}, {} train examples)",
-                        sjson["provenance"]["data"].as_str().unwrap_or_default(),
-                        sjson["provenance"]["annotations"]
-                            .as_str()
-                            .unwrap_or_default(),
-                        sjson["provenance"]["train_examples"]
-                    ),
-                    wall_s: a
-                        .student_wall_s
-                        .unwrap_or_else(|| sjson["wall_s"].as_f64().unwrap_or(f64::NAN)),
-                    source: dir.display().to_string(),
-                },
+                    commit.clone(),
+                    a.student_wall_s,
+                )?,
             ))
         }
     };

@@ -73,6 +73,42 @@ pub enum RunStart {
     Fresh,
 }
 
+/// Where a `dillo train` student came from: the provenance of its checkpoints.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainProvenance {
+    /// The dataset folder.
+    pub data: String,
+    /// The annotation set it was trained on.
+    pub annotations: String,
+    /// Training examples.
+    pub train_examples: usize,
+    /// Validation examples.
+    pub val_examples: usize,
+    /// The run's configuration, as it was written (older runs' fields may differ from today's
+    /// [`TrainConfig`], so it is kept as written).
+    #[serde(default)]
+    pub config: serde_json::Value,
+}
+
+/// The provenance of a finished run's final student (`student/`): where it came from, its stage
+/// reports and the wall time of this part of the run.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunRecord {
+    /// Data and configuration.
+    pub provenance: TrainProvenance,
+    /// One report per stage trained.
+    pub stages: Vec<crate::train::StageReport>,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+}
+
+impl RunRecord {
+    /// The record in a student's saved provenance, when a `dillo train` run wrote it.
+    pub fn of(provenance: &serde_json::Value) -> Option<Self> {
+        serde_json::from_value(provenance.clone()).ok()
+    }
+}
+
 /// What a finished run reports.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunSummary {
@@ -127,10 +163,14 @@ pub fn run_training(
         .append(true)
         .open(&log_path)
         .map_err(|e| ModelError::io(&log_path, e))?;
-    let provenance = serde_json::json!({
-        "data": cfg.data, "annotations": cfg.annotations, "train_examples": train_ex.len(),
-        "val_examples": val_ex.len(), "config": cfg,
-    });
+    let provenance = serde_json::to_value(TrainProvenance {
+        data: cfg.data.clone(),
+        annotations: cfg.annotations.clone(),
+        train_examples: train_ex.len(),
+        val_examples: val_ex.len(),
+        config: serde_json::to_value(cfg).expect("a training configuration serialises"),
+    })
+    .expect("provenance serialises");
     let started = Instant::now();
     let mut log_error = None;
     let stages = train(
@@ -152,10 +192,14 @@ pub fn run_training(
         return Err(ModelError::io(&log_path, e));
     }
     let student_dir = folder.student();
+    let record = RunRecord {
+        provenance: serde_json::from_value(provenance).expect("just written"),
+        stages: stages.clone(),
+        wall_s: started.elapsed().as_secs_f64(),
+    };
     student.save(
         &student_dir,
-        serde_json::json!({"provenance": provenance, "stages": stages,
-            "wall_s": started.elapsed().as_secs_f64()}),
+        serde_json::to_value(&record).expect("a run record serialises"),
     )?;
     Ok(RunSummary {
         start,

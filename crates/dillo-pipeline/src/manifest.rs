@@ -150,6 +150,35 @@ pub fn shipped_task(name: &str, meta: &dillo_policy::PolicyMeta) -> Result<Strin
     )))
 }
 
+/// The provenance of the student at `dir` for its manifest: `command` and `commit` as given, the
+/// data and wall time from the record its `dillo train` run saved with it (`wall_s` overrides
+/// the wall time, e.g. the sum over resumed parts).
+pub fn student_provenance(
+    dir: &Path,
+    command: String,
+    commit: String,
+    wall_s: Option<f64>,
+) -> Result<Provenance> {
+    let meta = dillo_model::Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
+    let record = dillo_model::train_run::RunRecord::of(&meta.provenance).ok_or_else(|| {
+        PipelineError::artifact(
+            dir,
+            "its provenance is not a `dillo train` run's record (data, annotations, stages)",
+        )
+    })?;
+    let p = &record.provenance;
+    Ok(Provenance {
+        command,
+        commit,
+        data: format!(
+            "{} (annotations {}, {} train examples)",
+            p.data, p.annotations, p.train_examples
+        ),
+        wall_s: wall_s.unwrap_or(record.wall_s),
+        source: dir.display().to_string(),
+    })
+}
+
 /// What a policy checkpoint was trained on, in words, for its manifest: online RL for SAC (with
 /// the environment steps and any expert seeding), imitation of scripted demonstrations for ACT.
 pub fn policy_data(task: &str, meta: &dillo_policy::PolicyMeta) -> String {

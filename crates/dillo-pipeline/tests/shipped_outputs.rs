@@ -140,3 +140,22 @@ fn shipped_checkpoints_compute_what_they_did_when_shipped() {
         }
     }
 }
+
+#[test]
+fn the_shipped_students_provenance_reads_as_the_training_run_that_made_it() {
+    for folder in ["drawer-open-v3", "soccer-v3", "sweep-into-v3"] {
+        let dir = repo().join("shipped").join(folder);
+        let manifest = dillo_pipeline::manifest::verify(&dir).unwrap();
+        let Some(shipped) = manifest.student else {
+            continue;
+        };
+        let p = dillo_pipeline::manifest::student_provenance(
+            &dir.join("student"),
+            shipped.command.clone(),
+            shipped.commit.clone(),
+            Some(shipped.wall_s),
+        )
+        .unwrap();
+        assert_eq!(p.data, shipped.data, "{folder}");
+    }
+}

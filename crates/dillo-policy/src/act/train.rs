@@ -139,20 +139,22 @@ impl ActTrainer {
     fn save_resume(&self, tc: &crate::sac::PolicyTrainConfig) -> Result<()> {
         let mut t = self.policy.ps.tensors("");
         t.extend(self.opt.state().to_tensors(OPT)?);
-        let meta = serde_json::json!({
-            "kind": "dillo-policy/act-resume",
-            "act": self.cfg,
-            "updates": self.updates,
-            "progress": self.progress,
-        });
-        checkpoint::save_folder(&tc.resume_dir(), &t, &meta)
+        let meta = ResumeMeta {
+            kind: RESUME_KIND.into(),
+            act: self.cfg.clone(),
+            updates: self.updates,
+            progress: self.progress.clone(),
+        };
+        checkpoint::save_folder(&tc.resume_dir(), &t, &serde_json::to_value(&meta)?)
     }
 
     /// Continue from a `resume/` folder written by a run with the same network and demonstrations.
     fn load_resume(&mut self, dir: &Path) -> Result<()> {
         let (t, meta) = checkpoint::load_folder(dir, &self.policy.dev)?;
-        let cfg: ActConfig = serde_json::from_value(meta["act"].clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no ACT config: {e}")))?;
+        let meta: ResumeMeta = serde_json::from_value(meta).map_err(|e| {
+            PolicyError::ckpt(dir, format!("meta.json is not an ACT resume state: {e}"))
+        })?;
+        let cfg = &meta.act;
         if cfg.net != self.cfg.net
             || cfg.demos_per_task != self.cfg.demos_per_task
             || cfg.action_noise != self.cfg.action_noise
@@ -170,10 +172,8 @@ impl ActTrainer {
         OptimizerState::from_tensors(&t, OPT)
             .and_then(|s| self.opt.restore(s))
             .map_err(|e| PolicyError::ckpt(&w, e.to_string()))?;
-        self.updates = serde_json::from_value(meta["updates"].clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no update count: {e}")))?;
-        self.progress = serde_json::from_value(meta["progress"].clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no progress: {e}")))?;
+        self.updates = meta.updates;
+        self.progress = meta.progress;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(1 + self.updates));
         Ok(())
     }
@@ -307,6 +307,18 @@ impl ActTrainer {
         Ok(out)
     }
 }
+
+/// `meta.json` of an ACT run's `resume/` folder.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ResumeMeta {
+    /// Always [`RESUME_KIND`].
+    kind: String,
+    act: ActConfig,
+    updates: u64,
+    progress: ActProgress,
+}
+
+const RESUME_KIND: &str = "dillo-policy/act-resume";
 
 /// Counters saved with the ACT resume state.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]

@@ -49,6 +49,18 @@ pub struct EvalRecord {
     pub ms_per_update: f64,
 }
 
+/// `meta.json` of a SAC run's `resume/` folder.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ResumeMeta {
+    /// Always [`RESUME_KIND`].
+    kind: String,
+    task: Task,
+    sac: SacConfig,
+    progress: Progress,
+}
+
+const RESUME_KIND: &str = "dillo-policy/sac-resume";
+
 /// Counters saved with the resume state.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub(super) struct Progress {
@@ -333,22 +345,22 @@ impl SacTrainer {
         t.extend(self.opt_critic.state().to_tensors(OPT_CRITIC)?);
         t.extend(self.opt_alpha.state().to_tensors(OPT_ALPHA)?);
         t.extend(self.buffer.tensors("replay.")?);
-        let meta = serde_json::json!({
-            "kind": "dillo-policy/sac-resume",
-            "task": self.task,
-            "sac": self.cfg,
-            "progress": self.progress,
-        });
-        checkpoint::save_folder(&tc.resume_dir(), &t, &meta)
+        let meta = ResumeMeta {
+            kind: RESUME_KIND.into(),
+            task: self.task,
+            sac: self.cfg.clone(),
+            progress: self.progress.clone(),
+        };
+        checkpoint::save_folder(&tc.resume_dir(), &t, &serde_json::to_value(&meta)?)
     }
 
     /// Continue from `dir` (a `resume/` folder); the configuration must match.
     pub(super) fn load_resume(&mut self, dir: &Path) -> Result<()> {
         let (t, meta) = checkpoint::load_folder(dir, &self.dev)?;
-        let cfg: SacConfig = serde_json::from_value(meta["sac"].clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no SAC config: {e}")))?;
-        let task: Task = serde_json::from_value(meta["task"].clone())
-            .map_err(|e| PolicyError::ckpt(dir, format!("resume meta has no task: {e}")))?;
+        let meta: ResumeMeta = serde_json::from_value(meta).map_err(|e| {
+            PolicyError::ckpt(dir, format!("meta.json is not a SAC resume state: {e}"))
+        })?;
+        let (task, cfg) = (meta.task, &meta.sac);
         if task != self.task || cfg.k != self.cfg.k || cfg.hidden != self.cfg.hidden {
             return Err(PolicyError::ckpt(
                 dir,
@@ -374,7 +386,7 @@ impl SacTrainer {
                 .map_err(|e| PolicyError::ckpt(&w, e.to_string()))?;
         }
         self.buffer.load_from(&t, "replay.", &w)?;
-        self.progress = serde_json::from_value(meta["progress"].clone())?;
+        self.progress = meta.progress;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(self.progress.env_steps));
         Ok(())
     }
