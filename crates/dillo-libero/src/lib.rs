@@ -21,6 +21,7 @@
 //! results do not depend on the number of worker processes.
 pub mod act;
 pub mod collect;
+pub mod label;
 pub mod report;
 pub mod rollout;
 pub mod steer;
@@ -42,6 +43,8 @@ pub enum LiberoError {
     Data(#[from] dillo_data::DataError),
     #[error(transparent)]
     Steer(#[from] dillo_steer::SteerError),
+    #[error(transparent)]
+    Teacher(#[from] dillo_teacher::TeacherError),
     #[error("{path}: {message}")]
     File {
         path: std::path::PathBuf,

@@ -58,7 +58,7 @@ fn the_value_model_fits_and_its_labels_replay_a_rollout_labelled_run() {
         &make_env,
         p.as_ref(),
         task.name(),
-        &variants,
+        &dillo_sim::Start::variants(&variants),
         serde_json::json!({"policy": "drawer-open-v3/policy", "variant_seed": 2042}),
         &run,
         &|_, _| {},

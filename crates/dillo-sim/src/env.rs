@@ -55,6 +55,21 @@ pub enum Start {
     InitState(usize),
 }
 
+impl Start {
+    /// Its number: the variant's index, or the stored initial state's.
+    pub fn index(&self) -> usize {
+        match self {
+            Start::Variant(v) => v.index,
+            Start::InitState(i) => *i,
+        }
+    }
+
+    /// One start per variant.
+    pub fn variants(variants: &[TaskVariant]) -> Vec<Start> {
+        variants.iter().cloned().map(Start::Variant).collect()
+    }
+}
+
 /// The argument of [`Env::reset`] (Gymnasium's `reset(seed=, options=)`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Reset {
@@ -67,6 +82,14 @@ pub struct Reset {
 }
 
 impl Reset {
+    /// Start from `start`, with the environment's own seed rule.
+    pub fn start(start: &Start) -> Self {
+        Self {
+            start: start.clone(),
+            seed: None,
+        }
+    }
+
     /// Start from `variant` (cloned), with the environment's own seed rule.
     pub fn variant(variant: &TaskVariant) -> Self {
         Self {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use dillo_model::Prediction;
 use dillo_policy::{checkpoint, Device, Policy};
-use dillo_sim::{MetaWorldEnv, Task, TaskVariant};
+use dillo_sim::{MetaWorldEnv, Start, Task, TaskVariant};
 use dillo_steer::eval::{
     max_gripper, medoid, paired_eval, run_episode_pair, Control, NamedControl,
 };
@@ -72,8 +72,15 @@ fn keeping_candidate_one_reproduces_the_base_arm_and_the_teachers_states() {
             seed: 7,
             ..CounterfactualConfig::default()
         };
-        let labelled =
-            label_episode(&mut env, p.as_ref(), task.name(), &v, i as u64, &cfg).unwrap();
+        let labelled = label_episode(
+            &mut env,
+            p.as_ref(),
+            task.name(),
+            &Start::Variant(v.clone()),
+            i as u64,
+            &cfg,
+        )
+        .unwrap();
         assert_eq!(labelled.steps, pair.base_steps, "episode {i}");
         assert_eq!(labelled.success, pair.base_success, "episode {i}");
         for (g, d) in labelled.groups.iter().zip(pair.decisions.iter().step_by(7)) {
@@ -83,7 +90,15 @@ fn keeping_candidate_one_reproduces_the_base_arm_and_the_teachers_states() {
             assert!(g.outcomes.iter().all(|o| (0.0..=1.0).contains(&o.q())));
         }
         // and labels it the same way twice
-        let again = label_episode(&mut env, p.as_ref(), task.name(), &v, i as u64, &cfg).unwrap();
+        let again = label_episode(
+            &mut env,
+            p.as_ref(),
+            task.name(),
+            &Start::Variant(v.clone()),
+            i as u64,
+            &cfg,
+        )
+        .unwrap();
         assert_eq!(again, labelled);
     }
 }

@@ -9,7 +9,7 @@
 //! The raw counts are kept ([`CandidateOutcome`]), so a verdict rule ([`VerdictRule`]) can change
 //! without simulating again.
 use dillo_policy::{decision_rng, ActionChunk, Policy};
-use dillo_sim::{step_chunk, Env, Reset, Snapshot, TaskVariant};
+use dillo_sim::{step_chunk, Env, Reset, Snapshot, Start};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -254,7 +254,7 @@ pub struct LabelledGroup {
     pub decision: u32,
     /// Environment step at the decision.
     pub env_step: u32,
-    /// The task variant's index.
+    /// The start's number: the task variant's index, or the stored initial state's.
     pub variant_index: u32,
     /// z_t of the decision.
     pub latent: Vec<f32>,
@@ -277,7 +277,8 @@ pub struct LabelledEpisode {
     pub finish_steps: u64,
 }
 
-/// Roll the base policy through episode `episode` on `variant` and label one decision in
+/// Roll the base policy through episode `episode` from `from` (a MetaWorld variant, or a stored
+/// initial state of a bridged environment such as LIBERO) and label one decision in
 /// `cfg.stride`. Decision `j` draws its N candidates from `decision_rng(cfg.seed, episode, j)`
 /// exactly as a steering evaluation with the same seed does, and the base policy executes
 /// candidate 0, so the labelled states are the base policy's own.
@@ -285,12 +286,12 @@ pub fn label_episode(
     env: &mut dyn Env,
     policy: &dyn Policy,
     task: &str,
-    variant: &TaskVariant,
+    from: &Start,
     episode: u64,
     cfg: &CounterfactualConfig,
 ) -> Result<LabelledEpisode, TeacherError> {
     cfg.validate()?;
-    let mut obs = env.reset(&Reset::variant(variant)).map_err(sim)?;
+    let mut obs = env.reset(&Reset::start(from)).map_err(sim)?;
     let max_steps = env.spec().max_episode_steps;
     let mut out = LabelledEpisode {
         groups: Vec::new(),
@@ -327,7 +328,7 @@ pub fn label_episode(
                 episode,
                 decision,
                 env_step: out.steps as u32,
-                variant_index: variant.index as u32,
+                variant_index: from.index() as u32,
                 latent: z.as_slice().to_vec(),
                 chunks: chunks.clone(),
                 outcomes,

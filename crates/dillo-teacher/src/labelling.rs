@@ -2,7 +2,7 @@
 //! [`crate::counterfactual::label_episode`], written as a groups folder
 //! ([`dillo_data::groups`]), one unit of episodes per file.
 //!
-//! The run is deterministic for its seed: episode `i` depends only on `(seed, i)` and its variant,
+//! The run is deterministic for its seed: episode `i` depends only on `(seed, i)` and its start (a variant or a stored initial state),
 //! never on the order units run in, the number of worker threads, or how the units were split into
 //! shards. A killed run resumes (finished units are skipped); shards of one run (`--shard i/n`, a
 //! Slurm job array, a Kubernetes Indexed Job) write disjoint units into one folder, or into
@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use dillo_data::groups::{documented_columns, CandidateRow, GroupsDir, GroupsInfo, GROUPS_FORMAT};
 use dillo_policy::Policy;
-use dillo_sim::{Env, TaskVariant};
+use dillo_sim::{Env, Start};
 use serde::{Deserialize, Serialize};
 
 use crate::counterfactual::{label_episode, CounterfactualConfig};
@@ -116,7 +116,7 @@ impl Shard {
 pub struct LabelRunConfig {
     /// The teacher.
     pub teacher: CounterfactualConfig,
-    /// Episodes of the run (episode `i` runs on `variants[i % variants.len()]`).
+    /// Episodes of the run (episode `i` starts from `starts[i % starts.len()]`).
     pub episodes: usize,
     /// Episodes per unit (one file each). Default 4.
     pub episodes_per_unit: usize,
@@ -179,7 +179,7 @@ pub fn label_run(
     make_env: &(dyn Fn() -> Result<Box<dyn Env>, TeacherError> + Sync),
     policy: &dyn Policy,
     task: &str,
-    variants: &[TaskVariant],
+    starts: &[Start],
     provenance: serde_json::Value,
     cfg: &LabelRunConfig,
     progress: &(dyn Fn(usize, usize) + Sync),
@@ -190,8 +190,10 @@ pub fn label_run(
             "episodes, episodes per unit and workers must each be at least 1".into(),
         ));
     }
-    if variants.is_empty() {
-        return Err(TeacherError::Config("no task variants to label".into()));
+    if starts.is_empty() {
+        return Err(TeacherError::Config(
+            "no episode starts (task variants or initial states) to label".into(),
+        ));
     }
     let units = cfg.episodes.div_ceil(cfg.episodes_per_unit);
     let info = GroupsInfo {
@@ -242,7 +244,7 @@ pub fn label_run(
                     }
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(&unit) = mine.get(i) else { return };
-                    match label_unit(&dir, env.as_mut(), policy, task, variants, cfg, unit) {
+                    match label_unit(&dir, env.as_mut(), policy, task, starts, cfg, unit) {
                         Ok(r) => {
                             let mut rep = report.lock().expect("report");
                             rep.units_labelled += 1;
@@ -280,7 +282,7 @@ fn label_unit(
     env: &mut dyn Env,
     policy: &dyn Policy,
     task: &str,
-    variants: &[TaskVariant],
+    starts: &[Start],
     cfg: &LabelRunConfig,
     unit: usize,
 ) -> Result<LabelRunReport, TeacherError> {
@@ -289,8 +291,8 @@ fn label_unit(
     let mut rows = Vec::new();
     let mut r = LabelRunReport::default();
     for episode in first..last {
-        let v = &variants[episode % variants.len()];
-        let e = label_episode(env, policy, task, v, episode as u64, &cfg.teacher)?;
+        let start = &starts[episode % starts.len()];
+        let e = label_episode(env, policy, task, start, episode as u64, &cfg.teacher)?;
         r.episodes += 1;
         r.base_successes += e.success as usize;
         r.base_steps += e.steps as u64;

@@ -9,7 +9,7 @@ use dillo_model::critic::MlpCritic;
 use dillo_sim::Task;
 use dillo_teacher::labelling::merge;
 
-mod label;
+pub(crate) mod label;
 mod train;
 mod value;
 

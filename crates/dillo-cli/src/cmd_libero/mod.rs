@@ -5,6 +5,7 @@
 mod collect;
 mod demos;
 mod eval;
+mod label;
 mod report;
 mod steer;
 mod train_act;
@@ -38,6 +39,10 @@ enum LiberoCommand {
     /// Roll out checkpoints x observation-noise levels on every task and write the decision steps
     /// as a dataset (one shard per checkpoint, noise level and task; a killed run resumes).
     Collect(collect::CollectArgs),
+    /// The counterfactual teacher through the bridge: each state's N candidates simulated from a
+    /// snapshot and finished by the base policy, q per candidate, as a groups folder (resumable,
+    /// one process per worker, shards as `dillo counterfactual label`).
+    Label(label::LabelArgs),
     /// Paired base vs steered episodes with a student (or the MLP critic) as the judge; one
     /// table per suite and one over all.
     Steer(steer::SteerArgs),
@@ -53,6 +58,7 @@ pub fn run(args: LiberoArgs) -> Result<()> {
         LiberoCommand::TrainAct(a) => train_act::run(a, command),
         LiberoCommand::Eval(a) => eval::run(a, command),
         LiberoCommand::Collect(a) => collect::run(a),
+        LiberoCommand::Label(a) => label::run(a),
         LiberoCommand::Steer(a) => steer::run(a, command),
         LiberoCommand::Report(a) => report::run(a),
     }

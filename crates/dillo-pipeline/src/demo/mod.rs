@@ -387,7 +387,7 @@ fn rank_critic(
         &make_env,
         policy,
         cfg.task.name(),
-        &variants,
+        &dillo_sim::Start::variants(&variants),
         provenance,
         &run,
         &|_, _| {},

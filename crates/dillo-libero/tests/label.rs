@@ -1,0 +1,118 @@
+//! The counterfactual teacher through the bridge, against `bridges/toy_env.py` (a real Python
+//! process with SNAPSHOT/RESTORE): groups written per unit, the same labels whatever the number of
+//! worker processes, a finished run skipped on resume.
+use std::path::PathBuf;
+use std::time::Duration;
+
+use dillo_bridge::BridgeCommand;
+use dillo_data::groups::GroupsDir;
+use dillo_policy::act::{ActNet, ActPolicy};
+use dillo_policy::{Device, Policy};
+use dillo_teacher::counterfactual::CounterfactualConfig;
+use dillo_teacher::labelling::LabelRunConfig;
+
+fn toy() -> BridgeCommand {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../bridges/toy_env.py");
+    let mut c = BridgeCommand::new("python3", &[script.to_str().unwrap()]);
+    c.startup_timeout = Duration::from_secs(30);
+    c.timeout = Duration::from_secs(10);
+    c
+}
+
+/// An untrained ACT for the toy's 4-value observation and 2-value action: its candidates differ,
+/// which is all the labelling needs.
+fn policy() -> ActPolicy {
+    let net = ActNet {
+        embed: 8,
+        heads: 2,
+        enc_layers: 1,
+        dec_layers: 1,
+        ff: 16,
+        chunk: 5,
+        modes: 2,
+        tasks: vec!["reach-far".into()],
+        obs_dim: 4,
+        action_dim: 2,
+        tokens: vec![(0, 2), (2, 4)],
+        obs_norm: None,
+        rel: Vec::new(),
+    };
+    ActPolicy::new(net, 3, &Device::Cpu).unwrap()
+}
+
+fn config(workers: usize) -> LabelRunConfig {
+    LabelRunConfig {
+        teacher: CounterfactualConfig {
+            n: 3,
+            finishes: 1,
+            horizon: 20,
+            stride: 2,
+            seed: 5,
+            ..CounterfactualConfig::default()
+        },
+        episodes: 4,
+        episodes_per_unit: 1,
+        workers,
+        ..LabelRunConfig::default()
+    }
+}
+
+#[test]
+fn bridged_episodes_are_labelled_from_stored_states_the_same_with_any_worker_count() {
+    dillo_policy::set_threads(Some(1));
+    let dir = tempfile::tempdir().unwrap();
+    let p = policy();
+    let label = |out: &std::path::Path, workers: usize| {
+        dillo_libero::label::label(
+            out,
+            &toy(),
+            &p,
+            "reach-far",
+            20,
+            2,
+            serde_json::json!({"policy": "untrained"}),
+            &config(workers),
+            &|_, _| {},
+        )
+        .unwrap()
+    };
+    let (one, two) = (dir.path().join("one"), dir.path().join("two"));
+    let r = label(&one, 1);
+    assert_eq!((r.units_labelled, r.episodes), (4, 4));
+    assert!(r.groups > 0 && r.candidates == 3 * r.groups);
+    assert!(
+        r.finish_steps > 0,
+        "candidates were simulated from snapshots"
+    );
+    label(&two, 2);
+    let (a, b) = (
+        GroupsDir::open(&one).unwrap().read_all().unwrap(),
+        GroupsDir::open(&two).unwrap().read_all().unwrap(),
+    );
+    assert_eq!(a, b, "the labels do not depend on the worker count");
+    // Episodes cycle through initial states 20 and 21.
+    let mut starts: Vec<u32> = a.iter().map(|r| r.variant_index).collect();
+    starts.sort_unstable();
+    starts.dedup();
+    assert_eq!(starts, [20, 21]);
+    assert!(a.iter().all(|r| (0.0..=1.0).contains(&r.q)));
+    assert!(a.iter().all(|r| r.latent.len() == p.latent_dim()));
+    // A finished run is skipped.
+    let again = label(&one, 1);
+    assert_eq!((again.units_labelled, again.units_skipped), (0, 4));
+    // States outside LIBERO's 50 are refused before anything starts.
+    let e = dillo_libero::label::label(
+        &dir.path().join("bad"),
+        &toy(),
+        &p,
+        "reach-far",
+        45,
+        10,
+        serde_json::json!({}),
+        &config(1),
+        &|_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("45..55"), "{e}");
+}
