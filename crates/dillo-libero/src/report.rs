@@ -504,6 +504,28 @@ pub fn to_markdown(r: &Report) -> String {
             ));
         }
         md.push('\n');
+        let with_controls: Vec<&SteerRow> = r
+            .steering
+            .iter()
+            .filter(|s| !s.report.controls.is_empty())
+            .collect();
+        if !with_controls.is_empty() {
+            md.push_str("Judge-free controls on the same episodes and draws (steered against each: McNemar p):\n\n| judge | suite | control | success | steered vs control p |\n|---|---|---|---|---|\n");
+            for s in with_controls {
+                for (name, c) in &s.report.controls {
+                    md.push_str(&format!(
+                        "| {} | {} | {name} | {} ({}/{}) | {:.2} |\n",
+                        s.judge,
+                        s.report.task,
+                        pct(c.arm.rate),
+                        c.arm.successes,
+                        c.arm.episodes,
+                        c.steered_vs_p
+                    ));
+                }
+            }
+            md.push('\n');
+        }
     }
     if let Some(b) = &r.bridge {
         md.push_str(&format!(

@@ -3,7 +3,9 @@
 use dillo_bridge::BridgePool;
 use dillo_policy::Policy;
 use dillo_sim::TaskVariant;
-use dillo_steer::eval::{run_episode_pair, summarize_pairs, EpisodePair, PairedReport};
+use dillo_steer::eval::{
+    run_episode_pair, summarize_pairs, Control, EpisodePair, NamedControl, PairedReport,
+};
 use dillo_steer::{Judge, Steerer};
 
 use serde::{Deserialize, Serialize};
@@ -33,8 +35,10 @@ pub struct SteerFile {
 }
 
 /// Run both arms of every episode of `plan` (episode `i` seeds the policy with `seed + i`, so
-/// the pairs do not depend on the number of processes); pairs come back in plan order, and
-/// `on_pair` sees each as it finishes.
+/// the pairs do not depend on the number of processes), and the judge-free `controls`
+/// (`deterministic`, `medoid`, `random`, `gripper`) on the same episodes and draws; pairs come
+/// back in plan order, and `on_pair` sees each as it finishes.
+#[allow(clippy::too_many_arguments)]
 pub fn paired(
     pool: &mut BridgePool,
     policy: &dyn Policy,
@@ -42,22 +46,27 @@ pub fn paired(
     steerer: &Steerer,
     plan: &[Episode],
     seed: u64,
+    controls: &[String],
     on_pair: impl Fn(&EpisodePair) + Sync,
 ) -> Result<Vec<EpisodePair>> {
+    for c in controls {
+        Control::simple(c)?;
+    }
     let items: Vec<_> = plan.iter().cloned().enumerate().collect();
     pool.map(items, |env, (i, ep)| -> Result<EpisodePair> {
+        let controls = controls
+            .iter()
+            .map(|name| {
+                Ok(NamedControl {
+                    name,
+                    control: Control::simple(name)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         env.set_task(&ep.task)?;
         let variant = TaskVariant::from_params(ep.init_state, Vec::new());
         let pair = run_episode_pair(
-            env,
-            policy,
-            judge,
-            steerer,
-            &ep.task,
-            &variant,
-            i,
-            seed,
-            &[],
+            env, policy, judge, steerer, &ep.task, &variant, i, seed, &controls,
         )?;
         on_pair(&pair);
         Ok(pair)

@@ -201,10 +201,16 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
         &steerer,
         &episodes,
         3,
+        &["deterministic".to_string(), "medoid".to_string()],
         |_| {},
     )
     .unwrap();
     assert_eq!(pairs.len(), 4);
+    // the controls ran on the same episodes: with one candidate the medoid is the base arm
+    for p in &pairs {
+        assert_eq!(p.controls["medoid"].success, p.base_success, "{p:?}");
+        assert!(p.controls.contains_key("deterministic"));
+    }
     for p in &pairs {
         assert_eq!(p.base_success, p.steered_success, "{p:?}");
         assert_eq!(p.base_steps, p.steered_steps, "{p:?}");
@@ -217,6 +223,21 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     );
     assert_eq!(reports[2].base.episodes, 4);
     assert_eq!(reports[2].steered_only + reports[2].base_only, 0);
+    assert_eq!(reports[2].controls["medoid"].arm.episodes, 4);
+    let unknown = steer::paired(
+        &mut pool,
+        policy.as_ref(),
+        &AcceptAll,
+        &steerer,
+        &episodes,
+        3,
+        &["oracle".to_string()],
+        |_| {},
+    );
+    assert!(unknown
+        .unwrap_err()
+        .to_string()
+        .contains("unknown control 'oracle'"));
 
     // the report reads what the stages wrote: evaluation and steering files, the demonstrations,
     // the dataset with its annotations, a predictions table

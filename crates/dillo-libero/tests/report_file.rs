@@ -10,7 +10,10 @@ fn the_committed_libero_report_renders_from_its_json() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../results/libero");
     let json = std::fs::read_to_string(dir.join("report.json")).unwrap();
     let report: Report = serde_json::from_str(&json).unwrap();
-    assert!(report.bridge.is_some(), "the committed report has a bridge section");
+    assert!(
+        report.bridge.is_some(),
+        "the committed report has a bridge section"
+    );
     let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
     assert_eq!(to_markdown(&report), md);
 }

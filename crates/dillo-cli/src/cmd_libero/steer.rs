@@ -1,5 +1,5 @@
 //! `dillo libero steer`.
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -17,11 +17,20 @@ pub(super) struct SteerArgs {
     #[arg(long)]
     policy: PathBuf,
     /// Student checkpoint.
-    #[arg(long, conflicts_with = "critic_data")]
+    #[arg(long, conflicts_with_all = ["critic_data", "critic"])]
     student: Option<PathBuf>,
-    /// Instead of a student: the MLP critic trained on this dataset's train split.
-    #[arg(long)]
+    /// Instead of a student: the MLP critic trained on this dataset's train split (verdicts).
+    #[arg(long, conflicts_with = "critic")]
     critic_data: Option<PathBuf>,
+    /// Instead of a student: a critic trained on counterfactual groups (`dillo libero label`,
+    /// `dillo counterfactual train-critic`); steering then takes the argmax of its q unless
+    /// --selection says otherwise.
+    #[arg(long)]
+    critic: Option<PathBuf>,
+    /// Judge-free arms on the same episodes and draws (comma-separated): deterministic, medoid,
+    /// random, gripper.
+    #[arg(long, value_delimiter = ',')]
+    controls: Vec<String>,
     /// Tasks (comma-separated; default: every task of the policy).
     #[arg(long, value_delimiter = ',')]
     tasks: Vec<String>,
@@ -43,38 +52,41 @@ pub(super) struct SteerArgs {
     workers: Workers,
 }
 
-/// The judge of `--student` or `--critic-data`, and its name in the report.
-fn judge(
-    student: Option<&Path>,
-    critic_data: Option<&Path>,
-    policy: &dyn Policy,
-) -> Result<(Box<dyn Judge + Sync>, String)> {
-    Ok(match (student, critic_data) {
-        (Some(s), None) => (
+/// The judge of `--student`, `--critic-data` or `--critic`, and its name in the report.
+fn judge(a: &SteerArgs, policy: &dyn Policy) -> Result<(Box<dyn Judge + Sync>, String)> {
+    Ok(match (&a.student, &a.critic_data, &a.critic) {
+        (Some(s), None, None) => (
             Box::new(dillo_pipeline::demo::load_student(s, policy)?),
             format!("student {}", s.display()),
         ),
-        (None, Some(d)) => {
+        (None, None, Some(c)) => (
+            Box::new(dillo_pipeline::demo::load_critic(c, policy)?),
+            format!("counterfactual critic {}", c.display()),
+        ),
+        (None, Some(d), None) => {
             let ds = dillo_data::Dataset::open(d)?;
             let ex =
                 dillo_model::example::load_examples(&ds, "geometric", dillo_data::Split::Train)?;
             let (critic, _) = dillo_model::critic::MlpCritic::train(&ex, &Default::default())?;
             (Box::new(critic), format!("mlp critic on {}", d.display()))
         }
-        _ => bail!("give --student S or --critic-data DIR"),
+        _ => bail!("give one of --student S, --critic DIR or --critic-data DIR"),
     })
 }
 
 pub(super) fn run(a: SteerArgs, command: String) -> Result<()> {
     dillo_policy::set_threads(Some(1));
-    let steerer = a
-        .rule
-        .steerer(Describe::None, dillo_steer::Selection::FirstPositive, None)?;
-    let tasks = tasks_or_policy(a.tasks, &a.policy)?;
+    let default_rule = if a.critic.is_some() {
+        dillo_steer::Selection::ArgMax
+    } else {
+        dillo_steer::Selection::FirstPositive
+    };
+    let steerer = a.rule.steerer(Describe::None, default_rule, None)?;
+    let tasks = tasks_or_policy(a.tasks.clone(), &a.policy)?;
     let episodes = plan(&tasks, a.first_init, a.episodes_per_task)?;
     let p = checkpoint::load_any(&a.policy, &Device::Cpu)
         .with_context(|| format!("loading {}", a.policy.display()))?;
-    let (judge, judge_name) = judge(a.student.as_deref(), a.critic_data.as_deref(), p.as_ref())?;
+    let (judge, judge_name) = judge(&a, p.as_ref())?;
     let mut pool = a.workers.spawn(&tasks)?;
     let pb = progress(episodes.len(), "episode pairs");
     let t0 = Instant::now();
@@ -85,6 +97,7 @@ pub(super) fn run(a: SteerArgs, command: String) -> Result<()> {
         &steerer,
         &episodes,
         a.seed,
+        &a.controls,
         |_| pb.inc(1),
     )?;
     pb.finish_and_clear();
