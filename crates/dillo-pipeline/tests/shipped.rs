@@ -167,15 +167,15 @@ fn a_critic_ships_with_its_steering_n_and_a_broken_one_changes_nothing() {
     verify(&shipped).unwrap();
 }
 
-/// The shipped LIBERO-Object ACT (`shipped/libero-object`, measured in
-/// `results/libero/act-notes.md`) verifies, loads without LIBERO, and proposes chunks of its
-/// declared shape for every task it lists.
-#[test]
-fn the_shipped_libero_object_policy_verifies_and_loads() {
-    let dir =
-        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shipped/libero-object");
+/// A shipped LIBERO ACT (`shipped/<folder>`, measured in `results/libero/act-notes.md`)
+/// verifies, loads without LIBERO, and proposes chunks of its declared shape for every task it
+/// lists; a task of another suite is refused.
+fn check_shipped_libero_policy(folder: &str, suite: &str, tasks: usize, other_task: &str) {
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shipped")
+        .join(folder);
     let m = verify(&dir).unwrap();
-    assert_eq!(m.task, "libero_object");
+    assert_eq!(m.task, suite);
     assert!(
         m.policy.data.starts_with("imitation of"),
         "{}",
@@ -183,8 +183,9 @@ fn the_shipped_libero_object_policy_verifies_and_loads() {
     );
     let policy = checkpoint::load_any(&dir.join("policy"), &Device::Cpu).unwrap();
     let meta = policy.meta().clone();
-    assert_eq!(meta.tasks.len(), 10);
-    assert!(meta.tasks.iter().all(|t| t.starts_with("libero_object/")));
+    assert_eq!(meta.tasks.len(), tasks);
+    let prefix = format!("{suite}/");
+    assert!(meta.tasks.iter().all(|t| t.starts_with(&prefix)));
     let obs = vec![0.0; meta.obs_dim];
     let mut rng = dillo_policy::decision_rng(7, 0, 0);
     for task in &meta.tasks {
@@ -194,5 +195,28 @@ fn the_shipped_libero_object_policy_verifies_and_loads() {
         assert_eq!(chunks[0].as_slice().len(), meta.k * meta.action_dim);
         assert!(chunks[0].as_slice().iter().all(|x| x.is_finite()));
     }
-    assert!(policy.encode("libero_spatial/pick_up_x", &obs).is_err());
+    assert!(policy.encode(other_task, &obs).is_err());
+}
+
+/// The shipped LIBERO-Object ACT (`shipped/libero-object`).
+#[test]
+fn the_shipped_libero_object_policy_verifies_and_loads() {
+    check_shipped_libero_policy(
+        "libero-object",
+        "libero_object",
+        10,
+        "libero_spatial/pick_up_x",
+    );
+}
+
+/// The shipped LIBERO-Spatial ACT (`shipped/libero-spatial`): 9 of the suite's 10 tasks, since
+/// the expert recorded no demonstration of the bowl on the stove.
+#[test]
+fn the_shipped_libero_spatial_policy_verifies_and_loads() {
+    check_shipped_libero_policy(
+        "libero-spatial",
+        "libero_spatial",
+        9,
+        "libero_object/pick_up_x",
+    );
 }
