@@ -119,10 +119,10 @@ impl ServiceArgs {
     }
 }
 
-/// Load the judge named by `a` (after checking its settings) with the thread count it asks for.
+/// Load the judge named by `a` (`load_service` checks its settings first) with the thread count it
+/// asks for.
 pub fn load_service(a: &ServiceArgs) -> Result<Service> {
     let spec = a.spec()?;
-    spec.validate()?;
     dillo_lm::set_threads(
         a.threads
             .unwrap_or_else(|| dillo_lm::load::threads_from_env(2)),

@@ -48,11 +48,22 @@ pub fn demo_tasks(index: &DemoIndex) -> Vec<String> {
 /// checking every size, and turn its kept episodes into ACT samples for the network of `cfg`
 /// (episodes of tasks outside `cfg.net.tasks` are refused).
 pub fn load_demos(dir: &Path, cfg: &ActConfig) -> Result<(Demos, DemoIndex)> {
+    let index = read_index(dir)?;
+    Ok((demos_of(dir, &index, cfg)?, index))
+}
+
+/// The `demos.json` of a demonstration folder.
+fn read_index(dir: &Path) -> Result<DemoIndex> {
     let index_path = dir.join("demos.json");
     let text =
         std::fs::read_to_string(&index_path).map_err(|e| file_err(&index_path, e.to_string()))?;
-    let index: DemoIndex = serde_json::from_str(&text)
-        .map_err(|e| file_err(&index_path, format!("not a demonstration index: {e}")))?;
+    serde_json::from_str(&text)
+        .map_err(|e| file_err(&index_path, format!("not a demonstration index: {e}")))
+}
+
+/// [`load_demos`] with the folder's index already read.
+fn demos_of(dir: &Path, index: &DemoIndex, cfg: &ActConfig) -> Result<Demos> {
+    let index_path = dir.join("demos.json");
     let net = &cfg.net;
     if (index.obs_dim, index.action_dim) != (net.obs_dim, net.action_dim) {
         return Err(file_err(
@@ -119,7 +130,7 @@ pub fn load_demos(dir: &Path, cfg: &ActConfig) -> Result<(Demos, DemoIndex)> {
     if demos.is_empty() {
         return Err(file_err(dir, "holds no successful episode to learn from"));
     }
-    Ok((demos, index))
+    Ok(demos)
 }
 
 /// How `dillo libero train-act` shapes and trains the network; the defaults are the per-suite
@@ -185,11 +196,7 @@ pub fn prepare_training(dir: &Path, opts: &TrainOptions) -> Result<(ActConfig, D
             opts.lr
         )));
     }
-    let index_path = dir.join("demos.json");
-    let text =
-        std::fs::read_to_string(&index_path).map_err(|e| file_err(&index_path, e.to_string()))?;
-    let index: DemoIndex = serde_json::from_str(&text)
-        .map_err(|e| file_err(&index_path, format!("not a demonstration index: {e}")))?;
+    let index = read_index(dir)?;
     let mut net = crate::suites::act_net(demo_tasks(&index));
     net.chunk = opts.chunk;
     net.embed = opts.embed;
@@ -210,7 +217,7 @@ pub fn prepare_training(dir: &Path, opts: &TrainOptions) -> Result<(ActConfig, D
         seed: opts.seed,
         ..ActConfig::default()
     };
-    let (demos, _) = load_demos(dir, &cfg)?;
+    let demos = demos_of(dir, &index, &cfg)?;
     if opts.normalize {
         cfg.net.obs_norm = demos.feature_normalization(&cfg.net);
     }
