@@ -65,3 +65,24 @@ $D counterfactual report \
     --run "MT1 3042, N = 5, critic on value labels=$V/soccer-critic-v-3042.json" \
     --run "MT1 3042, N = 10, critic on value labels=$V/sweep-critic-v-3042.json" \
     --out $V/critic-on-value-labels.md --title "critics trained on value-model labels, 200 paired episodes per task"
+
+# The judges' ranking of candidates on held-out groups (`dillo counterfactual label` on the held-out
+# variants with each task's labelling recipe, then `eval-critic`): within-state AUC, regret and
+# calibration of the shipped critic and of the students trained on groups.
+H=$R/heldout-groups
+$D counterfactual score-table \
+    --score "drawer-open-v3 MT1 1042: MLP critic (shipped)=$H/critic-drawer-1042.json" \
+    --score "drawer-open-v3 MT1 1042: verdict head=$H/student-drawer-head-drawer-1042.json" \
+    --score "drawer-open-v3 MT1 1042: LLM token verdict=$H/student-drawer-token-e1-drawer-1042.json" \
+    --score "soccer-v3 MT1 3042: MLP critic (shipped)=$H/critic-soccer-3042.json" \
+    --score "soccer-v3 MT1 3042: verdict head=$H/student-soccerw-head-d1-soccer-3042.json" \
+    --score "soccer-v3 MT1 3042: LLM token verdict, adapters trained (shipped student)=$H/student-soccerw-token-lora-e1-soccer-3042.json" \
+    --score "sweep-into-v3 MT1 3042: MLP critic (shipped)=$H/critic-sweep-3042.json" \
+    --score "sweep-into-v3 MT1 3042: verdict head (shipped student)=$H/student-sweepw-head-d99-sweep-3042.json" \
+    --score "sweep-into-v3 MT1 3042: LLM token verdict=$H/student-sweepw-token-d99-e1-sweep-3042.json" \
+    --out $H/judges.md
+
+# Which describable quantities of a candidate's outcome rank the candidates of one state (`dillo
+# counterfactual cues` on the same held-out groups).
+$D counterfactual cue-table --report $H/cues-drawer-1042.json --report $H/cues-soccer-3042.json \
+    --report $H/cues-sweep-3042.json --out $H/cues.md

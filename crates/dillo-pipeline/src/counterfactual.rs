@@ -131,26 +131,61 @@ pub fn train_student(
     };
     let loss = train_on_groups(&mut student, &task, &groups, cfg, on_step)
         .map_err(|e| PipelineError::stage("train student", e))?;
-    let provenance = serde_json::json!({
-        "trained_on": "candidate groups (counterfactual q)",
-        "groups": train.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
-        "states": groups.len(),
-        "start": match start {
+    let record = GroupStudentRecord {
+        trained_on: GROUP_STUDENT_DATA.to_string(),
+        groups: train.iter().map(|p| p.display().to_string()).collect(),
+        states: groups.len(),
+        start: match start {
             StudentStart::From(d) => d.display().to_string(),
             StudentStart::Fresh => "fresh".to_string(),
         },
-        "epochs": cfg.epochs,
-        "lr": cfg.lr,
-        "rank_weight": cfg.loss.rank_weight,
-        "q_weight": cfg.loss.q_weight,
-        "discount": cfg.loss.discount,
-        "wall_s": started.elapsed().as_secs_f64(),
-    });
+        epochs: cfg.epochs,
+        lr: cfg.lr,
+        rank_weight: cfg.loss.rank_weight,
+        q_weight: cfg.loss.q_weight,
+        discount: cfg.loss.discount,
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    let provenance = serde_json::to_value(&record).expect("the record serialises");
     student
         .save(out, provenance)
         .map_err(|e| PipelineError::artifact(out, e))?;
     let metrics = evaluate_student_groups(&student, &task, &groups)?;
     Ok((student, loss, metrics))
+}
+
+/// What [`GroupStudentRecord::trained_on`] says of every student trained on groups.
+pub const GROUP_STUDENT_DATA: &str = "candidate groups (counterfactual q)";
+
+/// The provenance a student trained on candidate groups saves with it (`config.json`'s
+/// `provenance`): what `dillo counterfactual ship --student` records in a manifest.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GroupStudentRecord {
+    /// Always [`GROUP_STUDENT_DATA`].
+    pub trained_on: String,
+    /// The groups folders it was trained on.
+    pub groups: Vec<String>,
+    /// Labelled states (groups) in them.
+    pub states: usize,
+    /// The checkpoint it started from, or `fresh`.
+    pub start: String,
+    pub epochs: usize,
+    pub lr: f64,
+    pub rank_weight: f64,
+    pub q_weight: f64,
+    /// Discount on the steps to success in the soft targets.
+    pub discount: f64,
+    /// Training wall time, seconds.
+    pub wall_s: f64,
+}
+
+impl GroupStudentRecord {
+    /// The record in a student's saved provenance, when `train_student` wrote it.
+    pub fn of(provenance: &serde_json::Value) -> Option<Self> {
+        serde_json::from_value::<Self>(provenance.clone())
+            .ok()
+            .filter(|r| r.trained_on == GROUP_STUDENT_DATA)
+    }
 }
 
 /// Within-state AUC, regret and calibration of a student's p on the groups of `dirs`.
@@ -185,6 +220,32 @@ fn rank_groups(
         ranked.push(RankedGroup { p, q: g.q.clone() });
     }
     Ok(ranking_metrics(&ranked))
+}
+
+/// The markdown table of judges' ranking metrics (`dillo counterfactual eval-critic` JSON files),
+/// one row per `(label, metrics)`: within-state AUC, regret against candidate 1's and a random
+/// candidate's, and calibration.
+pub fn ranking_table(rows: &[(String, RankingMetrics)]) -> String {
+    let mut s = String::from(
+        "| judge, states | states with differing q (pairs) | within-state AUC | regret (candidate 1 / random) | q best / chosen / candidate 1 | calibration error |\n|---|---|---|---|---|---|\n",
+    );
+    for (label, m) in rows {
+        s.push_str(&format!(
+            "| {label}, {} | {} ({}) | {:.3} | {:.3} ({:.3} / {:.3}) | {:.3} / {:.3} / {:.3} | {:.3} |\n",
+            m.groups,
+            m.groups_with_spread,
+            m.pairs,
+            m.within_state_auc,
+            m.regret,
+            m.regret_first,
+            m.regret_random,
+            m.q_best,
+            m.q_chosen,
+            m.q_first,
+            m.calibration_error
+        ));
+    }
+    s
 }
 
 /// One steering evaluation for [`steering_table`]: its label (e.g. the variant set) and the report
@@ -283,4 +344,32 @@ pub fn steering_svg(title: &str, runs: &[SteeringRun]) -> Result<String> {
     }
     interval_bars_svg(title, "success rate (Wilson 95 %)", &bars)
         .map_err(|e| PipelineError::stage("plot", e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_ranking_table_has_one_row_per_judge_with_its_numbers() {
+        let groups = [
+            RankedGroup {
+                p: vec![0.9, 0.1],
+                q: vec![1.0, 0.0],
+            },
+            RankedGroup {
+                p: vec![0.2, 0.6],
+                q: vec![1.0, 0.0],
+            },
+        ];
+        let m = ranking_metrics(&groups);
+        let t = ranking_table(&[("drawer: critic".into(), m.clone()), ("x".into(), m)]);
+        let rows: Vec<&str> = t.lines().collect();
+        assert_eq!(rows.len(), 4, "{t}");
+        // Two states, both with differing q, one pair each, one of them ranked right.
+        assert!(
+            rows[2].starts_with("| drawer: critic, 2 | 2 (2) | 0.500 |"),
+            "{t}"
+        );
+    }
 }

@@ -16,9 +16,11 @@
 //!   tasks as `dillo` commands ([`commands`]), then the report from what they wrote.
 pub mod commands;
 pub mod counterfactual;
+pub mod cues;
 pub mod demo;
 pub mod figures;
 pub mod manifest;
+pub mod replay;
 pub mod reproduce;
 pub mod service;
 pub mod steer_eval;

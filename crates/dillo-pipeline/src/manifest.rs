@@ -10,8 +10,11 @@
 //!   policy/   meta.json, weights.safetensors              (dillo-policy checkpoint, f16)
 //!   student/  config.json, normalizer.json, weights.safetensors, lora/...   (dillo-model, f16)
 //!   critic/   config.json, normalizer.json, weights.safetensors  (optional: the counterfactual
-//!             critic, f32, added by `dillo ship-critic`; steering's default judge when present)
+//!             critic, f32, added by `dillo counterfactual ship`; steering's default judge
+//!             when present)
 //! ```
+//! The student comes from `dillo ship` (trained by `dillo train`) or is added later by `dillo
+//! counterfactual ship --student` (trained on candidate groups).
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -291,17 +294,85 @@ pub fn ship_critic(
             }
         }
     }
-    m.files.retain(|k, _| !k.starts_with("critic/"));
-    for rel in list_files(&tmp)? {
-        m.files
-            .insert(format!("critic/{rel}"), sha256_file(&tmp.join(&rel))?);
-    }
     m.critic = Some(provenance);
-    let dst = shipped.join("critic");
+    install_component(shipped, m, "critic", &tmp)
+}
+
+/// Add (or replace) a student trained on candidate groups (`dillo counterfactual
+/// train-student`, saved in `student_dir`) to the verified shipped folder `shipped`, as
+/// `student/` in half precision, with `command` and the data and wall time its saved record
+/// holds. The student must fit the shipped policy (latent and chunk sizes); one that does not, or
+/// that is no group-trained student, is refused before anything changes.
+pub fn ship_student(shipped: &Path, student_dir: &Path, command: String) -> Result<Manifest> {
+    let mut m = verify(shipped)?;
+    let meta = dillo_model::Student::read_meta(student_dir)
+        .map_err(|e| PipelineError::artifact(student_dir, e))?;
+    let record =
+        crate::counterfactual::GroupStudentRecord::of(&meta.provenance).ok_or_else(|| {
+            PipelineError::artifact(
+                student_dir,
+                "its provenance is not a `dillo counterfactual train-student` record",
+            )
+        })?;
+    let policy = dillo_policy::checkpoint::read_meta(&shipped.join("policy"))
+        .map_err(|e| PipelineError::artifact(shipped, e))?;
+    let chunk_dim = policy.k * policy.action_dim;
+    if (meta.latent_dim, meta.chunk_dim) != (policy.latent_dim, chunk_dim) {
+        return Err(PipelineError::artifact(
+            student_dir,
+            format!(
+                "the student reads D_z={} and chunks of {}, the shipped policy gives D_z={} and \
+                 chunks of {chunk_dim}",
+                meta.latent_dim, meta.chunk_dim, policy.latent_dim
+            ),
+        ));
+    }
+    let tmp = shipped.join("student.tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
+    }
+    if let Err(e) = copy_converted(student_dir, &tmp, DType::F16) {
+        // Leave nothing unlisted behind: `verify` would refuse the folder.
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    for junk in ["train_log.jsonl", "validation.json"] {
+        let p = tmp.join(junk);
+        if p.exists() {
+            std::fs::remove_file(&p).map_err(|e| PipelineError::io(&p, e))?;
+        }
+    }
+    m.student = Some(Provenance {
+        command,
+        commit: crate::commands::git_commit(),
+        data: format!(
+            "{} of {} states in {} ({} epoch(s), start {})",
+            record.trained_on,
+            record.states,
+            record.groups.join(", "),
+            record.epochs,
+            record.start
+        ),
+        wall_s: record.wall_s,
+        source: student_dir.display().to_string(),
+    });
+    install_component(shipped, m, "student", &tmp)
+}
+
+/// Replace `shipped/<name>` by the finished folder `tmp`, list its files in the manifest `m`
+/// (whose provenance for it is already set), write the manifest atomically and verify the result.
+fn install_component(shipped: &Path, mut m: Manifest, name: &str, tmp: &Path) -> Result<Manifest> {
+    let prefix = format!("{name}/");
+    m.files.retain(|k, _| !k.starts_with(&prefix));
+    for rel in list_files(tmp)? {
+        m.files
+            .insert(format!("{prefix}{rel}"), sha256_file(&tmp.join(&rel))?);
+    }
+    let dst = shipped.join(name);
     if dst.exists() {
         std::fs::remove_dir_all(&dst).map_err(|e| PipelineError::io(&dst, e))?;
     }
-    std::fs::rename(&tmp, &dst).map_err(|e| PipelineError::io(&dst, e))?;
+    std::fs::rename(tmp, &dst).map_err(|e| PipelineError::io(&dst, e))?;
     let text = serde_json::to_string_pretty(&m).expect("serialisable manifest");
     dillo_data::dataset::write_atomic(&shipped.join(MANIFEST_FILE), text.as_bytes())
         .map_err(|e| PipelineError::artifact(shipped, e))?;

@@ -7,7 +7,7 @@ use std::time::Instant;
 use dillo_model::critic::{CriticConfig, GroupTrainConfig, MlpCritic, QGroup};
 use dillo_model::groups::GroupLoss;
 use dillo_policy::Policy;
-use dillo_sim::{Env, MetaWorldEnv, Reset, Task, TaskVariant};
+use dillo_sim::{Env, MetaWorldEnv, Task, TaskVariant};
 use dillo_teacher::value::{value_samples, ValueSample};
 use serde::Serialize;
 
@@ -190,10 +190,6 @@ pub struct ValueAgreement {
     pub wall_s: f64,
 }
 
-fn config_u64(c: &serde_json::Value, path: &[&str]) -> Option<u64> {
-    path.iter().try_fold(c, |v, k| v.get(k))?.as_u64()
-}
-
 /// Replay the base episodes of the labelling run behind `groups` (its recorded seed, N, stride,
 /// window and variants), and at each labelled state score the N candidates with `value` after
 /// simulating only their chunks. The replayed candidates must equal the stored ones (else the
@@ -272,112 +268,41 @@ fn replay_value_scores(
     policy: &dyn Policy,
     value: &MlpCritic,
     groups: &Path,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<(ValueAgreement, Scores)> {
-    use dillo_data::groups::{by_group, GroupsDir};
     let start = Instant::now();
-    let dir = GroupsDir::open(groups).map_err(|e| PipelineError::artifact(groups, e))?;
-    let c = &dir.info().config;
-    let missing = |what: &str| PipelineError::artifact(groups, format!("its config has no {what}"));
-    let episodes = config_u64(c, &["episodes"]).ok_or_else(|| missing("episodes"))? as usize;
-    let variant_seed =
-        config_u64(c, &["inputs", "variant_seed"]).ok_or_else(|| missing("inputs.variant_seed"))?;
-    let seed = config_u64(c, &["teacher", "seed"]).ok_or_else(|| missing("teacher.seed"))?;
-    let n = config_u64(c, &["teacher", "n"]).ok_or_else(|| missing("teacher.n"))? as usize;
-    let stride = config_u64(c, &["teacher", "stride"]).unwrap_or(1).max(1) as usize;
-    let until = config_u64(c, &["teacher", "label_until_step"]).map(|v| v as usize);
-    let rows = dir
-        .read_all()
-        .map_err(|e| PipelineError::artifact(groups, e))?;
-    let mut stored = std::collections::HashMap::new();
-    for g in by_group(&rows) {
-        stored.insert((g[0].episode_id, g[0].decision_index), g);
-    }
-    let variants = TaskVariant::mt1_all(task, variant_seed as u32);
-    let mut env =
-        MetaWorldEnv::new(task).map_err(|e| PipelineError::stage("value agreement", e))?;
-    let mut judge_env =
-        MetaWorldEnv::new(task).map_err(|e| PipelineError::stage("value agreement", e))?;
-    let sim = |e: dillo_sim::SimError| PipelineError::stage("value agreement", e);
-    let pol = |e: dillo_policy::PolicyError| PipelineError::stage("value agreement", e);
-    let max_steps = env.spec().max_episode_steps;
-    let (mut ranked, mut value_steps) = (Vec::new(), 0u64);
-    let mut scores = Scores::new();
-    for episode in 0..episodes {
-        let mut obs = env
-            .reset(&Reset::variant(&variants[episode % variants.len()]))
-            .map_err(sim)?;
-        let (mut steps, mut decision) = (0usize, 0u32);
-        while steps < max_steps {
-            let mut rng = dillo_policy::decision_rng(seed, episode as u64, decision as u64);
-            let z = policy.encode(task.name(), &obs).map_err(pol)?;
-            let chunks: Vec<Vec<f32>> = policy
-                .propose(&z, task.name(), &obs, n, &mut rng)
-                .map_err(pol)?
-                .into_iter()
-                .map(dillo_policy::ActionChunk::into_vec)
-                .collect();
-            let in_window = until.is_none_or(|u| steps < u);
-            if in_window && decision as usize % stride == 0 {
-                let key = (episode as u64, decision);
-                let group = stored.get(&key).ok_or_else(|| {
-                    PipelineError::artifact(
-                        groups,
-                        format!("no stored state for episode {episode} decision {decision}"),
-                    )
-                })?;
-                if group.iter().map(|r| &r.chunk).ne(chunks.iter()) {
-                    return Err(PipelineError::artifact(
-                        groups,
-                        format!(
-                            "episode {episode} decision {decision}: the replayed candidates differ \
-                             from the stored ones (another policy or settings)"
-                        ),
-                    ));
-                }
-                let snap = env.snapshot().map_err(sim)?;
-                let (p, steps) = dillo_steer::oracle::value_after_chunks(
-                    &mut judge_env,
-                    &snap,
-                    value,
-                    policy.action_dim(),
-                    &chunks,
-                )
-                .map_err(|e| PipelineError::stage("value agreement", e))?;
-                value_steps += steps;
-                ranked.push(dillo_eval::ranking::RankedGroup {
-                    p: p.clone(),
-                    q: group.iter().map(|r| r.q).collect(),
-                });
-                scores.insert(key, p);
-            }
-            decision += 1;
-            let end = dillo_sim::step_chunk(&mut env, &chunks[0], policy.action_dim(), usize::MAX)
-                .map_err(sim)?;
-            steps += end.steps;
-            // Past the labelling window nothing more is labelled: the rest of the episode can go.
-            if end.success || end.ended || until.is_some_and(|u| steps >= u) {
-                break;
-            }
-            obs = end.obs;
-        }
-        progress(episode + 1, episodes);
-    }
-    if ranked.len() != stored.len() {
-        return Err(PipelineError::artifact(
-            groups,
-            format!(
-                "the replay met {} labelled states, the folder holds {}",
-                ranked.len(),
-                stored.len()
-            ),
-        ));
-    }
+    let action_dim = policy.action_dim();
+    let replay = crate::replay::replay_groups(
+        task,
+        policy,
+        groups,
+        "value agreement",
+        |env, snap, chunks| {
+            let (p, steps) =
+                dillo_steer::oracle::value_after_chunks(env, snap, value, action_dim, chunks)
+                    .map_err(|e| PipelineError::stage("value agreement", e))?;
+            Ok((p.into_iter().map(|v| vec![v]).collect(), steps))
+        },
+        progress,
+    )?;
+    let ranked: Vec<_> = replay
+        .states
+        .iter()
+        .map(|s| dillo_eval::ranking::RankedGroup {
+            p: s.scores.iter().map(|c| c[0]).collect(),
+            q: s.q.clone(),
+        })
+        .collect();
     let agreement = ValueAgreement {
         metrics: dillo_eval::ranking::ranking_metrics(&ranked),
-        value_steps_per_state: value_steps as f64 / ranked.len().max(1) as f64,
+        value_steps_per_state: replay.candidate_steps as f64 / ranked.len().max(1) as f64,
         states: ranked.len(),
         wall_s: start.elapsed().as_secs_f64(),
     };
+    let scores = replay
+        .states
+        .into_iter()
+        .map(|s| (s.key, s.scores.into_iter().map(|c| c[0]).collect()))
+        .collect();
     Ok((agreement, scores))
 }

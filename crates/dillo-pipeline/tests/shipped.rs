@@ -220,3 +220,83 @@ fn the_shipped_libero_spatial_policy_verifies_and_loads() {
         "libero_object/pick_up_x",
     );
 }
+
+#[test]
+fn a_group_trained_student_ships_with_its_record_and_others_are_refused() {
+    use dillo_pipeline::counterfactual::{GroupStudentRecord, GROUP_STUDENT_DATA};
+    let repo = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let root = tempfile::tempdir().unwrap();
+    let shipped = root.path().join("drawer-open-v3");
+    copy_tree(&repo.join("shipped/drawer-open-v3"), &shipped);
+    let before = std::fs::read(shipped.join("MANIFEST.json")).unwrap();
+
+    // The shipped student was trained by `dillo train`: not a group-trained one.
+    let e = dillo_pipeline::manifest::ship_student(
+        &shipped,
+        &repo.join("shipped/drawer-open-v3/student"),
+        "test".into(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("train-student"), "{e}");
+    assert_eq!(
+        std::fs::read(shipped.join("MANIFEST.json")).unwrap(),
+        before
+    );
+
+    // The same weights with a group-training record, and a log that must not ship.
+    let student = root.path().join("group-student");
+    copy_tree(&repo.join("shipped/drawer-open-v3/student"), &student);
+    let record = GroupStudentRecord {
+        trained_on: GROUP_STUDENT_DATA.into(),
+        groups: vec!["runs/cf/train-42".into()],
+        states: 3372,
+        start: "fresh".into(),
+        epochs: 5,
+        lr: 1e-3,
+        rank_weight: 1.0,
+        q_weight: 1.0,
+        discount: 1.0,
+        wall_s: 12.5,
+    };
+    let write_config = |latent_dim: usize| {
+        let path = repo.join("shipped/drawer-open-v3/student/config.json");
+        let mut config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        config["provenance"] = serde_json::to_value(&record).unwrap();
+        config["latent_dim"] = latent_dim.into();
+        std::fs::write(student.join("config.json"), config.to_string()).unwrap();
+    };
+    write_config(256);
+    std::fs::write(student.join("train_log.jsonl"), "{}\n").unwrap();
+    let m = dillo_pipeline::manifest::ship_student(&shipped, &student, "train it".into()).unwrap();
+    let p = m.student.as_ref().unwrap();
+    assert_eq!(p.command, "train it");
+    assert_eq!(p.wall_s, 12.5);
+    assert!(
+        p.data.contains("3372 states") && p.data.contains("runs/cf/train-42"),
+        "{}",
+        p.data
+    );
+    assert!(!shipped.join("student/train_log.jsonl").exists());
+    assert!(!shipped.join("student.tmp").exists());
+    verify(&shipped).unwrap();
+    let meta = Student::read_meta(&shipped.join("student")).unwrap();
+    assert_eq!(
+        GroupStudentRecord::of(&meta.provenance),
+        Some(record.clone())
+    );
+
+    // A student for another latent size is refused by name, and nothing changes.
+    let shipped_manifest = std::fs::read(shipped.join("MANIFEST.json")).unwrap();
+    write_config(128);
+    let e = dillo_pipeline::manifest::ship_student(&shipped, &student, "x".into())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("D_z=128") && e.contains("D_z=256"), "{e}");
+    assert_eq!(
+        std::fs::read(shipped.join("MANIFEST.json")).unwrap(),
+        shipped_manifest
+    );
+    verify(&shipped).unwrap();
+}

@@ -1,7 +1,7 @@
 //! The value-model variant of the counterfactual teacher on the shipped drawer-open policy: V is
 //! fitted and scored on base episodes, and its labels are measured against a rollout-labelled
 //! groups folder by replaying that run's base episodes (whose candidates must match the stored
-//! ones exactly).
+//! ones exactly). The outcome cues replay it the same way.
 use std::path::PathBuf;
 
 use dillo_pipeline::value::{fit_value_model, value_agreement, ValueFitConfig};
@@ -93,6 +93,19 @@ fn the_value_model_fits_and_its_labels_replay_a_rollout_labelled_run() {
         after.iter().any(|r| r.q > 0.0 && r.q < 1.0),
         "V's scores, not counts"
     );
+
+    // The outcome cues of the same states: one ranking per cue, against the same q.
+    let cues = dillo_pipeline::cues::cue_report(task, p.as_ref(), &groups, |_, _| {}).unwrap();
+    assert_eq!(cues.states, labelled.groups);
+    assert_eq!(cues.cues.len(), dillo_teacher::cues::CUES.len());
+    assert_eq!(cues.states_with_spread, ag.metrics.groups_with_spread);
+    assert_eq!(cues.steps_per_state, ag.value_steps_per_state);
+    for c in &cues.cues {
+        assert!(
+            c.auc.is_nan() == (cues.pairs == 0) && (c.auc.is_nan() || (0.0..=1.0).contains(&c.auc)),
+            "{c:?}"
+        );
+    }
 
     // Another seed in the folder's record: the replay's candidates differ, and it says so.
     let info_path = groups.join("meta/info.json");

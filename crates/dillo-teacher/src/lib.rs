@@ -15,6 +15,7 @@
 
 pub mod annotate;
 pub mod counterfactual;
+pub mod cues;
 pub mod geometric;
 pub mod labelling;
 pub mod motion;

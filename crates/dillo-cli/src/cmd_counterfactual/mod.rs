@@ -3,7 +3,7 @@
 //! [`value`] (the value-model variant), [`train`] (critic and student on groups).
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use dillo_model::critic::MlpCritic;
 use dillo_sim::Task;
@@ -15,7 +15,7 @@ mod value;
 
 use label::LabelArgs;
 use train::{TrainCriticArgs, TrainStudentArgs};
-use value::{FitValueArgs, ValueLabelArgs};
+use value::{CueTableArgs, CuesArgs, FitValueArgs, ValueLabelArgs};
 
 #[derive(Args)]
 pub struct CounterfactualArgs {
@@ -47,10 +47,20 @@ enum CfCommand {
     /// are replayed, each candidate simulated for its chunk only and scored by V; the copy at OUT
     /// trains a critic like any groups folder.
     ValueLabel(ValueLabelArgs),
-    /// Add a trained critic to a shipped folder (`shipped/<task>/critic`, listed in its manifest).
-    Ship(ShipCriticArgs),
+    /// Which describable quantities of a candidate's outcome (distance of the fingers to the
+    /// object, its height, the gripper, the object's distance to its target, ...) rank the
+    /// candidates of one state by q: labelled states replayed, each cue's within-state AUC, also
+    /// at the resolution of words.
+    Cues(CuesArgs),
+    /// The markdown table of `cues` reports.
+    CueTable(CueTableArgs),
+    /// Add a trained critic (`shipped/<task>/critic`) or a student trained on groups
+    /// (`shipped/<task>/student`, f16) to a shipped folder, listed in its manifest.
+    Ship(ShipArgs),
     /// The markdown table of steering runs (`dillo steer eval` JSON files), arms and controls.
     Report(ReportArgs),
+    /// The markdown table of judges' ranking metrics (`eval-critic --out` JSON files).
+    ScoreTable(ScoreTableArgs),
 }
 
 #[derive(Args)]
@@ -70,29 +80,44 @@ struct ReportArgs {
 }
 
 #[derive(Args)]
-struct ShipCriticArgs {
+struct ScoreTableArgs {
+    /// `LABEL=PATH` of each `eval-critic` JSON (the label names the judge and its states).
+    #[arg(long = "score", required = true)]
+    scores: Vec<String>,
+    /// Markdown output (written atomically); printed too.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct ShipArgs {
     /// Task.
     #[arg(long)]
     task: Task,
     /// The critic folder written by `train-critic`.
+    #[arg(long, required_unless_present = "student", conflicts_with = "student")]
+    critic: Option<PathBuf>,
+    /// Or the student folder written by `train-student` (its data and wall time come from the
+    /// record saved with it).
     #[arg(long)]
-    critic: PathBuf,
+    student: Option<PathBuf>,
     /// The command that trained it (recorded in the manifest).
     #[arg(long)]
     command: String,
-    /// What it was trained on (recorded in the manifest).
-    #[arg(long)]
-    data: String,
-    /// Training wall time in seconds (recorded in the manifest).
-    #[arg(long)]
-    wall_s: f64,
+    /// What the critic was trained on (recorded in the manifest; required with --critic).
+    #[arg(long, conflicts_with = "student")]
+    data: Option<String>,
+    /// The critic's training wall time in seconds (recorded in the manifest; required with
+    /// --critic).
+    #[arg(long, conflicts_with = "student")]
+    wall_s: Option<f64>,
     /// The shipped folder (default shipped/<task>).
     #[arg(long)]
     shipped: Option<PathBuf>,
     /// Candidates per decision chosen for steering with this critic on validation variants,
     /// recorded in its config.json: `dillo steer eval` and `dillo demo` take it when `--n` is not
     /// given (default: none recorded; they use 10 with argmax).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "student")]
     candidates: Option<usize>,
 }
 
@@ -134,6 +159,8 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
         CfCommand::TrainCritic(a) => train::run_train(a),
         CfCommand::FitValue(a) => value::run_fit_value(a),
         CfCommand::ValueLabel(a) => value::run_value_label(a),
+        CfCommand::Cues(a) => value::run_cues(a),
+        CfCommand::CueTable(a) => value::run_cue_table(a),
         CfCommand::Report(a) => {
             let mut runs = Vec::new();
             for r in &a.runs {
@@ -153,24 +180,22 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             }
             crate::write_atomic(&a.out, table.as_bytes())
         }
-        CfCommand::Ship(a) => {
-            let shipped = a
-                .shipped
-                .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
-            let m = dillo_pipeline::manifest::ship_critic(
-                &shipped,
-                &a.critic,
-                a.candidates,
-                dillo_pipeline::manifest::Provenance {
-                    command: a.command,
-                    commit: dillo_pipeline::commands::git_commit(),
-                    data: a.data,
-                    wall_s: a.wall_s,
-                    source: a.critic.display().to_string(),
-                },
-            )?;
-            println!("{} files verified in {}", m.files.len(), shipped.display());
-            Ok(())
+        CfCommand::Ship(a) => ship(a),
+        CfCommand::ScoreTable(a) => {
+            let mut rows = Vec::new();
+            for r in &a.scores {
+                let Some((label, path)) = r.rsplit_once('=') else {
+                    bail!("--score '{r}': expected LABEL=PATH");
+                };
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading the scores {path}"))?;
+                let m: dillo_eval::ranking::RankingMetrics = serde_json::from_str(&text)
+                    .with_context(|| format!("{path} is not an eval-critic report"))?;
+                rows.push((label.to_string(), m));
+            }
+            let table = dillo_pipeline::counterfactual::ranking_table(&rows);
+            print!("{table}");
+            crate::write_atomic(&a.out, table.as_bytes())
         }
         CfCommand::TrainStudent(a) => train::run_train_student(a),
         CfCommand::EvalCritic(a) => {
@@ -193,6 +218,32 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn ship(a: ShipArgs) -> Result<()> {
+    use dillo_pipeline::manifest;
+    let shipped = a
+        .shipped
+        .unwrap_or_else(|| PathBuf::from("shipped").join(a.task.name()));
+    let m = match (a.critic, a.student) {
+        (Some(critic), _) => {
+            let (Some(data), Some(wall_s)) = (a.data, a.wall_s) else {
+                bail!("--critic needs --data and --wall-s (recorded in the manifest)");
+            };
+            let provenance = manifest::Provenance {
+                command: a.command,
+                commit: dillo_pipeline::commands::git_commit(),
+                data,
+                wall_s,
+                source: critic.display().to_string(),
+            };
+            manifest::ship_critic(&shipped, &critic, a.candidates, provenance)?
+        }
+        (None, Some(student)) => manifest::ship_student(&shipped, &student, a.command)?,
+        (None, None) => bail!("name --critic or --student"),
+    };
+    println!("{} files verified in {}", m.files.len(), shipped.display());
+    Ok(())
 }
 
 /// A progress callback `(done, total)` that moves `pb`.

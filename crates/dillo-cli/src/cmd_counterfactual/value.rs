@@ -1,5 +1,7 @@
 //! `dillo counterfactual fit-value` and `value-label`: the cheap variant of the teacher, a value
-//! model V(privileged state) fitted on the base policy's own outcomes.
+//! model V(privileged state) fitted on the base policy's own outcomes; and `cues`, which replays
+//! labelled states the same way to ask which describable quantities of the outcome rank the
+//! candidates.
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
@@ -95,6 +97,65 @@ pub(super) fn run_value_label(a: ValueLabelArgs) -> Result<()> {
         ag.wall_s
     );
     Ok(())
+}
+
+#[derive(Args)]
+pub(super) struct CuesArgs {
+    /// Task.
+    #[arg(long)]
+    task: Task,
+    /// The base policy's checkpoint (the one the groups were labelled with). Default
+    /// shipped/<task>/policy.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// The rollout-labelled groups folder whose states to replay.
+    #[arg(long)]
+    groups: PathBuf,
+    /// The report (JSON, written atomically); the table is printed.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub(super) fn run_cues(a: CuesArgs) -> Result<()> {
+    let policy = base_policy(a.task, a.policy.as_deref())?;
+    let pb = indicatif::ProgressBar::new(0);
+    let r = dillo_pipeline::cues::cue_report(a.task, policy.as_ref(), &a.groups, follow(&pb))?;
+    pb.finish_and_clear();
+    print!(
+        "{}",
+        dillo_pipeline::cues::cue_table(std::slice::from_ref(&r))
+    );
+    println!(
+        "{} states replayed, {:.0} environment steps per state, {:.1} s",
+        r.states, r.steps_per_state, r.wall_s
+    );
+    crate::write_json_atomically(&a.out, &serde_json::to_value(&r)?)
+}
+
+#[derive(Args)]
+pub(super) struct CueTableArgs {
+    /// Reports written by `dillo counterfactual cues`.
+    #[arg(long = "report", required = true)]
+    reports: Vec<PathBuf>,
+    /// Markdown output (written atomically); printed too.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub(super) fn run_cue_table(a: CueTableArgs) -> Result<()> {
+    let reports = a
+        .reports
+        .iter()
+        .map(|p| {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading the cue report {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a cue report", p.display()))
+        })
+        .collect::<Result<Vec<dillo_pipeline::cues::CueReport>>>()?;
+    let table = dillo_pipeline::cues::cue_table(&reports);
+    print!("{table}");
+    crate::write_atomic(&a.out, table.as_bytes())
 }
 
 /// The base policy at `dir`, else `shipped/<task>/policy`, on one CPU thread (simulation runs

@@ -635,13 +635,24 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
         };
         Ok(((policy, student), false))
     })?;
-    progress.finish(if has_student {
-        "policy, backbone and student loaded"
-    } else {
-        "policy loaded; no student shipped: no descriptions or verdict accuracy"
+    // A student trained on candidate groups alone judges but was never taught to describe, and
+    // its verdicts estimate q, not the geometric teacher's label: the description and verdict
+    // scores do not apply to it.
+    let verdicts_only = has_student
+        && Student::read_meta(&student_dir)
+            .ok()
+            .and_then(|m| crate::counterfactual::GroupStudentRecord::of(&m.provenance))
+            .is_some();
+    progress.finish(match (has_student, verdicts_only) {
+        (true, false) => "policy, backbone and student loaded",
+        (true, true) => {
+            "policy, backbone and student loaded; the student was trained on candidate groups \
+             only: no descriptions or verdict accuracy"
+        }
+        (false, _) => "policy loaded; no student shipped: no descriptions or verdict accuracy",
     });
     let student_eval = match &student {
-        Some(s) => Some(evaluate_student(
+        Some(s) if !verdicts_only => Some(evaluate_student(
             cfg,
             s,
             &policy_dir,
@@ -649,7 +660,7 @@ pub fn run_demo(cfg: &DemoConfig, progress: &mut dyn Progress) -> Result<DemoRep
             &mut timer,
             progress,
         )?),
-        None => None,
+        _ => None,
     };
 
     // --- steer: paired base vs steered episodes ---------------------------------------------
