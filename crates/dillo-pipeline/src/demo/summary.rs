@@ -104,6 +104,11 @@ impl DemoReport {
                 st.described_steps
             );
             w!(out, "| T2T (vs teacher text) | {} |", opt_pct(st.t2t));
+        } else if r.manifest.student.is_some() {
+            w!(
+                out,
+                "| student | trained on candidate groups only (it judges with `--steer-judge student`; it was not taught to describe): no verdict accuracy, T2O or T2T |"
+            );
         } else {
             w!(
                 out,
