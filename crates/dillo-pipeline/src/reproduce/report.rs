@@ -600,6 +600,22 @@ mod tests {
                 },
             );
         }
+        // The counterfactual arm: the critic's argmax run, its own section.
+        write(
+            &task.join(format!("steer/{COUNTERFACTUAL_STEER}.json")),
+            &SteerRunFile {
+                judge: "critic cf/critic".into(),
+                report: PairedReport {
+                    task: "soccer-v3".into(),
+                    base: arm(20),
+                    steered: arm(35),
+                    steered_only: 16,
+                    base_only: 1,
+                    mcnemar_p: 2.6e-4,
+                    ..PairedReport::default()
+                },
+            },
+        );
         // Two runs of the multistage student (the second resumed): 30 s + 50 s.
         let log: String = [10.0, 30.0, 5.0, 50.0]
             .iter()
@@ -660,6 +676,16 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("| soccer-v3 | – | 80 s | – | – |"), "{md}");
+        assert!(
+            md.contains("## Steering with the counterfactual critic"),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "| soccer-v3 | MT1 1042 | critic cf/critic | 40.0 % [30.0, 50.0] (20/50) | 70.0 %"
+            ),
+            "{md}"
+        );
         // Missing runs are dashes or absent rows, never numbers; a linked stage is named.
         assert!(!md.contains("oracle diagnostic"), "{md}");
         assert!(
