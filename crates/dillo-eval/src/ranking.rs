@@ -19,11 +19,21 @@ pub struct RankedGroup {
 /// One bin of the calibration table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationBin {
+    #[serde(deserialize_with = "null_as_nan")]
     pub p_lo: f64,
+    #[serde(deserialize_with = "null_as_nan")]
     pub p_hi: f64,
     pub count: usize,
+    #[serde(deserialize_with = "null_as_nan")]
     pub mean_p: f64,
+    #[serde(deserialize_with = "null_as_nan")]
     pub mean_q: f64,
+}
+
+/// A number that JSON wrote as `null` (serde_json writes NaN so: no pairs, no states) reads
+/// back as NaN.
+fn null_as_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// The ranking metrics of a set of states.
@@ -36,20 +46,28 @@ pub struct RankingMetrics {
     /// Candidate pairs of one state with different q.
     pub pairs: usize,
     /// Within-state AUC over those pairs (NaN when there are none).
+    #[serde(deserialize_with = "null_as_nan")]
     pub within_state_auc: f64,
     /// Mean regret of the judge's argmax, over all states.
+    #[serde(deserialize_with = "null_as_nan")]
     pub regret: f64,
     /// Mean regret of candidate 0 (the base policy's own sample).
+    #[serde(deserialize_with = "null_as_nan")]
     pub regret_first: f64,
     /// Mean regret of a uniformly random candidate (its expectation).
+    #[serde(deserialize_with = "null_as_nan")]
     pub regret_random: f64,
     /// Mean q of the best candidate, of the judge's argmax, of candidate 0.
+    #[serde(deserialize_with = "null_as_nan")]
     pub q_best: f64,
+    #[serde(deserialize_with = "null_as_nan")]
     pub q_chosen: f64,
+    #[serde(deserialize_with = "null_as_nan")]
     pub q_first: f64,
     /// Calibration of p against q (ten bins of p).
     pub calibration: Vec<CalibrationBin>,
     /// Size-weighted mean |mean p - mean q| over the bins.
+    #[serde(deserialize_with = "null_as_nan")]
     pub calibration_error: f64,
 }
 
@@ -165,6 +183,20 @@ pub fn ranking_metrics(groups: &[RankedGroup]) -> RankingMetrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn metrics_without_pairs_survive_a_json_round_trip() {
+        let m = ranking_metrics(&[RankedGroup {
+            p: vec![0.3, 0.7],
+            q: vec![1.0, 1.0],
+        }]);
+        assert!(m.within_state_auc.is_nan());
+        let back: RankingMetrics =
+            serde_json::from_str(&serde_json::to_string(&m).unwrap()).unwrap();
+        assert!(back.within_state_auc.is_nan());
+        assert_eq!(back.groups, 1);
+        assert_eq!(back.regret, m.regret);
+    }
 
     #[test]
     fn a_perfect_ranker_has_auc_one_and_no_regret() {

@@ -1,6 +1,7 @@
 //! The LIBERO report: per suite, the scripted experts' success, ACT's success per checkpoint, the
-//! collected data, verdict accuracy against the teacher, base vs steered success and the bridge's
-//! overhead, read from the files the stages wrote (nothing is typed in by hand).
+//! collected data, verdict accuracy against the teacher, the counterfactual teacher's labels and
+//! the judges' ranking of them, base vs steered success against judge-free controls and the
+//! bridge's overhead, read from the files the stages wrote (nothing is typed in by hand).
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -25,8 +26,16 @@ pub struct ReportInputs {
     pub demos: Option<PathBuf>,
     /// An ACT training folder (`dillo libero train-act --out`): its periodic evaluations.
     pub act_run: Option<PathBuf>,
-    /// `dillo libero eval` output over the ACT checkpoints.
-    pub act_eval: Option<PathBuf>,
+    /// `dillo libero eval` outputs over the ACT checkpoints (one file per policy or setting; each
+    /// row is named by its file and checkpoint).
+    pub act_eval: Vec<PathBuf>,
+    /// `bridges/libero/expert_success.py` outputs: the scripted experts on fixed initial states.
+    pub expert_measurements: Vec<PathBuf>,
+    /// Counterfactual candidate groups (`dillo libero label`): the labelled states per suite.
+    pub groups: Vec<PathBuf>,
+    /// `(label, path)` of `dillo counterfactual eval-critic` outputs: a judge's within-state
+    /// ranking on labelled states.
+    pub rankings: Vec<(String, PathBuf)>,
     /// The collected dataset (annotated).
     pub data: Option<PathBuf>,
     /// Annotation set the verdicts are scored against ["geometric"].
@@ -95,6 +104,23 @@ pub struct VerdictRow {
     pub majority: f64,
 }
 
+/// The counterfactual teacher's labels of one suite.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelRow {
+    /// Suite, or `all`.
+    pub suite: String,
+    /// Tasks labelled.
+    pub tasks: usize,
+    /// Labelled states (groups).
+    pub states: usize,
+    /// Candidates (labelled tuples).
+    pub candidates: usize,
+    /// States whose candidates differ in q (the only ones where a choice matters).
+    pub states_with_spread: usize,
+    /// Mean q over the candidates.
+    pub mean_q: f64,
+}
+
 /// Steering of one judge on one suite.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SteerRow {
@@ -111,6 +137,9 @@ pub struct SteerRow {
 pub struct Report {
     /// Scripted experts per suite (kept demonstrations / attempted).
     pub experts: Vec<SuiteSuccess>,
+    /// Scripted experts per suite on fixed initial states (`expert_success.py`), one row per file.
+    #[serde(default)]
+    pub experts_measured: Vec<(String, Vec<SuiteSuccess>)>,
     /// ACT at each periodic evaluation of its training run.
     pub act_training: Vec<ActRow>,
     /// ACT per checkpoint (`dillo libero eval`).
@@ -122,6 +151,12 @@ pub struct Report {
     pub collected_success: Vec<(String, Vec<SuiteSuccess>)>,
     /// Verdict accuracy per method and suite.
     pub verdicts: Vec<VerdictRow>,
+    /// The counterfactual teacher's labelled states per suite.
+    #[serde(default)]
+    pub labels: Vec<LabelRow>,
+    /// Judges' within-state ranking of labelled candidates: (label, metrics).
+    #[serde(default)]
+    pub rankings: Vec<(String, dillo_eval::ranking::RankingMetrics)>,
     /// Steering per judge and suite.
     pub steering: Vec<SteerRow>,
     /// The bridge benchmark, as `dillo bridge bench --json` wrote it.
@@ -198,7 +233,21 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
         r.sources
             .push(format!("ACT training run: {}", dir.display()));
     }
-    if let Some(path) = &inputs.act_eval {
+    for path in &inputs.expert_measurements {
+        let file: ExpertMeasurement = read_json(path)?;
+        let tasks = file
+            .tasks
+            .into_iter()
+            .filter(|(_, t)| t.has_expert)
+            .map(|(name, t)| (name, t.successes, t.episodes));
+        r.experts_measured
+            .push((file_stem(path), suite_rates(tasks)));
+        r.sources.push(format!(
+            "scripted experts on fixed states: {}",
+            path.display()
+        ));
+    }
+    for path in &inputs.act_eval {
         let file: EvalFile = read_json(path)?;
         for c in &file.results {
             let tasks = c
@@ -206,7 +255,7 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
                 .iter()
                 .map(|e| (e.task.clone(), e.success as usize, 1));
             r.act.push(ActRow {
-                label: c.label.clone(),
+                label: format!("{}: {}", file_stem(path), c.label),
                 policy: c.policy.clone(),
                 train_updates: c.train_updates,
                 suites: suite_rates(tasks),
@@ -307,6 +356,18 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
         r.sources
             .push(format!("data: {} (annotations '{name}')", dir.display()));
     }
+    if !inputs.groups.is_empty() {
+        r.labels = label_rows(&inputs.groups)?;
+        for g in &inputs.groups {
+            r.sources
+                .push(format!("counterfactual groups: {}", g.display()));
+        }
+    }
+    for (label, path) in &inputs.rankings {
+        r.rankings.push((label.clone(), read_json(path)?));
+        r.sources
+            .push(format!("ranking of {label}: {}", path.display()));
+    }
     for path in &inputs.steer {
         let file: SteerFile = read_json(path)?;
         let rule = format!(
@@ -331,6 +392,86 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
             .push(format!("bridge benchmark: {}", path.display()));
     }
     Ok(r)
+}
+
+/// What `bridges/libero/expert_success.py` writes: per task, successes of the expert.
+#[derive(Deserialize)]
+struct ExpertMeasurement {
+    tasks: std::collections::BTreeMap<String, ExpertTask>,
+}
+
+#[derive(Deserialize)]
+struct ExpertTask {
+    has_expert: bool,
+    successes: usize,
+    episodes: usize,
+}
+
+fn file_stem(path: &Path) -> String {
+    path.file_stem()
+        .map_or_else(String::new, |s| s.to_string_lossy().into_owned())
+}
+
+/// Labelled states of one task or suite, summed.
+#[derive(Debug, Clone, Copy, Default)]
+struct LabelCounts {
+    states: usize,
+    candidates: usize,
+    with_spread: usize,
+    q_sum: f64,
+}
+
+impl LabelCounts {
+    fn add(self, o: LabelCounts) -> LabelCounts {
+        LabelCounts {
+            states: self.states + o.states,
+            candidates: self.candidates + o.candidates,
+            with_spread: self.with_spread + o.with_spread,
+            q_sum: self.q_sum + o.q_sum,
+        }
+    }
+}
+
+/// The labelled states of `dirs` per suite, then `all`.
+fn label_rows(dirs: &[PathBuf]) -> Result<Vec<LabelRow>> {
+    use dillo_data::groups::{by_group, GroupsDir};
+    let mut per_task: Vec<(String, LabelCounts)> = Vec::new();
+    for d in dirs {
+        let g = GroupsDir::open(d)?;
+        let task = g.info().task.clone();
+        let rows = g.read_all()?;
+        let mut c = LabelCounts::default();
+        for group in by_group(&rows) {
+            c = c.add(LabelCounts {
+                states: 1,
+                candidates: group.len(),
+                with_spread: group.iter().any(|r| r.q != group[0].q) as usize,
+                q_sum: group.iter().map(|r| r.q).sum(),
+            });
+        }
+        match per_task.iter_mut().find(|(t, _)| *t == task) {
+            Some((_, t)) => *t = t.add(c),
+            None => per_task.push((task, c)),
+        }
+    }
+    let row = |suite: String, counts: &[LabelCounts]| {
+        let sum = counts.iter().fold(LabelCounts::default(), |a, &c| a.add(c));
+        LabelRow {
+            suite,
+            tasks: counts.len(),
+            states: sum.states,
+            candidates: sum.candidates,
+            states_with_spread: sum.with_spread,
+            mean_q: sum.q_sum / sum.candidates.max(1) as f64,
+        }
+    };
+    let mut out: Vec<LabelRow> = by_suite(per_task.iter().map(|(t, c)| (t.clone(), *c)))
+        .into_iter()
+        .map(|(suite, counts)| row(suite, &counts))
+        .collect();
+    let all: Vec<LabelCounts> = per_task.iter().map(|(_, c)| *c).collect();
+    out.push(row("all".into(), &all));
+    Ok(out)
 }
 
 fn pct(x: f64) -> String {
@@ -366,6 +507,11 @@ fn suites_of(r: &Report) -> Vec<String> {
                 .flat_map(|a| a.suites.iter().map(|s| &s.suite)),
         )
         .chain(r.data.iter().map(|d| &d.suite))
+        .chain(
+            r.experts_measured
+                .iter()
+                .flat_map(|(_, v)| v.iter().map(|s| &s.suite)),
+        )
         .chain(r.steering.iter().map(|s| &s.report.task));
     for n in names {
         if n != "all" && !out.contains(n) {
@@ -383,8 +529,10 @@ pub fn to_markdown(r: &Report) -> String {
         "# DILLO on LIBERO (Object, Spatial, Goal)\n\n\
          Demonstrations are scripted (a privileged expert per task, success-filtered), not LIBERO's \
          human demonstrations. Observations are the adapter's 24-value state, not images. Each \
-         stage starts from initial states no earlier stage used (demonstrations 0-9, ACT \
-         evaluation from 10, collection from 20, steering from 35). Intervals are 95 % Wilson.\n\n",
+         stage starts from initial states no earlier stage used: demonstrations from LIBERO's \
+         sampler (states 50-79 of its stream) for the per-suite policies, ACT's periodic \
+         evaluation from fixed state 10, its held-out evaluation 13-19, collection and \
+         counterfactual labels from 20, steering from 35. Intervals are 95 % Wilson.\n\n",
     );
     let header = |first: &str| {
         let mut h = format!("| {first} |");
@@ -414,6 +562,14 @@ pub fn to_markdown(r: &Report) -> String {
         md.push_str("## Scripted experts (kept / attempted demonstrations)\n\n");
         md.push_str(&header("expert"));
         md.push_str(&row("scripted".into(), &r.experts));
+        md.push('\n');
+    }
+    if !r.experts_measured.is_empty() {
+        md.push_str("## Scripted experts on fixed initial states (`bridges/libero/expert_success.py`; tasks with an expert)\n\n");
+        md.push_str(&header("measurement"));
+        for (name, rates) in &r.experts_measured {
+            md.push_str(&row(name.clone(), rates));
+        }
         md.push('\n');
     }
     if !r.act_training.is_empty() {
@@ -471,6 +627,35 @@ pub fn to_markdown(r: &Report) -> String {
                 opt_pct(v.balanced_accuracy),
                 v.roc_auc.map_or("-".into(), |a| format!("{a:.3}")),
                 pct(v.majority)
+            ));
+        }
+        md.push('\n');
+    }
+    if !r.labels.is_empty() {
+        md.push_str("## Counterfactual labels (`dillo libero label`: each candidate executed from the state's snapshot, then the base policy finishes)\n\n");
+        md.push_str("| suite | tasks | labelled states | candidates | states with differing q | mean q |\n|---|---|---|---|---|---|\n");
+        for l in &r.labels {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {:.3} |\n",
+                l.suite, l.tasks, l.states, l.candidates, l.states_with_spread, l.mean_q
+            ));
+        }
+        md.push('\n');
+    }
+    if !r.rankings.is_empty() {
+        md.push_str("## Judges' ranking of the candidates of one state (`dillo counterfactual eval-critic`)\n\n");
+        md.push_str("| judge, states | states with differing q (pairs) | within-state AUC | regret (candidate 1 / random) | calibration error |\n|---|---|---|---|---|\n");
+        for (label, m) in &r.rankings {
+            md.push_str(&format!(
+                "| {label}, {} | {} ({}) | {:.3} | {:.3} ({:.3} / {:.3}) | {:.3} |\n",
+                m.groups,
+                m.groups_with_spread,
+                m.pairs,
+                m.within_state_auc,
+                m.regret,
+                m.regret_first,
+                m.regret_random,
+                m.calibration_error
             ));
         }
         md.push('\n');

@@ -97,6 +97,56 @@ fn bridged_episodes_are_labelled_from_stored_states_the_same_with_any_worker_cou
     assert_eq!(starts, [20, 21]);
     assert!(a.iter().all(|r| (0.0..=1.0).contains(&r.q)));
     assert!(a.iter().all(|r| r.latent.len() == p.latent_dim()));
+    // The report counts the labelled states of each groups folder (the toy task has no suite
+    // prefix, so it is its own suite), and reads a ranking file.
+    let ranking = dir.path().join("ranking.json");
+    let groups: Vec<dillo_eval::ranking::RankedGroup> = dillo_data::groups::by_group(&a)
+        .into_iter()
+        .map(|g| dillo_eval::ranking::RankedGroup {
+            p: g.iter().map(|r| r.q).collect(),
+            q: g.iter().map(|r| r.q).collect(),
+        })
+        .collect();
+    let metrics = dillo_eval::ranking::ranking_metrics(&groups);
+    std::fs::write(&ranking, serde_json::to_string(&metrics).unwrap()).unwrap();
+    // An `expert_success.py` measurement: tasks without an expert are left out.
+    let experts = dir.path().join("expert_goal.json");
+    std::fs::write(
+        &experts,
+        r#"{"tasks": {"libero_goal/a": {"has_expert": true, "successes": 2, "episodes": 3},
+                      "libero_goal/b": {"has_expert": false, "successes": 0, "episodes": 0}}}"#,
+    )
+    .unwrap();
+    let report = dillo_libero::report::build(&dillo_libero::report::ReportInputs {
+        expert_measurements: vec![experts],
+        groups: vec![one.clone(), two.clone()],
+        rankings: vec![("the oracle".into(), ranking)],
+        ..Default::default()
+    })
+    .unwrap();
+    let all = report.labels.last().unwrap();
+    assert_eq!(all.suite, "all");
+    assert_eq!(
+        (all.states, all.candidates),
+        (2 * r.groups, 2 * r.candidates)
+    );
+    assert_eq!(all.states_with_spread, 2 * metrics.groups_with_spread);
+    let (name, rates) = &report.experts_measured[0];
+    assert_eq!(name, "expert_goal");
+    assert_eq!(
+        (
+            rates[0].suite.as_str(),
+            rates[0].success.successes,
+            rates[0].success.episodes
+        ),
+        ("libero_goal", 2, 3)
+    );
+    let md = dillo_libero::report::to_markdown(&report);
+    assert!(md.contains("## Counterfactual labels"), "{md}");
+    assert!(
+        md.contains(&format!("| the oracle, {} |", r.groups)),
+        "{md}"
+    );
     // A finished run is skipped.
     let again = label(&one, 1);
     assert_eq!((again.units_labelled, again.units_skipped), (0, 4));

@@ -307,12 +307,13 @@ fn demonstrations_train_act_which_is_evaluated_collected_and_steered_through_the
     let report = build(&ReportInputs {
         demos: Some(demo_dir),
         act_run: Some(run.clone()),
-        act_eval: Some(eval_path),
+        act_eval: vec![eval_path],
         data: Some(data.clone()),
         annotations: "geometric".into(),
         predictions: vec![pred_path],
         steer: vec![steer_path],
         bench: None,
+        ..ReportInputs::default()
     })
     .unwrap();
     let all = |v: &[SuiteSuccess]| v.iter().find(|s| s.suite == "all").unwrap().success;

@@ -13,9 +13,20 @@ pub(super) struct ReportArgs {
     /// ACT training folder (its periodic evaluations, `OUT/evals.jsonl`).
     #[arg(long)]
     act_run: Option<PathBuf>,
-    /// `dillo libero eval` output over the ACT checkpoints.
-    #[arg(long)]
-    act_eval: Option<PathBuf>,
+    /// `dillo libero eval` outputs over the ACT checkpoints (comma-separated; each row is named by
+    /// its file and checkpoint).
+    #[arg(long, value_delimiter = ',')]
+    act_eval: Vec<PathBuf>,
+    /// `bridges/libero/expert_success.py` outputs: the experts on fixed initial states
+    /// (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    experts: Vec<PathBuf>,
+    /// Counterfactual groups folders (`dillo libero label`; comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    groups: Vec<PathBuf>,
+    /// `LABEL=PATH` of a `dillo counterfactual eval-critic --out` file (repeatable).
+    #[arg(long = "ranking")]
+    rankings: Vec<String>,
     /// The collected, annotated dataset.
     #[arg(long)]
     data: Option<PathBuf>,
@@ -40,10 +51,20 @@ pub(super) fn run(a: ReportArgs) -> Result<()> {
     if a.data.is_none() && !a.predictions.is_empty() {
         bail!("--predictions are scored against --data's annotations: give --data too");
     }
+    let mut rankings = Vec::new();
+    for r in &a.rankings {
+        let Some((label, path)) = r.rsplit_once('=') else {
+            bail!("--ranking '{r}': expected LABEL=PATH");
+        };
+        rankings.push((label.to_string(), PathBuf::from(path)));
+    }
     let inputs = ReportInputs {
         demos: a.demos,
         act_run: a.act_run,
         act_eval: a.act_eval,
+        expert_measurements: a.experts,
+        groups: a.groups,
+        rankings,
         data: a.data,
         annotations: a.annotations,
         predictions: a.predictions,
