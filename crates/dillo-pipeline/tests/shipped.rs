@@ -222,6 +222,11 @@ fn the_shipped_libero_spatial_policy_verifies_and_loads() {
 }
 
 #[test]
+fn the_shipped_libero_goal_policy_verifies_and_loads() {
+    check_shipped_libero_policy("libero-goal", "libero_goal", 6, "libero_spatial/pick_up_x");
+}
+
+#[test]
 fn a_group_trained_student_ships_with_its_record_and_others_are_refused() {
     use dillo_pipeline::counterfactual::{GroupStudentRecord, GROUP_STUDENT_DATA};
     let repo = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
