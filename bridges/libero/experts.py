@@ -410,40 +410,89 @@ class Push(Expert):
         return self.goto(v, np.array([v.hand[0], v.hand[1], zp + 0.12]), CLOSE)
 
 
-class TurnOn(Expert):
-    """Sweep the closed gripper around the knob hinge (+z, counter-clockwise from above)."""
+def knob_ridge(te):
+    """The stove knob's grip ridge: the top of its highest collision geom and the horizontal
+    angle of that geom's long side (the knob is a flat disc with one bar standing on it)."""
+    m, d = te.sim.model, te.sim.data
+    best = None
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] != te.knob_body or not (m.geom_contype[g] or m.geom_conaffinity[g]):
+            continue
+        R = d.geom_xmat[g].reshape(3, 3)
+        h = np.asarray(m.geom_size[g][:3])
+        top = float(d.geom_xpos[g][2] + np.abs(R[2]) @ h)
+        if best is None or top > best[0]:
+            # the box axis with the longest horizontal extent
+            ext = [h[i] * np.linalg.norm(R[:2, i]) for i in range(3)]
+            i = int(np.argmax(ext))
+            best = (top, math.atan2(R[1, i], R[0, i]))
+    return best
 
-    RADIUS, START = 0.04, -1.0
+
+class TurnOn(Expert):
+    """Grasp the knob's ridge from above (fingers closing across it, the grip site on the hinge
+    axis) and twist the gripper counter-clockwise about z, which turns the knob with it.
+
+    mem: grasp point (3), the gripper yaw at the grasp, the knob angle at the last stall check."""
+
+    DEPTH = 0.02     # grip site below the ridge top (the finger pads clear the disc under it)
+    ON = 0.8         # knob angle to turn to (LIBERO counts the stove on from 0.5)
+    LEAD = 0.35      # how far the commanded gripper yaw runs ahead of the knob, rad
+
+    def twist_rotation(self, yaw):
+        return _rz(yaw) @ R_DOWN
 
     def _act(self, v):
-        k = v.obj_pos
-        lo, hi = body_aabb(self.te, self.te.obj_name)
-        z = float(v.te.sim.data.xpos[v.te.knob_body][2]) + 0.025
         ph = self.phase
         q = v.joint
-        if ph == 0:
-            self.mem[0] = self.START
-            p = k + self.RADIUS * np.array([math.cos(self.START), math.sin(self.START), 0])
-            goal = np.array([p[0], p[1], z + 0.08])
-            if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 80:
+        if ph == 0:  # above the ridge, open, turned so the fingers close across it
+            if self.count == 0:
+                top, ridge = knob_ridge(self.te)
+                gp = np.array([v.obj_pos[0], v.obj_pos[1], top - self.DEPTH])
+                self.mem[0:3] = list(gp)
+                # fingers close along the hand's y axis (world y at yaw 0): across the ridge
+                # when the yaw equals the ridge angle; of the two symmetric yaws, the nearer
+                psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
+                self.yaw = min((ridge + k * math.pi for k in (-2, -1, 0, 1, 2)),
+                               key=lambda y: abs(math.remainder(y - psi, 2 * math.pi)))
+                self.yaw = math.remainder(self.yaw, 2 * math.pi)
+                self.mem[3] = self.yaw - q  # the gripper yaw that matches knob angle 0
+            gp = np.array(self.mem[0:3])
+            goal = gp + np.array([0, 0, 0.08])
+            R = self.twist_rotation(self.yaw)
+            if (np.linalg.norm(goal - v.hand) < 0.01 and _rot_err(R, v.hand_R) < 0.05) or self.count > 80:
                 self.next(1)
-            return self.goto(v, goal, CLOSE)
-        th = self.mem[0]
-        p = k + self.RADIUS * np.array([math.cos(th), math.sin(th), 0])
-        if ph == 1:
-            goal = np.array([p[0], p[1], z])
-            if np.linalg.norm(goal - v.hand) < 0.008 or self.count > 40:
+            return self.goto(v, goal, OPEN, R_target=R)
+        gp = np.array(self.mem[0:3])
+        if ph == 1:  # straight down onto the ridge
+            if np.linalg.norm(gp - v.hand) < 0.006 or self.count > 40:
                 self.next(2)
-            return self.goto(v, goal, CLOSE)
-        if ph == 2:
-            if q > 0.9 or self.count > 120:
+            return self.goto(v, gp, OPEN, R_target=self.twist_rotation(self.yaw))
+        if ph == 2:  # close on it
+            if self.count >= 12:
+                self.mem[4] = q
                 self.next(3)
-            # advance the angle only as far as the hand keeps up
-            hand_th = math.atan2(v.hand[1] - k[1], v.hand[0] - k[0])
-            self.mem[0] = min(th + 0.08, hand_th + 0.25, 1.6)
-            p = k + self.RADIUS * np.array([math.cos(self.mem[0]), math.sin(self.mem[0]), 0])
-            return self.goto(v, np.array([p[0], p[1], z]), CLOSE, gain=8.0)
-        return self.goto(v, np.array([v.hand[0], v.hand[1], z + 0.1]), CLOSE)
+            return self.goto(v, gp, CLOSE, R_target=self.twist_rotation(self.yaw))
+        if ph == 3:  # twist, the commanded yaw leading the knob angle by LEAD
+            if q > self.ON:
+                self.next(4)
+            elif self.count % 20 == 19:
+                if q < self.mem[4] + 0.02 or self.count > 120:  # slipped off or stuck: again
+                    self.retries += 1
+                    self.next(5)
+                self.mem[4] = q
+            yaw = self.mem[3] + min(q + self.LEAD, self.ON + 0.1)
+            return self.goto(v, gp, CLOSE, R_target=self.twist_rotation(yaw))
+        if ph == 4:  # let go and rise, the gripper keeping its yaw
+            yaw = self.mem[3] + q
+            up = gp + np.array([0, 0, 0.06 if self.count > 8 else 0.0])
+            return self.goto(v, up, OPEN, R_target=self.twist_rotation(yaw))
+        if ph == 5:  # retry: open and rise, then start over from the knob as it is now
+            if self.count >= 12:
+                self.next(0)
+            yaw = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
+            return self.goto(v, gp + np.array([0, 0, 0.05]), OPEN, R_target=self.twist_rotation(yaw))
+        return np.zeros(7)
 
 
 def _front_grasp_rotation(u):
