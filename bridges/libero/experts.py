@@ -509,45 +509,70 @@ def _rot_err(R_target, R):
     return float(np.linalg.norm(_axis_angle(R_target @ R.T)))
 
 
+def hold_opening(v, want, tol=0.08):
+    """Gripper action that drives the opening towards `want` and then holds it (the Panda
+    gripper integrates the sign of its action; 0 keeps the fingers where they are)."""
+    if v.opening < want - tol:
+        return OPEN
+    if v.opening > want + tol:
+        return CLOSE
+    return 0.0
+
+
 class OpenDrawer(Expert):
     """Turn the gripper horizontal facing the drawer front, close the fingers around the handle
-    bar (one above, one below), pull along the opening direction, let go and back off."""
+    bar (one above, one below), pull along the opening direction, let go and back off.
+
+    The fingers stay half open on the way in: fully open, the lower one hangs below the bar far
+    enough to catch the rim of a plate standing in front of the cabinet. The hand reaches the
+    front from above, so that it does not sweep through objects on the table while it turns."""
 
     OPENED = -0.152  # slide qpos to pull to (LIBERO counts the drawer open below -0.14)
+    STANDOFF = 0.12  # the pre-grasp point, in front of the bar along the opening direction
+    CLEAR = 0.08     # approach height above the pre-grasp point
+    HALF = 0.5       # gripper opening on the way in (the fingers ~2 cm above and below the bar)
+    RAISE = 0.006    # grip site above the bar centre: the lower finger has the least room
 
     def _act(self, v):
         dr = v.te.drawer
-        h = dr.handle_pos()
+        h = dr.handle_pos() + np.array([0.0, 0.0, self.RAISE])
         q = dr.qpos()
         u = dr.open_dir
         Rf = _front_grasp_rotation(u)
         ph = self.phase
-        if ph == 0:  # in front of the handle, turning the gripper
-            goal = h + u * 0.12
+        if ph == 0:  # above the pre-grasp point, turning the gripper (never lower than now)
+            goal = h + u * self.STANDOFF + np.array([0.0, 0.0, self.CLEAR])
+            if np.linalg.norm((goal - v.hand)[:2]) > 0.03:
+                goal[2] = max(goal[2], v.hand[2])
             if (np.linalg.norm(goal - v.hand) < 0.015 and _rot_err(Rf, v.hand_R) < 0.08) or self.count > 80:
                 self.next(1)
-            return self.goto(v, goal, OPEN, R_target=Rf)
-        if ph == 1:  # move in onto the bar
+            return self.goto(v, goal, hold_opening(v, self.HALF), R_target=Rf)
+        if ph == 1:  # down in front of the bar
+            goal = h + u * self.STANDOFF
+            if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 40:
+                self.next(2)
+            return self.goto(v, goal, hold_opening(v, self.HALF), R_target=Rf)
+        if ph == 2:  # move in onto the bar
             goal = h + u * 0.004
             if np.linalg.norm(goal - v.hand) < 0.006 or self.count > 40:
-                self.next(2)
-            return self.goto(v, goal, OPEN, R_target=Rf)
-        if ph == 2:  # close
-            if self.count >= 12:
                 self.next(3)
-            return self.goto(v, h + u * 0.004, CLOSE, R_target=Rf)
-        if ph == 3:  # pull
-            if q < self.OPENED or self.count > 80:
+            return self.goto(v, goal, hold_opening(v, self.HALF), R_target=Rf)
+        if ph == 3:  # close
+            if self.count >= 12:
                 self.next(4)
-            return self.goto(v, h + u * 0.035, CLOSE, R_target=Rf)
-        if ph == 4:  # let go
-            if self.count >= 8:
+            return self.goto(v, h + u * 0.004, CLOSE, R_target=Rf)
+        if ph == 4:  # pull
+            if q < self.OPENED or self.count > 80:
                 self.next(5)
+            return self.goto(v, h + u * 0.035, CLOSE, R_target=Rf)
+        if ph == 5:  # let go
+            if self.count >= 8:
+                self.next(6)
             return self.goto(v, v.hand, OPEN, R_target=Rf)
-        if ph == 5:  # back off
+        if ph == 6:  # back off
             goal = h + u * 0.10
             if np.linalg.norm(goal - v.hand) < 0.02 or self.count > 40:
-                self.next(6)
+                self.next(7)
             return self.goto(v, goal, OPEN, R_target=Rf)
         # rise and turn the gripper back down
         return self.goto(v, h + u * 0.10 + np.array([0.0, 0.0, 0.10]), OPEN)
@@ -582,7 +607,7 @@ class Sequence(Expert):
 
     def act(self, v):
         if self.phase == 0:
-            if v.te.drawer.qpos() < -0.14 and (self.a.phase == 0 or (self.a.phase >= 6 and self.a.count > 15)):
+            if v.te.drawer.qpos() < -0.14 and (self.a.phase == 0 or (self.a.phase >= 7 and self.a.count > 15)):
                 self.phase = 1
             else:
                 return self.a.act(v)
