@@ -246,6 +246,10 @@ class PickPlace(Expert):
     """mem: grasp point minus object position (3), object bottom when grasped, hand height at
     the last stall check, hand-above-object-bottom when lifted."""
 
+    RIM_INSET = 0.012  # a rim grasp's centre inside the object's outer edge
+    RIM_DEPTH = 0.012  # and below its top
+    CARRY_CLEAR = 0.06  # carried object's bottom above the target's top
+
     def grasp_point(self, v):
         """Where the grip site goes, and (in self.yaw) how the gripper turns about z."""
         pts = object_points(self.te, self.te.obj_name)
@@ -276,7 +280,7 @@ class PickPlace(Expert):
         # Wider than the gripper every way (a bowl): take the rim, fingers straddling the wall,
         # on whichever of the four sides leaves the most room for the outer finger and the hand.
         c = (lo + hi) / 2
-        z = hi[2] - 0.012
+        z = hi[2] - self.RIM_DEPTH
         obbs = obstacle_boxes(self.te, exclude=self.te.obj_name)
         best = None
         for out, yaw in (((0, 1), 0.0), ((0, -1), 0.0), ((1, 0), math.pi / 2), ((-1, 0), math.pi / 2)):
@@ -284,7 +288,7 @@ class PickPlace(Expert):
             edge = hi if out.sum() > 0 else lo
             gp = c.copy()
             k = 0 if out[0] else 1
-            gp[k] = edge[k] - 0.012 * out[k]
+            gp[k] = edge[k] - self.RIM_INSET * out[k]
             gp[2] = z
             room = min(_dist_to_boxes(p, obbs) for p in self.rim_probes(gp, out))
             # enough room (1.2 cm past the open outer finger) first, then the side nearest the
@@ -296,6 +300,10 @@ class PickPlace(Expert):
         self.yaw = best[2]
         return best[1]
 
+    def travel_height(self, v):
+        """The least height of the hand on its way to above the grasp point."""
+        return v.hand[2]
+
     def rim_probes(self, gp, out):
         """Points that must stay clear of other objects for a rim grasp at gp with the outer
         finger on side `out`: the outer finger, above it, and the hand over both sides."""
@@ -303,10 +311,15 @@ class PickPlace(Expert):
                 gp - out * 0.08 + [0, 0, 0.08], gp + [0, 0, 0.08]]
 
     def target_top(self, v):
+        """The height the carried object must clear."""
         tb = v.target_box()
         if tb is not None:
             return float(tb[1][2])
         return float(v.target_pos[2])
+
+    def release_top(self, v):
+        """The surface the object is lowered onto before letting go."""
+        return self.target_top(v)
 
     def _act(self, v):
         ph = self.phase
@@ -321,7 +334,7 @@ class PickPlace(Expert):
             gp = v.obj_pos + np.array(self.mem[0:3])
             goal = gp + np.array([0, 0, 0.08])
             if np.linalg.norm((goal - v.hand)[:2]) > 0.03:  # no going down while still far
-                goal[2] = max(goal[2], v.hand[2])
+                goal[2] = max(goal[2], self.travel_height(v))
             if np.linalg.norm((goal - v.hand)[:2]) < 0.01 and abs(goal[2] - v.hand[2]) < 0.02 or self.count > 80:
                 self.next(1)
             return self.goto(v, goal, OPEN)
@@ -337,7 +350,7 @@ class PickPlace(Expert):
             return self.goto(v, gp, CLOSE)
         lo, hi = v.obj_box()
         top = self.target_top(v)
-        carry_z = max(top + 0.06 + (v.hand[2] - lo[2]), self.mem[3] + 0.12 + (v.hand[2] - lo[2]))
+        carry_z = max(top + self.CARRY_CLEAR + (v.hand[2] - lo[2]), self.mem[3] + 0.12 + (v.hand[2] - lo[2]))
         if ph == 3:  # lift
             goal = np.array([v.hand[0], v.hand[1], carry_z])
             if v.hand[2] > carry_z - 0.02 or self.count > 50:
@@ -365,7 +378,7 @@ class PickPlace(Expert):
             stalled = self.count > 6 and v.hand[2] > self.mem[4] - 0.002
             if self.count % 6 == 0:
                 self.mem[4] = v.hand[2]
-            if lo[2] < top + 0.015 or stalled or self.count > 60:
+            if lo[2] < self.release_top(v) + 0.015 or stalled or self.count > 60:
                 self.next(6)
             return self.goto(v, goal, CLOSE, gain=5.0)
         if ph == 6:  # open
@@ -510,8 +523,9 @@ class OpenDrawer(Expert):
     front from above, so that it does not sweep through objects on the table while it turns."""
 
     OPENED = -0.152  # slide qpos to pull to (LIBERO counts the drawer open below -0.14)
-    STANDOFF = 0.12  # the pre-grasp point, in front of the bar along the opening direction
-    CLEAR = 0.08     # approach height above the pre-grasp point
+    STANDOFF = 0.08  # the pre-grasp point, in front of the bar along the opening direction
+    CLEAR = 0.05     # approach height above the pre-grasp point
+    LEAD = 0.08      # how far ahead of the bar the hand is driven while pulling
     HALF = 0.5       # gripper opening on the way in (the fingers ~2 cm above and below the bar)
     RAISE = 0.006    # grip site above the bar centre: the lower finger has the least room
 
@@ -529,68 +543,208 @@ class OpenDrawer(Expert):
             if (np.linalg.norm(goal - v.hand) < 0.015 and _rot_err(Rf, v.hand_R) < 0.08) or self.count > 80:
                 self.next(1)
             return self.goto(v, goal, hold_opening(v, self.HALF), R_target=Rf)
-        if ph == 1:  # down in front of the bar
-            goal = h + u * self.STANDOFF
-            if np.linalg.norm(goal - v.hand) < 0.01 or self.count > 40:
+        if ph == 1:  # down and in onto the bar, on a line that keeps the lower finger below it
+            goal = h + u * 0.004
+            if np.linalg.norm(goal - v.hand) < 0.008 or self.count > 40:
                 self.next(2)
             return self.goto(v, goal, hold_opening(v, self.HALF), R_target=Rf)
-        if ph == 2:  # move in onto the bar
-            goal = h + u * 0.004
-            if np.linalg.norm(goal - v.hand) < 0.006 or self.count > 40:
-                self.next(3)
-            return self.goto(v, goal, hold_opening(v, self.HALF), R_target=Rf)
-        if ph == 3:  # close
-            if self.count >= 12:
-                self.next(4)
-            return self.goto(v, h + u * 0.004, CLOSE, R_target=Rf)
-        if ph == 4:  # pull
-            if q < self.OPENED or self.count > 80:
-                self.next(5)
-            return self.goto(v, h + u * 0.035, CLOSE, R_target=Rf)
-        if ph == 5:  # let go
+        if ph == 2:  # close
             if self.count >= 8:
-                self.next(6)
+                self.next(3)
+            return self.goto(v, h + u * 0.004, CLOSE, R_target=Rf)
+        if ph == 3:  # pull
+            if q < self.OPENED or self.count > 80:
+                self.next(4)
+            return self.goto(v, h + u * self.LEAD, CLOSE, R_target=Rf)
+        if ph == 4:  # let go
+            if self.count >= 6:
+                self.next(5)
             return self.goto(v, v.hand, OPEN, R_target=Rf)
-        if ph == 6:  # back off
-            goal = h + u * 0.10
-            if np.linalg.norm(goal - v.hand) < 0.02 or self.count > 40:
-                self.next(7)
+        goal = h + u * 0.08 + np.array([0.0, 0.0, 0.09])
+        if ph == 5:  # back off and up, over the drawer's front
+            d = v.hand - h
+            if (float(d @ u) > 0.03 and d[2] > 0.04) or self.count > 40:
+                self.next(6)
             return self.goto(v, goal, OPEN, R_target=Rf)
-        # rise and turn the gripper back down
-        return self.goto(v, h + u * 0.10 + np.array([0.0, 0.0, 0.10]), OPEN)
+        # on up, turning the gripper back down
+        return self.goto(v, goal, OPEN)
+
+    def let_go(self, v):
+        """Whether the hand has released the open drawer, is out in front of and above its
+        handle (clear of the drawer for whatever comes next) and points down again."""
+        d = v.hand - v.te.drawer.handle_pos()
+        pointing_down = v.hand_R[2, 2] < -0.8
+        return self.phase >= 6 and pointing_down and float(d @ v.te.drawer.open_dir) > 0.04 and d[2] > 0.06
+
+
+def body_box_points(te, body):
+    """World-frame corners of the box collision geoms of one MuJoCo body."""
+    m, d = te.sim.model, te.sim.data
+    pts = []
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] != body or not m.geom_contype[g] or m.geom_type[g] != 6:
+            continue
+        R = d.geom_xmat[g].reshape(3, 3)
+        h = m.geom_size[g]
+        corners = np.array([[i * h[0], j * h[1], k * h[2]] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)])
+        pts.append(d.geom_xpos[g] + corners @ R.T)
+    return np.concatenate(pts)
+
+
+HAND_HALF_DEPTH = 0.032  # the Panda hand's half size across its finger axis
+
+
+class Shove(Expert):
+    """Push the object (closed fingers against its side, below its top) a given distance along a
+    horizontal direction, then rise. mem: direction (2), distance, start projection."""
+
+    def setup(self, direction, distance):
+        self.mem[0:2] = [float(direction[0]), float(direction[1])]
+        self.mem[2] = float(distance)
+
+    def done(self, v):
+        """Pushed and risen off the object's top."""
+        return self.phase >= 3 and v.hand[2] > v.obj_box()[1][2] + 0.03
+
+    def _act(self, v):
+        l = np.array([self.mem[0], self.mem[1], 0.0])
+        lo, hi = v.obj_box()
+        c = (lo + hi) / 2
+        r = float(np.max(np.abs((np.array([lo, hi]) - c)[:, :2] @ l[:2])))  # half size along l
+        z = hi[2] - 0.012
+        start = np.array([c[0], c[1], z]) - l * (r + 0.02)
+        ph = self.phase
+        if ph == 0:  # above the start point, fingers closed across the push direction
+            if self.count == 0:
+                # fingers along the hand's y axis, so yaw = the angle of l puts them across it;
+                # of that yaw and yaw + pi (the same paddle), the one nearer the hand's
+                psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
+                yaw = math.atan2(l[1], l[0])
+                self.yaw = math.remainder(min((yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
+                                              key=lambda y: abs(math.remainder(y - psi, 2 * math.pi))),
+                                          2 * math.pi)
+                self.mem[3] = float(c[:2] @ l[:2])
+            goal = start + np.array([0.0, 0.0, 0.03])
+            if np.linalg.norm(goal - v.hand) < 0.02 or self.count > 60:
+                self.next(1)
+            return self.goto(v, goal, CLOSE)
+        if ph == 1:  # down beside the object
+            if np.linalg.norm(start - v.hand) < 0.015 or self.count > 30:
+                self.next(2)
+            return self.goto(v, start, CLOSE)
+        if ph == 2:  # push along l, staying on the line through the object's centre
+            moved = float(c[:2] @ l[:2]) - self.mem[3]
+            if moved >= self.mem[2] - 0.008 or self.count > 40:  # (it slides on a little)
+                self.next(3)
+            behind = np.array([c[0], c[1], z]) - l * (r + 0.005)
+            goal = behind + l * 0.04  # (the hand is compliant: it lags what it is told)
+            return self.goto(v, goal, CLOSE)
+        return self.goto(v, np.array([v.hand[0], v.hand[1], z + 0.08]), CLOSE)
+
+
+class DrawerPlace(PickPlace):
+    """PickPlace into an open drawer: the hand (20 cm along its finger axis) must be clear of the
+    drawer where it grasps, the object is carried over the cabinet and lowered onto the drawer
+    floor (the region's bottom) instead of released at the cabinet's top."""
+
+    def rim_probes(self, gp, out):
+        perp = np.array([-out[1], out[0], 0.0])
+        # the hand's box: 3 to 12 cm above the grip site, 10 cm either way along the finger axis
+        hand = [gp + out * k + perp * w + [0, 0, h] for k in (-0.1, 0.0, 0.1)
+                for w in (-HAND_HALF_DEPTH, HAND_HALF_DEPTH) for h in (0.035, 0.08, 0.125)]
+        return super().rim_probes(gp, out) + hand
+
+    # the bowl's wall is thin and flares outward: pinch its middle (4.5 mm inside the edge at
+    # this depth), deeper, so that the outer finger does not shove the bowl before the inner
+    # one arrives and the pads hold more of the wall
+    RIM_INSET = 0.006
+    RIM_DEPTH = 0.016
+    CARRY_CLEAR = 0.03  # over the drawer's walls only (its floor is far below them)
+
+    def travel_height(self, v):
+        # the hand comes from the drawer's handle: keep its underside over the drawer's walls
+        top = float(body_box_points(self.te, self.te.drawer.body)[:, 2].max())
+        return max(v.hand[2], top + 0.06)
+
+    def release_top(self, v):
+        site = self.te.target_name
+        so = self.te.e.object_sites_dict[site]
+        size = np.abs(self.te.sim.data.get_site_xmat(site) @ np.asarray(so.size))
+        return float(v.target_pos[2] - size[2])
 
 
 class Sequence(Expert):
-    """Open the drawer first (unless it already is), then pick and place into it."""
+    """open_the_top_drawer_and_put_the_bowl_inside: the open top drawer overhangs the bowl, so
+    that no grasp of its rim leaves the hand clear of it. First shove the bowl sideways (along
+    the drawer front, away from the cabinet) until a grasp across the drawer's opening
+    direction is clear of the drawer, then open the drawer, then pick and place the bowl in it.
+    Phases: 0 shove, 1 open, 2 pick and place."""
+
+    MARGIN = 0.016  # hand to drawer side wall after the shove
 
     def __init__(self, te):
         super().__init__(te)
+        self.s = Shove(te)
         self.a = OpenDrawer(te)
-        self.b = PickPlace(te)
+        self.b = DrawerPlace(te)
+
+    def parts(self):
+        return (self.s, self.a, self.b)
 
     def state(self):
-        return [float(self.phase)] + self.a.state() + self.b.state()
+        out = [float(self.phase)]
+        for p in self.parts():
+            out += p.state()
+        return out
 
     def set_state(self, s):
         if not s:
             return
-        n = len(self.a.state())
         self.phase = int(s[0])
-        self.a.set_state(s[1:1 + n])
-        self.b.set_state(s[1 + n:])
+        i = 1
+        for p in self.parts():
+            n = len(p.state())
+            p.set_state(s[i:i + n])
+            i += n
 
     @property
     def retries(self):
-        return self.a.retries + self.b.retries
+        return sum(p.retries for p in self.parts())
 
     @retries.setter
     def retries(self, value):
         pass
 
+    def shove_plan(self, v):
+        """Direction (away from the drawer, across its opening direction) and distance."""
+        dr = v.te.drawer
+        u = dr.open_dir
+        l = np.array([-u[1], u[0], 0.0])
+        pts = body_box_points(v.te, dr.body)
+        lo, hi = v.obj_box()
+        c = (lo + hi) / 2
+        mid = pts.mean(axis=0)
+        if (c - mid)[:2] @ l[:2] < 0:
+            l = -l
+        edge = float(np.max(pts[:, :2] @ l[:2]))
+        need = edge + HAND_HALF_DEPTH + self.MARGIN - float(c[:2] @ l[:2])
+        return l, max(0.0, need)
+
     def act(self, v):
         if self.phase == 0:
-            if v.te.drawer.qpos() < -0.14 and (self.a.phase == 0 or (self.a.phase >= 7 and self.a.count > 15)):
+            if self.s.phase == 0 and self.s.count == 0:
+                l, dist = self.shove_plan(v)
+                if dist <= 0.0:
+                    self.phase = 1
+                else:
+                    self.s.setup(l, dist)
+            if self.phase == 0:
+                if not self.s.done(v):
+                    return self.s.act(v)
                 self.phase = 1
+        if self.phase == 1:
+            if v.te.drawer.qpos() < -0.14 and self.a.let_go(v):
+                self.phase = 2
             else:
                 return self.a.act(v)
         return self.b.act(v)
