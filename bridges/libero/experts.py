@@ -659,7 +659,7 @@ class DrawerPlace(PickPlace):
     # one arrives and the pads hold more of the wall
     RIM_INSET = 0.006
     RIM_DEPTH = 0.016
-    CARRY_CLEAR = 0.03  # over the drawer's walls only (its floor is far below them)
+    CARRY_CLEAR = 0.015  # over the drawer's walls only (its floor is far below them)
 
     def travel_height(self, v):
         # the hand comes from the drawer's handle: keep its underside over the drawer's walls
