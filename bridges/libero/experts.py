@@ -11,16 +11,22 @@ part of the adapter's snapshot (state() / set_state()).
              above the grasp point, descend, close, lift, carry above the target, lower until the
              object touches (or is just above) the target, open, retreat. Small objects are
              grasped at their centre; objects wider than the gripper (bowls) at the rim.
-  Push       (push_the_plate_to_the_front_of_the_stove): closed gripper behind the plate, push
-             it along the line to the target region.                      [0/3: does not work yet]
-  TurnOn     (turn_on_the_stove): closed gripper beside one arm of the knob, sweep around the
-             hinge.                                                       [0/3: does not work yet]
-  OpenDrawer (open_the_middle_drawer_of_the_cabinet, and the first half of
+  PlatePickPlace (push_the_plate_to_the_front_of_the_stove): PickPlace of the plate by its rim
+             (LIBERO's goal only asks for the plate over the region); the outer finger's whole
+             width must clear the bowl beside it.                                  [10/10]
+  TurnOn     (turn_on_the_stove): fingers closed across the knob's ridge from above, the grip
+             site on the hinge axis, then twist the gripper about z; the knob turns with it.
+                                                                                    [10/10]
+  OpenDrawer (open_the_middle_drawer_of_the_cabinet, and the second step of
              open_the_top_drawer_and_put_the_bowl_inside): turn the gripper horizontal facing
-             the drawer front, close on the handle bar (fingers above and below it), pull along
-             the opening direction.                  [1/3 middle drawer, 0/3 top drawer + bowl]
-Measured with expert_success.py; see the bracketed rates (init states 0-2) before relying on the
-last three.
+             the drawer front above it, come down and in with the fingers half open, close on
+             the handle bar (fingers above and below it), pull along the opening direction.
+                                                                                    [10/10]
+  Sequence   (open_the_top_drawer_and_put_the_bowl_inside): Shove the bowl sideways from under
+             the open drawer's footprint, OpenDrawer, then DrawerPlace (PickPlace whose rim grasp
+             keeps the whole hand clear of the drawer, lowering the bowl onto the drawer floor).
+                                                                                    [10/10]
+Measured with expert_success.py on init states 0-9 (bridges/libero/measured/).
 """
 import math
 
@@ -516,7 +522,8 @@ def hold_opening(v, want, tol=0.08):
 
 class OpenDrawer(Expert):
     """Turn the gripper horizontal facing the drawer front, close the fingers around the handle
-    bar (one above, one below), pull along the opening direction, let go and back off.
+    bar (one above, one below), pull along the opening direction, let go, back off and up, and
+    turn the gripper back down.
 
     The fingers stay half open on the way in: fully open, the lower one hangs below the bar far
     enough to catch the rim of a plate standing in front of the cabinet. The hand reaches the
@@ -586,7 +593,8 @@ def body_box_points(te, body):
             continue
         R = d.geom_xmat[g].reshape(3, 3)
         h = m.geom_size[g]
-        corners = np.array([[i * h[0], j * h[1], k * h[2]] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)])
+        corners = np.array([[i * h[0], j * h[1], k * h[2]]
+                            for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)])
         pts.append(d.geom_xpos[g] + corners @ R.T)
     return np.concatenate(pts)
 
