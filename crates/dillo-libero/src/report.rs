@@ -27,7 +27,7 @@ pub struct ReportInputs {
     /// An ACT training folder (`dillo libero train-act --out`): its periodic evaluations.
     pub act_run: Option<PathBuf>,
     /// `dillo libero eval` outputs over the ACT checkpoints (one file per policy or setting; each
-    /// row is named by its file and checkpoint).
+    /// row is named by its file and checkpoint folder).
     pub act_eval: Vec<PathBuf>,
     /// `bridges/libero/expert_success.py` outputs: the scripted experts on fixed initial states.
     pub expert_measurements: Vec<PathBuf>,
@@ -255,7 +255,7 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
                 .iter()
                 .map(|e| (e.task.clone(), e.success as usize, 1));
             r.act.push(ActRow {
-                label: format!("{}: {}", file_stem(path), c.label),
+                label: format!("{}: {}", file_stem(path), c.policy.display()),
                 policy: c.policy.clone(),
                 train_updates: c.train_updates,
                 suites: suite_rates(tasks),

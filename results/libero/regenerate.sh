@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Regenerate results/libero/report.md and report.json from the stage outputs kept in this folder
+# (and the experts' measurements in bridges/libero/measured/). Usage:
+#   results/libero/regenerate.sh [path/to/dillo] [extra `dillo libero report` flags...]
+set -euo pipefail
+D=${1:-target/release/dillo}
+shift || true
+L=results/libero
+M=bridges/libero/measured
+$D libero report \
+    --experts $M/expert_object.json,$M/expert_spatial.json,$M/expert_goal.json,$M/expert_goal_other.json \
+    --act-eval $L/shipped-object-heldout-deterministic.json,$L/shipped-object-heldout-sampled.json,$L/shipped-spatial-heldout-deterministic.json,$L/shipped-spatial-heldout-sampled.json,$L/shipped-goal-heldout-deterministic.json,$L/shipped-goal-heldout-sampled.json \
+    --bench $L/bench-both-cores-busy.json \
+    "$@" --out $L
