@@ -154,8 +154,9 @@ pub fn shipped_task(name: &str, meta: &dillo_policy::PolicyMeta) -> Result<Strin
 }
 
 /// The provenance of the student at `dir` for its manifest: `command` and `commit` as given, the
-/// data and wall time from the record its `dillo train` run saved with it (`wall_s` overrides
-/// the wall time, e.g. the sum over resumed parts).
+/// data and wall time from the record its training saved with it, a `dillo train` run's or a
+/// `dillo counterfactual train-student` run's (`wall_s` overrides the wall time, e.g. the sum
+/// over resumed parts).
 pub fn student_provenance(
     dir: &Path,
     command: String,
@@ -163,21 +164,40 @@ pub fn student_provenance(
     wall_s: Option<f64>,
 ) -> Result<Provenance> {
     let meta = dillo_model::Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
-    let record = dillo_model::train_run::RunRecord::of(&meta.provenance).ok_or_else(|| {
-        PipelineError::artifact(
-            dir,
-            "its provenance is not a `dillo train` run's record (data, annotations, stages)",
-        )
-    })?;
-    let p = &record.provenance;
+    let (data, recorded_wall_s) =
+        if let Some(record) = dillo_model::train_run::RunRecord::of(&meta.provenance) {
+            let p = &record.provenance;
+            (
+                format!(
+                    "{} (annotations {}, {} train examples)",
+                    p.data, p.annotations, p.train_examples
+                ),
+                record.wall_s,
+            )
+        } else if let Some(r) = crate::counterfactual::GroupStudentRecord::of(&meta.provenance) {
+            (
+                format!(
+                    "{} of {} states in {} ({} epoch(s), start {})",
+                    r.trained_on,
+                    r.states,
+                    r.groups.join(", "),
+                    r.epochs,
+                    r.start
+                ),
+                r.wall_s,
+            )
+        } else {
+            return Err(PipelineError::artifact(
+                dir,
+                "its provenance is neither a `dillo train` run's record nor a `dillo \
+                 counterfactual train-student` one",
+            ));
+        };
     Ok(Provenance {
         command,
         commit,
-        data: format!(
-            "{} (annotations {}, {} train examples)",
-            p.data, p.annotations, p.train_examples
-        ),
-        wall_s: wall_s.unwrap_or(record.wall_s),
+        data,
+        wall_s: wall_s.unwrap_or(recorded_wall_s),
         source: dir.display().to_string(),
     })
 }
@@ -307,13 +327,13 @@ pub fn ship_student(shipped: &Path, student_dir: &Path, command: String) -> Resu
     let mut m = verify(shipped)?;
     let meta = dillo_model::Student::read_meta(student_dir)
         .map_err(|e| PipelineError::artifact(student_dir, e))?;
-    let record =
-        crate::counterfactual::GroupStudentRecord::of(&meta.provenance).ok_or_else(|| {
-            PipelineError::artifact(
-                student_dir,
-                "its provenance is not a `dillo counterfactual train-student` record",
-            )
-        })?;
+    if crate::counterfactual::GroupStudentRecord::of(&meta.provenance).is_none() {
+        return Err(PipelineError::artifact(
+            student_dir,
+            "its provenance is not a `dillo counterfactual train-student` record",
+        ));
+    }
+    let provenance = student_provenance(student_dir, command, crate::commands::git_commit(), None)?;
     let policy = dillo_policy::checkpoint::read_meta(&shipped.join("policy"))
         .map_err(|e| PipelineError::artifact(shipped, e))?;
     let chunk_dim = policy.k * policy.action_dim;
@@ -342,20 +362,7 @@ pub fn ship_student(shipped: &Path, student_dir: &Path, command: String) -> Resu
             std::fs::remove_file(&p).map_err(|e| PipelineError::io(&p, e))?;
         }
     }
-    m.student = Some(Provenance {
-        command,
-        commit: crate::commands::git_commit(),
-        data: format!(
-            "{} of {} states in {} ({} epoch(s), start {})",
-            record.trained_on,
-            record.states,
-            record.groups.join(", "),
-            record.epochs,
-            record.start
-        ),
-        wall_s: record.wall_s,
-        source: student_dir.display().to_string(),
-    });
+    m.student = Some(provenance);
     install_component(shipped, m, "student", &tmp)
 }
 
