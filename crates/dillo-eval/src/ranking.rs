@@ -180,9 +180,58 @@ pub fn ranking_metrics(groups: &[RankedGroup]) -> RankingMetrics {
     }
 }
 
+/// The markdown table of judges' ranking metrics (`dillo counterfactual eval-critic` JSON files),
+/// one row per `(label, metrics)`: within-state AUC, regret against candidate 1's and a random
+/// candidate's, and calibration.
+pub fn ranking_table(rows: &[(String, RankingMetrics)]) -> String {
+    let mut s = String::from(
+        "| judge, states | states with differing q (pairs) | within-state AUC | regret (candidate 1 / random) | q best / chosen / candidate 1 | calibration error |\n|---|---|---|---|---|---|\n",
+    );
+    for (label, m) in rows {
+        s.push_str(&format!(
+            "| {label}, {} | {} ({}) | {:.3} | {:.3} ({:.3} / {:.3}) | {:.3} / {:.3} / {:.3} | {:.3} |\n",
+            m.groups,
+            m.groups_with_spread,
+            m.pairs,
+            m.within_state_auc,
+            m.regret,
+            m.regret_first,
+            m.regret_random,
+            m.q_best,
+            m.q_chosen,
+            m.q_first,
+            m.calibration_error
+        ));
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_ranking_table_has_one_row_per_judge_with_its_numbers() {
+        let groups = [
+            RankedGroup {
+                p: vec![0.9, 0.1],
+                q: vec![1.0, 0.0],
+            },
+            RankedGroup {
+                p: vec![0.2, 0.6],
+                q: vec![1.0, 0.0],
+            },
+        ];
+        let m = ranking_metrics(&groups);
+        let t = ranking_table(&[("drawer: critic".into(), m.clone()), ("x".into(), m)]);
+        let rows: Vec<&str> = t.lines().collect();
+        assert_eq!(rows.len(), 4, "{t}");
+        // Two states, both with differing q, one pair each, one of them ranked right.
+        assert!(
+            rows[2].starts_with("| drawer: critic, 2 | 2 (2) | 0.500 |"),
+            "{t}"
+        );
+    }
 
     #[test]
     fn metrics_without_pairs_survive_a_json_round_trip() {

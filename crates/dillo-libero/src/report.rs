@@ -644,20 +644,7 @@ pub fn to_markdown(r: &Report) -> String {
     }
     if !r.rankings.is_empty() {
         md.push_str("## Judges' ranking of the candidates of one state (`dillo counterfactual eval-critic`)\n\n");
-        md.push_str("| judge, states | states with differing q (pairs) | within-state AUC | regret (candidate 1 / random) | calibration error |\n|---|---|---|---|---|\n");
-        for (label, m) in &r.rankings {
-            md.push_str(&format!(
-                "| {label}, {} | {} ({}) | {:.3} | {:.3} ({:.3} / {:.3}) | {:.3} |\n",
-                m.groups,
-                m.groups_with_spread,
-                m.pairs,
-                m.within_state_auc,
-                m.regret,
-                m.regret_first,
-                m.regret_random,
-                m.calibration_error
-            ));
-        }
+        md.push_str(&dillo_eval::ranking::ranking_table(&r.rankings));
         md.push('\n');
     }
     if !r.steering.is_empty() {

@@ -193,7 +193,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
                     .with_context(|| format!("{path} is not an eval-critic report"))?;
                 rows.push((label.to_string(), m));
             }
-            let table = dillo_pipeline::counterfactual::ranking_table(&rows);
+            let table = dillo_eval::ranking::ranking_table(&rows);
             print!("{table}");
             crate::write_atomic(&a.out, table.as_bytes())
         }
