@@ -156,6 +156,25 @@ pub(crate) fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
     b
 }
 
+/// A `LABEL=PATH` argument of `flag` (the label may hold `=`; the path is after the last one).
+pub(crate) fn label_and_path(flag: &str, arg: &str) -> Result<(String, std::path::PathBuf)> {
+    match arg.rsplit_once('=') {
+        Some((label, path)) => Ok((label.to_string(), path.into())),
+        None => anyhow::bail!("{flag} '{arg}': expected LABEL=PATH"),
+    }
+}
+
+/// The JSON file at `path` read as a `T`; `what` names it in the error ("a cue report").
+pub(crate) fn read_json_file<T: serde::de::DeserializeOwned>(
+    path: &std::path::Path,
+    what: &str,
+) -> Result<T> {
+    use anyhow::Context;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {what} {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not {what}", path.display()))
+}
+
 /// [`write_atomic`] of pretty JSON.
 pub(crate) fn write_json_atomically(path: &std::path::Path, v: &serde_json::Value) -> Result<()> {
     write_atomic(path, serde_json::to_string_pretty(v)?.as_bytes())

@@ -93,7 +93,11 @@ pub fn cue_report(
             })
             .collect()
     };
-    let base = ranking_metrics(&ranked(0, 0.0));
+    let raw: Vec<_> = (0..CUES.len())
+        .map(|i| ranking_metrics(&ranked(i, 0.0)))
+        .collect();
+    // Which states have spread, and how many pairs, depends on q alone: any cue's metrics say.
+    let base = &raw[0];
     let cues = CUES
         .iter()
         .enumerate()
@@ -102,7 +106,7 @@ pub fn cue_report(
             CueRanking {
                 name: cue.name.into(),
                 meaning: cue.meaning.into(),
-                auc: ranking_metrics(&ranked(i, 0.0)).within_state_auc,
+                auc: raw[i].within_state_auc,
                 resolution: cue.resolution,
                 auc_at_resolution: ranking_metrics(&coarse).within_state_auc,
                 tied_at_resolution: tied_share(&coarse),

@@ -164,6 +164,17 @@ pub fn student_provenance(
     wall_s: Option<f64>,
 ) -> Result<Provenance> {
     let meta = dillo_model::Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
+    provenance_of(dir, &meta, command, commit, wall_s)
+}
+
+/// [`student_provenance`] from the already-read `config.json` of the student at `dir`.
+fn provenance_of(
+    dir: &Path,
+    meta: &dillo_model::checkpoint::CheckpointMeta,
+    command: String,
+    commit: String,
+    wall_s: Option<f64>,
+) -> Result<Provenance> {
     let (data, recorded_wall_s) =
         if let Some(record) = dillo_model::train_run::RunRecord::of(&meta.provenance) {
             let p = &record.provenance;
@@ -333,20 +344,21 @@ pub fn ship_student(shipped: &Path, student_dir: &Path, command: String) -> Resu
             "its provenance is not a `dillo counterfactual train-student` record",
         ));
     }
-    let provenance = student_provenance(student_dir, command, crate::commands::git_commit(), None)?;
+    let provenance = provenance_of(
+        student_dir,
+        &meta,
+        command,
+        crate::commands::git_commit(),
+        None,
+    )?;
     let policy = dillo_policy::checkpoint::read_meta(&shipped.join("policy"))
         .map_err(|e| PipelineError::artifact(shipped, e))?;
-    let chunk_dim = policy.k * policy.action_dim;
-    if (meta.latent_dim, meta.chunk_dim) != (policy.latent_dim, chunk_dim) {
-        return Err(PipelineError::artifact(
-            student_dir,
-            format!(
-                "the student reads D_z={} and chunks of {}, the shipped policy gives D_z={} and \
-                 chunks of {chunk_dim}",
-                meta.latent_dim, meta.chunk_dim, policy.latent_dim
-            ),
-        ));
-    }
+    crate::demo::check_student_fits(
+        student_dir,
+        &meta,
+        policy.latent_dim,
+        policy.k * policy.action_dim,
+    )?;
     let tmp = shipped.join("student.tmp");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;

@@ -3,7 +3,7 @@
 //! [`value`] (the value-model variant), [`train`] (critic and student on groups).
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 use dillo_model::critic::MlpCritic;
 use dillo_sim::Task;
@@ -164,12 +164,9 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
         CfCommand::Report(a) => {
             let mut runs = Vec::new();
             for r in &a.runs {
-                let Some((label, path)) = r.rsplit_once('=') else {
-                    bail!("--run '{r}': expected LABEL=PATH");
-                };
+                let (label, path) = crate::label_and_path("--run", r)?;
                 runs.push(dillo_pipeline::counterfactual::read_steering(
-                    label,
-                    std::path::Path::new(path),
+                    &label, &path,
                 )?);
             }
             let table = dillo_pipeline::counterfactual::steering_table(&runs);
@@ -184,14 +181,10 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
         CfCommand::ScoreTable(a) => {
             let mut rows = Vec::new();
             for r in &a.scores {
-                let Some((label, path)) = r.rsplit_once('=') else {
-                    bail!("--score '{r}': expected LABEL=PATH");
-                };
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("reading the scores {path}"))?;
-                let m: dillo_eval::ranking::RankingMetrics = serde_json::from_str(&text)
-                    .with_context(|| format!("{path} is not an eval-critic report"))?;
-                rows.push((label.to_string(), m));
+                let (label, path) = crate::label_and_path("--score", r)?;
+                let m: dillo_eval::ranking::RankingMetrics =
+                    crate::read_json_file(&path, "an eval-critic report")?;
+                rows.push((label, m));
             }
             let table = dillo_eval::ranking::ranking_table(&rows);
             print!("{table}");

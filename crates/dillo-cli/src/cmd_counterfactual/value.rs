@@ -146,12 +146,7 @@ pub(super) fn run_cue_table(a: CueTableArgs) -> Result<()> {
     let reports = a
         .reports
         .iter()
-        .map(|p| {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("reading the cue report {}", p.display()))?;
-            serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a cue report", p.display()))
-        })
+        .map(|p| crate::read_json_file(p, "a cue report"))
         .collect::<Result<Vec<dillo_pipeline::cues::CueReport>>>()?;
     let table = dillo_pipeline::cues::cue_table(&reports);
     print!("{table}");

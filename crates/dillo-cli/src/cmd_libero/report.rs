@@ -51,13 +51,11 @@ pub(super) fn run(a: ReportArgs) -> Result<()> {
     if a.data.is_none() && !a.predictions.is_empty() {
         bail!("--predictions are scored against --data's annotations: give --data too");
     }
-    let mut rankings = Vec::new();
-    for r in &a.rankings {
-        let Some((label, path)) = r.rsplit_once('=') else {
-            bail!("--ranking '{r}': expected LABEL=PATH");
-        };
-        rankings.push((label.to_string(), PathBuf::from(path)));
-    }
+    let rankings = a
+        .rankings
+        .iter()
+        .map(|r| crate::label_and_path("--ranking", r))
+        .collect::<Result<Vec<_>>>()?;
     let inputs = ReportInputs {
         demos: a.demos,
         act_run: a.act_run,

@@ -279,17 +279,33 @@ impl dillo_steer::eval::EvalObserver for EpisodeProgress<'_> {
 /// Load the student for `policy`, refusing a shape mismatch with a clear message.
 pub fn load_student(dir: &Path, policy: &dyn Policy) -> Result<Student> {
     let meta = Student::read_meta(dir).map_err(|e| PipelineError::artifact(dir, e))?;
-    let chunk_dim = policy.k() * policy.action_dim();
-    if meta.latent_dim != policy.latent_dim() || meta.chunk_dim != chunk_dim {
+    check_student_fits(
+        dir,
+        &meta,
+        policy.latent_dim(),
+        policy.k() * policy.action_dim(),
+    )?;
+    load_saved_student(dir)
+}
+
+/// Refuse the student at `dir` (its `config.json` read as `meta`) unless it reads latents of
+/// `latent_dim` values and chunks of `chunk_dim` (`k x action_dim`) values.
+pub(crate) fn check_student_fits(
+    dir: &Path,
+    meta: &dillo_model::checkpoint::CheckpointMeta,
+    latent_dim: usize,
+    chunk_dim: usize,
+) -> Result<()> {
+    if meta.latent_dim != latent_dim || meta.chunk_dim != chunk_dim {
         return Err(PipelineError::artifact(
             dir,
             format!(
-                "student expects D_z={} and chunks of {} values, the policy gives D_z={} and k x action_dim = {}",
-                meta.latent_dim, meta.chunk_dim, policy.latent_dim(), chunk_dim
+                "student expects D_z={} and chunks of {} values, the policy gives D_z={latent_dim} and k x action_dim = {chunk_dim}",
+                meta.latent_dim, meta.chunk_dim
             ),
         ));
     }
-    load_saved_student(dir)
+    Ok(())
 }
 
 /// Load the student saved in `dir` on the backbone its configuration names (the cached Gemma-3 270M
