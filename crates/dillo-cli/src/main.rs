@@ -60,7 +60,7 @@ enum Command {
     /// Language-model backbone: perplexity, generation, speed, OpenAI-compatible server.
     Lm(cmd_lm::LmArgs),
     /// Latency benchmarks: `bench steer` (one steering decision with the student judge), `bench serve`
-    /// (load test of the service).
+    /// (load test of the service), `bench train`, `bench peer` (dillo against PyTorch + PEFT).
     Bench(cmd_bench::BenchArgs),
     /// The steering service: judge candidate chunks over HTTP/JSON for policies outside this repo.
     Serve(cmd_serve::ServeArgs),

@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use dillo_lm::kernels::{matmul_t_int8, Int8Weight, SMALL_ROWS};
+use dillo_lm::kernels::{matmul_t_int8, Int8Weight, INT8_ROWS, SMALL_ROWS};
 
 fn best_us(reps: usize, mut f: impl FnMut()) -> f64 {
     (0..5)
@@ -20,7 +20,7 @@ fn best_us(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() {
     println!(
-        "threads {} (candle), kernel used up to {SMALL_ROWS} rows; best of 5 x 50 calls",
+        "threads {} (candle), the f32 kernel used up to {SMALL_ROWS} rows, the int8 kernel up to {INT8_ROWS}; best of 5 x 50 calls",
         candle_core::utils::get_num_threads()
     );
     for (n, k) in [(2048usize, 640usize), (640, 2048)] {
@@ -34,7 +34,7 @@ fn main() {
         };
         let wf: Vec<f32> = (0..n * k).map(|i| w.value(i)).collect();
         let wt = Tensor::from_vec(wf, (n, k), &Device::Cpu).unwrap();
-        for m in [1usize, 2, 4, 5, 8, 12, 16, 20, 32] {
+        for m in [1usize, 2, 4, 5, 8, 12, 16, 20, 32, 48, 64] {
             let x: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
             let xt = Tensor::from_vec(x.clone(), (m, k), &Device::Cpu).unwrap();
             let int8 = best_us(50, || {
@@ -45,5 +45,32 @@ fn main() {
             });
             println!("W {n} x {k}, {m:2} rows: int8 kernel {int8:6.0} us, f32 gemm {gemm:6.0} us");
         }
+    }
+    // The backbone's weights do not fit any cache: a pass streams them from memory. The same
+    // kernel over 64 distinct matrices (~90 MB of int8) shows what one decision pass costs.
+    let mats: Vec<Int8Weight> = (0..64)
+        .map(|s| Int8Weight {
+            n: 2048,
+            k: 640,
+            block: 32,
+            q: (0..2048 * 640).map(|i| ((i + s) % 13) as i8 - 6).collect(),
+            scale: vec![0.01; 2048 * 640 / 32],
+            offset: None,
+        })
+        .collect();
+    let bytes: usize = mats.iter().map(|w| w.bytes()).sum();
+    for m in [1usize, 5, 10, 20] {
+        let x: Vec<f32> = (0..m * 640).map(|i| (i % 7) as f32 * 0.1).collect();
+        let t = best_us(3, || {
+            for w in &mats {
+                std::hint::black_box(matmul_t_int8(&x, m, w));
+            }
+        });
+        println!(
+            "64 matrices 2048 x 640 from memory ({:.0} MB), {m:2} rows: {:.0} us per matrix, {:.1} GB/s",
+            bytes as f64 / 1e6,
+            t / 64.0,
+            bytes as f64 / t / 1e3
+        );
     }
 }

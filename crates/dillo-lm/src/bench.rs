@@ -71,7 +71,8 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
-fn ids(n: usize, lo: u32, hi: u32, seed: u64) -> Vec<u32> {
+/// `n` pseudo-random token ids in `lo..hi` (xorshift, deterministic in `seed`).
+pub(crate) fn ids(n: usize, lo: u32, hi: u32, seed: u64) -> Vec<u32> {
     let mut x = seed.wrapping_add(0x9E3779B97F4A7C15);
     (0..n)
         .map(|_| {

@@ -18,6 +18,20 @@ use rayon::prelude::*;
 /// Inputs with at most this many rows use [`matmul_t_small`] at inference.
 pub const SMALL_ROWS: usize = 16;
 
+/// Inputs with at most this many rows use [`matmul_t_int8`] where the weight has an int8 form:
+/// it reads ~1.1-1.3 bytes per weight where gemm reads 4 and packs them on every call, and it
+/// widens each weight once however many rows there are (see `examples/kernel_timing.rs`).
+pub const INT8_ROWS: usize = 64;
+
+/// The most rows that the few-row kernels take, with (`int8`) or without an int8 weight.
+pub fn row_limit(int8: bool) -> usize {
+    if int8 {
+        INT8_ROWS
+    } else {
+        SMALL_ROWS
+    }
+}
+
 /// Whether the few-row kernels are used: on unless `DILLO_FEW_ROW_KERNELS=0` (read once; for A/B
 /// measurements against plain gemm in one binary).
 pub fn enabled() -> bool {
@@ -311,9 +325,154 @@ fn scalar_kernel(x: &[f32], m: usize, k: usize, w: &[f32], out: &mut [f32]) {
     }
 }
 
+/// `gelu_pytorch_tanh` of every value, in place: `0.5 x (1 + tanh(c (x + 0.044715 x^3)))` with
+/// `1 + tanh(u) = 2 e / (e + 1)`, `e = exp(2u)`, and a vectorised `exp` (Cephes' polynomial, relative error
+/// below 2e-7), so the result equals candle's scalar GELU to about 1e-6 relative. Long inputs (a
+/// training batch) are split across the rayon threads.
+pub fn gelu_tanh_in_place(v: &mut [f32]) {
+    const PAR: usize = 1 << 16;
+    if v.len() > PAR && candle_core::utils::get_num_threads() > 1 {
+        v.par_chunks_mut(PAR / 4).for_each(gelu_chunk);
+    } else {
+        gelu_chunk(v);
+    }
+}
+
+/// Replaces a row of logits by `exp(l - max)` and returns `(max, sum of the exps)`: the pieces of
+/// a log-sum-exp and a softmax, in two vectorised sweeps (max, then exp and sum).
+pub fn exp_shifted_in_place(v: &mut [f32]) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            return unsafe { avx2::exp_shifted(v) };
+        }
+    }
+    let max = v.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0f32;
+    for e in v.iter_mut() {
+        *e = (*e - max).exp();
+        sum += *e;
+    }
+    (max, sum)
+}
+
+fn gelu_chunk(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            unsafe { avx2::gelu(v) };
+            return;
+        }
+    }
+    gelu_scalar(v);
+}
+
+fn gelu_scalar(v: &mut [f32]) {
+    let c = (2.0f32 / std::f32::consts::PI).sqrt();
+    for x in v {
+        *x = 0.5 * *x * (1.0 + (c * *x * (1.0 + 0.044715 * *x * *x)).tanh());
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
+
+    /// `exp` of 8 lanes: Cephes' range reduction (`x = n ln2 + r`) and degree-5 polynomial.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn exp8(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(
+            _mm256_max_ps(x, _mm256_set1_ps(-87.3)),
+            _mm256_set1_ps(88.3),
+        );
+        let n = _mm256_round_ps(
+            _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)),
+            _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC,
+        );
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            0.166_666_65,
+            0.5,
+        ] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let r2 = _mm256_mul_ps(r, r);
+        let y = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), _mm256_set1_ps(1.0));
+        let pow2 = _mm256_slli_epi32(
+            _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)),
+            23,
+        );
+        _mm256_mul_ps(y, _mm256_castsi256_ps(pow2))
+    }
+
+    /// [`super::exp_shifted_in_place`] on 8 lanes at a time.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn exp_shifted(v: &mut [f32]) -> (f32, f32) {
+        let body = v.len() / 8 * 8;
+        let p = v.as_mut_ptr();
+        let mut m = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut i = 0;
+        while i < body {
+            m = _mm256_max_ps(m, _mm256_loadu_ps(p.add(i)));
+            i += 8;
+        }
+        let mut lanes = [0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), m);
+        let max = lanes
+            .iter()
+            .chain(&v[body..])
+            .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        let mx = _mm256_set1_ps(max);
+        let mut acc = _mm256_setzero_ps();
+        i = 0;
+        while i < body {
+            let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(p.add(i)), mx));
+            _mm256_storeu_ps(p.add(i), e);
+            acc = _mm256_add_ps(acc, e);
+            i += 8;
+        }
+        let mut sum = hsum(acc);
+        for e in &mut v[body..] {
+            *e = (*e - max).exp();
+            sum += *e;
+        }
+        (max, sum)
+    }
+
+    /// [`super::gelu_tanh_in_place`] on 8 lanes at a time; the tail by the scalar formula.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gelu(v: &mut [f32]) {
+        let c = _mm256_set1_ps((2.0f32 / std::f32::consts::PI).sqrt());
+        let (a, half, one, two) = (
+            _mm256_set1_ps(0.044715),
+            _mm256_set1_ps(0.5),
+            _mm256_set1_ps(1.0),
+            _mm256_set1_ps(2.0),
+        );
+        let body = v.len() / 8 * 8;
+        let p = v.as_mut_ptr();
+        let mut i = 0;
+        while i < body {
+            let x = _mm256_loadu_ps(p.add(i));
+            let x2 = _mm256_mul_ps(x, x);
+            let u = _mm256_mul_ps(_mm256_mul_ps(c, x), _mm256_fmadd_ps(a, x2, one));
+            let e = exp8(_mm256_mul_ps(two, u));
+            // 1 + tanh(u) = 2 e / (e + 1) with e = exp(2u): no cancellation where tanh(u) is
+            // near -1 (e / (e + 1) also stays finite at the clamp)
+            let one_plus_t = _mm256_mul_ps(two, _mm256_div_ps(e, _mm256_add_ps(e, one)));
+            _mm256_storeu_ps(p.add(i), _mm256_mul_ps(_mm256_mul_ps(half, x), one_plus_t));
+            i += 8;
+        }
+        super::gelu_scalar(&mut v[body..]);
+    }
 
     pub fn kernel(x: &[f32], m: usize, k: usize, w: &[f32], out: &mut [f32]) {
         // SAFETY: only selected after runtime detection of AVX2 and FMA; every load stays within
@@ -338,6 +497,9 @@ mod avx2 {
         let bpr = k / block;
         let n = out.len() / m;
         assert!(q.len() >= n * k && sc.len() >= n * bpr && x.len() >= m * k);
+        if m > 2 {
+            return int8_pairs(x, m, k, block, q, sc, off, out);
+        }
         for o in 0..n {
             let dst = &mut out[o * m..(o + 1) * m];
             let mut r = 0;
@@ -355,6 +517,129 @@ mod avx2 {
                 r += take;
             }
         }
+    }
+
+    /// The int8 kernel for more than two input rows: two weight rows at a time are widened to f32
+    /// once (into L1-resident buffers), then every group of up to 5 input rows is multiplied with
+    /// both, so that each input load feeds two FMAs and each weight is widened once however many
+    /// rows there are (the one-row-at-a-time path widens it once per group of rows).
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn int8_pairs(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        block: usize,
+        q: &[i8],
+        sc: &[f32],
+        off: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let n = out.len() / m;
+        let mut wa = vec![0f32; k];
+        let mut wb = vec![0f32; k];
+        let mut o = 0;
+        while o < n {
+            let pair = o + 1 < n;
+            widen_row(k, block, q, sc, off, o, &mut wa);
+            if pair {
+                widen_row(k, block, q, sc, off, o + 1, &mut wb);
+            } else {
+                wb.copy_from_slice(&wa);
+            }
+            let mut r = 0;
+            while r < m {
+                let take = (m - r).min(5);
+                let (da, db) = out[o * m..].split_at_mut(m);
+                let db = if pair { &mut db[..m] } else { &mut [][..] };
+                macro_rules! go {
+                    ($($r:literal)*) => {
+                        match take {
+                            $($r => pair_rows::<$r>(x, r, k, &wa, &wb, da, db),)*
+                            _ => unreachable!(),
+                        }
+                    };
+                }
+                go!(1 2 3 4 5);
+                r += take;
+            }
+            o += 2;
+        }
+    }
+
+    /// Weight row `o` as f32: `fma(q, scale, offset)` per value (exact, as in [`super::Int8Weight`]).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn widen_row(
+        k: usize,
+        block: usize,
+        q: &[i8],
+        sc: &[f32],
+        off: Option<&[f32]>,
+        o: usize,
+        dst: &mut [f32],
+    ) {
+        let bpr = k / block;
+        let qp = q.as_ptr().add(o * k);
+        let dp = dst.as_mut_ptr();
+        for b in 0..bpr {
+            let s = _mm256_set1_ps(*sc.get_unchecked(o * bpr + b));
+            let f = _mm256_set1_ps(off.map_or(0.0, |f| *f.get_unchecked(o * bpr + b)));
+            let mut i = b * block;
+            let end = i + block;
+            while i < end {
+                let qv = _mm_loadl_epi64(qp.add(i) as *const __m128i);
+                let w = _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(qv)), s, f);
+                _mm256_storeu_ps(dp.add(i), w);
+                i += 8;
+            }
+        }
+    }
+
+    /// Dot products of input rows `r0..r0 + R` with the widened weight rows `wa` and `wb` (`db`
+    /// empty: `wb` is padding and only `da` is written).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn pair_rows<const R: usize>(
+        x: &[f32],
+        r0: usize,
+        k: usize,
+        wa: &[f32],
+        wb: &[f32],
+        da: &mut [f32],
+        db: &mut [f32],
+    ) {
+        debug_assert!(x.len() >= (r0 + R) * k && wa.len() == k && wb.len() == k && k % 8 == 0);
+        let xp = x.as_ptr().add(r0 * k);
+        let (ap, bp) = (wa.as_ptr(), wb.as_ptr());
+        let mut acc_a = [_mm256_setzero_ps(); R];
+        let mut acc_b = [_mm256_setzero_ps(); R];
+        let mut i = 0;
+        while i < k {
+            let a = _mm256_loadu_ps(ap.add(i));
+            let b = _mm256_loadu_ps(bp.add(i));
+            for j in 0..R {
+                let xv = _mm256_loadu_ps(xp.add(j * k + i));
+                acc_a[j] = _mm256_fmadd_ps(xv, a, acc_a[j]);
+                acc_b[j] = _mm256_fmadd_ps(xv, b, acc_b[j]);
+            }
+            i += 8;
+        }
+        for j in 0..R {
+            da[r0 + j] = hsum(acc_a[j]);
+            if !db.is_empty() {
+                db[r0 + j] = hsum(acc_b[j]);
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_hadd_ps(s, s);
+        let s = _mm_hadd_ps(s, s);
+        _mm_cvtss_f32(s)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -480,7 +765,7 @@ mod tests {
             .map(|i| ((i as f32) * 0.37).sin() * (1.0 + (i % 7) as f32))
             .collect();
         let t = Tensor::from_vec(vals, (n, k), &Device::Cpu).unwrap();
-        let x: Vec<f32> = (0..3 * k).map(|i| ((i as f32) * 0.11).cos()).collect();
+        let x: Vec<f32> = (0..23 * k).map(|i| ((i as f32) * 0.11).cos()).collect();
         for dt in [
             GgmlDType::Q8_0,
             GgmlDType::Q5_0,
@@ -498,10 +783,17 @@ mod tests {
             let data = qt.data().unwrap();
             let w = Int8Weight::from_gguf(dt, &data, n, k).expect("decodable");
             assert!(w.reproduces(&deq), "{dt:?}");
-            let y = matmul_t_int8(&x, 3, &w);
-            let r = matmul_t_small(&x, 3, k, &deq, n);
-            for (a, b) in y.iter().zip(&r) {
-                assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{dt:?}: {a} vs {b}");
+            // one and two rows (weights widened in registers), then the paired-row path with
+            // full and partial groups of rows and an odd number of weight rows
+            for m in [1, 2, 3, 7, 23] {
+                let y = matmul_t_int8(&x[..m * k], m, &w);
+                let r = matmul_t_small(&x[..m * k], m, k, &deq, n);
+                for (a, b) in y.iter().zip(&r) {
+                    assert!(
+                        (a - b).abs() < 1e-4 * (1.0 + b.abs()),
+                        "{dt:?} m {m}: {a} vs {b}"
+                    );
+                }
             }
         }
         assert!(Int8Weight::from_gguf(GgmlDType::Q4_1, &[], 1, 32).is_none());

@@ -11,6 +11,8 @@
 //! - LoRA: [`Backbone::attach_lora`], [`Backbone::lora_vars`], [`Backbone::save_lora`] (PEFT layout),
 //!   [`Backbone::load_lora`], [`Backbone::merge_lora`].
 //! - [`serve`]: an OpenAI-compatible chat-completions server.
+//! - [`peer`]: dillo's LoRA step, decoding and prefill against the PyTorch + transformers + PEFT stack on
+//!   the same configuration, alternating in one run (`dillo bench peer`).
 pub mod bench;
 pub mod cache;
 pub mod chat;
@@ -24,6 +26,7 @@ pub mod load;
 pub mod lora;
 pub mod model;
 pub mod ops;
+pub mod peer;
 pub mod peft;
 pub mod serve;
 pub mod tokenizer;

@@ -15,7 +15,8 @@ use crate::config::GemmaConfig;
 use crate::error::{LmError, Result};
 use crate::lora::{quantized_linear, Linear, LoraConfig};
 use crate::ops::{
-    frozen_linear, gelu_tanh, masked_cross_entropy, rms_norm, rope, rope_tables, softcap, softmax,
+    frozen_linear, fused_linear_cross_entropy, gelu_tanh, masked_cross_entropy, rms_norm, rope,
+    rope_tables, softcap, softmax,
 };
 use crate::tokenizer::Tokenizer;
 
@@ -802,10 +803,37 @@ impl Backbone {
         subset: Option<&VocabSubset>,
     ) -> Result<Tensor> {
         let h = self.forward_embeds(embeds, None)?;
+        if let Some(w) = self.frozen_head(&h, subset) {
+            // The logits are never materialised (see `fused_linear_cross_entropy`).
+            let hidden = h.reshape(((), self.cfg.hidden_size))?;
+            let tg = targets.flatten_all()?.to_vec1::<u32>()?;
+            let mk = mask.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            return fused_linear_cross_entropy(&hidden, w, &tg, &mk);
+        }
         let logits = self.logits(&h, subset)?;
         let v = logits.dim(D::Minus1)?;
         let logits = logits.reshape(((), v))?;
         masked_cross_entropy(&logits, &targets.flatten_all()?, &mask.flatten_all()?)
+    }
+
+    /// The output matrix when [`Backbone::logits`] would be one frozen f32 matmul on the CPU (no
+    /// added trainable rows, no soft-capping), for the fused loss; None otherwise.
+    fn frozen_head<'a>(
+        &'a self,
+        h: &Tensor,
+        subset: Option<&'a VocabSubset>,
+    ) -> Option<&'a Tensor> {
+        if h.dtype() != DType::F32
+            || !h.device().is_cpu()
+            || self.cfg.final_logit_softcapping.is_some()
+        {
+            return None;
+        }
+        match subset {
+            Some(sub) => sub.rows.as_ref(),
+            None if self.extra.is_none() => Some(&self.embed),
+            None => None,
+        }
     }
 
     /// Perplexity of a token sequence (BOS included by the caller): exp(mean NLL of ids[1..] given the

@@ -17,9 +17,55 @@ pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
     Ok(x.broadcast_mul(&inv)?.broadcast_mul(scale)?)
 }
 
-/// Tanh-approximated GELU (`gelu_pytorch_tanh`).
+/// Tanh-approximated GELU (`gelu_pytorch_tanh`). On f32 CPU tensors it runs the vectorised
+/// [`crate::kernels::gelu_tanh_in_place`] (candle's f32 GELU calls libm's `tanhf` one element at a
+/// time, which cost more than a tenth of a verdict pass), with a backward pass of plain ops; other
+/// dtypes and devices use candle's GELU.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() == DType::F32 && x.device().is_cpu() {
+        return Ok(x.contiguous()?.apply_op1(FastGelu)?);
+    }
     Ok(x.gelu()?)
+}
+
+/// The custom op behind [`gelu_tanh`] on f32 CPU tensors.
+struct FastGelu;
+
+impl CustomOp1 for FastGelu {
+    fn name(&self) -> &'static str {
+        "gelu-tanh"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(v) = s else {
+            candle_core::bail!("gelu_tanh: only f32 is supported by the fast path");
+        };
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("gelu_tanh: input must be contiguous");
+        };
+        let mut out = v[a..b].to_vec();
+        crate::kernels::gelu_tanh_in_place(&mut out);
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        // d/dx 0.5 x (1 + tanh(u)), u = c (x + 0.044715 x^3):
+        // 0.5 (1 + t) + 0.5 x (1 - t^2) c (1 + 3 * 0.044715 x^2).
+        let c = (2.0f64 / std::f64::consts::PI).sqrt();
+        let x = arg.detach();
+        let x2 = x.sqr()?;
+        let u = ((&x * ((&x2 * 0.044715)? + 1.0)?)? * c)?;
+        let t = u.tanh()?;
+        let du = ((&x2 * (3.0 * 0.044715))? + 1.0)? * c;
+        let left = ((&t + 1.0)? * 0.5)?;
+        let right = (((&x * 0.5)? * (t.sqr()?.neg()? + 1.0)?)? * du?)?;
+        Ok(Some(grad.mul(&(left + right)?)?))
+    }
 }
 
 /// Rotary tables for `len` positions starting at `offset`: returns `(cos, sin)`, each (len, head_dim/2).
@@ -117,7 +163,7 @@ fn small_rows_matmul(
         || !x.device().is_cpu()
         || x.dtype() != DType::F32
         || w.dtype() != DType::F32
-        || m > crate::kernels::SMALL_ROWS
+        || m > crate::kernels::row_limit(packed.is_some_and(|p| p.k == k))
         || !w.is_contiguous()
         || w.dim(1)? != k
     {
@@ -200,7 +246,7 @@ impl CustomOp1 for FrozenLinear {
         }
         let dims = l.shape().dims();
         let (m, k) = (dims[0], dims[1]);
-        if m <= crate::kernels::SMALL_ROWS
+        if m <= crate::kernels::row_limit(self.packed.as_ref().is_some_and(|p| p.k == k))
             && crate::kernels::enabled()
             && self.w.is_contiguous()
             && self.w.dims().get(1) == Some(&k)
@@ -232,6 +278,144 @@ impl CustomOp1 for FrozenLinear {
 /// Soft-capping `cap * tanh(x / cap)`.
 pub fn softcap(x: &Tensor, cap: f64) -> Result<Tensor> {
     Ok(((x / cap)?.tanh()? * cap)?)
+}
+
+/// Logits the fused loss holds at once (256 MiB of f32): 256 rows of Gemma's 262k vocabulary.
+/// Each chunk reads the whole output matrix twice (logits, then the gradient through it), so
+/// fewer, larger chunks read it fewer times.
+const FUSED_LOGITS: usize = 1 << 26;
+
+/// [`masked_cross_entropy`] of the logits `hidden w^T` for a frozen output matrix `w` (V, H),
+/// without ever holding the (n, V) logits: `hidden` (n, H) f32 on the CPU, `targets` (n), `mask`
+/// (n, 0/1 or weights). The rows run in chunks; when `hidden` carries gradients, each chunk's
+/// gradient `(softmax - onehot) * mask / denominator` is multiplied back through `w` at once, so
+/// the backward pass only scales the stored (n, H) gradient. Equal to the unfused loss and its
+/// gradient up to float rounding (tested); with a full vocabulary it replaces several (n, V)
+/// temporaries (each allocated, zeroed by the kernel and swept) with one chunk buffer.
+pub fn fused_linear_cross_entropy(
+    hidden: &Tensor,
+    w: &Tensor,
+    targets: &[u32],
+    mask: &[f32],
+) -> Result<Tensor> {
+    fused_ce_in_chunks(hidden, w, targets, mask, FUSED_LOGITS)
+}
+
+/// [`fused_linear_cross_entropy`] holding at most `max_logits` logits at once.
+fn fused_ce_in_chunks(
+    hidden: &Tensor,
+    w: &Tensor,
+    targets: &[u32],
+    mask: &[f32],
+    max_logits: usize,
+) -> Result<Tensor> {
+    let (n, h) = hidden.dims2()?;
+    let (v, hw) = w.dims2()?;
+    if hw != h || targets.len() != n || mask.len() != n {
+        return Err(crate::error::LmError::Invalid(format!(
+            "fused loss: hidden ({n}, {h}), weight ({v}, {hw}), {} targets, {} mask values",
+            targets.len(),
+            mask.len()
+        )));
+    }
+    if let Some(t) = targets.iter().find(|&&t| t as usize >= v) {
+        return Err(crate::error::LmError::Invalid(format!(
+            "fused loss: target {t} is outside the {v}-token output"
+        )));
+    }
+    let op = FusedLinearCe {
+        rows_per_chunk: (max_logits / v.max(1)).max(1),
+        w: w.detach().contiguous()?,
+        targets: targets.to_vec(),
+        mask: mask.to_vec(),
+        want_grad: hidden.track_op(),
+        grad: std::sync::Mutex::new(None),
+    };
+    Ok(hidden.contiguous()?.apply_op1(op)?)
+}
+
+/// The custom op behind [`fused_linear_cross_entropy`].
+struct FusedLinearCe {
+    rows_per_chunk: usize,
+    w: Tensor,
+    targets: Vec<u32>,
+    mask: Vec<f32>,
+    want_grad: bool,
+    /// d loss / d hidden (n, H), filled by the forward pass when gradients are wanted.
+    grad: std::sync::Mutex<Option<Tensor>>,
+}
+
+impl CustomOp1 for FusedLinearCe {
+    fn name(&self) -> &'static str {
+        "fused-linear-cross-entropy"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(all) = s else {
+            candle_core::bail!("fused loss: hidden must be f32");
+        };
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("fused loss: hidden must be contiguous");
+        };
+        let x = &all[a..b];
+        let n = self.targets.len();
+        let h = x.len() / n.max(1);
+        let dev = candle_core::Device::Cpu;
+        let wt = self.w.t()?;
+        let denom = self.mask.iter().map(|&m| m as f64).sum::<f64>().max(1.0);
+        let mut total = 0f64;
+        let mut grad = if self.want_grad {
+            Vec::with_capacity(n * h)
+        } else {
+            Vec::new()
+        };
+        for r0 in (0..n).step_by(self.rows_per_chunk) {
+            let rows = self.rows_per_chunk.min(n - r0);
+            let hc = Tensor::from_slice(&x[r0 * h..(r0 + rows) * h], (rows, h), &dev)?;
+            let mut logits = hc.matmul(&wt)?.flatten_all()?.to_vec1::<f32>()?;
+            let v = logits.len() / rows;
+            for (i, row) in logits.chunks_exact_mut(v).enumerate() {
+                let (t, m) = (self.targets[r0 + i] as usize, self.mask[r0 + i]);
+                let picked = row[t];
+                // row becomes exp(l - max); lse = max + ln(sum)
+                let (max, sum) = crate::kernels::exp_shifted_in_place(row);
+                let lse = max as f64 + (sum as f64).ln();
+                total += m as f64 * (lse - picked as f64);
+                if self.want_grad {
+                    let scale = (m as f64 / denom / sum as f64) as f32;
+                    row.iter_mut().for_each(|e| *e *= scale);
+                    row[t] -= (m as f64 / denom) as f32;
+                }
+            }
+            if self.want_grad {
+                let g = Tensor::from_vec(logits, (rows, v), &dev)?;
+                grad.extend(g.matmul(&self.w)?.flatten_all()?.to_vec1::<f32>()?);
+            }
+        }
+        if self.want_grad {
+            let g = Tensor::from_vec(grad, (n, h), &dev)?;
+            *self.grad.lock().expect("fused loss gradient lock") = Some(g);
+        }
+        Ok((
+            CpuStorage::F32(vec![(total / denom) as f32]),
+            Shape::from(()),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let stored = self.grad.lock().expect("fused loss gradient lock").take();
+        let Some(g) = stored else {
+            candle_core::bail!(
+                "fused loss: no gradient was kept (the forward ran without autograd)"
+            );
+        };
+        Ok(Some(g.broadcast_mul(grad)?))
+    }
 }
 
 /// Mean token cross-entropy with a 0/1 mask. `logits`: (n, V), `targets`: (n) u32, `mask`: (n) same dtype
@@ -306,6 +490,89 @@ pub(crate) mod tests {
         let x = randn(&[3, 5], 1);
         let s = randn(&[5], 2);
         grad_check(&x, &|x| weighted_sum(&rms_norm(x, &s, 1e-6)?, 3), 15);
+    }
+
+    #[test]
+    fn fused_linear_cross_entropy_equals_the_unfused_loss_and_gradient() {
+        // a masked-out row every 9; targets at both ends of the vocabulary
+        let (n, h, v) = (70, 24, 301);
+        let x = (randn(&[n, h], 31) * 2.0)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        let w = randn(&[v, h], 32).to_dtype(DType::F32).unwrap();
+        let targets: Vec<u32> = (0..n as u32).map(|i| (i * 37) % v as u32).collect();
+        let mut targets = targets;
+        targets[0] = 0;
+        targets[1] = v as u32 - 1;
+        let mask: Vec<f32> = (0..n).map(|i| if i % 9 == 4 { 0.0 } else { 1.0 }).collect();
+        let xv = Var::from_tensor(&x).unwrap();
+        // 32 rows a chunk: two full chunks and a partial one
+        let fused = fused_ce_in_chunks(xv.as_tensor(), &w, &targets, &mask, 32 * v).unwrap();
+        let logits = xv.as_tensor().matmul(&w.t().unwrap()).unwrap();
+        let tg = Tensor::new(targets.as_slice(), &Device::Cpu).unwrap();
+        let mk = Tensor::new(mask.as_slice(), &Device::Cpu).unwrap();
+        let plain = masked_cross_entropy(&logits, &tg, &mk).unwrap();
+        let (a, b) = (
+            fused.to_scalar::<f32>().unwrap(),
+            plain.to_scalar::<f32>().unwrap(),
+        );
+        assert!((a - b).abs() < 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+        let (ga, gb) = (fused.backward().unwrap(), plain.backward().unwrap());
+        let d = (ga.get(xv.as_tensor()).unwrap() - gb.get(xv.as_tensor()).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "gradients differ by {d}");
+        // without autograd it is the same loss and keeps no gradient
+        let again = fused_linear_cross_entropy(&x, &w, &targets, &mask).unwrap();
+        assert!((again.to_scalar::<f32>().unwrap() - a).abs() < 1e-6);
+        let bad = fused_linear_cross_entropy(&x, &w, &[v as u32; 70], &mask);
+        assert!(bad.unwrap_err().to_string().contains("outside"));
+    }
+
+    #[test]
+    fn fast_f32_gelu_equals_candles_gelu_and_its_gradient() {
+        let x64 = (randn(&[7, 301], 21) * 6.0).unwrap();
+        let x = x64.to_dtype(DType::F32).unwrap();
+        let fast = gelu_tanh(&x).unwrap();
+        let slow = x.gelu().unwrap();
+        let d = (&fast - &slow).unwrap().abs().unwrap();
+        // candle's own 1 + tanh(u) loses ~6e-8 absolute where tanh(u) is near -1
+        let tol = (slow.abs().unwrap() * 1e-6).unwrap() + 1e-6;
+        let over = d.gt(&tol.unwrap()).unwrap().to_dtype(DType::F32).unwrap();
+        assert_eq!(over.sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        // the backward pass: the same gradient as candle's GELU, through a weighted sum
+        let v = Var::from_tensor(&x).unwrap();
+        let w = randn(&[7, 301], 22).to_dtype(DType::F32).unwrap();
+        let g_fast = gelu_tanh(v.as_tensor())
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let g_slow = v
+            .as_tensor()
+            .gelu()
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let (a, b) = (g_fast.backward().unwrap(), g_slow.backward().unwrap());
+        let diff = (a.get(v.as_tensor()).unwrap() - b.get(v.as_tensor()).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "gradients differ by {diff}");
     }
 
     #[test]

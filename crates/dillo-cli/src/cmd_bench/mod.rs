@@ -1,15 +1,18 @@
 //! `dillo bench`: `steer` (decision-step latency of the student judge: verdicts, + the chosen
 //! candidate's description, + all descriptions; prompt cache on and off), `train` (seconds per
 //! 1,000 training examples of each stage, packed and padded), `serve` (the service under load and
-//! abuse). One file per benchmark.
+//! abuse), `peer` (dillo's LoRA step, decoding and prefill against PyTorch + transformers + PEFT on
+//! the same configuration). One file per benchmark.
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use dillo_model::Student;
 
+mod peer;
 mod serve;
 mod steer;
 mod train;
 
+use peer::PeerBenchArgs;
 use serve::ServeBenchArgs;
 use steer::SteerBenchArgs;
 use train::TrainBenchArgs;
@@ -32,6 +35,10 @@ enum BenchCommand {
     /// examples, the batch packed behind one prompt against padded, split into forward, backward
     /// and optimiser step.
     Train(TrainBenchArgs),
+    /// dillo against the PyTorch + transformers + PEFT stack on the same configuration (Gemma-3 270M
+    /// from the same GGUF, LoRA r 16 on q_proj and v_proj, batch 8 x 96, full-vocabulary loss, AdamW;
+    /// batch-1 decoding and prefill), alternating rounds in one run; needs `scripts/setup.sh peer`.
+    Peer(PeerBenchArgs),
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
@@ -39,6 +46,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         BenchCommand::Steer(a) => steer::run_steer_bench(a),
         BenchCommand::Serve(a) => serve::run_serve_bench(a),
         BenchCommand::Train(a) => train::run_train_bench(a),
+        BenchCommand::Peer(a) => peer::run_peer_bench_cmd(a),
     }
 }
 
