@@ -84,6 +84,19 @@ pub(crate) fn ids(n: usize, lo: u32, hi: u32, seed: u64) -> Vec<u32> {
         .collect()
 }
 
+/// A fixed pseudo-random training batch of `b` rows of `t` tokens in `lo..v`: the inputs and
+/// their next-token targets (each row is `t + 1` tokens, shifted by one).
+pub(crate) fn training_batch(b: usize, t: usize, lo: u32, v: u32) -> (Vec<u32>, Vec<u32>) {
+    let seq = ids(b * (t + 1), lo, v, 7);
+    let inp = (0..b)
+        .flat_map(|i| seq[i * (t + 1)..i * (t + 1) + t].to_vec())
+        .collect();
+    let tgt = (0..b)
+        .flat_map(|i| seq[i * (t + 1) + 1..(i + 1) * (t + 1)].to_vec())
+        .collect();
+    (inp, tgt)
+}
+
 /// Runs the measurements; `progress` is called with each result as it comes.
 pub fn run_bench(
     bb: &Backbone,
@@ -185,13 +198,7 @@ pub fn run_bench(
         tb.attach_lora(&cfg.lora)?;
         tb.set_training(true);
         let (b, t) = (cfg.train_batch, cfg.train_len);
-        let seq = ids(b * (t + 1), lo, v, 7);
-        let inp: Vec<u32> = (0..b)
-            .flat_map(|i| seq[i * (t + 1)..i * (t + 1) + t].to_vec())
-            .collect();
-        let tgt: Vec<u32> = (0..b)
-            .flat_map(|i| seq[i * (t + 1) + 1..(i + 1) * (t + 1)].to_vec())
-            .collect();
+        let (inp, tgt) = training_batch(b, t, lo, v);
         let (sub, tgt) = if cfg.train_vocab > 0 && (cfg.train_vocab as u32) < v {
             let mut allowed: Vec<u32> = tgt.clone();
             allowed.sort();

@@ -28,6 +28,17 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     Ok(x.gelu()?)
 }
 
+/// The values of a contiguous f32 CPU input of a custom op; `op` names it in the error.
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{op}: the input must be f32");
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        candle_core::bail!("{op}: the input must be contiguous");
+    };
+    Ok(&v[a..b])
+}
+
 /// The custom op behind [`gelu_tanh`] on f32 CPU tensors.
 struct FastGelu;
 
@@ -37,13 +48,7 @@ impl CustomOp1 for FastGelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(v) = s else {
-            candle_core::bail!("gelu_tanh: only f32 is supported by the fast path");
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            candle_core::bail!("gelu_tanh: input must be contiguous");
-        };
-        let mut out = v[a..b].to_vec();
+        let mut out = contiguous_f32(s, l, "gelu_tanh")?.to_vec();
         crate::kernels::gelu_tanh_in_place(&mut out);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -351,13 +356,7 @@ impl CustomOp1 for FusedLinearCe {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(all) = s else {
-            candle_core::bail!("fused loss: hidden must be f32");
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            candle_core::bail!("fused loss: hidden must be contiguous");
-        };
-        let x = &all[a..b];
+        let x = contiguous_f32(s, l, "fused loss")?;
         let n = self.targets.len();
         let h = x.len() / n.max(1);
         let dev = candle_core::Device::Cpu;

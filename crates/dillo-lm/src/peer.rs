@@ -17,7 +17,7 @@ use candle_core::{DType, Tensor};
 use candle_nn::Optimizer;
 use serde::{Deserialize, Serialize};
 
-use crate::bench::{ids, peak_rss_bytes};
+use crate::bench::{ids, peak_rss_bytes, training_batch};
 use crate::cache::KvCache;
 use crate::error::{LmError, Result};
 use crate::lora::LoraConfig;
@@ -448,13 +448,7 @@ impl<'a> DilloSide<'a> {
         let v = bb.config().vocab_size as u32;
         let lo = 300.min(v / 2);
         let (b, t) = (cfg.batch, cfg.seq);
-        let seq = ids(b * (t + 1), lo, v, 7);
-        let inp: Vec<u32> = (0..b)
-            .flat_map(|i| seq[i * (t + 1)..i * (t + 1) + t].to_vec())
-            .collect();
-        let tgt: Vec<u32> = (0..b)
-            .flat_map(|i| seq[i * (t + 1) + 1..(i + 1) * (t + 1)].to_vec())
-            .collect();
+        let (inp, tgt) = training_batch(b, t, lo, v);
         let dev = bb.device().clone();
         let opt = candle_nn::AdamW::new(train.lora_vars(), candle_nn::ParamsAdamW::default())?;
         Ok(DilloSide {
