@@ -223,7 +223,7 @@ fn the_shipped_libero_spatial_policy_verifies_and_loads() {
 
 #[test]
 fn the_shipped_libero_goal_policy_verifies_and_loads() {
-    check_shipped_libero_policy("libero-goal", "libero_goal", 6, "libero_spatial/pick_up_x");
+    check_shipped_libero_policy("libero-goal", "libero_goal", 10, "libero_spatial/pick_up_x");
 }
 
 #[test]
