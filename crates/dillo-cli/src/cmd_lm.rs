@@ -118,7 +118,8 @@ fn load(model: &Option<PathBuf>, quant: Quant) -> Result<Backbone> {
     Ok(bb)
 }
 
-fn cpu_name() -> String {
+/// The CPU model from /proc/cpuinfo, for benchmark headers.
+pub(crate) fn cpu_name() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|s| {

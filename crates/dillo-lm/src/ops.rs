@@ -491,6 +491,18 @@ pub(crate) mod tests {
         grad_check(&x, &|x| weighted_sum(&rms_norm(x, &s, 1e-6)?, 3), 15);
     }
 
+    /// The largest |a - b| of two f32 tensors of one shape.
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn fused_linear_cross_entropy_equals_the_unfused_loss_and_gradient() {
         // a masked-out row every 9; targets at both ends of the vocabulary
@@ -518,14 +530,10 @@ pub(crate) mod tests {
         );
         assert!((a - b).abs() < 1e-5 * b.abs().max(1.0), "{a} vs {b}");
         let (ga, gb) = (fused.backward().unwrap(), plain.backward().unwrap());
-        let d = (ga.get(xv.as_tensor()).unwrap() - gb.get(xv.as_tensor()).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(
+            ga.get(xv.as_tensor()).unwrap(),
+            gb.get(xv.as_tensor()).unwrap(),
+        );
         assert!(d < 1e-6, "gradients differ by {d}");
         // without autograd it is the same loss and keeps no gradient
         let again = fused_linear_cross_entropy(&x, &w, &targets, &mask).unwrap();
@@ -563,14 +571,7 @@ pub(crate) mod tests {
             .sum_all()
             .unwrap();
         let (a, b) = (g_fast.backward().unwrap(), g_slow.backward().unwrap());
-        let diff = (a.get(v.as_tensor()).unwrap() - b.get(v.as_tensor()).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(a.get(v.as_tensor()).unwrap(), b.get(v.as_tensor()).unwrap());
         assert!(diff < 1e-5, "gradients differ by {diff}");
     }
 

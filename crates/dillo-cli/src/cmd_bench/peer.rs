@@ -90,7 +90,7 @@ pub(super) fn run_peer_bench_cmd(a: PeerBenchArgs) -> Result<()> {
         .with_context(|| format!("loading {}", cfg.gguf.display()))?;
     let mut machine = format!(
         "{} ({} logical CPUs, {:.0} GiB RAM)",
-        cpu_name(),
+        crate::cmd_lm::cpu_name(),
         std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(0),
@@ -113,18 +113,6 @@ pub(super) fn run_peer_bench_cmd(a: PeerBenchArgs) -> Result<()> {
         eprintln!("wrote {0}/peer.md and {0}/peer.json", dir.display());
     }
     Ok(())
-}
-
-fn cpu_name() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|x| x.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
 }
 
 fn mem_total_gib() -> f64 {
