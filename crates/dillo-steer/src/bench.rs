@@ -83,6 +83,8 @@ impl Default for StudentBenchConfig {
 /// One measured case.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BenchRow {
+    /// Candidates per decision.
+    pub n: usize,
     pub case: BenchCase,
     pub prompt_cache: bool,
     pub iters: usize,
@@ -179,6 +181,7 @@ pub fn bench_student(
             let mean = times.iter().sum::<f64>() / times.len() as f64;
             times.sort_by(f64::total_cmp);
             let row = BenchRow {
+                n: cfg.n,
                 case,
                 prompt_cache: cache,
                 iters: cfg.iters,
@@ -200,11 +203,12 @@ pub fn bench_student(
 /// The rows as a markdown table.
 pub fn markdown_table(rows: &[BenchRow]) -> String {
     let mut s = String::from(
-        "| case | prompt cache | p50 ms | p95 ms | mean ms | min ms | descriptions / decision | tokens / description |\n|---|---|---|---|---|---|---|---|\n",
+        "| N | case | prompt cache | p50 ms | p95 ms | mean ms | min ms | descriptions / decision | tokens / description |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s.push_str(&format!(
-            "| {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {} |\n",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {} |\n",
+            r.n,
             r.case.label(),
             if r.prompt_cache { "on" } else { "off" },
             r.p50_ms,
@@ -218,4 +222,107 @@ pub fn markdown_table(rows: &[BenchRow]) -> String {
         ));
     }
     s
+}
+
+/// The cost of one more candidate: between each pair of consecutive candidate counts measured for
+/// the same case and prompt-cache setting, the p50 difference divided by the candidates added.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MarginalCost {
+    pub case: BenchCase,
+    pub prompt_cache: bool,
+    /// The smaller and the larger N.
+    pub from_n: usize,
+    pub to_n: usize,
+    /// Milliseconds (p50) per added candidate.
+    pub ms_per_candidate: f64,
+}
+
+/// [`MarginalCost`]s of rows measured at several N (rows of one N, then the next, as
+/// `dillo bench steer --n 5,20` gives them).
+pub fn marginal_costs(rows: &[BenchRow]) -> Vec<MarginalCost> {
+    let mut out = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        // the next larger N of the same case and cache setting
+        let next = rows[i + 1..]
+            .iter()
+            .filter(|q| q.case == r.case && q.prompt_cache == r.prompt_cache && q.n > r.n)
+            .min_by_key(|q| q.n);
+        if let Some(q) = next {
+            out.push(MarginalCost {
+                case: r.case,
+                prompt_cache: r.prompt_cache,
+                from_n: r.n,
+                to_n: q.n,
+                ms_per_candidate: (q.p50_ms - r.p50_ms) / (q.n - r.n) as f64,
+            });
+        }
+    }
+    out
+}
+
+/// The marginal costs as a markdown table (empty when there are none).
+pub fn marginal_table(costs: &[MarginalCost]) -> String {
+    if costs.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from(
+        "| case | prompt cache | N | ms per added candidate (p50) |\n|---|---|---|---|\n",
+    );
+    for c in costs {
+        s.push_str(&format!(
+            "| {} | {} | {} -> {} | {:.2} |\n",
+            c.case.label(),
+            if c.prompt_cache { "on" } else { "off" },
+            c.from_n,
+            c.to_n,
+            c.ms_per_candidate
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(n: usize, case: BenchCase, p50: f64) -> BenchRow {
+        BenchRow {
+            n,
+            case,
+            prompt_cache: true,
+            iters: 1,
+            p50_ms: p50,
+            p95_ms: p50,
+            mean_ms: p50,
+            min_ms: p50,
+            descriptions_per_decision: 0,
+            description_tokens_mean: None,
+            positive_rate: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_marginal_cost_pairs_each_case_with_its_next_larger_n() {
+        let v = BenchCase::Verdicts;
+        let c = BenchCase::VerdictsChosen;
+        let rows = [
+            row(5, v, 20.0),
+            row(5, c, 200.0),
+            row(10, v, 30.0),
+            row(20, v, 62.0),
+            row(20, c, 230.0),
+        ];
+        let m = marginal_costs(&rows);
+        let got: Vec<(BenchCase, usize, usize, f64)> = m
+            .iter()
+            .map(|x| (x.case, x.from_n, x.to_n, x.ms_per_candidate))
+            .collect();
+        assert_eq!(
+            got,
+            vec![(v, 5, 10, 2.0), (c, 5, 20, 2.0), (v, 10, 20, 3.2)]
+        );
+        assert!(marginal_table(&m).contains("| 5 -> 10 | 2.00 |"));
+        assert!(marginal_costs(&rows[..2]).is_empty());
+        assert_eq!(marginal_table(&[]), "");
+    }
 }

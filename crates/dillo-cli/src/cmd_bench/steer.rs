@@ -5,7 +5,9 @@ use anyhow::{bail, Result};
 use clap::Args;
 use dillo_model::{Normalizer, Student, StudentConfig};
 use dillo_sim::Task;
-use dillo_steer::bench::{bench_student, markdown_table, BenchCase, StudentBenchConfig};
+use dillo_steer::bench::{
+    bench_student, marginal_costs, marginal_table, markdown_table, BenchCase, StudentBenchConfig,
+};
 
 use super::saved_or_fresh;
 
@@ -15,9 +17,10 @@ pub(super) struct SteerBenchArgs {
     /// (D_z 256, k 5, action_dim 4, identity normaliser).
     #[arg(long)]
     student: Option<PathBuf>,
-    /// Candidates per decision.
-    #[arg(long, default_value_t = StudentBenchConfig::default().n)]
-    n: usize,
+    /// Candidates per decision; several (`--n 5,20`) also print the marginal cost of one more
+    /// candidate between consecutive values.
+    #[arg(long, value_delimiter = ',', default_values_t = [StudentBenchConfig::default().n])]
+    n: Vec<usize>,
     /// Timed decisions per case.
     #[arg(long, default_value_t = StudentBenchConfig::default().iters)]
     iters: usize,
@@ -94,8 +97,11 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
             ))
         }
     })?;
+    if a.n.is_empty() || a.n.contains(&0) {
+        anyhow::bail!("--n needs candidate counts of at least 1 (got {:?})", a.n);
+    }
     let mut cfg = StudentBenchConfig {
-        n: a.n,
+        n: a.n[0],
         iters: a.iters,
         warmup: a.warmup,
         seed: a.seed,
@@ -121,7 +127,7 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
         "placement": student.config().placement,
         "threads": threads,
         "cpus": cpus,
-        "n": a.n,
+        "n": &a.n,
         "iters": a.iters,
         "warmup": a.warmup,
         "seed": a.seed,
@@ -129,7 +135,7 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
         "description_max_tokens": max_desc,
     });
     println!(
-        "dillo bench steer: {which}\nbackbone {} ({}), dtype {:?}, verdict {:?}, placement {:?}; {threads} threads on {cpus} CPUs; N = {}, {} iters after {} warm-up, description max {max_desc} tokens, task {}",
+        "dillo bench steer: {which}\nbackbone {} ({}), dtype {:?}, verdict {:?}, placement {:?}; {threads} threads on {cpus} CPUs; N = {:?}, {} iters after {} warm-up, description max {max_desc} tokens, task {}",
         bb.info().name,
         bb.info().source,
         bb.dtype(),
@@ -140,19 +146,25 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
         a.warmup,
         a.task.name()
     );
-    let rows = bench_student(&student, &cfg, |r| {
-        eprintln!(
-            "  {} (prompt cache {}): p50 {:.1} ms",
-            r.case.label(),
-            if r.prompt_cache { "on" } else { "off" },
-            r.p50_ms
-        )
-    })?;
+    let mut rows = Vec::new();
+    for &n in &a.n {
+        cfg.n = n;
+        rows.extend(bench_student(&student, &cfg, |r| {
+            eprintln!(
+                "  N = {n}, {} (prompt cache {}): p50 {:.1} ms",
+                r.case.label(),
+                if r.prompt_cache { "on" } else { "off" },
+                r.p50_ms
+            )
+        })?);
+    }
     print!("{}", markdown_table(&rows));
+    let marginal = marginal_costs(&rows);
+    print!("{}", marginal_table(&marginal));
     if let Some(out) = &a.out {
         crate::write_json_atomically(
             out,
-            &serde_json::json!({"settings": settings, "rows": rows}),
+            &serde_json::json!({"settings": settings, "rows": rows, "marginal": marginal}),
         )?;
     }
     Ok(())
