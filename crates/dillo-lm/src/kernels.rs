@@ -294,17 +294,6 @@ fn int8_kernel(
     }
 }
 
-/// How many of the `left` input rows the int8 kernel takes in one group. At most 5: two
-/// accumulators per row then fit the 16 ymm registers beside the weights (6 or more rows spill to
-/// the stack on every step); the weight row stays in L1 across the groups.
-fn group_rows(left: usize) -> usize {
-    if left <= 5 {
-        left
-    } else {
-        4
-    }
-}
-
 fn pick_kernel() -> Kernel {
     #[cfg(target_arch = "x86_64")]
     {
@@ -480,8 +469,9 @@ mod avx2 {
         unsafe { kernel_avx2(x, m, k, w, out) }
     }
 
-    /// Few-row kernel over int8 weights: each block of 8 weights is widened to f32 once
-    /// (`fma(q, scale, offset)`, exact) and multiplied with up to 8 input rows.
+    /// Few-row kernel over int8 weights: one or two input rows widen each block of 8 weights in
+    /// registers (`fma(q, scale, offset)`, exact) and multiply it at once; more rows go to
+    /// [`int8_pairs`].
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn int8_kernel(
@@ -502,19 +492,10 @@ mod avx2 {
         }
         for o in 0..n {
             let dst = &mut out[o * m..(o + 1) * m];
-            let mut r = 0;
-            while r < m {
-                let take = super::group_rows(m - r);
-                macro_rules! go {
-                    ($($r:literal)*) => {
-                        match take {
-                            $($r => int8_rows::<$r>(x, r, k, block, q, sc, off, o, dst),)*
-                            _ => unreachable!(),
-                        }
-                    };
-                }
-                go!(1 2 3 4 5);
-                r += take;
+            if m == 1 {
+                int8_rows::<1>(x, 0, k, block, q, sc, off, o, dst);
+            } else {
+                int8_rows::<2>(x, 0, k, block, q, sc, off, o, dst);
             }
         }
     }
@@ -522,7 +503,8 @@ mod avx2 {
     /// The int8 kernel for more than two input rows: two weight rows at a time are widened to f32
     /// once (into L1-resident buffers), then every group of up to 5 input rows is multiplied with
     /// both, so that each input load feeds two FMAs and each weight is widened once however many
-    /// rows there are (the one-row-at-a-time path widens it once per group of rows).
+    /// rows there are. Five rows keep their 10 accumulators, the two weight vectors and the input
+    /// vector in the 16 ymm registers.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn int8_pairs(

@@ -512,8 +512,7 @@ pub(crate) mod tests {
             .to_dtype(DType::F32)
             .unwrap();
         let w = randn(&[v, h], 32).to_dtype(DType::F32).unwrap();
-        let targets: Vec<u32> = (0..n as u32).map(|i| (i * 37) % v as u32).collect();
-        let mut targets = targets;
+        let mut targets: Vec<u32> = (0..n as u32).map(|i| (i * 37) % v as u32).collect();
         targets[0] = 0;
         targets[1] = v as u32 - 1;
         let mask: Vec<f32> = (0..n).map(|i| if i % 9 == 4 { 0.0 } else { 1.0 }).collect();
