@@ -21,37 +21,37 @@ pub(super) struct PeerBenchArgs {
     #[arg(long)]
     model: Option<PathBuf>,
     /// CPU threads of each stack.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = PeerConfig::default().threads)]
     threads: usize,
     /// Alternating rounds (dillo, then one peer process).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = PeerConfig::default().rounds)]
     rounds: usize,
     /// Timed training steps per round and stack.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = PeerConfig::default().steps)]
     steps: usize,
     /// Untimed training steps at the start of each peer process.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = PeerConfig::default().peer_warmup)]
     peer_warmup: usize,
     /// Training batch.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = PeerConfig::default().batch)]
     batch: usize,
     /// Training sequence length.
-    #[arg(long, default_value_t = 96)]
+    #[arg(long, default_value_t = PeerConfig::default().seq)]
     seq: usize,
     /// LoRA rank (alpha = 2 r, dropout 0).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = PeerConfig::default().lora.r)]
     r: usize,
     /// LoRA target projections (PEFT names, comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "q_proj,v_proj")]
+    #[arg(long, value_delimiter = ',', default_values_t = PeerConfig::default().lora.target_modules)]
     targets: Vec<String>,
     /// Prompt tokens of the prefill and decode measurements.
-    #[arg(long, default_value_t = 80)]
+    #[arg(long, default_value_t = PeerConfig::default().prompt_tokens)]
     prompt_tokens: usize,
     /// Timed decode tokens at batch 1.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = PeerConfig::default().decode_tokens)]
     decode_tokens: usize,
     /// Longest one peer process may run, seconds.
-    #[arg(long, default_value_t = 1200)]
+    #[arg(long, default_value_t = PeerConfig::default().timeout.as_secs())]
     peer_timeout_s: u64,
     /// What else ran on the machine, for the report (e.g. "a training job on the other core").
     #[arg(long, default_value = "")]
