@@ -6,7 +6,9 @@
 //!   earliest candidate, as the steerer breaks them), averaged over states; beside it the regret of
 //!   candidate 0 (the base policy) and of a uniform choice;
 //! - **calibration**: p against q in ten equal-width bins of p, with the mean absolute gap
-//!   weighted by bin size.
+//!   weighted by bin size;
+//! - **verdict accuracy**: the verdict `p >= 0.5` against the teacher's majority `q > 0.5`, over
+//!   the candidates whose finishes did not split evenly (`q != 0.5`).
 use serde::{Deserialize, Serialize};
 
 /// One state: the judge's p and the teacher's q for each candidate, in the same order.
@@ -69,6 +71,14 @@ pub struct RankingMetrics {
     /// Size-weighted mean |mean p - mean q| over the bins.
     #[serde(deserialize_with = "null_as_nan")]
     pub calibration_error: f64,
+    /// Share of the candidates with `q != 0.5` whose verdict `p >= 0.5` agrees with `q > 0.5`
+    /// (NaN when there are none, and in reports written before it was measured).
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
+    pub verdict_accuracy: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
 }
 
 /// One line: states, pairs, within-state AUC, regret against its two references, mean q of the
@@ -101,6 +111,7 @@ pub fn ranking_metrics(groups: &[RankedGroup]) -> RankingMetrics {
     let (mut spread, mut scored) = (0usize, 0usize);
     let (mut best_sum, mut chosen_sum, mut first_sum, mut random_sum) = (0.0, 0.0, 0.0, 0.0);
     let mut bins = vec![(0usize, 0.0f64, 0.0f64); 10];
+    let (mut decided, mut agreed) = (0usize, 0usize);
     for g in groups
         .iter()
         .filter(|g| !g.q.is_empty() && g.p.len() == g.q.len())
@@ -131,6 +142,10 @@ pub fn ranking_metrics(groups: &[RankedGroup]) -> RankingMetrics {
             bins[b].0 += 1;
             bins[b].1 += g.p[i];
             bins[b].2 += g.q[i];
+            if g.q[i] != 0.5 {
+                decided += 1;
+                agreed += ((g.p[i] >= 0.5) == (g.q[i] > 0.5)) as usize;
+            }
         }
     }
     let s = scored.max(1) as f64;
@@ -177,19 +192,33 @@ pub fn ranking_metrics(groups: &[RankedGroup]) -> RankingMetrics {
         q_first: first_sum / s,
         calibration,
         calibration_error,
+        verdict_accuracy: if decided > 0 {
+            agreed as f64 / decided as f64
+        } else {
+            f64::NAN
+        },
+    }
+}
+
+/// `x` as a percentage with one decimal, or "–" when it was not measured (NaN).
+pub fn percent_or_dash(x: f64) -> String {
+    if x.is_nan() {
+        "–".into()
+    } else {
+        crate::markdown::pct(x)
     }
 }
 
 /// The markdown table of judges' ranking metrics (`dillo counterfactual eval-critic` JSON files),
 /// one row per `(label, metrics)`: within-state AUC, regret against candidate 1's and a random
-/// candidate's, and calibration.
+/// candidate's, calibration and verdict accuracy.
 pub fn ranking_table(rows: &[(String, RankingMetrics)]) -> String {
     let mut s = String::from(
-        "| judge, states | states with differing q (pairs) | within-state AUC | regret (candidate 1 / random) | q best / chosen / candidate 1 | calibration error |\n|---|---|---|---|---|---|\n",
+        "| judge, states | states with differing q (pairs) | within-state AUC | regret (candidate 1 / random) | q best / chosen / candidate 1 | calibration error | verdict accuracy |\n|---|---|---|---|---|---|---|\n",
     );
     for (label, m) in rows {
         s.push_str(&format!(
-            "| {label}, {} | {} ({}) | {:.3} | {:.3} ({:.3} / {:.3}) | {:.3} / {:.3} / {:.3} | {:.3} |\n",
+            "| {label}, {} | {} ({}) | {:.3} | {:.3} ({:.3} / {:.3}) | {:.3} / {:.3} / {:.3} | {:.3} | {} |\n",
             m.groups,
             m.groups_with_spread,
             m.pairs,
@@ -200,7 +229,8 @@ pub fn ranking_table(rows: &[(String, RankingMetrics)]) -> String {
             m.q_best,
             m.q_chosen,
             m.q_first,
-            m.calibration_error
+            m.calibration_error,
+            percent_or_dash(m.verdict_accuracy)
         ));
     }
     s
@@ -223,9 +253,12 @@ mod tests {
             },
         ];
         let m = ranking_metrics(&groups);
+        // Verdicts: 0.9 / 0.1 agree with q 1 / 0; 0.2 against q 1 and 0.6 against q 0 do not.
+        assert_eq!(m.verdict_accuracy, 0.5);
         let t = ranking_table(&[("drawer: critic".into(), m.clone()), ("x".into(), m)]);
         let rows: Vec<&str> = t.lines().collect();
         assert_eq!(rows.len(), 4, "{t}");
+        assert!(rows[2].ends_with("| 50.0 % |"), "{t}");
         // Two states, both with differing q, one pair each, one of them ranked right.
         assert!(
             rows[2].starts_with("| drawer: critic, 2 | 2 (2) | 0.500 |"),
@@ -245,6 +278,11 @@ mod tests {
         assert!(back.within_state_auc.is_nan());
         assert_eq!(back.groups, 1);
         assert_eq!(back.regret, m.regret);
+        // A report written before verdict accuracy was measured reads it as NaN.
+        let mut old = serde_json::to_value(&m).unwrap();
+        old.as_object_mut().unwrap().remove("verdict_accuracy");
+        let back: RankingMetrics = serde_json::from_value(old).unwrap();
+        assert!(back.verdict_accuracy.is_nan());
     }
 
     #[test]
@@ -267,6 +305,8 @@ mod tests {
         assert_eq!(m.regret, 0.0);
         assert_eq!(m.regret_first, 0.5);
         assert!((m.regret_random - 0.25).abs() < 1e-12);
+        // The q = 0.5 candidates (finishes split evenly) have no majority verdict to score.
+        assert_eq!(m.verdict_accuracy, 1.0);
     }
 
     #[test]

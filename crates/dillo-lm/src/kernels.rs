@@ -10,7 +10,9 @@
 //! scale (and, for Q4_K, one offset) per block: `w = fma(q, scale, offset)` reproduces the dequantized
 //! f32 weight bit for bit (checked when it is built), at ~1.1-1.3 bytes per weight instead of 4. The
 //! few-row kernel is memory-bound, so reading it is ~3x faster than the f32 weight, with results equal
-//! to the f32 path up to summation order.
+//! to the f32 path up to summation order. Keeping Q5_0 and Q4_K as nibbles (with Q5_0's fifth bits)
+//! instead reads a third fewer bytes, but was measured slower at every row count, from cache and
+//! from memory: unpacking the nibbles costs more instructions per weight than the bytes save.
 
 use candle_core::quantized::GgmlDType;
 use rayon::prelude::*;

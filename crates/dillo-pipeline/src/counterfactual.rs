@@ -242,7 +242,7 @@ pub fn read_steering(label: &str, path: &Path) -> Result<SteeringRun> {
     })
 }
 
-fn pct_ci(a: &dillo_steer::eval::ArmReport) -> String {
+pub(crate) fn pct_ci(a: &dillo_steer::eval::ArmReport) -> String {
     format!(
         "{:.1} % [{:.1}, {:.1}] ({}/{})",
         100.0 * a.rate,

@@ -8,12 +8,14 @@
 //!   true transitions, then paired base vs steered episodes;
 //! - [`counterfactual`]: critics and student verdicts trained on candidate groups, and their
 //!   ranking metrics;
+//! - [`ablation`]: the paper's ablation table over judges steered on the same paired episodes;
 //! - [`steer_eval`]: `dillo steer eval`: the judge and control arms a run names, then paired
 //!   base vs steered episodes;
 //! - [`value`]: the value model of the counterfactual teacher's cheap variant;
 //! - [`figures`]: qualitative figures (`dillo viz`) as SVG contact sheets;
 //! - [`reproduce`]: the MetaWorld protocol (`dillo reproduce metaworld`): every stage of the three
 //!   tasks as `dillo` commands ([`commands`]), then the report from what they wrote.
+pub mod ablation;
 pub mod commands;
 pub mod counterfactual;
 pub mod cues;

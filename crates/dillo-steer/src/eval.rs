@@ -96,6 +96,25 @@ pub struct PairedReport {
     /// written before they did).
     #[serde(default)]
     pub common_random_numbers: bool,
+    /// Every episode's outcome in every arm, by episode index: two reports on the same episodes
+    /// and streams (two judges) can then be compared pair by pair. Empty in reports written
+    /// before it was recorded.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub outcomes: Vec<EpisodeOutcomes>,
+}
+
+/// One episode's success in each arm of a paired evaluation.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeOutcomes {
+    /// Episode index within the evaluation (its seeds and decision streams).
+    pub index: usize,
+    /// Variant (initial-state) index.
+    pub variant_index: usize,
+    pub base: bool,
+    pub steered: bool,
+    /// The control arms' successes, by name.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub controls: BTreeMap<String, bool>,
 }
 
 /// One control arm, compared with the base and the steered arm on the same episodes.
@@ -526,6 +545,21 @@ pub fn summarize_pairs(task: &str, steerer: &Steerer, pairs: &[EpisodePair]) -> 
     report.base_only = count(|p| p.base_success && !p.steered_success);
     report.mcnemar_p = mcnemar_exact(report.steered_only, report.base_only);
     report.common_random_numbers = true;
+    report.outcomes = pairs
+        .iter()
+        .map(|p| EpisodeOutcomes {
+            index: p.index,
+            variant_index: p.variant_index,
+            base: p.base_success,
+            steered: p.steered_success,
+            controls: p
+                .controls
+                .iter()
+                .map(|(name, o)| (name.clone(), o.success))
+                .collect(),
+        })
+        .collect();
+    report.outcomes.sort_by_key(|o| o.index);
     let names: std::collections::BTreeSet<&String> =
         pairs.iter().flat_map(|p| p.controls.keys()).collect();
     for name in names {

@@ -170,6 +170,20 @@ fn controls_run_on_the_same_episodes_and_are_reported() {
     let keep = &r.controls["keep-first"];
     assert_eq!(keep.arm.successes, r.base.successes);
     assert_eq!(keep.arm.mean_steps, r.base.mean_steps);
+    // every episode's outcome per arm, in episode order, adds up to the arms' counts
+    let indices: Vec<usize> = r.outcomes.iter().map(|o| o.index).collect();
+    assert_eq!(indices, vec![0, 1]);
+    let wins = |f: &dyn Fn(&dillo_steer::eval::EpisodeOutcomes) -> bool| {
+        r.outcomes.iter().filter(|o| f(o)).count()
+    };
+    assert_eq!(wins(&|o| o.base), r.base.successes);
+    assert_eq!(wins(&|o| o.steered), r.steered.successes);
+    for (name, c) in &r.controls {
+        assert_eq!(wins(&|o| o.controls[name]), c.arm.successes, "{name}");
+    }
+    for o in &r.outcomes {
+        assert_eq!(o.controls["keep-first"], o.base, "episode {}", o.index);
+    }
     // the outcomes are deterministic for the seed, random control and oracle included
     let outcomes = |r: &dillo_steer::eval::PairedReport| {
         let mut v = vec![
@@ -198,6 +212,7 @@ fn controls_run_on_the_same_episodes_and_are_reported() {
     let back = dillo_steer::eval::SteerRunFile::read(&path).unwrap();
     assert_eq!(back.judge, file.judge);
     assert_eq!(outcomes(&back.report), outcomes(&file.report));
+    assert_eq!(back.report.outcomes, file.report.outcomes);
     std::fs::write(&path, "{\"judge\": 1}").unwrap();
     let e = dillo_steer::eval::SteerRunFile::read(&path)
         .unwrap_err()

@@ -61,6 +61,23 @@ enum CfCommand {
     Report(ReportArgs),
     /// The markdown table of judges' ranking metrics (`eval-critic --out` JSON files).
     ScoreTable(ScoreTableArgs),
+    /// The paper's ablation table: judges steered on the same paired episodes (`steer eval`
+    /// JSON files), each against the base and the first judge, with their ranking metrics.
+    AblationTable(AblationTableArgs),
+}
+
+#[derive(Args)]
+struct AblationTableArgs {
+    /// `JUDGE=PATH` of each judge's steering JSON, all on the same episodes; the first is the
+    /// one the others are compared with.
+    #[arg(long = "run", required = true)]
+    runs: Vec<String>,
+    /// `JUDGE=PATH` of an `eval-critic --out` JSON for a judge named by `--run` (optional).
+    #[arg(long = "score")]
+    scores: Vec<String>,
+    /// Markdown output (written atomically); printed too.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -190,6 +207,7 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             print!("{table}");
             crate::write_atomic(&a.out, table.as_bytes())
         }
+        CfCommand::AblationTable(a) => ablation_table(a),
         CfCommand::TrainStudent(a) => train::run_train_student(a),
         CfCommand::EvalCritic(a) => {
             let dirs: Vec<&std::path::Path> = a.groups.iter().map(PathBuf::as_path).collect();
@@ -211,6 +229,29 @@ pub fn run(a: CounterfactualArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn ablation_table(a: AblationTableArgs) -> Result<()> {
+    let mut scores = std::collections::BTreeMap::new();
+    for r in &a.scores {
+        let (label, path) = crate::label_and_path("--score", r)?;
+        let m: dillo_eval::ranking::RankingMetrics =
+            crate::read_json_file(&path, "an eval-critic report")?;
+        scores.insert(label, m);
+    }
+    let mut arms = Vec::new();
+    for r in &a.runs {
+        let (label, path) = crate::label_and_path("--run", r)?;
+        let run = dillo_pipeline::counterfactual::read_steering(&label, &path)?;
+        let score = scores.remove(&label);
+        arms.push(dillo_pipeline::ablation::AblationArm { label, run, score });
+    }
+    if let Some(label) = scores.keys().next() {
+        bail!("--score {label}=...: no --run names the judge {label:?}");
+    }
+    let table = dillo_pipeline::ablation::ablation_table(&arms)?;
+    print!("{table}");
+    crate::write_atomic(&a.out, table.as_bytes())
 }
 
 fn ship(a: ShipArgs) -> Result<()> {
