@@ -86,3 +86,24 @@ $D counterfactual score-table \
 # counterfactual cues` on the same held-out groups).
 $D counterfactual cue-table --report $H/cues-drawer-1042.json --report $H/cues-soccer-3042.json \
     --report $H/cues-sweep-3042.json --out $H/cues.md
+
+# The paper's ablation on the counterfactual labels (drawer-open, MT1 1042, N = 5, argmax, 200 paired
+# episodes): judges trained on the same groups (runs/cf/train-42) that differ in what came before,
+# every one steered on the same episodes and decision streams and scored on the same held-out groups.
+A=$R/ablation
+MS="multistage: stages 1-2 on descriptions (14.4k examples), then q, 3 epochs (token verdict)"
+SD="multistage, small data: the shipped student (stages 1-2 on about 1k examples), then q, 3 epochs"
+S1="the same, 1 epoch of q (the earlier run)"
+S3="stage 3 only: no descriptions, q, 3 epochs (token verdict)"
+HD="verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)"
+CR="MLP critic (shipped), q"
+$D counterfactual ablation-table \
+    --run "$MS=$A/steer-multistage-e3.json" --score "$MS=$A/score-multistage-e3.json" \
+    --run "$SD=$A/steer-token-shipped-e3.json" --score "$SD=$A/score-token-shipped-e3.json" \
+    --run "$S1=$A/steer-token-e1.json" --score "$S1=$A/score-token-e1.json" \
+    --run "$S3=$A/steer-token-fresh-e3.json" --score "$S3=$A/score-token-fresh-e3.json" \
+    --run "$HD=$A/steer-head.json" --score "$HD=$A/score-head.json" \
+    --run "$CR=$A/steer-critic.json" --score "$CR=$A/score-critic.json" \
+    --out $A/ablation.md
+$D counterfactual report --run "MT1 1042, MLP critic + controls and the M = 1 rollout oracle=$A/steer-critic.json" \
+    --out $A/controls.md
