@@ -188,7 +188,10 @@ mod tests {
         let t = ablation_table(&arms).unwrap();
         let rows: Vec<&str> = t.lines().collect();
         assert_eq!(rows.len(), 5, "{t}");
-        assert!(rows[2].starts_with("| base policy (candidate 1) | 50.0 %"), "{t}");
+        assert!(
+            rows[2].starts_with("| base policy (candidate 1) | 50.0 %"),
+            "{t}"
+        );
         // the student solves no episode the critic missed; the critic solves two it missed
         assert!(rows[4].contains("| -50.0 pp, 0 / 2, 5.0e-1 |"), "{t}");
         assert!(rows[4].ends_with("| – | – | – | 0.00 ms |"), "{t}");
@@ -201,7 +204,10 @@ mod tests {
         let e = ablation_table(&[judge("critic", [true; 4]), other])
             .unwrap_err()
             .to_string();
-        assert!(e.contains("not on the same episodes") && e.contains("episode 1"), "{e}");
+        assert!(
+            e.contains("not on the same episodes") && e.contains("episode 1"),
+            "{e}"
+        );
         let mut other = judge("student", [true; 4]);
         other.run.report.task = "soccer-v3".into();
         let e = ablation_table(&[judge("critic", [true; 4]), other])
