@@ -89,14 +89,13 @@ pub fn ablation_table(arms: &[AblationArm]) -> Result<String> {
     let first = &arms[0];
     let base = &first.run.report.base;
     let mut s = format!(
-        "| judge | steered success | gain over the base: steered-only / base-only, p | against {}: this-only / that-only, p | within-state AUC | regret | verdict accuracy | verdicts p50 |\n|---|---|---|---|---|---|---|---|\n| base policy (candidate 1) | {} | | | | | | |\n",
-        first.label,
+        "| judge | steered success | gain over the base: steered-only / base-only, p | against the first judge: this-only / that-only, p | within-state AUC | regret | verdict accuracy | verdicts p50 |\n|---|---|---|---|---|---|---|---|\n| base policy (candidate 1) | {} | | | | | | |\n",
         pct_ci(base)
     );
     for (i, arm) in arms.iter().enumerate() {
         let r = &arm.run.report;
         let against = if i == 0 {
-            String::new()
+            "(the first judge)".to_string()
         } else {
             match discordant(&r.outcomes, &first.run.report.outcomes) {
                 Some((this, that)) => format!(
