@@ -95,6 +95,7 @@ MS="multistage: stages 1-2 on descriptions (14.4k examples), then q, 3 epochs (t
 SD="multistage, small data: the shipped student (stages 1-2 on about 1k examples), then q, 3 epochs"
 S1="the same, 1 epoch of q (the earlier run)"
 S3="stage 3 only: no descriptions, q, 3 epochs (token verdict)"
+S4="the same, another batch order (seed 43)"
 HD="verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)"
 CR="MLP critic (shipped), q"
 $D counterfactual ablation-table \
@@ -102,6 +103,7 @@ $D counterfactual ablation-table \
     --run "$SD=$A/steer-token-shipped-e3.json" --score "$SD=$A/score-token-shipped-e3.json" \
     --run "$S1=$A/steer-token-e1.json" --score "$S1=$A/score-token-e1.json" \
     --run "$S3=$A/steer-token-fresh-e3.json" --score "$S3=$A/score-token-fresh-e3.json" \
+    --run "$S4=$A/steer-token-fresh-e3-s43.json" --score "$S4=$A/score-token-fresh-e3-s43.json" \
     --run "$HD=$A/steer-head.json" --score "$HD=$A/score-head.json" \
     --run "$CR=$A/steer-critic.json" --score "$CR=$A/score-critic.json" \
     --out $A/ablation.md
