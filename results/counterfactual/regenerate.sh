@@ -92,15 +92,19 @@ $D counterfactual cue-table --report $H/cues-drawer-1042.json --report $H/cues-s
 # every one steered on the same episodes and decision streams and scored on the same held-out groups.
 A=$R/ablation
 MS="multistage: stages 1-2 on descriptions (14.4k examples), then q, 3 epochs (token verdict)"
+MS2="multistage, another batch order (seed 43)"
 SD="multistage, small data: the shipped student (stages 1-2 on about 1k examples), then q, 3 epochs"
-S1="the same, 1 epoch of q (the earlier run)"
+SD2="multistage, small data, another batch order (seed 43)"
+S1="multistage, small data, 1 epoch of q (the earlier run)"
 S3="stage 3 only: no descriptions, q, 3 epochs (token verdict)"
-S4="the same, another batch order (seed 43)"
+S4="stage 3 only, another batch order (seed 43)"
 HD="verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)"
 CR="MLP critic (shipped), q"
 $D counterfactual ablation-table \
     --run "$MS=$A/steer-multistage-e3.json" --score "$MS=$A/score-multistage-e3.json" \
+    --run "$MS2=$A/steer-multistage-e3-s43.json" --score "$MS2=$A/score-multistage-e3-s43.json" \
     --run "$SD=$A/steer-token-shipped-e3.json" --score "$SD=$A/score-token-shipped-e3.json" \
+    --run "$SD2=$A/steer-shipped-e3-s43.json" --score "$SD2=$A/score-shipped-e3-s43.json" \
     --run "$S1=$A/steer-token-e1.json" --score "$S1=$A/score-token-e1.json" \
     --run "$S3=$A/steer-token-fresh-e3.json" --score "$S3=$A/score-token-fresh-e3.json" \
     --run "$S4=$A/steer-token-fresh-e3-s43.json" --score "$S4=$A/score-token-fresh-e3-s43.json" \
