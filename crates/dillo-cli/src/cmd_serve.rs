@@ -74,6 +74,14 @@ pub struct ServiceArgs {
     /// CPU threads of the student (default $DILLO_THREADS, else 2).
     #[arg(long)]
     threads: Option<usize>,
+    /// A student judge rounds its backbone's inputs to int8 in its int8 kernels (faster verdicts
+    /// for several candidates; probabilities change by the rounding).
+    #[arg(long)]
+    int8_inputs: bool,
+    /// A student judge folds its LoRA adapters into 8-bit copies of its weights (two matmuls less
+    /// per projection; the weights move by their rounding).
+    #[arg(long)]
+    merge_adapters: bool,
 }
 
 impl ServiceArgs {
@@ -102,6 +110,8 @@ impl ServiceArgs {
             fallback: self.fallback,
             threshold: self.threshold,
             deadline_ms: self.deadline_ms,
+            int8_inputs: self.int8_inputs,
+            merge_adapters: self.merge_adapters,
             limits: Limits {
                 max_candidates: self.max_candidates,
                 max_body_bytes,

@@ -70,6 +70,14 @@ struct EvalArgs {
     /// Steps a rollout-oracle finish may take after the candidate chunk.
     #[arg(long, default_value_t = dillo_teacher::counterfactual::CounterfactualConfig::default().horizon)]
     oracle_horizon: usize,
+    /// With --student: round the backbone's inputs to int8 in its int8 kernels (faster verdicts for
+    /// several candidates; probabilities change by the rounding).
+    #[arg(long)]
+    int8_inputs: bool,
+    /// With --student: fold its LoRA adapters into 8-bit copies of its weights first (two matmuls
+    /// less per projection; the weights move by their rounding).
+    #[arg(long)]
+    merge_adapters: bool,
     /// Describe candidates after each decision: none, chosen (the executed one) or all (timed apart
     /// from the verdicts; the MLP critic has no descriptions).
     #[arg(long, default_value = "none")]
@@ -184,6 +192,8 @@ pub fn run(a: SteerArgs) -> Result<()> {
         value_model: a.value_model.clone(),
         oracle_finishes: a.oracle_finishes,
         oracle_horizon: a.oracle_horizon,
+        int8_inputs: a.int8_inputs,
+        merge_adapters: a.merge_adapters,
     };
     let mut obs = Observer {
         pb: indicatif::ProgressBar::new(a.episodes as u64),

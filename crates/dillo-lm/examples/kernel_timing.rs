@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use dillo_lm::kernels::{matmul_t_int8, Int8Weight, INT8_ROWS, SMALL_ROWS};
+use dillo_lm::kernels::{matmul_t_int8, matmul_t_q8, Int8Weight, INT8_ROWS, SMALL_ROWS};
 
 fn best_us(reps: usize, mut f: impl FnMut()) -> f64 {
     (0..5)
@@ -24,14 +24,14 @@ fn main() {
         candle_core::utils::get_num_threads()
     );
     for (n, k) in [(2048usize, 640usize), (640, 2048)] {
-        let w = Int8Weight {
+        let w = Int8Weight::new(
             n,
             k,
-            block: 32,
-            q: (0..n * k).map(|i| (i % 13) as i8 - 6).collect(),
-            scale: vec![0.01; n * k / 32],
-            offset: None,
-        };
+            32,
+            (0..n * k).map(|i| (i % 13) as i8 - 6).collect(),
+            vec![0.01; n * k / 32],
+            None,
+        );
         let wf: Vec<f32> = (0..n * k).map(|i| w.value(i)).collect();
         let wt = Tensor::from_vec(wf, (n, k), &Device::Cpu).unwrap();
         for m in [1usize, 2, 4, 5, 8, 12, 16, 20, 32, 48, 64] {
@@ -40,22 +40,29 @@ fn main() {
             let int8 = best_us(50, || {
                 std::hint::black_box(matmul_t_int8(&x, m, &w));
             });
+            let q8 = best_us(50, || {
+                std::hint::black_box(matmul_t_q8(&x, m, &w));
+            });
             let gemm = best_us(50, || {
                 std::hint::black_box(xt.matmul(&wt.t().unwrap()).unwrap());
             });
-            println!("W {n} x {k}, {m:2} rows: int8 kernel {int8:6.0} us, f32 gemm {gemm:6.0} us");
+            println!(
+                "W {n} x {k}, {m:2} rows: int8 kernel {int8:6.0} us, int8 inputs {q8:6.0} us, f32 gemm {gemm:6.0} us"
+            );
         }
     }
     // The backbone's weights do not fit any cache: a pass streams them from memory. The same
     // kernel over 64 distinct matrices (~90 MB of int8) shows what one decision pass costs.
     let mats: Vec<Int8Weight> = (0..64)
-        .map(|s| Int8Weight {
-            n: 2048,
-            k: 640,
-            block: 32,
-            q: (0..2048 * 640).map(|i| ((i + s) % 13) as i8 - 6).collect(),
-            scale: vec![0.01; 2048 * 640 / 32],
-            offset: None,
+        .map(|s| {
+            Int8Weight::new(
+                2048,
+                640,
+                32,
+                (0..2048 * 640).map(|i| ((i + s) % 13) as i8 - 6).collect(),
+                vec![0.01; 2048 * 640 / 32],
+                None,
+            )
         })
         .collect();
     let bytes: usize = mats.iter().map(|w| w.bytes()).sum();
@@ -66,11 +73,18 @@ fn main() {
                 std::hint::black_box(matmul_t_int8(&x, m, w));
             }
         });
+        let tq = best_us(3, || {
+            for w in &mats {
+                std::hint::black_box(matmul_t_q8(&x, m, w));
+            }
+        });
         println!(
-            "64 matrices 2048 x 640 from memory ({:.0} MB), {m:2} rows: {:.0} us per matrix, {:.1} GB/s",
+            "64 matrices 2048 x 640 from memory ({:.0} MB), {m:2} rows: {:.0} us per matrix ({:.1} GB/s), int8 inputs {:.0} us ({:.1} GB/s)",
             bytes as f64 / 1e6,
             t / 64.0,
-            bytes as f64 / t / 1e3
+            bytes as f64 / t / 1e3,
+            tq / 64.0,
+            bytes as f64 / tq / 1e3
         );
     }
 }

@@ -13,9 +13,16 @@
 //! to the f32 path up to summation order. Keeping Q5_0 and Q4_K as nibbles (with Q5_0's fifth bits)
 //! instead reads a third fewer bytes, but was measured slower at every row count, from cache and
 //! from memory: unpacking the nibbles costs more instructions per weight than the bytes save.
+//!
+//! [`matmul_t_q8`] is the same kernel with the inputs rounded to int8 (per block of 32, see
+//! [`Int8Rows`]) and multiplied as integers: fewer instructions per row and weight, not exact. It
+//! runs where a backbone asks for it (`Backbone::set_int8_inputs`), never for inputs with gradients.
 
 use candle_core::quantized::GgmlDType;
 use rayon::prelude::*;
+
+mod q8;
+pub use q8::{matmul_t_q8, Int8Rows, ACT_BLOCK};
 
 /// Inputs with at most this many rows use [`matmul_t_small`] at inference.
 pub const SMALL_ROWS: usize = 16;
@@ -65,10 +72,16 @@ pub fn matmul_t_small(x: &[f32], m: usize, k: usize, w: &[f32], n: usize) -> Vec
             .zip(w.par_chunks(rows_per_task * k))
             .for_each(|(out, wc)| kernel(x, m, k, wc, out));
     }
+    untranspose(&yt, m, n)
+}
+
+/// `y` (m, n) from the kernels' output-major `yt` (n, m). Row by row, so that the writes are
+/// contiguous (column by column, each of the m writes per output lands n floats from the last).
+fn untranspose(yt: &[f32], m: usize, n: usize) -> Vec<f32> {
     let mut y = vec![0f32; m * n];
-    for (o, col) in yt.chunks_exact(m).enumerate() {
-        for (r, v) in col.iter().enumerate() {
-            y[r * n + o] = *v;
+    for (r, row) in y.chunks_exact_mut(n).enumerate() {
+        for (o, v) in row.iter_mut().enumerate() {
+            *v = yt[o * m + r];
         }
     }
     y
@@ -91,6 +104,8 @@ pub struct Int8Weight {
     pub scale: Vec<f32>,
     /// One offset per block (Q4_K's `-dmin * m`), or none (symmetric formats).
     pub offset: Option<Vec<f32>>,
+    /// What the int8-input kernel needs besides, built on first use ([`Int8Weight::prepare_int8_inputs`]).
+    int8_terms: std::sync::OnceLock<q8::InputTerms>,
 }
 
 fn f16_at(b: &[u8], at: usize) -> f32 {
@@ -194,14 +209,37 @@ impl Int8Weight {
                 _ => unreachable!(),
             }
         }
-        Some(Int8Weight {
+        Some(Int8Weight::new(n, k, block, q, scale, offset))
+    }
+
+    /// A weight (n, k) from its values `q` (row-major), one `scale` per `block` values, and optional
+    /// per-block offsets: `w = fma(q, scale, offset)`.
+    pub fn new(
+        n: usize,
+        k: usize,
+        block: usize,
+        q: Vec<i8>,
+        scale: Vec<f32>,
+        offset: Option<Vec<f32>>,
+    ) -> Self {
+        assert!(
+            block > 0 && k % block == 0,
+            "k {k} is not a multiple of block {block}"
+        );
+        assert_eq!(q.len(), n * k, "q is not (n, k)");
+        assert_eq!(scale.len(), n * k / block, "one scale per block");
+        if let Some(o) = &offset {
+            assert_eq!(o.len(), scale.len(), "one offset per block");
+        }
+        Int8Weight {
             n,
             k,
             block,
             q,
             scale,
             offset,
-        })
+            int8_terms: std::sync::OnceLock::new(),
+        }
     }
 
     /// Whether `fma(q, scale, offset)` equals every value of the row-major f32 weight `w`.
@@ -251,13 +289,7 @@ pub fn matmul_t_int8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
             .enumerate()
             .for_each(|(i, out)| run(i * rows_per_task, out));
     }
-    let mut y = vec![0f32; m * n];
-    for (o, col) in yt.chunks_exact(m).enumerate() {
-        for (r, v) in col.iter().enumerate() {
-            y[r * n + o] = *v;
-        }
-    }
-    y
+    untranspose(&yt, m, n)
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -94,6 +94,10 @@ pub struct Linear {
     pub quantized: Option<QMatMul>,
     /// Optional exact int8 copy of `weight` (from the GGUF blocks), used for inputs with few rows.
     pub packed: Option<std::sync::Arc<Int8Weight>>,
+    /// Round the inputs of inference passes to int8 before the `packed` kernel
+    /// ([`crate::kernels::matmul_t_q8`]: faster, not exact). Default false; see
+    /// [`crate::Backbone::set_int8_inputs`].
+    pub int8_inputs: bool,
 }
 
 impl Linear {
@@ -104,6 +108,7 @@ impl Linear {
             lora: None,
             quantized: None,
             packed: None,
+            int8_inputs: false,
         }
     }
 
@@ -119,7 +124,7 @@ impl Linear {
     pub fn base_forward(&self, x: &Tensor) -> Result<Tensor> {
         match &self.quantized {
             Some(q) if !x.track_op() && x.dtype() == DType::F32 => quantized_linear(q, x),
-            _ => frozen_linear_packed(x, &self.weight, self.packed.as_ref()),
+            _ => frozen_linear_packed(x, &self.weight, self.packed.as_ref(), self.int8_inputs),
         }
     }
 
@@ -147,8 +152,8 @@ impl Linear {
         let Some(l) = &self.lora else {
             return Ok(y);
         };
-        let h = frozen_linear_packed(x, &l.a.as_tensor().detach(), None)?;
-        let h = frozen_linear_packed(&h, &l.b.as_tensor().detach(), None)?;
+        let h = frozen_linear_packed(x, &l.a.as_tensor().detach(), None, false)?;
+        let h = frozen_linear_packed(&h, &l.b.as_tensor().detach(), None, false)?;
         Ok((y + (h * l.scale)?)?)
     }
 
@@ -169,6 +174,23 @@ impl Linear {
             scale: cfg.scale(),
             dropout: cfg.dropout,
         });
+        Ok(())
+    }
+
+    /// [`Linear::merge`], then, where the layer had an int8 copy for the few-row kernels, an 8-bit
+    /// copy of the merged weight ([`Int8Weight::quantize_f32`]; not exact), so that inference keeps
+    /// those kernels and loses the adapter's two extra matmuls.
+    pub fn merge_requantized(&mut self) -> Result<()> {
+        if self.lora.is_none() {
+            return Ok(());
+        }
+        let had_packed = self.packed.is_some();
+        self.merge()?;
+        if had_packed && self.weight.dtype() == DType::F32 && self.weight.device().is_cpu() {
+            let (n, k) = self.weight.dims2()?;
+            let w: Vec<f32> = self.weight.flatten_all()?.to_vec1()?;
+            self.packed = Int8Weight::quantize_f32(&w, n, k).map(std::sync::Arc::new);
+        }
         Ok(())
     }
 
@@ -342,6 +364,70 @@ mod tests {
         let y1 = lin.forward(&x, false).unwrap();
         let d = (y0 - y1).unwrap().abs().unwrap().max_all().unwrap();
         assert!(d.to_scalar::<f64>().unwrap() < 1e-10);
+    }
+
+    #[test]
+    fn merge_requantized_keeps_outputs_within_the_rounding_and_the_int8_kernel() {
+        let dev = Device::Cpu;
+        let (n, k) = (6, 64);
+        let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+        let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
+        let mut lin = Linear::new(w);
+        // an int8 copy as a GGUF backbone has one (here exact only up to its own rounding)
+        lin.packed = Int8Weight::quantize_f32(&wv, n, k).map(std::sync::Arc::new);
+        let exact: Vec<f32> = (0..n * k)
+            .map(|i| lin.packed.as_ref().unwrap().value(i))
+            .collect();
+        lin.weight = Tensor::from_vec(exact, (n, k), &dev).unwrap();
+        lin.attach(
+            &LoraConfig {
+                r: 2,
+                ..Default::default()
+            },
+            &mut rng(3),
+        )
+        .unwrap();
+        let b = (Tensor::randn(0f32, 1.0, (n, 2), &dev).unwrap() * 0.1).unwrap();
+        lin.lora.as_ref().unwrap().b.set(&b).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (3, k), &dev).unwrap();
+        let y0 = lin.forward_no_grad(&x).unwrap();
+        // without an int8 copy to begin with, no copy is made
+        let mut plain = lin.clone();
+        plain.packed = None;
+        plain.merge_requantized().unwrap();
+        assert!(plain.packed.is_none() && plain.lora.is_none());
+        lin.merge_requantized().unwrap();
+        assert!(lin.lora.is_none());
+        let p = lin
+            .packed
+            .as_ref()
+            .expect("an 8-bit copy of the merged weight");
+        assert_eq!((p.n, p.k, p.block), (n, k, 32));
+        let y1: Vec<f32> = lin
+            .forward_no_grad(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let y0: Vec<f32> = y0.flatten_all().unwrap().to_vec1().unwrap();
+        let xv: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let merged: Vec<f32> = lin.weight.flatten_all().unwrap().to_vec1().unwrap();
+        for r in 0..3 {
+            for o in 0..n {
+                // each weight moved by at most half a step of its block
+                let bound: f32 = (0..k)
+                    .map(|i| 0.5 * p.scale[(o * k + i) / 32] * xv[r * k + i].abs())
+                    .sum();
+                let (a, e) = (y1[r * n + o], y0[r * n + o]);
+                assert!(
+                    (a - e).abs() <= bound * 1.001 + 1e-4,
+                    "{a} vs {e} (bound {bound})"
+                );
+                let direct: f32 = (0..k).map(|i| merged[o * k + i] * xv[r * k + i]).sum();
+                assert!((direct - e).abs() < 1e-3 * (1.0 + e.abs()), "merge itself");
+            }
+        }
     }
 
     #[test]

@@ -308,6 +308,35 @@ impl Backbone {
         Ok(())
     }
 
+    /// Rounds the inputs of the int8 few-row kernel to int8 in inference passes (on) or keeps them f32
+    /// (off, the default): [`crate::kernels::matmul_t_q8`] against [`crate::kernels::matmul_t_int8`].
+    /// On is faster where a pass multiplies several rows (a verdict over N candidates) and changes the
+    /// results by the inputs' rounding; training passes (inputs with gradients) always keep f32.
+    /// Applies to the projections that have an int8 copy (GGUF backbones on the CPU).
+    pub fn set_int8_inputs(&mut self, on: bool) {
+        for layer in self.layers.iter_mut() {
+            for t in crate::lora::ALL_TARGETS {
+                if let Some(l) = layer.linear_mut(t) {
+                    l.int8_inputs = on;
+                    if let (true, Some(p)) = (on, &l.packed) {
+                        p.prepare_int8_inputs();
+                    }
+                }
+            }
+        }
+    }
+
+    /// Whether [`Backbone::set_int8_inputs`] is on for any projection with an int8 copy.
+    pub fn int8_inputs(&self) -> bool {
+        self.layers.iter().any(|layer| {
+            crate::lora::ALL_TARGETS.iter().any(|t| {
+                layer
+                    .linear(t)
+                    .is_some_and(|l| l.int8_inputs && l.packed.is_some())
+            })
+        })
+    }
+
     /// Drops the quantized copies made by [`Backbone::quantize_for_inference`].
     pub fn drop_quantized(&mut self) {
         for layer in self.layers.iter_mut() {
@@ -393,7 +422,7 @@ impl Backbone {
         embeds: &Tensor,
         cache: Option<&mut KvCache>,
     ) -> Result<Tensor> {
-        self.forward_impl(&embeds.detach(), cache, false)
+        on_worker(|| self.forward_impl(&embeds.detach(), cache, false))
     }
 
     fn forward_impl(
@@ -746,6 +775,10 @@ impl Backbone {
     /// float rounding, without repeating the prompt's keys and values n times (the cost that made a
     /// verdict pass grow with n far faster than its n rows of matmul work).
     pub fn forward_siblings(&self, prompt: &PromptCache, embeds: &Tensor) -> Result<Tensor> {
+        on_worker(|| self.forward_siblings_here(prompt, embeds))
+    }
+
+    fn forward_siblings_here(&self, prompt: &PromptCache, embeds: &Tensor) -> Result<Tensor> {
         let (n, t, h) = embeds.dims3()?;
         if h != self.cfg.hidden_size {
             return Err(LmError::Invalid(format!(
@@ -863,5 +896,16 @@ impl Backbone {
             pos += len;
         }
         Ok((n, (nll / n as f64).exp()))
+    }
+}
+
+/// Runs `f` on a thread of the rayon pool (the caller waits). A pass makes a parallel call per
+/// matmul; from a thread outside the pool each one is handed over and waited for (a wake-up per
+/// call), while from a worker the first half runs in place and the other workers steal the rest.
+pub(crate) fn on_worker<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
     }
 }

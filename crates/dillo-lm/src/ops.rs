@@ -126,15 +126,17 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
 /// the input gradient `g @ w`, so no (out, in) weight gradient is ever computed. Otherwise (inference,
 /// other devices) it is a plain matmul.
 pub fn frozen_linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    frozen_linear_packed(x, w, None)
+    frozen_linear_packed(x, w, None, false)
 }
 
 /// [`frozen_linear`] with an optional exact int8 copy of `w` (see [`crate::kernels::Int8Weight`]), used
-/// for inputs with few rows.
+/// for inputs with few rows. With `int8_inputs`, inputs outside autograd are rounded to int8 for that
+/// kernel ([`crate::kernels::matmul_t_q8`]); inputs that carry gradients never are.
 pub fn frozen_linear_packed(
     x: &Tensor,
     w: &Tensor,
     packed: Option<&Arc<Int8Weight>>,
+    int8_inputs: bool,
 ) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let inp = *dims.last().expect("rank >= 1");
@@ -146,7 +148,7 @@ pub fn frozen_linear_packed(
             packed: packed.cloned(),
         })?
     } else {
-        match small_rows_matmul(&x2, w, packed)? {
+        match small_rows_matmul(&x2, w, packed, int8_inputs)? {
             Some(y) => y,
             None => x2.matmul(&w.t()?)?,
         }
@@ -162,6 +164,7 @@ fn small_rows_matmul(
     x: &Tensor,
     w: &Tensor,
     packed: Option<&Arc<Int8Weight>>,
+    int8_inputs: bool,
 ) -> Result<Option<Tensor>> {
     let (m, k) = x.dims2()?;
     if !crate::kernels::enabled()
@@ -179,7 +182,7 @@ fn small_rows_matmul(
     let Storage::Cpu(xs) = &*xs else {
         return Ok(None);
     };
-    let y = small_rows_cpu(xs, xl, m, k, w, packed)?;
+    let y = small_rows_cpu(xs, xl, m, k, w, packed, int8_inputs)?;
     Ok(
         y.map(|y| Tensor::from_vec(y, (m, w.dims()[0]), &candle_core::Device::Cpu))
             .transpose()?,
@@ -195,15 +198,17 @@ fn small_rows_cpu(
     k: usize,
     w: &Tensor,
     packed: Option<&Arc<Int8Weight>>,
+    int8_inputs: bool,
 ) -> candle_core::Result<Option<Vec<f32>>> {
     if let (CpuStorage::F32(xv), Some(p)) = (xs, packed) {
         if p.k == k {
             let xo = xl.start_offset();
-            return Ok(Some(crate::kernels::matmul_t_int8(
-                &xv[xo..xo + m * k],
-                m,
-                p,
-            )));
+            let x = &xv[xo..xo + m * k];
+            return Ok(Some(if int8_inputs && p.takes_int8_inputs() {
+                crate::kernels::matmul_t_q8(x, m, p)
+            } else {
+                crate::kernels::matmul_t_int8(x, m, p)
+            }));
         }
     }
     let (ws, wl) = w.storage_and_layout();
@@ -256,7 +261,8 @@ impl CustomOp1 for FrozenLinear {
             && self.w.is_contiguous()
             && self.w.dims().get(1) == Some(&k)
         {
-            if let Some(y) = small_rows_cpu(s, l, m, k, &self.w, self.packed.as_ref())? {
+            // inputs that carry gradients keep f32 (training stays exact)
+            if let Some(y) = small_rows_cpu(s, l, m, k, &self.w, self.packed.as_ref(), false)? {
                 return Ok((CpuStorage::F32(y), (m, self.w.dims()[0]).into()));
             }
         }

@@ -53,3 +53,23 @@ fn gemma3_270m_perplexity_and_tokenizer() {
         assert_eq!(tok.decode(&tok.encode(text, false), false), text);
     }
 }
+
+#[test]
+fn gemma3_270m_int8_inputs_keep_the_perplexity() {
+    let mut bb = model();
+    let ids = bb.tokenizer().encode(PARAGRAPH.trim_end(), true);
+    // chunks of 16 rows go through the few-row int8 kernels, where the setting applies
+    let (_, exact) = bb.perplexity(&ids, 16).unwrap();
+    assert!(!bb.int8_inputs());
+    bb.set_int8_inputs(true);
+    assert!(bb.int8_inputs());
+    let (_, rounded) = bb.perplexity(&ids, 16).unwrap();
+    eprintln!("perplexity with f32 inputs {exact:.4}, with int8 inputs {rounded:.4}");
+    assert_ne!(rounded, exact, "the setting took no effect");
+    assert!(
+        (rounded - exact).abs() < 0.02 * exact,
+        "int8 inputs moved the perplexity from {exact} to {rounded}"
+    );
+    bb.set_int8_inputs(false);
+    assert_eq!(bb.perplexity(&ids, 16).unwrap().1, exact);
+}

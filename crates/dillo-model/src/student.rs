@@ -309,6 +309,25 @@ impl Student {
         }
     }
 
+    /// Rounds the backbone's inputs to int8 in inference passes, or keeps them f32 (the default); see
+    /// [`Backbone::set_int8_inputs`]. Faster verdicts for several candidates, with probabilities that
+    /// differ by the rounding. Cached prompts are dropped, so that every pass uses one setting.
+    pub fn set_int8_inputs(&mut self, on: bool) {
+        self.backbone.set_int8_inputs(on);
+        self.clear_prompt_cache();
+    }
+
+    /// Folds the backbone's LoRA adapters into its weights, with 8-bit copies of the merged
+    /// projections for the few-row kernels ([`Backbone::merge_lora_requantized`]): each pass loses
+    /// two small matmuls per projection, and the weights move by their rounding. For a student that
+    /// only judges from here on (the adapters cannot be trained or saved after). Cached prompts are
+    /// dropped.
+    pub fn merge_adapters(&mut self) -> Result<()> {
+        self.backbone.merge_lora_requantized()?;
+        self.clear_prompt_cache();
+        Ok(())
+    }
+
     /// Forget cached prompts (after training changes the adapters).
     pub fn clear_prompt_cache(&self) {
         self.prompts.lock().expect("prompt lock").clear();

@@ -55,6 +55,11 @@ pub struct ServiceSpec {
     pub limits: Limits,
     /// Batching of the judge [`EngineConfig::default`].
     pub engine: EngineConfig,
+    /// A student judge rounds its backbone's inputs to int8 (`Student::set_int8_inputs`) [false].
+    pub int8_inputs: bool,
+    /// A student judge folds its LoRA adapters into 8-bit weights (`Student::merge_adapters`)
+    /// [false].
+    pub merge_adapters: bool,
 }
 
 impl Default for ServiceSpec {
@@ -70,6 +75,8 @@ impl Default for ServiceSpec {
             deadline_ms: None,
             limits: Limits::default(),
             engine: EngineConfig::default(),
+            int8_inputs: false,
+            merge_adapters: false,
         }
     }
 }
@@ -195,7 +202,13 @@ pub fn load_service(spec: &ServiceSpec) -> Result<Service> {
             .map_err(served)?;
         (Arc::new(critic), info)
     } else {
-        let student = crate::demo::load_saved_student(&student_dir)?;
+        let mut student = crate::demo::load_saved_student(&student_dir)?;
+        student.set_int8_inputs(spec.int8_inputs);
+        if spec.merge_adapters {
+            student
+                .merge_adapters()
+                .map_err(|e| PipelineError::artifact(&student_dir, e))?;
+        }
         let info = student_info(&student_dir, shape, defaults, spec.limits.clone())
             .and_then(|i| i.with_ood_stats(student.normalizer().clone()))
             .map_err(served)?;

@@ -99,6 +99,12 @@ pub struct SteerEvalSpec {
     /// Base-policy finishes per candidate of the rollout oracle, and their step cap.
     pub oracle_finishes: usize,
     pub oracle_horizon: usize,
+    /// A student judge rounds its backbone's inputs to int8 (`Student::set_int8_inputs`: faster,
+    /// not exact); other judges ignore it.
+    pub int8_inputs: bool,
+    /// A student judge folds its LoRA adapters into 8-bit weights first (`Student::merge_adapters`);
+    /// other judges ignore it.
+    pub merge_adapters: bool,
 }
 
 /// What a run produced.
@@ -172,10 +178,22 @@ pub fn run_steer_eval(
             "oracle (simulated outcome, geometric teacher's progress rule)".into(),
         ),
         // The same loader as the demo: the backbone from the student's config, shapes checked.
-        (None, JudgeSpec::Student(s)) => (
-            Box::new(crate::demo::load_student(s, policy.as_ref())?),
-            format!("student {}", s.display()),
-        ),
+        (None, JudgeSpec::Student(s)) => {
+            let mut student = crate::demo::load_student(s, policy.as_ref())?;
+            student.set_int8_inputs(spec.int8_inputs);
+            if spec.merge_adapters {
+                student
+                    .merge_adapters()
+                    .map_err(|e| PipelineError::artifact(s, e))?;
+            }
+            let how = match (spec.int8_inputs, spec.merge_adapters) {
+                (false, false) => "",
+                (true, false) => " (int8 inputs)",
+                (false, true) => " (adapters merged)",
+                (true, true) => " (int8 inputs, adapters merged)",
+            };
+            (Box::new(student), format!("student {}{how}", s.display()))
+        }
         (None, JudgeSpec::CriticData(d)) => {
             let ds = Dataset::open(d).map_err(|e| PipelineError::artifact(d, e))?;
             let ex = load_examples(&ds, "geometric", Split::Train)

@@ -49,6 +49,14 @@ pub(super) struct SteerBenchArgs {
     /// Prompt cache settings: on, off or both.
     #[arg(long, default_value = "both")]
     prompt_cache: String,
+    /// Round the backbone's inputs to int8 in the int8 kernels (faster verdicts for several
+    /// candidates; probabilities change by the rounding: `Backbone::set_int8_inputs`).
+    #[arg(long)]
+    int8_inputs: bool,
+    /// Fold the student's LoRA adapters into 8-bit copies of its weights first
+    /// (`Student::merge_adapters`: two matmuls less per projection; weights move by their rounding).
+    #[arg(long)]
+    merge_adapters: bool,
     /// Write the settings and rows as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -76,7 +84,7 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
         "both" => vec![true, false],
         s => bail!("--prompt-cache must be on, off or both, not '{s}'"),
     };
-    let (student, which) = saved_or_fresh(a.student.as_deref(), |bb| {
+    let (mut student, which) = saved_or_fresh(a.student.as_deref(), |bb| {
         {
             // A restricted vocabulary like a trained student's: the tokens of a few MetaWorld-style
             // descriptions.
@@ -99,6 +107,10 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
     })?;
     if a.n.is_empty() || a.n.contains(&0) {
         anyhow::bail!("--n needs candidate counts of at least 1 (got {:?})", a.n);
+    }
+    student.set_int8_inputs(a.int8_inputs);
+    if a.merge_adapters {
+        student.merge_adapters()?;
     }
     let mut cfg = StudentBenchConfig {
         n: a.n[0],
@@ -133,12 +145,16 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
         "seed": a.seed,
         "task": a.task.name(),
         "description_max_tokens": max_desc,
+        "int8_inputs": a.int8_inputs,
+        "merge_adapters": a.merge_adapters,
     });
     println!(
-        "dillo bench steer: {which}\nbackbone {} ({}), dtype {:?}, verdict {:?}, placement {:?}; {threads} threads on {cpus} CPUs; N = {:?}, {} iters after {} warm-up, description max {max_desc} tokens, task {}",
+        "dillo bench steer: {which}\nbackbone {} ({}), dtype {:?}, {} inputs to the int8 kernels{}, verdict {:?}, placement {:?}; {threads} threads on {cpus} CPUs; N = {:?}, {} iters after {} warm-up, description max {max_desc} tokens, task {}",
         bb.info().name,
         bb.info().source,
         bb.dtype(),
+        if bb.int8_inputs() { "int8" } else { "f32" },
+        if a.merge_adapters { ", adapters merged into 8-bit weights" } else { "" },
         student.config().verdict,
         student.config().placement,
         a.n,
