@@ -260,6 +260,30 @@ impl Int8Weight {
     }
 }
 
+/// Runs `run(first output row, its slice of yt)` over the output rows of `w` (the output-major
+/// `yt` (n, m)), split across the rayon threads in whole rows (one task for small weights).
+fn split_output_rows(
+    yt: &mut [f32],
+    m: usize,
+    w: &Int8Weight,
+    run: impl Fn(usize, &mut [f32]) + Sync,
+) {
+    let (n, k) = (w.n, w.k);
+    let threads = candle_core::utils::get_num_threads().max(1);
+    let rows_per_task = if threads == 1 || n * k < 1 << 16 {
+        n
+    } else {
+        n.div_ceil(threads)
+    };
+    if rows_per_task >= n {
+        run(0, yt);
+    } else {
+        yt.par_chunks_mut(rows_per_task * m)
+            .enumerate()
+            .for_each(|(i, out)| run(i * rows_per_task, out));
+    }
+}
+
 /// `y = x w^T` for row-major f32 `x` (m, k) and an [`Int8Weight`] (n, k); returns `y` (m, n).
 pub fn matmul_t_int8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
     let (n, k) = (w.n, w.k);
@@ -268,27 +292,14 @@ pub fn matmul_t_int8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
     if m == 0 || n == 0 {
         return yt;
     }
-    let threads = candle_core::utils::get_num_threads().max(1);
-    let rows_per_task = if threads == 1 || n * k < 1 << 16 {
-        n
-    } else {
-        n.div_ceil(threads)
-    };
     let bpr = k / w.block;
-    let run = |o0: usize, out: &mut [f32]| {
+    split_output_rows(&mut yt, m, w, |o0, out| {
         let rows = out.len() / m;
         let q = &w.q[o0 * k..(o0 + rows) * k];
         let sc = &w.scale[o0 * bpr..(o0 + rows) * bpr];
         let off = w.offset.as_ref().map(|o| &o[o0 * bpr..(o0 + rows) * bpr]);
         int8_kernel(x, m, k, w.block, q, sc, off, out);
-    };
-    if rows_per_task >= n {
-        run(0, &mut yt);
-    } else {
-        yt.par_chunks_mut(rows_per_task * m)
-            .enumerate()
-            .for_each(|(i, out)| run(i * rows_per_task, out));
-    }
+    });
     untranspose(&yt, m, n)
 }
 

@@ -68,26 +68,23 @@ impl Backbone {
     }
 
     /// [`Backbone::merge_lora`] for inference with the few-row int8 kernels: each merged projection
-    /// that had an int8 copy gets an 8-bit copy of its merged weight ([`crate::lora::Linear::merge_requantized`];
-    /// not exact). The adapters are gone: for a model that only runs inference from here on.
+    /// that had an int8 copy gets an 8-bit copy of its merged weight
+    /// ([`crate::lora::Linear::merge_requantized`]; not exact). The adapters are gone: for a model
+    /// that only runs inference from here on.
     pub fn merge_lora_requantized(&mut self) -> Result<()> {
-        for layer in self.layers.iter_mut() {
-            for t in crate::lora::ALL_TARGETS {
-                if let Some(l) = layer.linear_mut(t) {
-                    l.merge_requantized()?;
-                }
-            }
-        }
-        self.lora_cfg = None;
-        Ok(())
+        self.merge_each(crate::lora::Linear::merge_requantized)
     }
 
     /// Folds all adapters into the base weights (for faster inference) and removes them.
     pub fn merge_lora(&mut self) -> Result<()> {
+        self.merge_each(crate::lora::Linear::merge)
+    }
+
+    fn merge_each(&mut self, merge: impl Fn(&mut crate::lora::Linear) -> Result<()>) -> Result<()> {
         for layer in self.layers.iter_mut() {
             for t in crate::lora::ALL_TARGETS {
                 if let Some(l) = layer.linear_mut(t) {
-                    l.merge()?;
+                    merge(l)?;
                 }
             }
         }

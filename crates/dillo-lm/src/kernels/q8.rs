@@ -13,8 +13,6 @@
 //! a step of `max |x| / 127` per value, that is a relative error of up to 1/254 of its block's largest
 //! value). Offsets (Q4_K's `-dmin * m`) are applied from the exact f32 block sums of the inputs.
 
-use rayon::prelude::*;
-
 use super::Int8Weight;
 
 /// Inputs per int8 block (one f32 scale each).
@@ -173,26 +171,13 @@ pub fn matmul_t_q8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
     if m == 0 || n == 0 {
         return yt;
     }
-    let threads = candle_core::utils::get_num_threads().max(1);
-    let rows_per_task = if threads == 1 || n * k < 1 << 16 {
-        n
-    } else {
-        n.div_ceil(threads)
-    };
     let bpr = k / w.block;
-    let run = |o0: usize, out: &mut [f32]| {
+    super::split_output_rows(&mut yt, m, w, |o0, out| {
         let rows = out.len() / m;
         let q = &w.q[o0 * k..(o0 + rows) * k];
         let sc = &w.scale[o0 * bpr..(o0 + rows) * bpr];
         kernel(&xq, terms.form, w.block, q, sc, out);
-    };
-    if rows_per_task >= n {
-        run(0, &mut yt);
-    } else {
-        yt.par_chunks_mut(rows_per_task * m)
-            .enumerate()
-            .for_each(|(i, out)| run(i * rows_per_task, out));
-    }
+    });
     let mut y = super::untranspose(&yt, m, n);
     if terms.cols > 0 {
         // The offsets: each times the exact f32 sum of its block's inputs.
