@@ -74,3 +74,29 @@ fn bad_runs_are_refused_before_any_episode() {
     });
     assert!(e.contains("loading the policy"), "{e}");
 }
+
+#[test]
+fn a_student_judge_runs_with_fast_inference_when_asked() {
+    dillo_policy::set_threads(Some(1));
+    dillo_lm::set_threads(1);
+    let run = run_steer_eval(
+        &SteerEvalSpec {
+            judge: JudgeSpec::Student(common::shipped_drawer().join("student")),
+            episodes: 1,
+            controls: vec![],
+            int8_inputs: true,
+            merge_adapters: true,
+            ..spec()
+        },
+        &mut (),
+        |_| {},
+    )
+    .unwrap();
+    assert!(
+        run.file.judge.ends_with("(int8 inputs, adapters merged)"),
+        "{}",
+        run.file.judge
+    );
+    assert_eq!(run.file.report.steered.episodes, 1);
+    assert!(run.file.report.decisions > 0);
+}
