@@ -6,8 +6,9 @@
 //! costs one FMA per 8 weights, so a pass over a few candidates' rows is bound by the FMA ports.
 //! Here AVX2's `maddubs` multiplies 32 int8 pairs in one instruction (exact: the products of
 //! `|w| <= 128` and `|x| <= 127` summed in pairs fit an i16), the pairs are summed to i32 and only
-//! then scaled in f32 by the weight block's and the input block's scales: about a third of the
-//! instructions per row and weight.
+//! then scaled in f32 by the weight block's and the input block's scales: no weight is widened to
+//! f32, and most of the work moves from the two FMA ports to the integer units (about as many
+//! instructions per row and 32 weights as with f32 inputs, spread over more ports).
 //!
 //! Not exact: the result differs from the f32-input kernel by the rounding of the inputs (at most half
 //! a step of `max |x| / 127` per value, that is a relative error of up to 1/254 of its block's largest
