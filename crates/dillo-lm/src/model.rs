@@ -65,6 +65,24 @@ impl Layer {
             _ => return None,
         })
     }
+    /// Every projection, in [`crate::lora::ALL_TARGETS`] order.
+    pub(crate) fn linears_mut(&mut self) -> [&mut Linear; 7] {
+        let (a, m) = (&mut self.attn, &mut self.mlp);
+        [
+            &mut a.q,
+            &mut a.k,
+            &mut a.v,
+            &mut a.o,
+            &mut m.gate,
+            &mut m.up,
+            &mut m.down,
+        ]
+    }
+    /// Every projection, in [`crate::lora::ALL_TARGETS`] order.
+    pub(crate) fn linears(&self) -> [&Linear; 7] {
+        let (a, m) = (&self.attn, &self.mlp);
+        [&a.q, &a.k, &a.v, &a.o, &m.gate, &m.up, &m.down]
+    }
     pub(crate) fn linear(&self, name: &str) -> Option<&Linear> {
         Some(match name {
             "q_proj" => &self.attn.q,
@@ -294,12 +312,8 @@ impl Backbone {
                 "quantized inference needs an f32 model".into(),
             ));
         }
-        for layer in self.layers.iter_mut() {
-            for t in crate::lora::ALL_TARGETS {
-                if let Some(l) = layer.linear_mut(t) {
-                    l.quantize(dtype)?;
-                }
-            }
+        for l in self.linears_mut() {
+            l.quantize(dtype)?;
         }
         self.head_q = Some(QMatMul::from_qtensor(QTensor::quantize(
             &self.embed,
@@ -314,37 +328,31 @@ impl Backbone {
     /// results by the inputs' rounding; training passes (inputs with gradients) always keep f32.
     /// Applies to the projections that have an int8 copy (GGUF backbones on the CPU).
     pub fn set_int8_inputs(&mut self, on: bool) {
-        for layer in self.layers.iter_mut() {
-            for t in crate::lora::ALL_TARGETS {
-                if let Some(l) = layer.linear_mut(t) {
-                    l.int8_inputs = on;
-                    if let (true, Some(p)) = (on, &l.packed) {
-                        p.prepare_int8_inputs();
-                    }
-                }
+        for l in self.linears_mut() {
+            l.int8_inputs = on;
+            if let (true, Some(p)) = (on, &l.packed) {
+                p.prepare_int8_inputs();
             }
         }
     }
 
     /// Whether [`Backbone::set_int8_inputs`] is on for any projection with an int8 copy.
     pub fn int8_inputs(&self) -> bool {
-        self.layers.iter().any(|layer| {
-            crate::lora::ALL_TARGETS.iter().any(|t| {
-                layer
-                    .linear(t)
-                    .is_some_and(|l| l.int8_inputs && l.packed.is_some())
-            })
-        })
+        self.layers
+            .iter()
+            .flat_map(|layer| layer.linears())
+            .any(|l| l.int8_inputs && l.packed.is_some())
+    }
+
+    /// Every projection of every layer.
+    pub(crate) fn linears_mut(&mut self) -> impl Iterator<Item = &mut Linear> {
+        self.layers.iter_mut().flat_map(|layer| layer.linears_mut())
     }
 
     /// Drops the quantized copies made by [`Backbone::quantize_for_inference`].
     pub fn drop_quantized(&mut self) {
-        for layer in self.layers.iter_mut() {
-            for t in crate::lora::ALL_TARGETS {
-                if let Some(l) = layer.linear_mut(t) {
-                    l.quantized = None;
-                }
-            }
+        for l in self.linears_mut() {
+            l.quantized = None;
         }
         self.head_q = None;
     }
@@ -907,5 +915,33 @@ pub(crate) fn on_worker<T: Send>(f: impl FnOnce() -> T + Send) -> T {
         f()
     } else {
         rayon::scope(|_| f())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device};
+
+    use crate::config::GemmaConfig;
+
+    #[test]
+    fn every_projection_comes_in_the_order_of_its_name() {
+        let mut bb =
+            crate::hf::random_backbone(&GemmaConfig::tiny(), 1, DType::F32, &Device::Cpu).unwrap();
+        let layer = &mut bb.layers[0];
+        let by_name: Vec<*const super::Linear> = crate::lora::ALL_TARGETS
+            .iter()
+            .map(|t| layer.linear(t).unwrap() as *const _)
+            .collect();
+        let listed: Vec<*const super::Linear> =
+            layer.linears().into_iter().map(|l| l as *const _).collect();
+        assert_eq!(listed, by_name);
+        let listed_mut: Vec<*const super::Linear> = layer
+            .linears_mut()
+            .into_iter()
+            .map(|l| l as *const _)
+            .collect();
+        assert_eq!(listed_mut, by_name);
+        assert_eq!(bb.linears_mut().count(), 7 * bb.layers.len());
     }
 }

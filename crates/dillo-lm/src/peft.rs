@@ -47,12 +47,10 @@ impl Backbone {
     /// All LoRA variables (A and B of every adapted projection), in a fixed order.
     pub fn lora_vars(&self) -> Vec<Var> {
         let mut v = Vec::new();
-        for layer in &self.layers {
-            for t in crate::lora::ALL_TARGETS {
-                if let Some(l) = layer.linear(t).and_then(|l| l.lora.as_ref()) {
-                    v.push(l.a.clone());
-                    v.push(l.b.clone());
-                }
+        for l in self.layers.iter().flat_map(|layer| layer.linears()) {
+            if let Some(l) = &l.lora {
+                v.push(l.a.clone());
+                v.push(l.b.clone());
             }
         }
         v
@@ -81,12 +79,8 @@ impl Backbone {
     }
 
     fn merge_each(&mut self, merge: impl Fn(&mut crate::lora::Linear) -> Result<()>) -> Result<()> {
-        for layer in self.layers.iter_mut() {
-            for t in crate::lora::ALL_TARGETS {
-                if let Some(l) = layer.linear_mut(t) {
-                    merge(l)?;
-                }
-            }
+        for l in self.linears_mut() {
+            merge(l)?;
         }
         self.lora_cfg = None;
         Ok(())
