@@ -110,8 +110,10 @@ impl ServiceArgs {
             fallback: self.fallback,
             threshold: self.threshold,
             deadline_ms: self.deadline_ms,
-            int8_inputs: self.int8_inputs,
-            merge_adapters: self.merge_adapters,
+            fast: dillo_model::FastInference {
+                int8_inputs: self.int8_inputs,
+                merge_adapters: self.merge_adapters,
+            },
             limits: Limits {
                 max_candidates: self.max_candidates,
                 max_body_bytes,

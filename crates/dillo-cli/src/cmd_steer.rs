@@ -192,8 +192,10 @@ pub fn run(a: SteerArgs) -> Result<()> {
         value_model: a.value_model.clone(),
         oracle_finishes: a.oracle_finishes,
         oracle_horizon: a.oracle_horizon,
-        int8_inputs: a.int8_inputs,
-        merge_adapters: a.merge_adapters,
+        fast: dillo_model::FastInference {
+            int8_inputs: a.int8_inputs,
+            merge_adapters: a.merge_adapters,
+        },
     };
     let mut obs = Observer {
         pb: indicatif::ProgressBar::new(a.episodes as u64),

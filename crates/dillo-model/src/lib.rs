@@ -32,4 +32,6 @@ pub use config::{Fusion, Placement, ProjectorKind, StudentConfig, TrainConfig, V
 pub use error::{ModelError, Result};
 pub use example::Example;
 pub use normalize::Normalizer;
-pub use student::{DescribeGroup, DescribeWhich, EvalGroup, EvalOptions, Prediction, Student};
+pub use student::{
+    DescribeGroup, DescribeWhich, EvalGroup, EvalOptions, FastInference, Prediction, Student,
+};

@@ -82,6 +82,29 @@ pub struct EvalOptions {
     pub prompt_cache: bool,
 }
 
+/// Opt-in settings of a judging student that trade exactness for speed (both off by default):
+/// see [`Student::set_int8_inputs`] and [`Student::merge_adapters`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FastInference {
+    /// Round the backbone's inputs to int8 in its int8 kernels.
+    pub int8_inputs: bool,
+    /// Fold the LoRA adapters into 8-bit copies of the weights.
+    pub merge_adapters: bool,
+}
+
+impl FastInference {
+    /// What is on, as a suffix for a judge's name: `""`, `" (int8 inputs)"`, `" (adapters merged)"`
+    /// or `" (int8 inputs, adapters merged)"`.
+    pub fn label(&self) -> &'static str {
+        match (self.int8_inputs, self.merge_adapters) {
+            (false, false) => "",
+            (true, false) => " (int8 inputs)",
+            (false, true) => " (adapters merged)",
+            (true, true) => " (int8 inputs, adapters merged)",
+        }
+    }
+}
+
 impl Default for EvalOptions {
     fn default() -> Self {
         Self {
@@ -325,6 +348,15 @@ impl Student {
     pub fn merge_adapters(&mut self) -> Result<()> {
         self.backbone.merge_lora_requantized()?;
         self.clear_prompt_cache();
+        Ok(())
+    }
+
+    /// Applies `fast` ([`Student::set_int8_inputs`], then [`Student::merge_adapters`] if asked).
+    pub fn use_fast_inference(&mut self, fast: FastInference) -> Result<()> {
+        self.set_int8_inputs(fast.int8_inputs);
+        if fast.merge_adapters {
+            self.merge_adapters()?;
+        }
         Ok(())
     }
 

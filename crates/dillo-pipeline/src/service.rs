@@ -55,11 +55,8 @@ pub struct ServiceSpec {
     pub limits: Limits,
     /// Batching of the judge [`EngineConfig::default`].
     pub engine: EngineConfig,
-    /// A student judge rounds its backbone's inputs to int8 (`Student::set_int8_inputs`) [false].
-    pub int8_inputs: bool,
-    /// A student judge folds its LoRA adapters into 8-bit weights (`Student::merge_adapters`)
-    /// [false].
-    pub merge_adapters: bool,
+    /// Fast inference of a student judge (faster, not exact) [both off].
+    pub fast: dillo_model::FastInference,
 }
 
 impl Default for ServiceSpec {
@@ -75,8 +72,7 @@ impl Default for ServiceSpec {
             deadline_ms: None,
             limits: Limits::default(),
             engine: EngineConfig::default(),
-            int8_inputs: false,
-            merge_adapters: false,
+            fast: dillo_model::FastInference::default(),
         }
     }
 }
@@ -203,12 +199,9 @@ pub fn load_service(spec: &ServiceSpec) -> Result<Service> {
         (Arc::new(critic), info)
     } else {
         let mut student = crate::demo::load_saved_student(&student_dir)?;
-        student.set_int8_inputs(spec.int8_inputs);
-        if spec.merge_adapters {
-            student
-                .merge_adapters()
-                .map_err(|e| PipelineError::artifact(&student_dir, e))?;
-        }
+        student
+            .use_fast_inference(spec.fast)
+            .map_err(|e| PipelineError::artifact(&student_dir, e))?;
         let info = student_info(&student_dir, shape, defaults, spec.limits.clone())
             .and_then(|i| i.with_ood_stats(student.normalizer().clone()))
             .map_err(served)?;

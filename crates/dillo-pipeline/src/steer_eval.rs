@@ -99,12 +99,8 @@ pub struct SteerEvalSpec {
     /// Base-policy finishes per candidate of the rollout oracle, and their step cap.
     pub oracle_finishes: usize,
     pub oracle_horizon: usize,
-    /// A student judge rounds its backbone's inputs to int8 (`Student::set_int8_inputs`: faster,
-    /// not exact); other judges ignore it.
-    pub int8_inputs: bool,
-    /// A student judge folds its LoRA adapters into 8-bit weights first (`Student::merge_adapters`);
-    /// other judges ignore it.
-    pub merge_adapters: bool,
+    /// Fast inference of a student judge (faster, not exact); other judges ignore it.
+    pub fast: dillo_model::FastInference,
 }
 
 /// What a run produced.
@@ -180,19 +176,11 @@ pub fn run_steer_eval(
         // The same loader as the demo: the backbone from the student's config, shapes checked.
         (None, JudgeSpec::Student(s)) => {
             let mut student = crate::demo::load_student(s, policy.as_ref())?;
-            student.set_int8_inputs(spec.int8_inputs);
-            if spec.merge_adapters {
-                student
-                    .merge_adapters()
-                    .map_err(|e| PipelineError::artifact(s, e))?;
-            }
-            let how = match (spec.int8_inputs, spec.merge_adapters) {
-                (false, false) => "",
-                (true, false) => " (int8 inputs)",
-                (false, true) => " (adapters merged)",
-                (true, true) => " (int8 inputs, adapters merged)",
-            };
-            (Box::new(student), format!("student {}{how}", s.display()))
+            student
+                .use_fast_inference(spec.fast)
+                .map_err(|e| PipelineError::artifact(s, e))?;
+            let name = format!("student {}{}", s.display(), spec.fast.label());
+            (Box::new(student), name)
         }
         (None, JudgeSpec::CriticData(d)) => {
             let ds = Dataset::open(d).map_err(|e| PipelineError::artifact(d, e))?;

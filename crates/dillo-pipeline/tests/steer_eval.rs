@@ -84,8 +84,10 @@ fn a_student_judge_runs_with_fast_inference_when_asked() {
             judge: JudgeSpec::Student(common::shipped_drawer().join("student")),
             episodes: 1,
             controls: vec![],
-            int8_inputs: true,
-            merge_adapters: true,
+            fast: dillo_model::FastInference {
+                int8_inputs: true,
+                merge_adapters: true,
+            },
             ..spec()
         },
         &mut (),

@@ -108,10 +108,11 @@ pub(super) fn run_steer_bench(a: SteerBenchArgs) -> Result<()> {
     if a.n.is_empty() || a.n.contains(&0) {
         anyhow::bail!("--n needs candidate counts of at least 1 (got {:?})", a.n);
     }
-    student.set_int8_inputs(a.int8_inputs);
-    if a.merge_adapters {
-        student.merge_adapters()?;
-    }
+    let fast = dillo_model::FastInference {
+        int8_inputs: a.int8_inputs,
+        merge_adapters: a.merge_adapters,
+    };
+    student.use_fast_inference(fast)?;
     let mut cfg = StudentBenchConfig {
         n: a.n[0],
         iters: a.iters,

@@ -33,7 +33,6 @@ pub fn shipped_critic_run(episodes: usize, seed: u64) -> SteerEvalSpec {
         value_model: None,
         oracle_finishes: 1,
         oracle_horizon: 100,
-        int8_inputs: false,
-        merge_adapters: false,
+        fast: Default::default(),
     }
 }
