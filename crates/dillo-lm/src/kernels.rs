@@ -15,7 +15,7 @@
 //! from memory: unpacking the nibbles costs more instructions per weight than the bytes save.
 //!
 //! [`matmul_t_q8`] is the same kernel with the inputs rounded to int8 (per block of 32, see
-//! [`Int8Rows`]) and multiplied as integers: fewer instructions per row and weight, not exact. It
+//! [`Int8Rows`]) and multiplied as integers, no weight widened to f32; not exact. It
 //! runs where a backbone asks for it (`Backbone::set_int8_inputs`), never for inputs with gradients.
 
 use candle_core::quantized::GgmlDType;
@@ -23,6 +23,13 @@ use rayon::prelude::*;
 
 mod q8;
 pub use q8::{matmul_t_q8, Int8Rows, ACT_BLOCK};
+
+/// Whether this x86-64 CPU has AVX2 and FMA, which every SIMD kernel here needs (detected at run
+/// time; the result is cached by the standard library).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+}
 
 /// Inputs with at most this many rows use [`matmul_t_small`] at inference.
 pub const SMALL_ROWS: usize = 16;
@@ -316,7 +323,7 @@ fn int8_kernel(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected at run time.
             unsafe { avx2::int8_kernel(x, m, k, block, q, sc, off, out) };
             return;
@@ -342,7 +349,7 @@ fn int8_kernel(
 fn pick_kernel() -> Kernel {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if has_avx2_fma() {
             return avx2::kernel;
         }
     }
@@ -377,7 +384,7 @@ pub fn gelu_tanh_in_place(v: &mut [f32]) {
 pub fn exp_shifted_in_place(v: &mut [f32]) -> (f32, f32) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected at run time.
             return unsafe { avx2::exp_shifted(v) };
         }
@@ -394,7 +401,7 @@ pub fn exp_shifted_in_place(v: &mut [f32]) -> (f32, f32) {
 fn gelu_chunk(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected at run time.
             unsafe { avx2::gelu(v) };
             return;

@@ -61,7 +61,7 @@ impl Int8Rows {
 fn quantize_block(x: &[f32], q: &mut [i8]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if super::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected at run time; both slices hold ACT_BLOCK values.
             return unsafe { avx2::quantize_block(x, q) };
         }
@@ -99,15 +99,14 @@ pub(super) enum Form {
     Signed,
 }
 
-/// What [`matmul_t_q8`] needs of a weight besides its values: its [`Form`] and the per-block terms
-/// of the correction pass.
+/// What [`matmul_t_q8`] needs of a weight besides its values: its [`Form`] and, for a format with
+/// offsets, the offsets transposed.
 #[derive(Debug, Clone)]
 pub(super) struct InputTerms {
     form: Form,
-    /// The offsets as `cols` rows of n values, column-major over the output rows (so that the
-    /// correction adds whole rows of the output); empty for symmetric formats.
-    aux_t: Vec<f32>,
-    cols: usize,
+    /// The offsets as k / block rows of n values (column-major over the output rows, so that adding
+    /// them adds whole rows of the output); none for symmetric formats.
+    offsets_t: Option<Vec<f32>>,
 }
 
 impl Int8Weight {
@@ -129,7 +128,7 @@ impl Int8Weight {
     }
 
     /// Builds what [`matmul_t_q8`] needs besides the values (done on its first call otherwise): a
-    /// scan of the values and 1-2 floats per block.
+    /// scan of the values and, for a format with offsets, a transposed copy of them.
     pub fn prepare_int8_inputs(&self) {
         self.input_terms();
     }
@@ -142,16 +141,16 @@ impl Int8Weight {
                 Form::Signed
             };
             let bpr = self.k / self.block;
-            let cols = if self.offset.is_some() { bpr } else { 0 };
-            let mut aux_t = vec![0f32; cols * self.n];
-            for o in 0..self.n {
-                if let Some(off) = &self.offset {
+            let offsets_t = self.offset.as_ref().map(|off| {
+                let mut t = vec![0f32; bpr * self.n];
+                for o in 0..self.n {
                     for b in 0..bpr {
-                        aux_t[b * self.n + o] = off[o * bpr + b];
+                        t[b * self.n + o] = off[o * bpr + b];
                     }
                 }
-            }
-            InputTerms { form, aux_t, cols }
+                t
+            });
+            InputTerms { form, offsets_t }
         })
     }
 }
@@ -180,10 +179,10 @@ pub fn matmul_t_q8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
         kernel(&xq, terms.form, w.block, q, sc, out);
     });
     let mut y = super::untranspose(&yt, m, n);
-    if terms.cols > 0 {
+    if let Some(offsets_t) = &terms.offsets_t {
         // The offsets: each times the exact f32 sum of its block's inputs.
-        let xa: Vec<f32> = x.chunks_exact(w.block).map(|b| b.iter().sum()).collect();
-        add_terms(&mut y, m, &xa, &terms.aux_t);
+        let sums: Vec<f32> = x.chunks_exact(w.block).map(|b| b.iter().sum()).collect();
+        add_terms(&mut y, m, &sums, offsets_t);
     }
     y
 }
@@ -192,7 +191,7 @@ pub fn matmul_t_q8(x: &[f32], m: usize, w: &Int8Weight) -> Vec<f32> {
 fn add_terms(y: &mut [f32], m: usize, coef: &[f32], terms: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if super::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected at run time.
             unsafe { avx2::add_terms(y, m, coef, terms) };
             return;
@@ -213,7 +212,7 @@ fn add_terms(y: &mut [f32], m: usize, coef: &[f32], terms: &[f32]) {
 fn kernel(x: &Int8Rows, form: Form, block: usize, q: &[i8], sc: &[f32], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if super::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected at run time.
             unsafe { avx2::kernel(x, form, block, q, sc, out) };
             return;
