@@ -379,6 +379,51 @@ pub fn gelu_tanh_in_place(v: &mut [f32]) {
     }
 }
 
+/// The gradient of [`gelu_tanh_in_place`]'s function: `g * gelu'(x)` elementwise, with
+/// `gelu'(x) = (1 + t) / 2 + x (1 - t^2) c (1 + 3 a x^2) / 2`, `t = tanh(c (x + a x^3))`. Vectorised
+/// like the forward pass (`1 + t = 2 e / (e + 1)`, `1 - t = 2 / (e + 1)`, `e = exp(2u)`); long inputs
+/// are split across the rayon threads.
+pub fn gelu_tanh_grad(x: &[f32], g: &[f32]) -> Vec<f32> {
+    assert_eq!(
+        x.len(),
+        g.len(),
+        "gelu_tanh_grad: input and gradient lengths"
+    );
+    const PAR: usize = 1 << 16;
+    let mut out = g.to_vec();
+    if x.len() > PAR && candle_core::utils::get_num_threads() > 1 {
+        out.par_chunks_mut(PAR / 4)
+            .zip(x.par_chunks(PAR / 4))
+            .for_each(|(o, x)| gelu_grad_chunk(x, o));
+    } else {
+        gelu_grad_chunk(x, &mut out);
+    }
+    out
+}
+
+/// `g *= gelu'(x)` over one chunk.
+fn gelu_grad_chunk(x: &[f32], g: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            unsafe { avx2::gelu_grad(x, g) };
+            return;
+        }
+    }
+    gelu_grad_scalar(x, g);
+}
+
+fn gelu_grad_scalar(x: &[f32], g: &mut [f32]) {
+    let c = (2.0f32 / std::f32::consts::PI).sqrt();
+    for (&x, g) in x.iter().zip(g) {
+        let x2 = x * x;
+        let t = (c * x * (1.0 + 0.044715 * x2)).tanh();
+        let d = 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x2);
+        *g *= d;
+    }
+}
+
 /// Replaces a row of logits by `exp(l - max)` and returns `(max, sum of the exps)`: the pieces of
 /// a log-sum-exp and a softmax, in two vectorised sweeps (max, then exp and sum).
 pub fn exp_shifted_in_place(v: &mut [f32]) -> (f32, f32) {
@@ -513,6 +558,39 @@ mod avx2 {
             i += 8;
         }
         super::gelu_scalar(&mut v[body..]);
+    }
+
+    /// [`super::gelu_tanh_grad`] on 8 lanes at a time; the tail by the scalar formula.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gelu_grad(x: &[f32], g: &mut [f32]) {
+        let c = _mm256_set1_ps((2.0f32 / std::f32::consts::PI).sqrt());
+        let (a, a3, half, one, two) = (
+            _mm256_set1_ps(0.044715),
+            _mm256_set1_ps(3.0 * 0.044715),
+            _mm256_set1_ps(0.5),
+            _mm256_set1_ps(1.0),
+            _mm256_set1_ps(2.0),
+        );
+        let n = x.len().min(g.len());
+        let body = n / 8 * 8;
+        let (xp, gp) = (x.as_ptr(), g.as_mut_ptr());
+        let mut i = 0;
+        while i < body {
+            let x = _mm256_loadu_ps(xp.add(i));
+            let x2 = _mm256_mul_ps(x, x);
+            let u = _mm256_mul_ps(_mm256_mul_ps(c, x), _mm256_fmadd_ps(a, x2, one));
+            let e = exp8(_mm256_mul_ps(two, u));
+            let r = _mm256_div_ps(two, _mm256_add_ps(e, one));
+            // 1 + t = e r, 1 - t = r (r = 2 / (e + 1)), so 1 - t^2 = e r^2
+            let one_plus_t = _mm256_mul_ps(e, r);
+            let one_minus_t2 = _mm256_mul_ps(one_plus_t, r);
+            let du = _mm256_mul_ps(c, _mm256_fmadd_ps(a3, x2, one));
+            let right = _mm256_mul_ps(_mm256_mul_ps(x, one_minus_t2), du);
+            let d = _mm256_mul_ps(half, _mm256_add_ps(one_plus_t, right));
+            _mm256_storeu_ps(gp.add(i), _mm256_mul_ps(_mm256_loadu_ps(gp.add(i)), d));
+            i += 8;
+        }
+        super::gelu_grad_scalar(&x[body..n], &mut g[body..n]);
     }
 
     pub fn kernel(x: &[f32], m: usize, k: usize, w: &[f32], out: &mut [f32]) {

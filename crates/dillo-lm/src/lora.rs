@@ -129,13 +129,26 @@ impl Linear {
     }
 
     /// `x`: (..., in) -> (..., out). Dropout of the adapter input only when `train` is true.
+    /// On the CPU in f32 the whole projection is one fused graph node ([`crate::ops::lora_linear`]).
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.base_forward(x)?;
         let Some(l) = &self.lora else {
-            return Ok(y);
+            return self.base_forward(x);
         };
+        let dropout = if train { l.dropout as f32 } else { 0.0 };
+        if let Some(y) = crate::ops::lora_linear(
+            x,
+            &self.weight,
+            self.packed.as_ref(),
+            l.a.as_tensor(),
+            l.b.as_tensor(),
+            l.scale,
+            dropout,
+        )? {
+            return Ok(y);
+        }
+        let y = self.base_forward(x)?;
         let xd = if train && l.dropout > 0.0 {
-            candle_nn::ops::dropout(x, l.dropout as f32)?
+            crate::ops::dropout(x, l.dropout as f32)?
         } else {
             x.clone()
         };

@@ -9,9 +9,45 @@ use std::sync::Arc;
 use crate::error::Result;
 use crate::kernels::Int8Weight;
 
+mod fused;
+pub use fused::seed_dropout;
+use fused::View;
+
+/// `x W^T + scale (dropout(x) A^T) B^T`, the LoRA projection, as one fused graph node (see
+/// [`fused`]) when `x` is an f32 CPU tensor; `None` otherwise (the caller composes it).
+#[allow(clippy::too_many_arguments)]
+pub fn lora_linear(
+    x: &Tensor,
+    w: &Tensor,
+    packed: Option<&Arc<Int8Weight>>,
+    a: &Tensor,
+    b: &Tensor,
+    scale: f64,
+    dropout: f32,
+) -> Result<Option<Tensor>> {
+    let cpu_f32 = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu();
+    if !(cpu_f32(x) && cpu_f32(w) && cpu_f32(a) && cpu_f32(b)) {
+        return Ok(None);
+    }
+    fused::lora_linear(x, w, packed, a, b, scale, dropout).map(Some)
+}
+
+/// Dropout with probability `p` in [0, 1): the fused op of [`fused`] for inputs in autograd (f32,
+/// CPU), candle's otherwise.
+pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::dropout(x, p);
+    }
+    Ok(candle_nn::ops::dropout(x, p)?)
+}
+
 /// Gemma RMS norm: `x / sqrt(mean(x^2) + eps) * scale`, where `scale = 1 + w` is precomputed by the caller.
 /// Computed in the input dtype with plain (differentiable) ops. `x`: (..., n), `scale`: (n).
+/// Inputs in autograd (f32, CPU) take the fused op of [`fused`] (one graph node).
 pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::rms_norm(x, scale, eps);
+    }
     let var = x.sqr()?.mean_keepdim(D::Minus1)?;
     let inv = (var + eps)?.sqrt()?.recip()?;
     Ok(x.broadcast_mul(&inv)?.broadcast_mul(scale)?)
@@ -59,17 +95,18 @@ impl CustomOp1 for FastGelu {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
-        // d/dx 0.5 x (1 + tanh(u)), u = c (x + 0.044715 x^3):
-        // 0.5 (1 + t) + 0.5 x (1 - t^2) c (1 + 3 * 0.044715 x^2).
-        let c = (2.0f64 / std::f64::consts::PI).sqrt();
-        let x = arg.detach();
-        let x2 = x.sqr()?;
-        let u = ((&x * ((&x2 * 0.044715)? + 1.0)?)? * c)?;
-        let t = u.tanh()?;
-        let du = ((&x2 * (3.0 * 0.044715))? + 1.0)? * c;
-        let left = ((&t + 1.0)? * 0.5)?;
-        let right = (((&x * 0.5)? * (t.sqr()?.neg()? + 1.0)?)? * du?)?;
-        Ok(Some(grad.mul(&(left + right)?)?))
+        // one vectorised sweep: g * gelu'(x) (`kernels::gelu_tanh_grad`)
+        let (x, g) = (arg.contiguous()?, grad.contiguous()?);
+        let (xs, xl) = x.storage_and_layout();
+        let (gs, gl) = g.storage_and_layout();
+        let (Storage::Cpu(xs), Storage::Cpu(gs)) = (&*xs, &*gs) else {
+            candle_core::bail!("gelu_tanh: CPU tensors only");
+        };
+        let dx = crate::kernels::gelu_tanh_grad(
+            contiguous_f32(xs, xl, "gelu_tanh")?,
+            contiguous_f32(gs, gl, "gelu_tanh")?,
+        );
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
     }
 }
 
@@ -105,7 +142,16 @@ pub fn rope_tables(
 
 /// Rotary embedding, rotate-half (non-interleaved) layout, differentiable. `x`: (b, h, t, d),
 /// `cos`/`sin`: (t, d/2).
+/// Inputs in autograd (f32, CPU) take the fused op of [`fused`].
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::rope(x, cos, sin);
+    }
+    rope_composed(x, cos, sin)
+}
+
+/// [`rope`] from candle's ops.
+pub(crate) fn rope_composed(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     let cos = Tensor::cat(&[cos, cos], D::Minus1)?;
     let sin = Tensor::cat(&[sin, sin], D::Minus1)?;
     let d = x.dim(D::Minus1)?;
@@ -115,8 +161,12 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     Ok((x.broadcast_mul(&cos)? + rot.broadcast_mul(&sin)?)?)
 }
 
-/// Softmax along the last dimension, built from differentiable ops.
+/// Softmax along the last dimension, built from differentiable ops; inputs in autograd (f32, CPU)
+/// take the fused op of [`fused`].
 pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::softmax(x);
+    }
     Ok(candle_nn::ops::softmax(x, D::Minus1)?)
 }
 
@@ -345,6 +395,9 @@ fn fused_ce_in_chunks(
     Ok(hidden.contiguous()?.apply_op1(op)?)
 }
 
+/// The fused loss's logits buffer, reused across calls (at most [`FUSED_LOGITS`] values).
+static LOGITS_BUFFER: std::sync::Mutex<Vec<f32>> = std::sync::Mutex::new(Vec::new());
+
 /// The custom op behind [`fused_linear_cross_entropy`].
 struct FusedLinearCe {
     rows_per_chunk: usize,
@@ -365,20 +418,44 @@ impl CustomOp1 for FusedLinearCe {
         let x = contiguous_f32(s, l, "fused loss")?;
         let n = self.targets.len();
         let h = x.len() / n.max(1);
-        let dev = candle_core::Device::Cpu;
-        let wt = self.w.t()?;
         let denom = self.mask.iter().map(|&m| m as f64).sum::<f64>().max(1.0);
+        let (ws, wl) = self.w.storage_and_layout();
+        let Storage::Cpu(ws) = &*ws else {
+            candle_core::bail!("fused loss: the output matrix must be on the CPU");
+        };
+        let w = contiguous_f32(ws, wl, "fused loss")?;
+        let v = w.len() / h.max(1);
         let mut total = 0f64;
         let mut grad = if self.want_grad {
-            Vec::with_capacity(n * h)
+            vec![0f32; n * h]
         } else {
             Vec::new()
         };
+        // One logits buffer for every chunk, kept across calls: a fresh one would be
+        // page-faulted and zeroed by the kernel each time.
+        let mut kept = LOGITS_BUFFER.try_lock();
+        let mut own = Vec::new();
+        let buffer: &mut Vec<f32> = match kept.as_deref_mut() {
+            Ok(b) => b,
+            Err(_) => &mut own,
+        };
+        let chunk = self.rows_per_chunk.min(n.max(1));
+        if buffer.len() < chunk * v {
+            *buffer = vec![0f32; chunk * v];
+        }
         for r0 in (0..n).step_by(self.rows_per_chunk) {
             let rows = self.rows_per_chunk.min(n - r0);
-            let hc = Tensor::from_slice(&x[r0 * h..(r0 + rows) * h], (rows, h), &dev)?;
-            let mut logits = hc.matmul(&wt)?.flatten_all()?.to_vec1::<f32>()?;
-            let v = logits.len() / rows;
+            let logits = &mut buffer[..rows * v];
+            // logits (rows, v) = x[r0..] (rows, h) w^T
+            let xr = &x[r0 * h..(r0 + rows) * h];
+            fused::gemm(
+                logits,
+                (rows, v, h),
+                View::rows(xr, h),
+                View::transposed(w, h),
+                false,
+                1.0,
+            );
             for (i, row) in logits.chunks_exact_mut(v).enumerate() {
                 let (t, m) = (self.targets[r0 + i] as usize, self.mask[r0 + i]);
                 let picked = row[t];
@@ -393,12 +470,20 @@ impl CustomOp1 for FusedLinearCe {
                 }
             }
             if self.want_grad {
-                let g = Tensor::from_vec(logits, (rows, v), &dev)?;
-                grad.extend(g.matmul(&self.w)?.flatten_all()?.to_vec1::<f32>()?);
+                // d hidden (rows, h) = d logits (rows, v) w (v, h)
+                let dst = &mut grad[r0 * h..(r0 + rows) * h];
+                fused::gemm(
+                    dst,
+                    (rows, h, v),
+                    View::rows(logits, v),
+                    View::rows(w, h),
+                    false,
+                    1.0,
+                );
             }
         }
         if self.want_grad {
-            let g = Tensor::from_vec(grad, (n, h), &dev)?;
+            let g = Tensor::from_vec(grad, (n, h), &candle_core::Device::Cpu)?;
             *self.grad.lock().expect("fused loss gradient lock") = Some(g);
         }
         Ok((

@@ -143,6 +143,8 @@ pub struct LossParts {
     pub verdict: f64,
     /// Tokens that carried description loss.
     pub tokens: usize,
+    /// Sequence positions the language model computed (0 for the verdict head alone).
+    pub positions: usize,
 }
 
 /// The DILLO student.
@@ -561,6 +563,7 @@ impl Student {
                 description: 0.0,
                 verdict: vl,
                 tokens: 0,
+                positions: 0,
             });
         }
         let prompt_ids = self.prompt_ids(task)?;
@@ -582,7 +585,7 @@ impl Student {
             }
         };
         // `starts[i]`: the row of example i's first target in the flattened logits.
-        let (flat, starts) = if self.cfg.placement == Placement::PromptFirst && packed {
+        let (flat, starts, positions) = if self.cfg.placement == Placement::PromptFirst && packed {
             // The task prompt once, then each example's prefix and inputs, unpadded: one packed
             // pass in which no example sees another (`Backbone::forward_packed`).
             let mut blocks = Vec::with_capacity(b);
@@ -597,6 +600,7 @@ impl Student {
                 push_targets(e, len);
             }
             let (hidden, block_starts) = self.forward_packed_blocks(&prompt_ids, blocks)?;
+            let positions = hidden.dim(0)?;
             let mut picks = Vec::new();
             let mut starts = Vec::with_capacity(b);
             for (e, block) in batch.iter().zip(block_starts) {
@@ -605,7 +609,11 @@ impl Student {
                 picks.extend((0..len).map(|j| (block + p - 1 + j) as u32));
             }
             let h = hidden.index_select(&Tensor::new(picks.as_slice(), &self.device)?, 0)?;
-            (self.backbone.logits(&h, self.vocab.as_ref())?, starts)
+            (
+                self.backbone.logits(&h, self.vocab.as_ref())?,
+                starts,
+                positions,
+            )
         } else {
             let l = batch.iter().map(|e| e.targets.len()).max().unwrap_or(1);
             // Inputs after the prefix: the targets shifted right (teacher forcing), padded with EOS.
@@ -630,11 +638,16 @@ impl Student {
                 parts.push(self.backbone.embed_tokens(&ids)?);
             }
             let x = Tensor::cat(&parts, 1)?;
+            let positions = b * x.dim(1)?;
             let hidden = self.backbone.forward_embeds(&x, None)?;
             let h = hidden.narrow(1, tp + p - 1, l)?;
             let logits = self.backbone.logits(&h, self.vocab.as_ref())?;
             let v = logits.dim(D::Minus1)?;
-            (logits.reshape((b * l, v))?, (0..b).map(|i| i * l).collect())
+            (
+                logits.reshape((b * l, v))?,
+                (0..b).map(|i| i * l).collect(),
+                positions,
+            )
         };
         let n_rows = targets.len();
         let tg = Tensor::from_vec(targets, n_rows, &self.device)?;
@@ -658,6 +671,7 @@ impl Student {
             description: d,
             verdict: vl,
             tokens,
+            positions,
         })
     }
 

@@ -145,6 +145,7 @@ pub fn train_on_groups(
                 .iter()
                 .flat_map(|&g| targets[g].iter().copied())
                 .collect();
+            dillo_lm::ops::seed_dropout(cfg.seed ^ step as u64);
             let logit = student.verdict_logits(task, &z, &a, cfg.train_adapters)?;
             let loss = cfg.loss.loss(&logit, &y, b, n, student.device())?;
             let l = loss.to_scalar::<f32>()? as f64;

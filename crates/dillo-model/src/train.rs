@@ -271,6 +271,8 @@ pub fn train(
                 }
                 let lr = lr_at(sc.lr, step, total, cfg.warmup_ratio);
                 opt.set_learning_rate(lr);
+                // the step's dropout masks from (seed, stage, step): a resumed run draws the same
+                dillo_lm::ops::seed_dropout(cfg.seed ^ ((stage as u64) << 56) ^ step as u64);
                 let t0 = Instant::now();
                 let mut acc: Option<GradStore> = None;
                 let (mut loss_sum, mut d_sum, mut v_sum, mut n_tok) = (0.0, 0.0, 0.0, 0usize);
@@ -381,6 +383,7 @@ mod tests {
             description: v as f64,
             verdict: 0.0,
             tokens: 1,
+            positions: 1,
         };
         let e = Encoded {
             latent: vec![],

@@ -51,6 +51,9 @@ pub struct TrainBenchRow {
     pub s_per_1000: f64,
     /// Description tokens scored per step.
     pub tokens_per_step: f64,
+    /// Sequence positions the language model computed per step (the packed batch holds its
+    /// prompt once; the padded one once per row, and every row padded to the longest).
+    pub positions_per_step: f64,
 }
 
 const STAGES: [(&str, f64, f64); 2] = [
@@ -99,8 +102,9 @@ pub fn bench_train(
     )?;
     let mut rows = Vec::new();
     for (stage, desc_w, verdict_w) in STAGES {
-        // [packed, padded]: (forward, backward, optimizer, tokens) summed over the timed steps.
-        let mut sums = [[0f64; 4]; 2];
+        // [packed, padded]: (forward, backward, optimizer, tokens, positions) summed over the
+        // timed steps.
+        let mut sums = [[0f64; 5]; 2];
         for (i, batch) in encoded.chunks(cfg.batch).enumerate() {
             let refs: Vec<_> = batch.iter().collect();
             for (k, packed) in [true, false].into_iter().enumerate() {
@@ -117,12 +121,13 @@ pub fn bench_train(
                     s[1] += (t2 - t1).as_secs_f64();
                     s[2] += (t3 - t2).as_secs_f64();
                     s[3] += parts.tokens as f64;
+                    s[4] += parts.positions as f64;
                 }
             }
         }
         for (k, packed) in [true, false].into_iter().enumerate() {
             let n = cfg.steps as f64;
-            let [f, b, o, tok] = sums[k].map(|v| v / n);
+            let [f, b, o, tok, pos] = sums[k].map(|v| v / n);
             let step = f + b + o;
             rows.push(TrainBenchRow {
                 stage,
@@ -135,6 +140,7 @@ pub fn bench_train(
                 step_s: step,
                 s_per_1000: step / cfg.batch as f64 * 1000.0,
                 tokens_per_step: tok,
+                positions_per_step: pos,
             });
         }
     }
@@ -145,11 +151,11 @@ pub fn bench_train(
 /// The rows as a markdown table.
 pub fn markdown(rows: &[TrainBenchRow]) -> String {
     let mut s = String::from(
-        "| stage | batch | forward s | backward s | optimiser s | step s | s / 1,000 examples | description tokens / step |\n|---|---|---|---|---|---|---|---|\n",
+        "| stage | batch | forward s | backward s | optimiser s | step s | s / 1,000 examples | description tokens / step | positions / step |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s += &format!(
-            "| {}, {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.0} | {:.0} |\n",
+            "| {}, {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.0} | {:.0} | {:.0} |\n",
             r.stage,
             if r.packed { "packed" } else { "padded" },
             r.batch,
@@ -158,7 +164,8 @@ pub fn markdown(rows: &[TrainBenchRow]) -> String {
             r.optimizer_s,
             r.step_s,
             r.s_per_1000,
-            r.tokens_per_step
+            r.tokens_per_step,
+            r.positions_per_step
         );
     }
     s
@@ -208,6 +215,8 @@ mod tests {
             assert!(pair[0].packed && !pair[1].packed);
             assert_eq!(pair[0].stage, pair[1].stage);
             assert_eq!(pair[0].tokens_per_step, pair[1].tokens_per_step);
+            // the packed batch holds its prompt once, the padded one once per row
+            assert!(pair[0].positions_per_step < pair[1].positions_per_step);
             for r in pair {
                 assert!(r.step_s > 0.0 && r.s_per_1000 > 0.0);
                 assert!((r.step_s - (r.forward_s + r.backward_s + r.optimizer_s)).abs() < 1e-9);

@@ -36,10 +36,14 @@ fn backbone() -> dillo_lm::Backbone {
 }
 
 fn student(mode: VerdictMode, ex: &[Example]) -> Student {
+    student_with_dropout(mode, ex, 0.0)
+}
+
+fn student_with_dropout(mode: VerdictMode, ex: &[Example], lora_dropout: f64) -> Student {
     let cfg = StudentConfig {
         verdict: mode,
         lora_r: 4,
-        lora_dropout: 0.0,
+        lora_dropout,
         ..StudentConfig::default()
     };
     let bb = backbone();
@@ -444,6 +448,19 @@ fn a_fractional_epoch_is_still_validated_at_the_end_of_its_stage() {
 /// resumed without the moments, it does not.
 #[test]
 fn a_resumed_run_equals_an_uninterrupted_one() {
+    resumed_run_equals_an_uninterrupted_one(0.0);
+}
+
+/// The same with LoRA dropout: every step draws its masks from the run's seed and the step (and
+/// the masks do change what the run learns).
+#[test]
+fn a_resumed_run_with_dropout_equals_an_uninterrupted_one() {
+    let with = resumed_run_equals_an_uninterrupted_one(0.2);
+    assert_ne!(with, resumed_run_equals_an_uninterrupted_one(0.0));
+}
+
+/// Checks the resumed runs and returns the uninterrupted run's predictions.
+fn resumed_run_equals_an_uninterrupted_one(lora_dropout: f64) -> Vec<f64> {
     use dillo_model::train::{Resume, TrainState};
     use dillo_nn::OptimizerState;
     let ex = examples();
@@ -473,7 +490,7 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
             })
             .collect()
     };
-    let mut straight = student(VerdictMode::TokenFirst, &ex);
+    let mut straight = student_with_dropout(VerdictMode::TokenFirst, &ex, lora_dropout);
     train(
         &mut straight,
         &ex,
@@ -488,7 +505,7 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
 
     let dir = tempfile::tempdir().unwrap();
     let saved = std::cell::RefCell::new(None::<(TrainState, OptimizerState)>);
-    let mut first = student(VerdictMode::TokenFirst, &ex);
+    let mut first = student_with_dropout(VerdictMode::TokenFirst, &ex, lora_dropout);
     let stopped = train(
         &mut first,
         &ex,
@@ -528,6 +545,7 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
             assert_ne!(got, want, "resumed without them, AdamW restarts and drifts");
         }
     }
+    want
 }
 
 #[test]
