@@ -811,7 +811,29 @@ mod tests {
 
     #[test]
     fn fused_lora_linear_equals_the_composed_projection_in_value_and_every_gradient() {
-        let (m, k, r, out) = (37, 24, 4, 40);
+        // few rows (the few-row kernel's base product) and many (gemm's)
+        for m in [5, 37] {
+            lora_agrees_with_the_composed_projection(m);
+        }
+        let (m, k, r, out) = (9, 24, 4, 40);
+        let w = rand_f32(&[out, k], 12);
+        let a = Var::from_tensor(&rand_f32(&[r, k], 13)).unwrap();
+        let b = Var::from_tensor(&rand_f32(&[out, r], 14)).unwrap();
+        // an input outside autograd gets no gradient computed; the adapters still do
+        let plain = rand_f32(&[m, k], 16);
+        let y = lora_linear(&plain, &w, None, a.as_tensor(), b.as_tensor(), 2.0, 0.0).unwrap();
+        let g = y.sum_all().unwrap().backward().unwrap();
+        assert!(
+            g.get(&plain).is_none()
+                && g.get(a.as_tensor()).is_some()
+                && g.get(b.as_tensor()).is_some()
+        );
+        // mismatched shapes are refused
+        assert!(lora_linear(&plain, &w, None, b.as_tensor(), a.as_tensor(), 2.0, 0.0).is_err());
+    }
+
+    fn lora_agrees_with_the_composed_projection(m: usize) {
+        let (k, r, out) = (24, 4, 40);
         let x = Var::from_tensor(&rand_f32(&[m, k], 11)).unwrap();
         let w = rand_f32(&[out, k], 12);
         let a = Var::from_tensor(&rand_f32(&[r, k], 13)).unwrap();
@@ -863,17 +885,6 @@ mod tests {
                 assert!(d < 1e-5, "gradient of {name}, p {p}: {d}");
             }
         }
-        // an input outside autograd gets no gradient computed; the adapters still do
-        let plain = rand_f32(&[m, k], 16);
-        let y = lora_linear(&plain, &w, None, a.as_tensor(), b.as_tensor(), 2.0, 0.0).unwrap();
-        let g = y.sum_all().unwrap().backward().unwrap();
-        assert!(
-            g.get(&plain).is_none()
-                && g.get(a.as_tensor()).is_some()
-                && g.get(b.as_tensor()).is_some()
-        );
-        // mismatched shapes are refused
-        assert!(lora_linear(&plain, &w, None, b.as_tensor(), a.as_tensor(), 2.0, 0.0).is_err());
     }
 
     #[test]
