@@ -13,6 +13,7 @@ use std::cell::Cell;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
+use super::contiguous_f32 as contiguous;
 use crate::error::Result;
 
 /// Whether the fused ops serve `x`: an f32 CPU tensor in autograd.
@@ -39,17 +40,6 @@ fn for_rows(out: &mut [f32], n: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
             f(i, row);
         }
     }
-}
-
-/// The values of a contiguous f32 CPU tensor (input of a custom op).
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("{op}: the input must be f32");
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("{op}: the input must be contiguous");
-    };
-    Ok(&v[a..b])
 }
 
 /// Calls `f` with the values of an f32 CPU tensor (made contiguous first).
@@ -351,6 +341,13 @@ pub(super) fn gemm(
     }
 }
 
+/// `beta * lhs (m, k) rhs (k, n)` into a new row-major (m, n) buffer (see [`gemm`]).
+fn product(dims: (usize, usize, usize), lhs: View, rhs: View, beta: f32) -> Vec<f32> {
+    let mut dst = vec![0f32; dims.0 * dims.1];
+    gemm(&mut dst, dims, lhs, rhs, false, beta);
+    dst
+}
+
 thread_local! {
     /// This thread's stream of dropout masks: each call takes the next key, so masks are
     /// reproducible for a given [`seed_dropout`] and call order (per thread, so that concurrent
@@ -530,31 +527,12 @@ impl candle_core::CustomOp3 for LoraLinear {
         };
         let mut y = match base {
             Some(y) => y,
-            None => {
-                let mut y = vec![0f32; m * out];
-                with_values(&self.w, "lora", |w| {
-                    gemm(
-                        &mut y,
-                        (m, out, k),
-                        View::rows(x, k),
-                        View::transposed(w, k),
-                        false,
-                        1.0,
-                    )
-                })?;
-                y
-            }
+            None => with_values(&self.w, "lora", |w| {
+                product((m, out, k), View::rows(x, k), View::transposed(w, k), 1.0)
+            })?,
         };
         let xd = self.adapter_input(x);
-        let mut h = vec![0f32; m * r];
-        gemm(
-            &mut h,
-            (m, r, k),
-            View::rows(&xd, k),
-            View::transposed(av, k),
-            false,
-            1.0,
-        );
+        let h = product((m, r, k), View::rows(&xd, k), View::transposed(av, k), 1.0);
         gemm(
             &mut y,
             (m, out, r),
@@ -584,26 +562,10 @@ impl candle_core::CustomOp3 for LoraLinear {
         with_values(grad, "lora", |g| {
             with_values(b, "lora", |bv| -> candle_core::Result<_> {
                 // g B (m, r): the gradient at the adapter's hidden layer, unscaled
-                let mut gb = vec![0f32; m * r];
-                gemm(
-                    &mut gb,
-                    (m, r, out),
-                    View::rows(g, out),
-                    View::rows(bv, r),
-                    false,
-                    1.0,
-                );
+                let gb = product((m, r, out), View::rows(g, out), View::rows(bv, r), 1.0);
                 let dx = if x.track_op() {
-                    let mut dx = vec![0f32; m * k];
-                    with_values(&self.w, "lora", |w| {
-                        gemm(
-                            &mut dx,
-                            (m, k, out),
-                            View::rows(g, out),
-                            View::rows(w, k),
-                            false,
-                            1.0,
-                        )
+                    let mut dx = with_values(&self.w, "lora", |w| {
+                        product((m, k, out), View::rows(g, out), View::rows(w, k), 1.0)
                     })?;
                     with_values(a, "lora", |av| match &self.mask {
                         None => gemm(
@@ -615,15 +577,7 @@ impl candle_core::CustomOp3 for LoraLinear {
                             s,
                         ),
                         Some(mask) => {
-                            let mut t = vec![0f32; m * k];
-                            gemm(
-                                &mut t,
-                                (m, k, r),
-                                View::rows(&gb, r),
-                                View::rows(av, k),
-                                false,
-                                s,
-                            );
+                            let t = product((m, k, r), View::rows(&gb, r), View::rows(av, k), s);
                             for ((d, t), mk) in dx.iter_mut().zip(&t).zip(mask) {
                                 *d += t * mk;
                             }
@@ -635,29 +589,13 @@ impl candle_core::CustomOp3 for LoraLinear {
                 };
                 let da = if a.track_op() || a.is_variable() {
                     let xd = with_values(x, "lora", |xv| self.adapter_input(xv).into_owned())?;
-                    let mut da = vec![0f32; r * k];
-                    gemm(
-                        &mut da,
-                        (r, k, m),
-                        View::transposed(&gb, r),
-                        View::rows(&xd, k),
-                        false,
-                        s,
-                    );
+                    let da = product((r, k, m), View::transposed(&gb, r), View::rows(&xd, k), s);
                     Some(tensor(da, a.shape())?)
                 } else {
                     None
                 };
                 let db = if b.track_op() || b.is_variable() {
-                    let mut db = vec![0f32; out * r];
-                    gemm(
-                        &mut db,
-                        (out, r, m),
-                        View::transposed(g, out),
-                        View::rows(&h, r),
-                        false,
-                        s,
-                    );
+                    let db = product((out, r, m), View::transposed(g, out), View::rows(&h, r), s);
                     Some(tensor(db, b.shape())?)
                 } else {
                     None
