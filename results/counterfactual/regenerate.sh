@@ -115,13 +115,17 @@ $D counterfactual report --run "MT1 1042, MLP critic + controls and the M = 1 ro
     --out $A/controls.md
 
 # The same ablation on soccer (MT1 3042, N = 5, argmax, 200 paired episodes; scored on the held-out
-# groups of runs/cfh/soccer-3042), one training run per arm.
+# groups of runs/cfh/soccer-3042); each language-model arm with two batch orders.
 AS=$A/soccer
 $D counterfactual ablation-table \
     --run "multistage: stages 1-2 on descriptions (9.9k examples), then q, 3 epochs (token verdict)=$AS/steer-multistage-e3.json" \
     --score "multistage: stages 1-2 on descriptions (9.9k examples), then q, 3 epochs (token verdict)=$AS/score-multistage-e3.json" \
+    --run "multistage, another batch order (seed 43)=$AS/steer-multistage-e3-s43.json" \
+    --score "multistage, another batch order (seed 43)=$AS/score-multistage-e3-s43.json" \
     --run "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AS/steer-token-fresh-e3.json" \
     --score "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AS/score-token-fresh-e3.json" \
+    --run "stage 3 only, another batch order (seed 43)=$AS/steer-token-fresh-e3-s43.json" \
+    --score "stage 3 only, another batch order (seed 43)=$AS/score-token-fresh-e3-s43.json" \
     --run "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AS/steer-head.json" \
     --score "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AS/score-head.json" \
     --run "MLP critic (shipped), q=$AS/steer-critic.json" --score "MLP critic (shipped), q=$AS/score-critic.json" \
