@@ -85,6 +85,9 @@ struct EvalArgs {
     /// Write every steered decision as JSONL here (written to a temporary file, renamed when done).
     #[arg(long)]
     records: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
     /// JSON report path (a markdown table goes next to it, same path with .md).
     #[arg(long, default_value = "runs/steer-eval.json")]
     out: PathBuf,
@@ -198,7 +201,7 @@ pub fn run(a: SteerArgs) -> Result<()> {
         },
     };
     let mut obs = Observer {
-        pb: indicatif::ProgressBar::new(a.episodes as u64),
+        pb: crate::progress_bar_unless(a.no_progress, a.episodes, "steer"),
         records: a.records.as_deref().map(RecordWriter::create).transpose()?,
     };
     let run = run_steer_eval(&spec, &mut obs, |n| eprintln!("note: {n}"))?;

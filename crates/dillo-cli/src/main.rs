@@ -156,6 +156,15 @@ pub(crate) fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
     b
 }
 
+/// [`progress_bar`], or a hidden one when `hidden` (a command's `--no-progress`).
+pub(crate) fn progress_bar_unless(hidden: bool, len: usize, what: &str) -> indicatif::ProgressBar {
+    if hidden {
+        indicatif::ProgressBar::hidden()
+    } else {
+        progress_bar(len, what)
+    }
+}
+
 /// A `LABEL=PATH` argument of `flag` (the label may hold `=`; the path is after the last one).
 pub(crate) fn label_and_path(flag: &str, arg: &str) -> Result<(String, std::path::PathBuf)> {
     match arg.rsplit_once('=') {

@@ -155,6 +155,7 @@ fn the_review_page_works_in_a_browser_and_a_scripted_study_is_recorded() {
         "3",
         "--workers",
         "1",
+        "--no-progress",
         "--out",
         &t("data"),
     ]);
@@ -195,6 +196,7 @@ fn the_review_page_works_in_a_browser_and_a_scripted_study_is_recorded() {
         "6042",
         "--records",
         &t("records.jsonl"),
+        "--no-progress",
         "--out",
         &t("steer.json"),
     ]);

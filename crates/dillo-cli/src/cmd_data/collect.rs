@@ -66,6 +66,9 @@ pub struct CollectArgs {
     /// A frame every this many env steps of a chunk (the chunk's last step always).
     #[arg(long, default_value_t = 1)]
     frame_every: usize,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
 }
 
 pub fn run_collect(a: CollectArgs) -> Result<()> {
@@ -93,7 +96,7 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
         });
     }
     let units = cfg.units().len();
-    let pb = crate::progress_bar(units, "collect");
+    let pb = crate::progress_bar_unless(a.no_progress, units, "collect");
     let start = Instant::now();
     let report = collect(&cfg, &a.out, |p| {
         pb.set_position(p.done as u64);
