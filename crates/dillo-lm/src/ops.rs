@@ -96,16 +96,9 @@ impl CustomOp1 for FastGelu {
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
         // one vectorised sweep: g * gelu'(x) (`kernels::gelu_tanh_grad`)
-        let (x, g) = (arg.contiguous()?, grad.contiguous()?);
-        let (xs, xl) = x.storage_and_layout();
-        let (gs, gl) = g.storage_and_layout();
-        let (Storage::Cpu(xs), Storage::Cpu(gs)) = (&*xs, &*gs) else {
-            candle_core::bail!("gelu_tanh: CPU tensors only");
-        };
-        let dx = crate::kernels::gelu_tanh_grad(
-            contiguous_f32(xs, xl, "gelu_tanh")?,
-            contiguous_f32(gs, gl, "gelu_tanh")?,
-        );
+        let dx = fused::with_values(arg, "gelu_tanh", |x| {
+            fused::with_values(grad, "gelu_tanh", |g| crate::kernels::gelu_tanh_grad(x, g))
+        })??;
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
     }
 }

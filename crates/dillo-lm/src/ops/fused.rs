@@ -43,7 +43,11 @@ fn for_rows(out: &mut [f32], n: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
 }
 
 /// Calls `f` with the values of an f32 CPU tensor (made contiguous first).
-fn with_values<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+pub(super) fn with_values<R>(
+    t: &Tensor,
+    op: &str,
+    f: impl FnOnce(&[f32]) -> R,
+) -> candle_core::Result<R> {
     let t = t.contiguous()?;
     let (s, l) = t.storage_and_layout();
     let Storage::Cpu(s) = &*s else {
@@ -382,12 +386,23 @@ fn splitmix64(z: u64) -> u64 {
 /// from a counter-based generator (two 32-bit draws per SplitMix64 value) and kept for the backward
 /// pass. `p` in [0, 1).
 pub(crate) fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
+    check_dropout(p)?;
+    dropout_keyed(x, p, next_dropout_key())
+}
+
+/// Refuses a dropout probability outside [0, 1).
+fn check_dropout(p: f32) -> Result<()> {
     if !(0.0..1.0).contains(&p) {
         return Err(crate::error::LmError::Invalid(format!(
             "dropout probability {p} outside [0, 1)"
         )));
     }
-    dropout_keyed(x, p, next_dropout_key())
+    Ok(())
+}
+
+/// `values` times the dropout factors `mask`, elementwise.
+fn times(values: &[f32], mask: &[f32]) -> Vec<f32> {
+    values.iter().zip(mask).map(|(&v, &m)| v * m).collect()
 }
 
 /// [`dropout`] with the mask of stream key `key`.
@@ -440,11 +455,7 @@ fn lora_linear_keyed(
     dropout: f32,
     key: u64,
 ) -> Result<Tensor> {
-    if !(0.0..1.0).contains(&dropout) {
-        return Err(crate::error::LmError::Invalid(format!(
-            "dropout probability {dropout} outside [0, 1)"
-        )));
-    }
+    check_dropout(dropout)?;
     let dims = x.dims().to_vec();
     let k = *dims.last().expect("rank >= 1");
     let m: usize = dims[..dims.len() - 1].iter().product();
@@ -487,12 +498,7 @@ impl LoraLinear {
     /// The adapter's input: `x` times the dropout factors.
     fn adapter_input<'a>(&self, x: &'a [f32]) -> std::borrow::Cow<'a, [f32]> {
         match &self.mask {
-            Some(mask) => x
-                .iter()
-                .zip(mask)
-                .map(|(&x, &m)| x * m)
-                .collect::<Vec<_>>()
-                .into(),
+            Some(mask) => times(x, mask).into(),
             None => x.into(),
         }
     }
@@ -587,14 +593,14 @@ impl candle_core::CustomOp3 for LoraLinear {
                 } else {
                     None
                 };
-                let da = if a.track_op() || a.is_variable() {
+                let da = if a.track_op() {
                     let xd = with_values(x, "lora", |xv| self.adapter_input(xv).into_owned())?;
                     let da = product((r, k, m), View::transposed(&gb, r), View::rows(&xd, k), s);
                     Some(tensor(da, a.shape())?)
                 } else {
                     None
                 };
-                let db = if b.track_op() || b.is_variable() {
+                let db = if b.track_op() {
                     let db = product((out, r, m), View::transposed(g, out), View::rows(&h, r), s);
                     Some(tensor(db, b.shape())?)
                 } else {
@@ -618,8 +624,7 @@ impl CustomOp1 for Dropout {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = contiguous(s, l, "dropout")?;
-        let y = x.iter().zip(&self.mask).map(|(&x, &m)| x * m).collect();
-        Ok((CpuStorage::F32(y), l.shape().clone()))
+        Ok((CpuStorage::F32(times(x, &self.mask)), l.shape().clone()))
     }
 
     fn bwd(
@@ -628,9 +633,7 @@ impl CustomOp1 for Dropout {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
-        let dx = with_values(grad, "dropout", |g| {
-            g.iter().zip(&self.mask).map(|(&g, &m)| g * m).collect()
-        })?;
+        let dx = with_values(grad, "dropout", |g| times(g, &self.mask))?;
         Ok(Some(tensor(dx, arg.shape())?))
     }
 }
