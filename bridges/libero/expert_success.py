@@ -23,7 +23,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--first", type=int, default=0, help="first init state")
     ap.add_argument("--tasks", default="", help="comma list of task-name substrings to keep")
-    ap.add_argument("--max-steps", type=int, default=libero_adapter.MAX_STEPS)
+    ap.add_argument("--max-steps", type=int, default=0,
+                    help="steps per episode (default: the suite's, libero_adapter.max_steps)")
     ap.add_argument("--out", default="")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
@@ -31,7 +32,8 @@ def main():
     ad = libero_adapter.LiberoAdapter(suites)
     keep = [k for k in args.tasks.split(",") if k]
     names = [n for n in ad.task_names if not keep or any(k in n for k in keep)]
-    summary = {"episodes_per_task": args.episodes, "max_steps": args.max_steps, "tasks": {},
+    summary = {"episodes_per_task": args.episodes,
+               "max_steps": args.max_steps or {s: libero_adapter.max_steps(s) for s in suites}, "tasks": {},
                "suites": {}}
     t_all = time.perf_counter()
     for name in names:
@@ -49,7 +51,8 @@ def main():
                 init = args.first + ep
                 ad.reset(name, init)
                 ok = False
-                for t in range(args.max_steps):
+                horizon = args.max_steps or libero_adapter.max_steps(name.split("/")[0])
+                for t in range(horizon):
                     t0 = time.perf_counter()
                     a = ad.expert_action()
                     _, _, ok, _, _ = ad.step(a)

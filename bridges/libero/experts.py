@@ -1,4 +1,4 @@
-"""Scripted experts for LIBERO-Object, -Spatial and -Goal, reading privileged state only.
+"""Scripted experts for the LIBERO suites, reading privileged state only.
 
 Each expert sees an ExpertView: the grip-site position and orientation, the gripper opening, the
 poses of the manipulated object and the target (as chosen in libero_adapter.py), and their
@@ -26,6 +26,12 @@ part of the adapter's snapshot (state() / set_state()).
              the open drawer's footprint, OpenDrawer, then DrawerPlace (PickPlace whose rim grasp
              keeps the whole hand clear of the drawer, lowering the bowl onto the drawer floor).
                                                                                     [10/10]
+  CloseDrawer (the (Close R) of a drawer region): fingers closed, the gripper pointing down but
+             tipped towards the cabinet (the hand clear of the drawer above), the fingertips
+             in front of the handle bar push the drawer shut, then back off.
+  Compound   (a goal of several predicates: LIBERO-10, LIBERO-90): one of the above per subgoal
+             in the adapter's order (libero_adapter.ordered_goal), each run until it has let go;
+             then on to the first subgoal that does not hold (or the same one again).
 Measured with expert_success.py on init states 0-9 (bridges/libero/measured/).
 """
 import math
@@ -90,7 +96,7 @@ class ExpertView:
         self.joint = te.joint_value()
 
     def obj_box(self):
-        if self.te.kind in ("open", "turnon"):
+        if self.te.kind in ("open", "close", "turnon"):
             return None
         return body_aabb(self.te, self.te.obj_name)
 
@@ -159,6 +165,18 @@ def object_points(te, name):
         p = np.array(d.body_xpos[te.e.obj_body_id[name]])
         return np.stack([p - 0.01, p + 0.01])
     return np.concatenate(pts)
+
+
+def narrowest_side(xy):
+    """(width, angle, centre along it) of the narrowest horizontal extent of points xy."""
+    best = None
+    for th in np.linspace(0.0, math.pi, 36, endpoint=False):
+        d = np.array([math.cos(th), math.sin(th)])
+        pr = xy @ d
+        w = pr.max() - pr.min()
+        if best is None or w < best[0]:
+            best = (w, th, 0.5 * (pr.max() + pr.min()))
+    return best
 
 
 def obstacle_boxes(te, exclude):
@@ -242,6 +260,11 @@ class Expert:
         self.phase = phase
         self.count = 0
 
+    def finished(self, v):
+        """Whether the primitive has done its part and let go (a compound expert's cue to start
+        the next subgoal's primitive)."""
+        return False
+
     def act(self, v):
         a = self._act(v)
         self.count += 1
@@ -259,16 +282,9 @@ class PickPlace(Expert):
     def grasp_point(self, v):
         """Where the grip site goes, and (in self.yaw) how the gripper turns about z."""
         pts = object_points(self.te, self.te.obj_name)
+        width, th, mid = narrowest_side(pts[:, :2])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         xy = pts[:, :2]
-        best = None
-        for th in np.linspace(0.0, math.pi, 36, endpoint=False):
-            d = np.array([math.cos(th), math.sin(th)])
-            pr = xy @ d
-            w = pr.max() - pr.min()
-            if best is None or w < best[0]:
-                best = (w, th, 0.5 * (pr.max() + pr.min()))
-        width, th, mid = best
         if width <= GRIPPER_SPAN:
             # grasp it whole, the fingers closing across its narrowest horizontal side
             d = np.array([math.cos(th), math.sin(th)])
@@ -309,6 +325,10 @@ class PickPlace(Expert):
     def travel_height(self, v):
         """The least height of the hand on its way to above the grasp point."""
         return v.hand[2]
+
+    def finished(self, v):
+        """Let go and risen a little (the object has had time to settle)."""
+        return self.phase == 7 and self.count >= 8
 
     def rim_probes(self, gp, out):
         """Points that must stay clear of other objects for a rim grasp at gp with the outer
@@ -438,10 +458,14 @@ class TurnOn(Expert):
 
     DEPTH = 0.02     # grip site below the ridge top (the finger pads clear the disc under it)
     ON = 0.8         # knob angle to turn to (LIBERO counts the stove on from 0.5)
+    ENOUGH = 0.6     # a knob that stops turning past this angle is left on
     LEAD = 0.35      # how far the commanded gripper yaw runs ahead of the knob, rad
 
     def twist_rotation(self, yaw):
         return _rz(yaw) @ R_DOWN
+
+    def finished(self, v):
+        return self.phase == 4 and self.count >= 14
 
     def _act(self, v):
         ph = self.phase
@@ -478,9 +502,12 @@ class TurnOn(Expert):
             if q > self.ON:
                 self.next(4)
             elif self.count % 20 == 19:
-                if q < self.mem[4] + 0.02 or self.count > 120:  # slipped off or stuck: again
-                    self.retries += 1
-                    self.next(5)
+                if q < self.mem[4] + 0.02 or self.count > 120:
+                    if q > self.ENOUGH:  # stuck short of ON but on: done
+                        self.next(4)
+                    else:  # slipped off or stuck: again
+                        self.retries += 1
+                        self.next(5)
                 self.mem[4] = q
             yaw = self.mem[3] + min(q + self.LEAD, self.ON + 0.1)
             return self.goto(v, gp, CLOSE, R_target=self.twist_rotation(yaw))
@@ -575,6 +602,9 @@ class OpenDrawer(Expert):
             return self.goto(v, goal, OPEN, R_target=Rf)
         # on up, turning the gripper back down
         return self.goto(v, goal, OPEN)
+
+    def finished(self, v):
+        return self.let_go(v)
 
     def let_go(self, v):
         """Whether the hand has released the open drawer, is out in front of and above its
@@ -715,6 +745,9 @@ class Sequence(Expert):
             p.set_state(s[i:i + n])
             i += n
 
+    def finished(self, v):
+        return self.phase == 2 and self.b.finished(v)
+
     @property
     def retries(self):
         return sum(p.retries for p in self.parts())
@@ -758,16 +791,130 @@ class Sequence(Expert):
         return self.b.act(v)
 
 
-def make_expert(te):
-    kind = te.kind
+class CloseDrawer(Expert):
+    """Push an open drawer shut: fingers closed, the gripper pointing down but tipped towards
+    the cabinet by PUSH_TILT (so that the hand above the fingers stays out in front, clear of
+    the drawer above this one), the fingertips come down in front of the handle bar and drive
+    through it along the closing direction (the slide is damped: the target stays a few
+    centimetres ahead of the hand), then back off and up. LIBERO counts the drawer shut above
+    slide 0; its range ends at +0.01."""
+
+    SHUT = 0.003      # slide qpos to push to
+    STANDOFF = 0.035  # grip site in front of the handle bar's centre when the push starts
+    CLEAR = 0.08      # approach height above that point
+    LEAD = 0.06       # how far behind the bar the hand is driven while pushing
+    PUSH_TILT = 0.9   # rad
+
+    def push_rotation(self, u):
+        k = np.cross([0.0, 0.0, 1.0], u)
+        return _axis_rot(k, self.PUSH_TILT) @ _rz(self.yaw) @ R_DOWN
+
+    def _act(self, v):
+        dr = self.te.drawer
+        h = dr.handle_pos()
+        u = dr.open_dir
+        q = dr.qpos()
+        if self.phase == 0 and self.count == 0:
+            # the finger pads facing the push (fingers close along the hand's y axis)
+            psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
+            yaw = math.atan2(u[1], u[0]) + math.pi / 2
+            self.yaw = math.remainder(min((yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
+                                          key=lambda y: abs(math.remainder(y - psi, 2 * math.pi))),
+                                      2 * math.pi)
+        R = self.push_rotation(u)
+        start = h + u * self.STANDOFF
+        ph = self.phase
+        if ph == 0:  # above the start point, turning the gripper (never lower than now while far)
+            goal = start + np.array([0.0, 0.0, self.CLEAR])
+            if np.linalg.norm((goal - v.hand)[:2]) > 0.03:
+                goal[2] = max(goal[2], v.hand[2])
+            if (np.linalg.norm(goal - v.hand) < 0.015 and _rot_err(R, v.hand_R) < 0.1) or self.count > 80:
+                self.next(1)
+            return self.goto(v, goal, CLOSE, R_target=R)
+        if ph == 1:  # down in front of the bar
+            if np.linalg.norm(start - v.hand) < 0.01 or self.count > 40:
+                self.next(2)
+            return self.goto(v, start, CLOSE, R_target=R)
+        if ph == 2:  # push along -u
+            if q > self.SHUT or self.count > 80:
+                self.next(3)
+            return self.goto(v, h - u * self.LEAD, CLOSE, R_target=R)
+        # back off and up
+        return self.goto(v, h + u * 0.08 + np.array([0.0, 0.0, 0.08]), CLOSE, R_target=R)
+
+    def finished(self, v):
+        return self.phase == 3 and self.count >= 10
+
+
+def make_primitive(sub):
+    """The expert for one goal predicate (a libero_adapter.Subgoal, or a TaskEnv for its active
+    one)."""
+    kind = sub.kind
     if kind in ("on", "in"):
-        if te.drawer is not None:
-            return Sequence(te)
-        if te.name.endswith("push_the_plate_to_the_front_of_the_stove"):
-            return PlatePickPlace(te)
-        return PickPlace(te)
+        if sub.drawer is not None:
+            if sub.drawer.qpos() < -0.14:  # already open (LIBERO-10's bottom drawer)
+                return DrawerPlace(sub)
+            return Sequence(sub)
+        if sub.name.endswith("push_the_plate_to_the_front_of_the_stove"):
+            return PlatePickPlace(sub)
+        return PickPlace(sub)
     if kind == "turnon":
-        return TurnOn(te)
-    if kind == "open":
-        return OpenDrawer(te)
-    raise ValueError("no expert for goal %s" % (te.goal,))
+        return TurnOn(sub)
+    if kind == "open" and sub.drawer is not None:
+        return OpenDrawer(sub)
+    if kind == "close" and sub.drawer is not None:
+        return CloseDrawer(sub)
+    raise ValueError("no expert for goal %s" % (sub.goal,))
+
+
+class Compound(Expert):
+    """A goal of several predicates: one primitive per subgoal, in the adapter's order. The
+    primitive of subgoal k runs until it has let go (`finished`); then the expert moves to the
+    task's active subgoal (the first that does not hold), or, when subgoal k still does not
+    hold, starts k's primitive over. Its state is k followed by the primitive's."""
+
+    def __init__(self, te):
+        super().__init__(te)
+        for s in te.subgoals:  # refuse a goal with an unsupported predicate now, not midway
+            make_primitive(s)
+        self.k = te.active
+        self.prim = make_primitive(te.subgoals[self.k])
+        self.restarts = 0
+
+    @property
+    def retries(self):
+        return self.restarts + self.prim.retries
+
+    @retries.setter
+    def retries(self, value):
+        pass
+
+    def state(self):
+        return [float(self.k), float(self.restarts)] + self.prim.state()
+
+    def set_state(self, s):
+        if not s:
+            return
+        self.k, self.restarts = int(s[0]), int(s[1])
+        self.prim = make_primitive(self.te.subgoals[self.k])
+        self.prim.set_state(list(s[2:]))
+        self.phase = self.prim.phase
+
+    def act(self, v):
+        te = self.te
+        view = ExpertView(te.subgoals[self.k], v.step)
+        if self.prim.finished(view):
+            if te.active == self.k:
+                self.restarts += 1
+            self.k = te.active
+            self.prim = make_primitive(te.subgoals[self.k])
+            view = ExpertView(te.subgoals[self.k], v.step)
+        a = self.prim.act(view)
+        self.phase = self.prim.phase
+        return a
+
+
+def make_expert(te):
+    if len(te.subgoals) > 1:
+        return Compound(te)
+    return make_primitive(te)

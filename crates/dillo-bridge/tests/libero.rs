@@ -82,3 +82,75 @@ fn the_libero_object_expert_succeeds_through_the_bridge() {
         "the scripted expert succeeded in {wins} of 3 episodes of {task}"
     );
 }
+
+/// LIBERO-10's goals have several predicates: the adapter works on one at a time (the observation's
+/// object and target are the active subgoal's) and its expert composes a primitive per subgoal.
+#[test]
+#[ignore = "needs the LIBERO venv (make test-libero)"]
+fn a_libero_10_two_object_goal_is_reached_one_subgoal_at_a_time() {
+    let cmd = libero::libero_command(Some("libero_10")).expect("run scripts/setup.sh libero");
+    let mut env = BridgeEnv::spawn(&cmd, None).expect("the LIBERO adapter starts");
+    assert_eq!(env.hello().tasks.len(), 10);
+    assert_eq!(
+        env.hello().max_steps,
+        520,
+        "LIBERO's own horizon for LIBERO-10"
+    );
+    let task = env
+        .hello()
+        .tasks
+        .iter()
+        .find(|t| t.ends_with("put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"))
+        .expect("the task is in LIBERO-10")
+        .clone();
+    let first = env.reset_task(&task, 1).unwrap();
+    let subgoal = |env: &BridgeEnv| env.privileged_json().unwrap()["subgoal"].as_u64().unwrap();
+    assert_eq!(subgoal(&env), 0);
+    let mut snap = None;
+    let mut success = false;
+    for _ in 0..env.hello().max_steps {
+        let a = env.expert_action().unwrap();
+        let (obs, _, flags) = env.step_raw(&a).unwrap();
+        if snap.is_none() && subgoal(&env) == 1 {
+            // the first object is in the basket: the observation now names the second one
+            assert_ne!(
+                obs[9..12],
+                first[9..12],
+                "the manipulated object's position"
+            );
+            snap = Some(env.snapshot_state().unwrap());
+        }
+        if flags & 1 != 0 {
+            success = true;
+            break;
+        }
+    }
+    assert!(
+        success,
+        "the compound expert put both objects in the basket"
+    );
+    // A snapshot taken on the second subgoal restores it, expert included.
+    let snap = snap.expect("the first subgoal was reached");
+    let run = |env: &mut BridgeEnv| -> Vec<Vec<f64>> {
+        env.restore_state(&snap).unwrap();
+        (0..5)
+            .map(|_| {
+                let a = env.expert_action().unwrap();
+                env.step_raw(&a).unwrap().0
+            })
+            .collect()
+    };
+    let a = run(&mut env);
+    assert_eq!(subgoal(&env), 1);
+    let b = run(&mut env);
+    let d = a
+        .iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        d < 1e-9,
+        "restore then the expert again: max difference {d}"
+    );
+}

@@ -33,6 +33,9 @@ pub struct ReportInputs {
     pub expert_measurements: Vec<PathBuf>,
     /// Counterfactual candidate groups (`dillo libero label`): the labelled states per suite.
     pub groups: Vec<PathBuf>,
+    /// A previous `report.json` whose label rows (and their groups' source lines) are kept when
+    /// `groups` is empty: the groups live in `runs/`, which a later machine may not have.
+    pub labels_from: Option<PathBuf>,
     /// `(label, path)` of `dillo counterfactual eval-critic` outputs: a judge's within-state
     /// ranking on labelled states.
     pub rankings: Vec<(String, PathBuf)>,
@@ -164,6 +167,9 @@ pub struct Report {
     /// The input files, for the record.
     pub sources: Vec<String>,
 }
+
+/// How a report's sources name the groups folders its label rows came from.
+const GROUPS_SOURCE: &str = "counterfactual groups: ";
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| LiberoError::File {
@@ -359,9 +365,22 @@ pub fn build(inputs: &ReportInputs) -> Result<Report> {
     if !inputs.groups.is_empty() {
         r.labels = label_rows(&inputs.groups)?;
         for g in &inputs.groups {
-            r.sources
-                .push(format!("counterfactual groups: {}", g.display()));
+            r.sources.push(format!("{GROUPS_SOURCE}{}", g.display()));
         }
+    } else if let Some(path) = &inputs.labels_from {
+        let old: Report = read_json(path)?;
+        if old.labels.is_empty() {
+            return Err(LiberoError::File {
+                path: path.clone(),
+                message: "has no counterfactual label rows to keep".into(),
+            });
+        }
+        r.labels = old.labels;
+        r.sources.extend(
+            old.sources
+                .into_iter()
+                .filter(|s| s.starts_with(GROUPS_SOURCE)),
+        );
     }
     for (label, path) in &inputs.rankings {
         r.rankings.push((label.clone(), read_json(path)?));
@@ -525,9 +544,14 @@ fn suites_of(r: &Report) -> Vec<String> {
 /// The report as markdown.
 pub fn to_markdown(r: &Report) -> String {
     let suites = suites_of(r);
-    let mut md = String::from(
-        "# DILLO on LIBERO (Object, Spatial, Goal)\n\n\
-         Demonstrations are scripted (a privileged expert per task, success-filtered), not LIBERO's \
+    let named: Vec<&str> = suites
+        .iter()
+        .map(String::as_str)
+        .filter(|s| *s != "all")
+        .collect();
+    let mut md = format!("# DILLO on LIBERO ({})\n\n", named.join(", "));
+    md.push_str(
+        "Demonstrations are scripted (a privileged expert per task, success-filtered), not LIBERO's \
          human demonstrations. Observations are the adapter's 24-value state, not images. Each \
          stage starts from initial states no earlier stage used: demonstrations from LIBERO's \
          sampler (states 50-79 of its stream) for the per-suite policies, ACT's periodic \

@@ -147,6 +147,36 @@ fn bridged_episodes_are_labelled_from_stored_states_the_same_with_any_worker_cou
         md.contains(&format!("| the oracle, {} |", r.groups)),
         "{md}"
     );
+    // On a machine without the groups folders, a later report keeps the label rows of the last.
+    let old = dir.path().join("report.json");
+    std::fs::write(&old, serde_json::to_string(&report).unwrap()).unwrap();
+    let kept = dillo_libero::report::build(&dillo_libero::report::ReportInputs {
+        labels_from: Some(old.clone()),
+        ..Default::default()
+    })
+    .unwrap();
+    assert_eq!(kept.labels, report.labels);
+    let groups_sources = |r: &dillo_libero::report::Report| -> Vec<String> {
+        r.sources
+            .iter()
+            .filter(|s| s.starts_with("counterfactual groups: "))
+            .cloned()
+            .collect()
+    };
+    assert_eq!(groups_sources(&kept).len(), 2);
+    assert_eq!(groups_sources(&kept), groups_sources(&report));
+    // ... and refuses one that has none to keep.
+    let none = dillo_libero::report::Report::default();
+    std::fs::write(&old, serde_json::to_string(&none).unwrap()).unwrap();
+    let e = dillo_libero::report::build(&dillo_libero::report::ReportInputs {
+        labels_from: Some(old),
+        ..Default::default()
+    })
+    .unwrap_err();
+    assert!(
+        e.to_string().contains("no counterfactual label rows"),
+        "{e}"
+    );
     // A finished run is skipped.
     let again = label(&one, 1);
     assert_eq!((again.units_labelled, again.units_skipped), (0, 4));

@@ -24,6 +24,10 @@ pub(super) struct ReportArgs {
     /// Counterfactual groups folders (`dillo libero label`; comma-separated).
     #[arg(long, value_delimiter = ',')]
     groups: Vec<PathBuf>,
+    /// Without --groups: keep the label rows of this earlier report.json (the groups folders
+    /// live in runs/, which this machine may not have).
+    #[arg(long, conflicts_with = "groups")]
+    labels_from: Option<PathBuf>,
     /// `LABEL=PATH` of a `dillo counterfactual eval-critic --out` file (repeatable).
     #[arg(long = "ranking")]
     rankings: Vec<String>,
@@ -62,6 +66,7 @@ pub(super) fn run(a: ReportArgs) -> Result<()> {
         act_eval: a.act_eval,
         expert_measurements: a.experts,
         groups: a.groups,
+        labels_from: a.labels_from,
         rankings,
         data: a.data,
         annotations: a.annotations,
