@@ -13,7 +13,7 @@ M=bridges/libero/measured
 KEEP_LABELS=(--labels-from $L/report.json)
 for arg in "$@"; do [[ $arg == --groups* ]] && KEEP_LABELS=(); done
 $D libero report \
-    --experts $M/expert_object.json,$M/expert_spatial.json,$M/expert_goal.json,$M/expert_goal_other.json,$M/expert_10.json \
+    --experts $M/expert_object.json,$M/expert_spatial.json,$M/expert_goal.json,$M/expert_goal_other.json,$M/expert_10.json,$M/expert_90.json \
     --act-eval $L/shipped-object-heldout-deterministic.json,$L/shipped-object-heldout-sampled.json,$L/shipped-spatial-heldout-deterministic.json,$L/shipped-spatial-heldout-sampled.json,$L/shipped-goal-heldout-deterministic.json,$L/shipped-goal-heldout-sampled.json \
     --ranking "LIBERO-Spatial critic on its own training states (in-sample)=$L/spatial-critic-training-ranking.json" \
     --steer $L/steer-spatial-critic.json \
