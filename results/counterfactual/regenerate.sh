@@ -131,3 +131,22 @@ $D counterfactual ablation-table \
     --run "MLP critic (shipped), q=$AS/steer-critic.json" --score "MLP critic (shipped), q=$AS/score-critic.json" \
     --out $AS/ablation.md
 $D counterfactual report --run "MT1 3042, MLP critic + controls=$AS/steer-critic.json" --out $AS/controls.md
+
+# The same ablation on sweep-into (MT1 3042, N = 5, argmax, 200 paired episodes; discount 0.99 for
+# every judge; scored on the held-out groups of runs/cfh/sweep-3042); each language-model arm with
+# two batch orders, the critic trained on the same groups.
+AW=$A/sweep-into
+$D counterfactual ablation-table \
+    --run "multistage: stages 1-2 on descriptions (12.5k examples), then q, 3 epochs (token verdict)=$AW/steer-multistage-e3.json" \
+    --score "multistage: stages 1-2 on descriptions (12.5k examples), then q, 3 epochs (token verdict)=$AW/score-multistage-e3.json" \
+    --run "multistage, another batch order (seed 43)=$AW/steer-multistage-e3-s43.json" \
+    --score "multistage, another batch order (seed 43)=$AW/score-multistage-e3-s43.json" \
+    --run "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AW/steer-token-fresh-e3.json" \
+    --score "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AW/score-token-fresh-e3.json" \
+    --run "stage 3 only, another batch order (seed 43)=$AW/steer-token-fresh-e3-s43.json" \
+    --score "stage 3 only, another batch order (seed 43)=$AW/score-token-fresh-e3-s43.json" \
+    --run "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AW/steer-head.json" \
+    --score "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AW/score-head.json" \
+    --run "MLP critic, the same groups, q=$AW/steer-critic.json" --score "MLP critic, the same groups, q=$AW/score-critic.json" \
+    --out $AW/ablation.md
+$D counterfactual report --run "MT1 3042, MLP critic + controls=$AW/steer-critic.json" --out $AW/controls.md
