@@ -118,7 +118,7 @@ fn a_libero_10_two_object_goal_is_reached_one_subgoal_at_a_time() {
                 first[9..12],
                 "the manipulated object's position"
             );
-            snap = Some(env.snapshot_state().unwrap());
+            snap = Some(env.snapshot().unwrap());
         }
         if flags & 1 != 0 {
             success = true;
@@ -132,7 +132,7 @@ fn a_libero_10_two_object_goal_is_reached_one_subgoal_at_a_time() {
     // A snapshot taken on the second subgoal restores it, expert included.
     let snap = snap.expect("the first subgoal was reached");
     let run = |env: &mut BridgeEnv| -> Vec<Vec<f64>> {
-        env.restore_state(&snap).unwrap();
+        env.restore(&snap).unwrap();
         (0..5)
             .map(|_| {
                 let a = env.expert_action().unwrap();
