@@ -114,39 +114,28 @@ $D counterfactual ablation-table \
 $D counterfactual report --run "MT1 1042, MLP critic + controls and the M = 1 rollout oracle=$A/steer-critic.json" \
     --out $A/controls.md
 
-# The same ablation on soccer (MT1 3042, N = 5, argmax, 200 paired episodes; scored on the held-out
-# groups of runs/cfh/soccer-3042); each language-model arm with two batch orders.
-AS=$A/soccer
-$D counterfactual ablation-table \
-    --run "multistage: stages 1-2 on descriptions (9.9k examples), then q, 3 epochs (token verdict)=$AS/steer-multistage-e3.json" \
-    --score "multistage: stages 1-2 on descriptions (9.9k examples), then q, 3 epochs (token verdict)=$AS/score-multistage-e3.json" \
-    --run "multistage, another batch order (seed 43)=$AS/steer-multistage-e3-s43.json" \
-    --score "multistage, another batch order (seed 43)=$AS/score-multistage-e3-s43.json" \
-    --run "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AS/steer-token-fresh-e3.json" \
-    --score "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AS/score-token-fresh-e3.json" \
-    --run "stage 3 only, another batch order (seed 43)=$AS/steer-token-fresh-e3-s43.json" \
-    --score "stage 3 only, another batch order (seed 43)=$AS/score-token-fresh-e3-s43.json" \
-    --run "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AS/steer-head.json" \
-    --score "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AS/score-head.json" \
-    --run "MLP critic (shipped), q=$AS/steer-critic.json" --score "MLP critic (shipped), q=$AS/score-critic.json" \
-    --out $AS/ablation.md
-$D counterfactual report --run "MT1 3042, MLP critic + controls=$AS/steer-critic.json" --out $AS/controls.md
-
-# The same ablation on sweep-into (MT1 3042, N = 5, argmax, 200 paired episodes; discount 0.99 for
-# every judge; scored on the held-out groups of runs/cfh/sweep-3042); each language-model arm with
-# two batch orders, the critic trained on the same groups.
-AW=$A/sweep-into
-$D counterfactual ablation-table \
-    --run "multistage: stages 1-2 on descriptions (12.5k examples), then q, 3 epochs (token verdict)=$AW/steer-multistage-e3.json" \
-    --score "multistage: stages 1-2 on descriptions (12.5k examples), then q, 3 epochs (token verdict)=$AW/score-multistage-e3.json" \
-    --run "multistage, another batch order (seed 43)=$AW/steer-multistage-e3-s43.json" \
-    --score "multistage, another batch order (seed 43)=$AW/score-multistage-e3-s43.json" \
-    --run "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AW/steer-token-fresh-e3.json" \
-    --score "stage 3 only: no descriptions, q, 3 epochs (token verdict)=$AW/score-token-fresh-e3.json" \
-    --run "stage 3 only, another batch order (seed 43)=$AW/steer-token-fresh-e3-s43.json" \
-    --score "stage 3 only, another batch order (seed 43)=$AW/score-token-fresh-e3-s43.json" \
-    --run "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AW/steer-head.json" \
-    --score "verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)=$AW/score-head.json" \
-    --run "MLP critic, the same groups, q=$AW/steer-critic.json" --score "MLP critic, the same groups, q=$AW/score-critic.json" \
-    --out $AW/ablation.md
-$D counterfactual report --run "MT1 3042, MLP critic + controls=$AW/steer-critic.json" --out $AW/controls.md
+# One task's ablation folder DIR (soccer, sweep-into): the same six arms, each language-model arm
+# with two batch orders; DESC is the description examples of the multistage arm, CRITIC the
+# critic's row name. MT1 3042, N = 5, argmax, 200 paired episodes.
+task_ablation() {
+    local dir=$1 ms="multistage: stages 1-2 on descriptions ($2 examples), then q, 3 epochs (token verdict)"
+    local ms2="multistage, another batch order (seed 43)"
+    local s3="stage 3 only: no descriptions, q, 3 epochs (token verdict)"
+    local s4="stage 3 only, another batch order (seed 43)"
+    local hd="verdict only: the head on the shipped student's projectors, q, 5 epochs (no LLM pass)"
+    local cr=$3
+    $D counterfactual ablation-table \
+        --run "$ms=$dir/steer-multistage-e3.json" --score "$ms=$dir/score-multistage-e3.json" \
+        --run "$ms2=$dir/steer-multistage-e3-s43.json" --score "$ms2=$dir/score-multistage-e3-s43.json" \
+        --run "$s3=$dir/steer-token-fresh-e3.json" --score "$s3=$dir/score-token-fresh-e3.json" \
+        --run "$s4=$dir/steer-token-fresh-e3-s43.json" --score "$s4=$dir/score-token-fresh-e3-s43.json" \
+        --run "$hd=$dir/steer-head.json" --score "$hd=$dir/score-head.json" \
+        --run "$cr=$dir/steer-critic.json" --score "$cr=$dir/score-critic.json" \
+        --out $dir/ablation.md
+    $D counterfactual report --run "MT1 3042, MLP critic + controls=$dir/steer-critic.json" --out $dir/controls.md
+}
+# Soccer: scored on the held-out groups of runs/cfh/soccer-3042, the shipped critic.
+task_ablation $A/soccer 9.9k "MLP critic (shipped), q"
+# Sweep-into: every judge on the discounted target (discount 0.99), scored on runs/cfh/sweep-3042,
+# the critic trained on the same groups as the students.
+task_ablation $A/sweep-into 12.5k "MLP critic, the same groups, q"
