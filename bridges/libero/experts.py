@@ -278,6 +278,7 @@ class PickPlace(Expert):
     RIM_INSET = 0.012  # a rim grasp's centre inside the object's outer edge
     RIM_DEPTH = 0.012  # and below its top
     CARRY_CLEAR = 0.06  # carried object's bottom above the target's top
+    LIFT = 0.12  # and at least this far above where it stood
 
     def grasp_point(self, v):
         """Where the grip site goes, and (in self.yaw) how the gripper turns about z."""
@@ -376,7 +377,7 @@ class PickPlace(Expert):
             return self.goto(v, gp, CLOSE)
         lo, hi = v.obj_box()
         top = self.target_top(v)
-        carry_z = max(top + self.CARRY_CLEAR + (v.hand[2] - lo[2]), self.mem[3] + 0.12 + (v.hand[2] - lo[2]))
+        carry_z = max(top + self.CARRY_CLEAR + (v.hand[2] - lo[2]), self.mem[3] + self.LIFT + (v.hand[2] - lo[2]))
         if ph == 3:  # lift
             goal = np.array([v.hand[0], v.hand[1], carry_z])
             if v.hand[2] > carry_z - 0.02 or self.count > 50:
