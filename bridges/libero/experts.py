@@ -77,13 +77,23 @@ def _axis_rot(k, a):
     return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
 
 
+def nearer_yaw(yaw, hand_R, tie=0.0):
+    """Of yaw and yaw + k pi (the same grip: the fingers are symmetric), the one nearest the
+    hand's yaw now, in (-pi, pi]; `tie` weighs |yaw| to break ties."""
+    psi = math.atan2(hand_R[1, 0], hand_R[0, 0])
+    y = min((yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
+            key=lambda y: abs(math.remainder(y - psi, 2 * math.pi)) + tie * abs(y))
+    return math.remainder(y, 2 * math.pi)
+
+
 def _rz(yaw):
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class ExpertView:
-    """The privileged state an expert may read, taken from a libero_adapter.TaskEnv."""
+    """The privileged state an expert may read, taken from a libero_adapter.Subgoal (its task's
+    robot and scene, and its own object, target and joint)."""
 
     def __init__(self, te, step):
         self.te = te
@@ -354,10 +364,7 @@ class PickPlace(Expert):
             if self.count == 0:
                 self.mem[0:3] = list(self.grasp_point(v) - v.obj_pos)
                 # the fingers are symmetric: of yaw and yaw + pi take the one nearer the hand's
-                psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
-                self.yaw = min((self.yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
-                               key=lambda y: abs(math.remainder(y - psi, 2 * math.pi)) + 1e-9 * abs(y))
-                self.yaw = math.remainder(self.yaw, 2 * math.pi)
+                self.yaw = nearer_yaw(self.yaw, v.hand_R, tie=1e-9)
             gp = v.obj_pos + np.array(self.mem[0:3])
             goal = gp + np.array([0, 0, 0.08])
             if np.linalg.norm((goal - v.hand)[:2]) > 0.03:  # no going down while still far
@@ -478,10 +485,7 @@ class TurnOn(Expert):
                 self.mem[0:3] = list(gp)
                 # fingers close along the hand's y axis (world y at yaw 0): across the ridge
                 # when the yaw equals the ridge angle; of the two symmetric yaws, the nearer
-                psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
-                self.yaw = min((ridge + k * math.pi for k in (-2, -1, 0, 1, 2)),
-                               key=lambda y: abs(math.remainder(y - psi, 2 * math.pi)))
-                self.yaw = math.remainder(self.yaw, 2 * math.pi)
+                self.yaw = nearer_yaw(ridge, v.hand_R)
                 self.mem[3] = self.yaw - q  # the gripper yaw that matches knob angle 0
             gp = np.array(self.mem[0:3])
             goal = gp + np.array([0, 0, 0.08])
@@ -657,11 +661,7 @@ class Shove(Expert):
             if self.count == 0:
                 # fingers along the hand's y axis, so yaw = the angle of l puts them across it;
                 # of that yaw and yaw + pi (the same paddle), the one nearer the hand's
-                psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
-                yaw = math.atan2(l[1], l[0])
-                self.yaw = math.remainder(min((yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
-                                              key=lambda y: abs(math.remainder(y - psi, 2 * math.pi))),
-                                          2 * math.pi)
+                self.yaw = nearer_yaw(math.atan2(l[1], l[0]), v.hand_R)
                 self.mem[3] = float(c[:2] @ l[:2])
             goal = start + np.array([0.0, 0.0, 0.03])
             if np.linalg.norm(goal - v.hand) < 0.02 or self.count > 60:
@@ -817,11 +817,7 @@ class CloseDrawer(Expert):
         q = dr.qpos()
         if self.phase == 0 and self.count == 0:
             # the finger pads facing the push (fingers close along the hand's y axis)
-            psi = math.atan2(v.hand_R[1, 0], v.hand_R[0, 0])
-            yaw = math.atan2(u[1], u[0]) + math.pi / 2
-            self.yaw = math.remainder(min((yaw + k * math.pi for k in (-2, -1, 0, 1, 2)),
-                                          key=lambda y: abs(math.remainder(y - psi, 2 * math.pi))),
-                                      2 * math.pi)
+            self.yaw = nearer_yaw(math.atan2(u[1], u[0]) + math.pi / 2, v.hand_R)
         R = self.push_rotation(u)
         start = h + u * self.STANDOFF
         ph = self.phase
@@ -848,8 +844,7 @@ class CloseDrawer(Expert):
 
 
 def make_primitive(sub):
-    """The expert for one goal predicate (a libero_adapter.Subgoal, or a TaskEnv for its active
-    one)."""
+    """The expert for one goal predicate (a libero_adapter.Subgoal)."""
     kind = sub.kind
     if kind in ("on", "in"):
         if sub.drawer is not None:
@@ -902,20 +897,22 @@ class Compound(Expert):
         self.phase = self.prim.phase
 
     def act(self, v):
+        """v: the view of the task's active subgoal (which k may still be finishing)."""
         te = self.te
-        view = ExpertView(te.subgoals[self.k], v.step)
+        view = v if self.k == te.active else ExpertView(te.subgoals[self.k], v.step)
         if self.prim.finished(view):
             if te.active == self.k:
                 self.restarts += 1
             self.k = te.active
             self.prim = make_primitive(te.subgoals[self.k])
-            view = ExpertView(te.subgoals[self.k], v.step)
+            view = v
         a = self.prim.act(view)
         self.phase = self.prim.phase
         return a
 
 
 def make_expert(te):
+    """The expert for a libero_adapter.TaskEnv's whole goal."""
     if len(te.subgoals) > 1:
         return Compound(te)
-    return make_primitive(te)
+    return make_primitive(te.subgoals[0])

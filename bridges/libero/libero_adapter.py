@@ -257,13 +257,6 @@ class TaskEnv:
                 return
         self.active = len(self.subgoals) - 1
 
-    goal = property(lambda self: self.sub.goal)
-    kind = property(lambda self: self.sub.kind)
-    obj_name = property(lambda self: self.sub.obj_name)
-    target_name = property(lambda self: self.sub.target_name)
-    drawer = property(lambda self: self.sub.drawer)
-    knob_body = property(lambda self: self.sub.knob_body)
-
     def body_pose(self, name):
         d = self.sim.data
         if name in self.e.object_sites_dict:
@@ -271,15 +264,6 @@ class TaskEnv:
                     _mat2quat_wxyz(d.get_site_xmat(name)))
         bid = self.e.obj_body_id[name]
         return np.array(d.body_xpos[bid]), np.array(d.body_xquat[bid])
-
-    def object_pose(self):
-        return self.sub.object_pose()
-
-    def target_pose(self):
-        return self.sub.target_pose()
-
-    def joint_value(self):
-        return self.sub.joint_value()
 
     # -- state -----------------------------------------------------------------------------------
     def eef(self):
@@ -295,10 +279,10 @@ class TaskEnv:
 
     def obs(self):
         p, q = self.eef()
-        op, oq = self.object_pose()
-        tp, tq = self.target_pose()
+        op, oq = self.sub.object_pose()
+        tp, tq = self.sub.target_pose()
         v = list(p) + _wxyz(q) + self.fingers() + list(op) + _wxyz(oq) + list(tp) + _wxyz(tq)
-        v.append(self.joint_value())
+        v.append(self.sub.joint_value())
         return [float(x) for x in v]
 
     def success(self):
@@ -429,9 +413,10 @@ class LiberoAdapter(dillo_bridge.Adapter):
 
     def privileged(self):
         te = self._need()
+        sub = te.sub
         p, q = te.eef()
-        op, oq = te.object_pose()
-        tp, _ = te.target_pose()
+        op, oq = sub.object_pose()
+        tp, _ = sub.target_pose()
         objects = {}
         for name in list(te.e.objects_dict) + list(te.e.fixtures_dict):
             bp, bq = te.body_pose(name)
@@ -445,15 +430,15 @@ class LiberoAdapter(dillo_bridge.Adapter):
             "tcp": [float(x) for x in p],
             "eef_quat": _wxyz(q),
             "gripper_opening": te.gripper_opening(),
-            "object": te.obj_name,
+            "object": sub.obj_name,
             "object_pos": [float(x) for x in op],
             "object_quat": _wxyz(oq),
-            "target": te.target_name,
+            "target": sub.target_name,
             "goal": [float(x) for x in tp],
-            "goal_predicate": list(te.goal),
+            "goal_predicate": list(sub.goal),
             "subgoal": te.active,  # index into "goal_predicates" of the one worked on now
             "goal_predicates": [list(s.goal) for s in te.subgoals],
-            "joint": te.joint_value(),
+            "joint": sub.joint_value(),
             "success": te.success(),
             "obj_to_target": float(np.linalg.norm(op - tp)),
             "objects": objects,
@@ -539,7 +524,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         return a
 
     def privileged_for_expert(self, te):
-        return self.experts.ExpertView(te, self.steps)
+        return self.experts.ExpertView(te.sub, self.steps)
 
     def handle_extra(self, op, body):
         if op == EXPERT:
