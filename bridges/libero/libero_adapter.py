@@ -87,7 +87,15 @@ SAMPLED_LIMIT = 1_000_000
 def max_steps(suite):
     """Steps after which an episode of `suite` is truncated."""
     env = os.environ.get("LIBERO_MAX_STEPS")
-    return int(env) if env else SUITE_MAX_STEPS.get(suite, MAX_STEPS)
+    if not env:
+        return SUITE_MAX_STEPS.get(suite, MAX_STEPS)
+    try:
+        n = int(env)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError("LIBERO_MAX_STEPS=%r: expected a whole number of steps, at least 1" % env)
+    return n
 
 
 def _wxyz(q):
@@ -213,6 +221,7 @@ class TaskEnv:
         from libero.libero.envs import OffScreenRenderEnv
 
         self.suite_name = suite_name
+        self.max_steps = max_steps(suite_name)
         self.index = index
         task = suite.get_task(index)
         self.task = task
@@ -409,7 +418,7 @@ class LiberoAdapter(dillo_bridge.Adapter):
         self.steps += 1
         self._expert_cache = None
         success = te.success()
-        return te.obs(), 1.0 if success else 0.0, success, success, self.steps >= max_steps(te.suite_name)
+        return te.obs(), 1.0 if success else 0.0, success, success, self.steps >= te.max_steps
 
     def privileged(self):
         te = self._need()
